@@ -1,0 +1,1 @@
+//! `ssp eval` (being written).

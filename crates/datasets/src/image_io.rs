@@ -1,0 +1,104 @@
+//! Image loading with validation.
+//!
+//! Colour images are converted to grey with the ITU-R BT.601 luma weights used by OpenCV's
+//! `cvtColor(RGB2GRAY)` and by the SuperPoint reference code: `Y = 0.299 R + 0.587 G + 0.114 B`
+//! (the `image` crate's own `to_luma8` uses BT.709 weights, which would change detections).
+
+use crate::{DatasetError, Result};
+use image::{DynamicImage, GrayImage, RgbImage};
+use std::path::Path;
+
+/// BT.601 luma weights (R, G, B).
+pub const LUMA_BT601: [f32; 3] = [0.299, 0.587, 0.114];
+
+/// Loads an image file and converts it to 8-bit grey (BT.601). Errors name the file.
+pub fn load_gray(path: &Path) -> Result<GrayImage> {
+    let img = open(path)?;
+    Ok(to_gray(&img))
+}
+
+/// Loads an image file as 8-bit RGB.
+pub fn load_rgb(path: &Path) -> Result<RgbImage> {
+    Ok(open(path)?.to_rgb8())
+}
+
+/// Opens and decodes an image, rejecting zero-size images.
+pub fn open(path: &Path) -> Result<DynamicImage> {
+    if !path.exists() {
+        return Err(DatasetError::io(
+            path,
+            std::io::Error::new(std::io::ErrorKind::NotFound, "image file not found"),
+        ));
+    }
+    let img = image::ImageReader::open(path)
+        .map_err(|e| DatasetError::io(path, e))?
+        .with_guessed_format()
+        .map_err(|e| DatasetError::io(path, e))?
+        .decode()
+        .map_err(|e| DatasetError::Image {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+    if img.width() == 0 || img.height() == 0 {
+        return Err(DatasetError::Image {
+            path: path.to_path_buf(),
+            message: format!("zero-size image ({}x{})", img.width(), img.height()),
+        });
+    }
+    Ok(img)
+}
+
+/// Converts any decoded image to 8-bit grey with BT.601 weights (rounded to nearest).
+pub fn to_gray(img: &DynamicImage) -> GrayImage {
+    match img {
+        DynamicImage::ImageLuma8(g) => g.clone(),
+        DynamicImage::ImageLuma16(_) | DynamicImage::ImageLumaA8(_) | DynamicImage::ImageLumaA16(_) => {
+            img.to_luma8()
+        }
+        _ => rgb_to_gray(&img.to_rgb8()),
+    }
+}
+
+/// BT.601 grey of an RGB image.
+pub fn rgb_to_gray(rgb: &RgbImage) -> GrayImage {
+    let mut out = GrayImage::new(rgb.width(), rgb.height());
+    for (o, p) in out.pixels_mut().zip(rgb.pixels()) {
+        let y = LUMA_BT601[0] * p[0] as f32 + LUMA_BT601[1] * p[1] as f32 + LUMA_BT601[2] * p[2] as f32;
+        o[0] = y.round().clamp(0.0, 255.0) as u8;
+    }
+    out
+}
+
+/// Reads only the dimensions of an image file (no decoding).
+pub fn dimensions(path: &Path) -> Result<(u32, u32)> {
+    image::image_dimensions(path).map_err(|e| DatasetError::Image {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn luma_weights() {
+        let mut rgb = RgbImage::new(1, 1);
+        rgb.put_pixel(0, 0, image::Rgb([200, 100, 50]));
+        let g = rgb_to_gray(&rgb);
+        // 0.299·200 + 0.587·100 + 0.114·50 = 124.2
+        assert_eq!(g.get_pixel(0, 0)[0], 124);
+    }
+
+    #[test]
+    fn errors_name_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let bad = dir.path().join("bad.png");
+        std::fs::write(&bad, b"not a png").unwrap();
+        let e = load_gray(&bad).unwrap_err().to_string();
+        assert!(e.contains("bad.png"), "{e}");
+        let missing = dir.path().join("missing.png");
+        let e = load_gray(&missing).unwrap_err().to_string();
+        assert!(e.contains("missing.png") && e.contains("not found"), "{e}");
+    }
+}

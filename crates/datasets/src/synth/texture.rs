@@ -1,0 +1,317 @@
+//! Grey textures with mip-maps, made from photographs or procedural value noise.
+//!
+//! A texture is a pyramid of levels `L_0 … L_n`, `L_{k+1}` the 2x2 box average of `L_k`. A
+//! sample at texel coordinates `(x, y)` of level 0 (pixel centres at integers + ½) with a
+//! footprint of `f` level-0 texels uses level of detail `λ = log2 f` and blends bilinear
+//! samples of levels `⌊λ⌋` and `⌊λ⌋ + 1` (trilinear filtering, Williams 1983, "Pyramidal
+//! parametrics"). Addressing is mirrored repeat, so photographs tile without seams.
+//!
+//! Photographs are converted to grey (`0.299 R + 0.587 G + 0.114 B`, ITU-R BT.601) and
+//! normalised to mean [`PHOTO_MEAN`] and standard deviation [`PHOTO_STD`] so that every photo
+//! gives a similar brightness and contrast. Procedural textures are tileable fractal value noise
+//! (sum of octaves of bilinearly interpolated lattice noise with halving amplitude).
+
+use crate::{DatasetError, Result};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::path::{Path, PathBuf};
+
+/// Mean grey level of a normalised photograph.
+pub const PHOTO_MEAN: f32 = 0.5;
+/// Standard deviation of a normalised photograph.
+pub const PHOTO_STD: f32 = 0.17;
+/// Photographs larger than this (pixels on the longer side) are box-downsampled on load.
+const MAX_PHOTO_SIDE: u32 = 1024;
+/// Side of the procedural noise textures (texels).
+const NOISE_SIDE: usize = 256;
+/// Image file extensions loaded from the photo folder.
+const PHOTO_EXTENSIONS: [&str; 4] = ["png", "jpg", "jpeg", "ppm"];
+
+/// One mip level.
+#[derive(Debug, Clone)]
+struct Level {
+    width: usize,
+    height: usize,
+    data: Vec<f32>,
+}
+
+impl Level {
+    #[inline]
+    fn at(&self, x: i64, y: i64) -> f32 {
+        let xi = mirror(x, self.width);
+        let yi = mirror(y, self.height);
+        self.data[yi * self.width + xi]
+    }
+
+    #[inline]
+    fn bilinear(&self, x: f64, y: f64) -> f32 {
+        let xf = x - 0.5;
+        let yf = y - 0.5;
+        let x0 = xf.floor();
+        let y0 = yf.floor();
+        let ax = (xf - x0) as f32;
+        let ay = (yf - y0) as f32;
+        let (xi, yi) = (x0 as i64, y0 as i64);
+        let a = self.at(xi, yi);
+        let b = self.at(xi + 1, yi);
+        let c = self.at(xi, yi + 1);
+        let d = self.at(xi + 1, yi + 1);
+        let top = a + (b - a) * ax;
+        let bottom = c + (d - c) * ax;
+        top + (bottom - top) * ay
+    }
+
+    fn downsample(&self) -> Option<Level> {
+        if self.width < 2 || self.height < 2 {
+            return None;
+        }
+        let (w, h) = (self.width / 2, self.height / 2);
+        let mut data = Vec::with_capacity(w * h);
+        for y in 0..h {
+            for x in 0..w {
+                let i = 2 * y * self.width + 2 * x;
+                let s = self.data[i]
+                    + self.data[i + 1]
+                    + self.data[i + self.width]
+                    + self.data[i + self.width + 1];
+                data.push(0.25 * s);
+            }
+        }
+        Some(Level {
+            width: w,
+            height: h,
+            data,
+        })
+    }
+}
+
+/// Mirrored-repeat addressing: `… 2 1 0 | 0 1 2 … w−1 | w−1 …`.
+#[inline]
+fn mirror(i: i64, n: usize) -> usize {
+    let n = n as i64;
+    let m = i.rem_euclid(2 * n);
+    (if m >= n { 2 * n - 1 - m } else { m }) as usize
+}
+
+/// A mip-mapped grey texture.
+#[derive(Debug, Clone)]
+pub struct Texture {
+    levels: Vec<Level>,
+    /// Where it came from (file name or "noise:…").
+    pub name: String,
+}
+
+impl Texture {
+    fn from_level(base: Level, name: String) -> Self {
+        let mut levels = vec![base];
+        while let Some(next) = levels.last().and_then(Level::downsample) {
+            levels.push(next);
+        }
+        Self { levels, name }
+    }
+
+    /// Width of level 0 in texels.
+    pub fn width(&self) -> usize {
+        self.levels[0].width
+    }
+
+    /// Trilinear sample at level-0 texel coordinates with a footprint of `footprint` texels.
+    #[inline]
+    pub fn sample(&self, x: f64, y: f64, footprint: f64) -> f32 {
+        let lod = footprint.max(1.0).log2();
+        let top = (self.levels.len() - 1) as f64;
+        if lod >= top {
+            return self.levels[self.levels.len() - 1].data[0];
+        }
+        let l0 = lod.floor();
+        let frac = (lod - l0) as f32;
+        let k = l0 as usize;
+        let scale0 = 1.0 / (1u64 << k) as f64;
+        let a = self.levels[k].bilinear(x * scale0, y * scale0);
+        if frac < 1e-3 {
+            return a;
+        }
+        let b = self.levels[k + 1].bilinear(x * scale0 * 0.5, y * scale0 * 0.5);
+        a + (b - a) * frac
+    }
+
+    /// Loads a photograph as a normalised grey texture.
+    pub fn from_photo(path: &Path) -> Result<Self> {
+        let img = image::open(path).map_err(|e| DatasetError::Image {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+        let mut rgb = img.to_rgb8();
+        while rgb.width().max(rgb.height()) > MAX_PHOTO_SIDE {
+            rgb = image::imageops::resize(
+                &rgb,
+                rgb.width() / 2,
+                rgb.height() / 2,
+                image::imageops::FilterType::Triangle,
+            );
+        }
+        let (w, h) = (rgb.width() as usize, rgb.height() as usize);
+        if w < 8 || h < 8 {
+            return Err(DatasetError::invalid(
+                path,
+                format!("photo too small for a texture ({w}x{h})"),
+            ));
+        }
+        let mut data: Vec<f32> = rgb
+            .pixels()
+            .map(|p| {
+                (0.299 * p[0] as f32 + 0.587 * p[1] as f32 + 0.114 * p[2] as f32) / 255.0
+            })
+            .collect();
+        normalise(&mut data);
+        let name = path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        Ok(Self::from_level(
+            Level {
+                width: w,
+                height: h,
+                data,
+            },
+            name,
+        ))
+    }
+
+    /// Tileable fractal value noise: `octaves` octaves starting at `base_cells` lattice cells per
+    /// side, amplitude halving per octave, normalised like a photograph.
+    pub fn noise(seed: u64, base_cells: usize, octaves: usize, name: &str) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let n = NOISE_SIDE;
+        let mut data = vec![0.0f32; n * n];
+        let mut cells = base_cells.max(1);
+        let mut amplitude = 1.0f32;
+        for _ in 0..octaves {
+            let lattice: Vec<f32> = (0..cells * cells).map(|_| rng.random::<f32>()).collect();
+            for y in 0..n {
+                let fy = (y as f32 + 0.5) * cells as f32 / n as f32;
+                let y0 = fy.floor() as usize;
+                let ty = smooth(fy - y0 as f32);
+                for x in 0..n {
+                    let fx = (x as f32 + 0.5) * cells as f32 / n as f32;
+                    let x0 = fx.floor() as usize;
+                    let tx = smooth(fx - x0 as f32);
+                    let g = |i: usize, j: usize| lattice[(j % cells) * cells + (i % cells)];
+                    let top = g(x0, y0) + (g(x0 + 1, y0) - g(x0, y0)) * tx;
+                    let bottom = g(x0, y0 + 1) + (g(x0 + 1, y0 + 1) - g(x0, y0 + 1)) * tx;
+                    data[y * n + x] += amplitude * (top + (bottom - top) * ty);
+                }
+            }
+            cells = (cells * 2).min(n);
+            amplitude *= 0.5;
+        }
+        normalise(&mut data);
+        Self::from_level(
+            Level {
+                width: n,
+                height: n,
+                data,
+            },
+            format!("noise:{name}"),
+        )
+    }
+}
+
+/// Smoothstep weight `3t² − 2t³`.
+#[inline]
+fn smooth(t: f32) -> f32 {
+    t * t * (3.0 - 2.0 * t)
+}
+
+/// Rescales to mean [`PHOTO_MEAN`], standard deviation [`PHOTO_STD`], clamped to [0, 1].
+fn normalise(data: &mut [f32]) {
+    let n = data.len().max(1) as f64;
+    let mean = data.iter().map(|&v| v as f64).sum::<f64>() / n;
+    let var = data.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n;
+    let std = var.sqrt().max(1e-6);
+    for v in data.iter_mut() {
+        let z = ((*v as f64 - mean) / std) as f32;
+        *v = (PHOTO_MEAN + PHOTO_STD * z).clamp(0.0, 1.0);
+    }
+}
+
+/// Lists the photographs of a folder (recursively, sorted by path for determinism).
+pub fn list_photos(dir: &Path) -> Result<Vec<PathBuf>> {
+    if !dir.is_dir() {
+        return Err(DatasetError::invalid(
+            dir,
+            "the photo folder does not exist (give --photos DIR, or ask for procedural textures \
+             with --procedural-textures)",
+        ));
+    }
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        let entries = std::fs::read_dir(&d).map_err(|e| DatasetError::io(&d, e))?;
+        for entry in entries {
+            let entry = entry.map_err(|e| DatasetError::io(&d, e))?;
+            let p = entry.path();
+            if p.is_dir() {
+                stack.push(p);
+            } else if p
+                .extension()
+                .and_then(|e| e.to_str())
+                .is_some_and(|e| PHOTO_EXTENSIONS.contains(&e.to_ascii_lowercase().as_str()))
+            {
+                out.push(p);
+            }
+        }
+    }
+    out.sort();
+    if out.is_empty() {
+        return Err(DatasetError::invalid(
+            dir,
+            "the photo folder holds no .png/.jpg/.ppm image",
+        ));
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn mirror_addressing() {
+        let v: Vec<usize> = (-3..7).map(|i| mirror(i, 3)).collect();
+        assert_eq!(v, vec![2, 1, 0, 0, 1, 2, 2, 1, 0, 0]);
+    }
+
+    #[test]
+    fn mip_levels_keep_the_mean_and_blur() {
+        let t = Texture::noise(7, 8, 4, "t");
+        assert_eq!(t.width(), NOISE_SIDE);
+        let mean0: f32 = t.levels[0].data.iter().sum::<f32>() / t.levels[0].data.len() as f32;
+        let last = t.levels.last().unwrap().data[0];
+        assert!((mean0 - last).abs() < 0.01, "{mean0} vs {last}");
+        // A large footprint returns (nearly) the mean; footprint 1 returns the texel itself.
+        assert!((t.sample(10.0, 20.0, 1e6) - last).abs() < 1e-6);
+        let texel = t.levels[0].data[20 * NOISE_SIDE + 10];
+        assert!((t.sample(10.5, 20.5, 1.0) - texel).abs() < 1e-6);
+    }
+
+    #[test]
+    fn photo_loading_normalises() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/photos");
+        if !dir.is_dir() {
+            eprintln!("skipping: shared photos folder {} is missing", dir.display());
+            return;
+        }
+        let photos = list_photos(&dir).unwrap();
+        assert!(photos.len() >= 20);
+        let brick = photos
+            .iter()
+            .find(|p| p.ends_with("brick.png"))
+            .unwrap();
+        let t = Texture::from_photo(brick).unwrap();
+        let d = &t.levels[0].data;
+        let mean: f32 = d.iter().sum::<f32>() / d.len() as f32;
+        assert!((mean - PHOTO_MEAN).abs() < 0.02, "{mean}");
+        assert!(list_photos(Path::new("/nonexistent/photos")).is_err());
+    }
+}

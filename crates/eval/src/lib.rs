@@ -1,0 +1,24 @@
+//! # ssp-eval
+//!
+//! Trajectory evaluation that agrees with `evo` 1.38.1: absolute and relative pose error
+//! ([`metrics`]) with Umeyama alignment (none / SE3 / Sim3 / scale), evo's summary statistics
+//! ([`stats`]), the KITTI odometry devkit's t_rel / r_rel ([`kitti`]), repeated-run comparison
+//! with the Kruskal–Wallis test ([`compare`], [`kruskal`]), pairing of ground truth and
+//! estimate by index, timestamp or keyframe times ([`input`]), and plots ([`plot`]).
+//!
+//! Not done yet: the HPatches extractor metrics named in the architecture (a later issue).
+#![allow(non_snake_case)]
+
+pub mod compare;
+pub mod error;
+pub mod input;
+pub mod kitti;
+pub mod kruskal;
+pub mod metrics;
+pub mod plot;
+pub mod stats;
+
+pub use error::{EvalError, Result};
+pub use metrics::{ape, rpe, DeltaUnit, PoseErrors, Relation, RpeOptions};
+pub use ssp_geometry::AlignmentKind;
+pub use stats::Statistics;

@@ -1,0 +1,38 @@
+//! # ssp-features
+//!
+//! Feature extraction for ssp-slam: keypoint/descriptor types and the [`Extractor`] trait,
+//! SuperPoint (`sp-v1`, Magic Leap), the SSp paper's SuperPoint (`sp`) and Semantic SuperPoint
+//! (`ssp`) on tch, post-processing in Rust, weight files (GGUF import, safetensors with
+//! metadata), matchers (brute-force L2/Hamming, projection-guided), and ORB/SIFT baselines
+//! through OpenCV.
+//!
+//! Cargo features: `nn` (tch networks, default) and `opencv` (ORB/SIFT, default). With
+//! `default-features = false` the crate has no tch or OpenCV dependency and still offers
+//! [`types`], [`matching`], [`postprocess`], [`gguf`] and [`weights`]: the SLAM crate depends on it
+//! that way and sees features only through [`Extractor`], [`Features`] and
+//! [`DescriptorDistance`].
+#![allow(non_snake_case)]
+
+pub mod error;
+pub mod gguf;
+pub mod matching;
+pub mod postprocess;
+pub mod types;
+pub mod weights;
+
+#[cfg(feature = "nn")]
+pub mod net;
+#[cfg(feature = "nn")]
+pub mod superpoint;
+
+#[cfg(feature = "opencv")]
+pub mod baselines;
+
+pub use error::{FeatureError, Result};
+pub use matching::{match_descriptors, Match, MatchOptions};
+pub use postprocess::{GridSelection, PostConfig, Sampling};
+pub use types::{
+    Descriptor, DescriptorDistance, DescriptorKind, DescriptorRef, Descriptors, Extractor,
+    Features, GrayImage, Keypoint, LabelMap,
+};
+pub use weights::{Arch, WeightMeta, WeightSet};

@@ -1,0 +1,669 @@
+//! SuperPoint post-processing in plain Rust (no tch): from the network's raw maps to sorted
+//! keypoints with unit descriptors.
+//!
+//! Inputs, for an image padded to `H8 x W8 = 8 Hc x 8 Wc` pixels:
+//! * detector logits `s[c, i, j]`, `c = 0..65`, channel-major `65 x Hc x Wc`;
+//! * coarse descriptors `D[i, j, :]`, cell-major `Hc x Wc x dim` (the network's `dim x Hc x Wc`
+//!   map permuted, so one descriptor is contiguous).
+//!
+//! Steps (SuperPoint, DeTone et al. 2018, and Magic Leap's demo `SuperPointFrontend`):
+//! 1. Softmax over the 65 channels of each cell: `p_c = exp(s_c - m) / sum_k exp(s_k - m)`,
+//!    `m = max_k s_k`; the 65th channel ("dustbin", no keypoint in the cell) is dropped.
+//! 2. Depth-to-space: channel `c = 8 r + q` of cell `(i, j)` is the probability of pixel
+//!    `(y, x) = (8 i + r, 8 j + q)`.
+//! 3. Threshold: candidates are pixels of the original (unpadded) image with `p >= threshold`
+//!    (default 0.015).
+//! 4. Greedy non-maximum suppression: candidates in decreasing score order (ties by raster
+//!    index); a candidate survives if no survivor lies in the `(2r+1) x (2r+1)` square around it
+//!    (radius `r` = 4, as Magic Leap's `nms_fast`).
+//! 5. Border removal: drop points with `x < b`, `x >= W - b`, `y < b` or `y >= H - b` (W, H of the
+//!    original image; default `b` = 4).
+//! 6. Top-k by score, or, for SLAM, spatially uniform selection over a cell grid (round robin
+//!    over cells: every cell's best point first, then every cell's second best, ...; a simple
+//!    analogue of ORB-SLAM2's distribution of FAST corners over the image).
+//! 7. Optional sub-pixel refinement by soft-argmax over log-probabilities in a 5x5 window:
+//!    `x* = sum_w p_w x_w / sum_w p_w` (and likewise `y*`), i.e. the expectation of the position
+//!    under `softmax(log p)`.
+//! 8. Descriptors interpolated from the coarse map at the keypoint and L2-normalised:
+//!    * [`Sampling::Bilinear`] — Magic Leap's convention: the demo normalises `x_n = x / (W8/2) - 1`
+//!      and calls `grid_sample` with the historical `align_corners=True`, i.e. the coarse
+//!      coordinate is `u = x (Wc - 1) / W8` (same for `v` with `Hc`, `H8`);
+//!    * [`Sampling::Bicubic`] — cell-centred coordinates `u = (x + 0.5) / 8 - 0.5` (cell `j`'s
+//!      descriptor belongs to the centre of its 8x8 block, PyTorch's `align_corners=False`
+//!      convention with pixel edges at the half-integers) and Keys' cubic convolution kernel with
+//!      `a = -0.75` (the kernel of PyTorch's bicubic `grid_sample`), as the SSp paper samples.
+//!
+//!    Both clamp sample indices to the map (PyTorch's `padding_mode="border"`).
+//!
+//! Images of any size: the caller pads the image on the right and bottom to a multiple of 8 (see
+//! [`padded_size`]); keypoints are only taken inside the original image, in its pixel coordinates.
+
+use rayon::prelude::*;
+
+use crate::error::{FeatureError, Result};
+use crate::types::Keypoint;
+
+/// Side of a SuperPoint cell in pixels (the encoder downsamples by 2^3).
+pub const CELL: usize = 8;
+/// Pixels per cell.
+pub const CELL_PIXELS: usize = CELL * CELL;
+/// Detector channels: 64 pixel positions plus the dustbin.
+pub const DETECTOR_CHANNELS: usize = CELL_PIXELS + 1;
+/// Default detection threshold (Magic Leap's demo `conf_thresh`).
+pub const DEFAULT_THRESHOLD: f32 = 0.015;
+/// Default NMS radius in pixels (Magic Leap's demo `nms_dist`).
+pub const DEFAULT_NMS_RADIUS: usize = 4;
+/// Default border in pixels (the default; Magic Leap's demo uses 4 as well).
+pub const DEFAULT_BORDER: usize = 4;
+/// Half side of the soft-argmax window (5x5).
+pub const SUBPIXEL_RADIUS: usize = 2;
+/// Keys' cubic-convolution parameter used by PyTorch's bicubic interpolation.
+pub const BICUBIC_A: f32 = -0.75;
+/// Norm floor when normalising descriptors.
+const NORM_EPS: f32 = 1e-12;
+
+/// How descriptors are interpolated from the coarse map.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Sampling {
+    /// Bilinear, Magic Leap's `align_corners=True` convention.
+    Bilinear,
+    /// Bicubic (Keys, a = -0.75), cell-centred coordinates.
+    #[default]
+    Bicubic,
+}
+
+/// Spatially uniform selection over a grid of square cells.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct GridSelection {
+    /// Cell side in pixels.
+    pub cell: usize,
+}
+
+/// Post-processing parameters.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PostConfig {
+    /// Detection threshold on the softmax probability.
+    pub threshold: f32,
+    /// NMS radius in pixels (0 disables NMS).
+    pub nms_radius: usize,
+    /// Border in pixels where points are dropped.
+    pub border: usize,
+    /// Keep at most this many points (after NMS and border removal).
+    pub top_k: Option<usize>,
+    /// Soft-argmax sub-pixel refinement.
+    pub subpixel: bool,
+    /// Descriptor interpolation.
+    pub sampling: Sampling,
+    /// Uniform selection instead of plain top-k (needs `top_k`).
+    pub grid: Option<GridSelection>,
+}
+
+impl Default for PostConfig {
+    fn default() -> Self {
+        Self {
+            threshold: DEFAULT_THRESHOLD,
+            nms_radius: DEFAULT_NMS_RADIUS,
+            border: DEFAULT_BORDER,
+            top_k: None,
+            subpixel: false,
+            sampling: Sampling::default(),
+            grid: None,
+        }
+    }
+}
+
+impl PostConfig {
+    /// Checks ranges.
+    pub fn validate(&self) -> Result<()> {
+        if !(self.threshold.is_finite() && (0.0..=1.0).contains(&self.threshold)) {
+            return Err(FeatureError::InvalidConfig {
+                name: "threshold",
+                value: self.threshold.to_string(),
+                reason: "must be a probability in [0, 1]".into(),
+            });
+        }
+        if let Some(g) = self.grid {
+            if g.cell == 0 {
+                return Err(FeatureError::InvalidConfig {
+                    name: "grid cell",
+                    value: "0".into(),
+                    reason: "must be at least 1 pixel".into(),
+                });
+            }
+            if self.top_k.is_none() {
+                return Err(FeatureError::InvalidConfig {
+                    name: "grid",
+                    value: format!("{}", g.cell),
+                    reason: "uniform grid selection needs top_k".into(),
+                });
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Size `(W8, H8)` an image of `width x height` is padded to (next multiple of 8, on the right
+/// and bottom).
+pub fn padded_size(width: usize, height: usize) -> (usize, usize) {
+    (width.div_ceil(CELL) * CELL, height.div_ceil(CELL) * CELL)
+}
+
+/// The network's raw output for one image, as plain arrays.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RawMaps {
+    /// Cells per column (`H8 / 8`).
+    pub hc: usize,
+    /// Cells per row (`W8 / 8`).
+    pub wc: usize,
+    /// Detector logits, `65 x hc x wc`.
+    pub logits: Vec<f32>,
+    /// Descriptor length.
+    pub dim: usize,
+    /// Coarse descriptors, `hc x wc x dim`.
+    pub descriptors: Vec<f32>,
+}
+
+impl RawMaps {
+    fn check(&self) -> Result<()> {
+        let cells = self.hc * self.wc;
+        if self.logits.len() != DETECTOR_CHANNELS * cells
+            || self.descriptors.len() != self.dim * cells
+        {
+            return Err(FeatureError::InvalidConfig {
+                name: "raw maps",
+                value: format!(
+                    "{} logits, {} descriptor values",
+                    self.logits.len(),
+                    self.descriptors.len()
+                ),
+                reason: format!(
+                    "expected {} and {} for {}x{} cells",
+                    DETECTOR_CHANNELS * cells,
+                    self.dim * cells,
+                    self.hc,
+                    self.wc
+                ),
+            });
+        }
+        Ok(())
+    }
+}
+
+/// Steps 1-2: the `H8 x W8` probability map (row-major) from `65 x hc x wc` logits.
+pub fn heatmap(logits: &[f32], hc: usize, wc: usize) -> Vec<f32> {
+    let w8 = wc * CELL;
+    let plane = hc * wc;
+    let mut heat = vec![0.0f32; hc * CELL * w8];
+    heat.par_chunks_mut(CELL * w8)
+        .enumerate()
+        .for_each(|(i, band)| {
+            let mut e = [0.0f32; DETECTOR_CHANNELS];
+            for j in 0..wc {
+                let cell = i * wc + j;
+                let mut m = f32::NEG_INFINITY;
+                for (c, ec) in e.iter_mut().enumerate() {
+                    *ec = logits[c * plane + cell];
+                    m = m.max(*ec);
+                }
+                let mut sum = 0.0f32;
+                for ec in e.iter_mut() {
+                    *ec = (*ec - m).exp();
+                    sum += *ec;
+                }
+                let inv = 1.0 / sum;
+                for r in 0..CELL {
+                    let row = &mut band[r * w8 + j * CELL..r * w8 + (j + 1) * CELL];
+                    for (q, v) in row.iter_mut().enumerate() {
+                        *v = e[r * CELL + q] * inv;
+                    }
+                }
+            }
+        });
+    heat
+}
+
+/// A candidate pixel.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Candidate {
+    x: usize,
+    y: usize,
+    score: f32,
+}
+
+/// Steps 3-4: thresholded candidates inside `width x height` of a heatmap of row stride `w8`,
+/// then greedy NMS. Returned in decreasing score order.
+fn detect(
+    heat: &[f32],
+    w8: usize,
+    width: usize,
+    height: usize,
+    threshold: f32,
+    radius: usize,
+) -> Vec<Candidate> {
+    let mut cands: Vec<Candidate> = (0..height)
+        .into_par_iter()
+        .flat_map_iter(|y| {
+            let row = &heat[y * w8..y * w8 + width];
+            row.iter()
+                .enumerate()
+                .filter(move |(_, &p)| p >= threshold)
+                .map(move |(x, &p)| Candidate { x, y, score: p })
+        })
+        .collect();
+    // Decreasing score; ties in raster order (the parallel collect keeps raster order and the
+    // sort is stable).
+    cands.sort_by(|a, b| b.score.total_cmp(&a.score));
+    if radius == 0 {
+        return cands;
+    }
+    const FREE: u8 = 0;
+    const CANDIDATE: u8 = 1;
+    const SUPPRESSED: u8 = 2;
+    let mut grid = vec![FREE; width * height];
+    for c in &cands {
+        grid[c.y * width + c.x] = CANDIDATE;
+    }
+    let mut kept = Vec::with_capacity(cands.len() / 4);
+    for c in cands {
+        if grid[c.y * width + c.x] != CANDIDATE {
+            continue;
+        }
+        kept.push(c);
+        let (x0, x1) = (c.x.saturating_sub(radius), (c.x + radius).min(width - 1));
+        let (y0, y1) = (c.y.saturating_sub(radius), (c.y + radius).min(height - 1));
+        for y in y0..=y1 {
+            grid[y * width + x0..=y * width + x1].fill(SUPPRESSED);
+        }
+    }
+    kept
+}
+
+/// Step 6, uniform variant: round robin over grid cells, result in decreasing score order.
+fn select_uniform(
+    sorted: Vec<Candidate>,
+    k: usize,
+    cell: usize,
+    width: usize,
+    height: usize,
+) -> Vec<Candidate> {
+    if sorted.len() <= k {
+        return sorted;
+    }
+    let (gw, gh) = (width.div_ceil(cell), height.div_ceil(cell));
+    let mut buckets: Vec<Vec<Candidate>> = vec![Vec::new(); gw * gh];
+    for c in sorted {
+        buckets[(c.y / cell) * gw + c.x / cell].push(c);
+    }
+    let mut out = Vec::with_capacity(k);
+    let mut round = 0;
+    while out.len() < k {
+        let mut this_round: Vec<Candidate> =
+            buckets.iter().filter_map(|b| b.get(round).copied()).collect();
+        if this_round.is_empty() {
+            break;
+        }
+        this_round.sort_by(|a, b| b.score.total_cmp(&a.score));
+        let take = (k - out.len()).min(this_round.len());
+        out.extend_from_slice(&this_round[..take]);
+        round += 1;
+    }
+    out.sort_by(|a, b| b.score.total_cmp(&a.score));
+    out
+}
+
+/// Step 7: probability-weighted mean position in the 5x5 window (clipped to the image).
+fn refine(heat: &[f32], w8: usize, width: usize, height: usize, c: &Candidate) -> (f32, f32) {
+    let r = SUBPIXEL_RADIUS;
+    let (x0, x1) = (c.x.saturating_sub(r), (c.x + r).min(width - 1));
+    let (y0, y1) = (c.y.saturating_sub(r), (c.y + r).min(height - 1));
+    let (mut sw, mut sx, mut sy) = (0.0f32, 0.0f32, 0.0f32);
+    for y in y0..=y1 {
+        for x in x0..=x1 {
+            let p = heat[y * w8 + x];
+            sw += p;
+            sx += p * x as f32;
+            sy += p * y as f32;
+        }
+    }
+    if sw > 0.0 {
+        (sx / sw, sy / sw)
+    } else {
+        (c.x as f32, c.y as f32)
+    }
+}
+
+/// Keys' cubic convolution weights for the 4 taps at offsets -1, 0, 1, 2 from `floor(t)`, for
+/// fractional part `f`.
+fn cubic_weights(f: f32) -> [f32; 4] {
+    let a = BICUBIC_A;
+    let near = |t: f32| ((a + 2.0) * t - (a + 3.0)) * t * t + 1.0;
+    let far = |t: f32| ((a * t - 5.0 * a) * t + 8.0 * a) * t - 4.0 * a;
+    [far(f + 1.0), near(f), near(1.0 - f), far(2.0 - f)]
+}
+
+/// Step 8: descriptors at `points` (pixel coordinates of the padded image), `N x dim`,
+/// L2-normalised.
+pub fn sample_descriptors(
+    raw: &RawMaps,
+    points: &[(f32, f32)],
+    sampling: Sampling,
+) -> Result<Vec<f32>> {
+    raw.check()?;
+    let (hc, wc, dim) = (raw.hc, raw.wc, raw.dim);
+    let map = &raw.descriptors;
+    let mut out = vec![0.0f32; points.len() * dim];
+    if dim == 0 || hc == 0 || wc == 0 {
+        return Ok(out);
+    }
+    let clamp_i = |i: isize, n: usize| i.clamp(0, n as isize - 1) as usize;
+    out.par_chunks_mut(dim)
+        .zip(points.par_iter())
+        .for_each(|(d, &(x, y))| {
+            match sampling {
+                Sampling::Bilinear => {
+                    let u = (x * (wc as f32 - 1.0) / (wc * CELL) as f32).clamp(0.0, wc as f32 - 1.0);
+                    let v = (y * (hc as f32 - 1.0) / (hc * CELL) as f32).clamp(0.0, hc as f32 - 1.0);
+                    let (u0, v0) = (u.floor() as usize, v.floor() as usize);
+                    let (u1, v1) = ((u0 + 1).min(wc - 1), (v0 + 1).min(hc - 1));
+                    let (fu, fv) = (u - u0 as f32, v - v0 as f32);
+                    let taps = [
+                        ((1.0 - fu) * (1.0 - fv), v0 * wc + u0),
+                        (fu * (1.0 - fv), v0 * wc + u1),
+                        ((1.0 - fu) * fv, v1 * wc + u0),
+                        (fu * fv, v1 * wc + u1),
+                    ];
+                    for (w, cell) in taps {
+                        let src = &map[cell * dim..(cell + 1) * dim];
+                        d.iter_mut().zip(src).for_each(|(o, s)| *o += w * s);
+                    }
+                }
+                Sampling::Bicubic => {
+                    let u = (x + 0.5) / CELL as f32 - 0.5;
+                    let v = (y + 0.5) / CELL as f32 - 0.5;
+                    let (uf, vf) = (u.floor(), v.floor());
+                    let (wu, wv) = (cubic_weights(u - uf), cubic_weights(v - vf));
+                    for (a, wva) in wv.iter().enumerate() {
+                        let row = clamp_i(vf as isize - 1 + a as isize, hc);
+                        for (b, wub) in wu.iter().enumerate() {
+                            let col = clamp_i(uf as isize - 1 + b as isize, wc);
+                            let w = wva * wub;
+                            let cell = row * wc + col;
+                            let src = &map[cell * dim..(cell + 1) * dim];
+                            d.iter_mut().zip(src).for_each(|(o, s)| *o += w * s);
+                        }
+                    }
+                }
+            }
+            let n = d.iter().map(|v| v * v).sum::<f32>().sqrt().max(NORM_EPS);
+            d.iter_mut().for_each(|v| *v /= n);
+        });
+    Ok(out)
+}
+
+/// Steps 1-8: keypoints (decreasing score) and their `N x dim` descriptors for an image of
+/// `width x height` whose padded raw maps are `raw`.
+pub fn postprocess(
+    raw: &RawMaps,
+    width: usize,
+    height: usize,
+    cfg: &PostConfig,
+) -> Result<(Vec<Keypoint>, Vec<f32>)> {
+    cfg.validate()?;
+    raw.check()?;
+    let (w8, h8) = (raw.wc * CELL, raw.hc * CELL);
+    if width > w8 || height > h8 {
+        return Err(FeatureError::InvalidConfig {
+            name: "image size",
+            value: format!("{width}x{height}"),
+            reason: format!("larger than the network maps ({w8}x{h8})"),
+        });
+    }
+    if width == 0 || height == 0 {
+        return Ok((Vec::new(), Vec::new()));
+    }
+    let heat = heatmap(&raw.logits, raw.hc, raw.wc);
+    let mut kept = detect(
+        &heat,
+        w8,
+        width,
+        height,
+        cfg.threshold,
+        cfg.nms_radius,
+    );
+    let b = cfg.border;
+    kept.retain(|c| c.x >= b && c.y >= b && c.x + b < width && c.y + b < height);
+    if let Some(k) = cfg.top_k {
+        kept = match cfg.grid {
+            Some(g) => select_uniform(kept, k, g.cell, width, height),
+            None => {
+                kept.truncate(k);
+                kept
+            }
+        };
+    }
+    let points: Vec<(f32, f32)> = kept
+        .iter()
+        .map(|c| {
+            if cfg.subpixel {
+                refine(&heat, w8, width, height, c)
+            } else {
+                (c.x as f32, c.y as f32)
+            }
+        })
+        .collect();
+    let desc = sample_descriptors(raw, &points, cfg.sampling)?;
+    let keypoints = kept
+        .iter()
+        .zip(&points)
+        .map(|(c, &(x, y))| Keypoint {
+            x,
+            y,
+            score: c.score,
+            octave: 0,
+            class: None,
+        })
+        .collect();
+    Ok((keypoints, desc))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Raw maps of `hc x wc` cells whose logits make pixel `(x, y)` of each listed peak have
+    /// probability close to its given value and the rest near zero.
+    fn raw_with_peaks(hc: usize, wc: usize, peaks: &[(usize, usize, f32)]) -> RawMaps {
+        let plane = hc * wc;
+        let mut logits = vec![-10.0f32; DETECTOR_CHANNELS * plane];
+        for cell in 0..plane {
+            logits[CELL_PIXELS * plane + cell] = 10.0; // dustbin wins by default
+        }
+        for &(x, y, logit) in peaks {
+            let cell = (y / CELL) * wc + x / CELL;
+            let c = (y % CELL) * CELL + x % CELL;
+            logits[c * plane + cell] = logit;
+        }
+        let dim = 4;
+        let mut descriptors = vec![0.0f32; plane * dim];
+        for cell in 0..plane {
+            descriptors[cell * dim] = cell as f32;
+            descriptors[cell * dim + 1] = 1.0;
+        }
+        RawMaps {
+            hc,
+            wc,
+            logits,
+            dim,
+            descriptors,
+        }
+    }
+
+    #[test]
+    fn heatmap_is_softmax_with_depth_to_space() {
+        let raw = raw_with_peaks(2, 3, &[(13, 6, 10.0)]);
+        let heat = heatmap(&raw.logits, 2, 3);
+        // Cell (0, 1) has two equal logits of 10 (pixel and dustbin) and 63 of -10.
+        let z = 2.0 * 10f32.exp() + 63.0 * (-10f32).exp();
+        let expect = 10f32.exp() / z;
+        assert!((heat[6 * 24 + 13] - expect).abs() < 1e-6);
+        let mut total = 0.0;
+        for y in 0..8 {
+            for x in 8..16 {
+                total += heat[y * 24 + x];
+            }
+        }
+        // The 64 pixel probabilities plus the dustbin's sum to one.
+        assert!((total + expect - 1.0).abs() < 1e-5, "{total}");
+    }
+
+    #[test]
+    fn nms_is_greedy_by_score_and_border_applies() {
+        // Three peaks: A strong, B within 4 px of A (suppressed), C 5 px from A (kept), D on the
+        // border (removed with border 4).
+        let raw = raw_with_peaks(
+            4,
+            4,
+            &[(12, 12, 14.0), (15, 14, 13.0), (17, 12, 12.0), (2, 20, 15.0)],
+        );
+        let cfg = PostConfig {
+            border: 4,
+            ..PostConfig::default()
+        };
+        let (kps, desc) = postprocess(&raw, 32, 32, &cfg).unwrap();
+        let pos: Vec<(f32, f32)> = kps.iter().map(|k| (k.x, k.y)).collect();
+        // C is alone in its cell, so its softmax probability is higher than A's (A shares its
+        // cell with B): C first, then A; B lies within 4 px of both.
+        assert_eq!(pos, vec![(17.0, 12.0), (12.0, 12.0)]);
+        assert!(kps[0].score > kps[1].score);
+        assert_eq!(desc.len(), 2 * 4);
+        let cfg0 = PostConfig {
+            border: 0,
+            nms_radius: 0,
+            ..PostConfig::default()
+        };
+        let (kps, _) = postprocess(&raw, 32, 32, &cfg0).unwrap();
+        assert_eq!(kps.len(), 4);
+        assert_eq!((kps[0].x, kps[0].y), (2.0, 20.0));
+    }
+
+    #[test]
+    fn candidates_in_padding_are_ignored() {
+        let raw = raw_with_peaks(2, 2, &[(14, 3, 12.0), (3, 3, 11.0)]);
+        let cfg = PostConfig {
+            border: 0,
+            ..PostConfig::default()
+        };
+        let (kps, _) = postprocess(&raw, 13, 16, &cfg).unwrap();
+        assert_eq!(kps.len(), 1);
+        assert_eq!((kps[0].x, kps[0].y), (3.0, 3.0));
+    }
+
+    #[test]
+    fn top_k_and_uniform_grid() {
+        // Many strong points packed in the top-left, a few weak ones elsewhere.
+        let mut peaks = vec![];
+        for i in 0..4 {
+            for j in 0..4 {
+                peaks.push((4 + 10 * i, 4 + 10 * j, 14.0 + 0.01 * (i * 4 + j) as f32));
+            }
+        }
+        peaks.push((100, 100, 9.0));
+        peaks.push((100, 20, 8.5));
+        let raw = raw_with_peaks(16, 16, &peaks);
+        let base = PostConfig {
+            border: 0,
+            top_k: Some(3),
+            ..PostConfig::default()
+        };
+        let (kps, _) = postprocess(&raw, 128, 128, &base).unwrap();
+        assert_eq!(kps.len(), 3);
+        assert!(kps.iter().all(|k| k.x < 40.0 && k.y < 40.0));
+        let uni = PostConfig {
+            grid: Some(GridSelection { cell: 64 }),
+            ..base
+        };
+        let (kps, _) = postprocess(&raw, 128, 128, &uni).unwrap();
+        assert_eq!(kps.len(), 3);
+        // One point from each occupied 64-px cell.
+        assert!(kps.iter().any(|k| k.x == 100.0 && k.y == 100.0));
+        assert!(kps.iter().any(|k| k.x == 100.0 && k.y == 20.0));
+        assert!(kps.windows(2).all(|w| w[0].score >= w[1].score));
+    }
+
+    #[test]
+    fn subpixel_moves_toward_the_mass() {
+        // Two neighbouring pixels in the same cell with equal logits: soft-argmax lands halfway.
+        let raw = raw_with_peaks(2, 2, &[(5, 5, 12.0), (6, 5, 12.0)]);
+        let cfg = PostConfig {
+            border: 0,
+            nms_radius: 0,
+            subpixel: true,
+            top_k: Some(1),
+            ..PostConfig::default()
+        };
+        let (kps, _) = postprocess(&raw, 16, 16, &cfg).unwrap();
+        assert!((kps[0].x - 5.5).abs() < 1e-3 && (kps[0].y - 5.0).abs() < 1e-3, "{kps:?}");
+    }
+
+    #[test]
+    fn bilinear_and_bicubic_sampling_conventions() {
+        // Descriptor map whose first component is the cell column index: sampling recovers the
+        // continuous coordinate of each convention.
+        let (hc, wc, dim) = (3, 5, 2);
+        let mut descriptors = vec![0.0f32; hc * wc * dim];
+        for i in 0..hc {
+            for j in 0..wc {
+                descriptors[(i * wc + j) * dim] = j as f32;
+                descriptors[(i * wc + j) * dim + 1] = 100.0;
+            }
+        }
+        let raw = RawMaps {
+            hc,
+            wc,
+            logits: vec![0.0; DETECTOR_CHANNELS * hc * wc],
+            dim,
+            descriptors,
+        };
+        let ratio = |d: &[f32]| d[0] / d[1] * 100.0;
+        let x = 20.0f32;
+        let d = sample_descriptors(&raw, &[(x, 8.0)], Sampling::Bilinear).unwrap();
+        let u_ml = x * (wc as f32 - 1.0) / (wc * CELL) as f32;
+        assert!((ratio(&d) - u_ml).abs() < 1e-4);
+        let d = sample_descriptors(&raw, &[(x, 8.0)], Sampling::Bicubic).unwrap();
+        // Keys' kernel written in its textbook piecewise form, summed over the 4 taps.
+        let keys = |t: f32| {
+            let (t, a) = (t.abs(), BICUBIC_A);
+            if t <= 1.0 {
+                (a + 2.0) * t.powi(3) - (a + 3.0) * t * t + 1.0
+            } else if t < 2.0 {
+                a * t.powi(3) - 5.0 * a * t * t + 8.0 * a * t - 4.0 * a
+            } else {
+                0.0
+            }
+        };
+        let u_c = (x + 0.5) / 8.0 - 0.5;
+        let expect: f32 = (1..=4).map(|j| keys(u_c - j as f32) * j as f32).sum();
+        assert!((ratio(&d) - expect).abs() < 1e-4, "{} vs {expect}", ratio(&d));
+        let n: f32 = d.iter().map(|v| v * v).sum();
+        assert!((n - 1.0).abs() < 1e-5);
+        // At a cell centre (x = 8 j + 3.5) bicubic returns that cell's descriptor.
+        let d = sample_descriptors(&raw, &[(19.5, 8.0)], Sampling::Bicubic).unwrap();
+        assert!((ratio(&d) - 2.0).abs() < 1e-5);
+    }
+
+    #[test]
+    fn bad_config_is_rejected() {
+        let raw = raw_with_peaks(1, 1, &[]);
+        let cfg = PostConfig {
+            threshold: f32::NAN,
+            ..PostConfig::default()
+        };
+        assert!(postprocess(&raw, 8, 8, &cfg).is_err());
+        let cfg = PostConfig {
+            grid: Some(GridSelection { cell: 16 }),
+            ..PostConfig::default()
+        };
+        assert!(postprocess(&raw, 8, 8, &cfg).is_err());
+        assert!(postprocess(&raw, 9, 8, &PostConfig::default()).is_err());
+    }
+}

@@ -1,0 +1,382 @@
+//! The SuperPoint / SSp extractor: image -> network (tch) -> post-processing (Rust).
+//!
+//! The grey image is padded on the right and bottom to a multiple of 8 by replicating its last
+//! column and row (so no artificial edge appears at the padding); keypoints are only taken inside
+//! the original image and reported in its pixel coordinates (see [`crate::postprocess`]).
+//!
+//! Precision: `f32` (default), `bf16` (weights and activations in bfloat16; on CPUs with AVX-512
+//! BF16 / AMX, oneDNN runs the convolutions on those units), `f16` (CUDA only). Outputs are
+//! converted to `f32` before post-processing.
+
+use std::path::Path;
+use std::time::Instant;
+
+use tch::{nn, Device, Kind, Tensor};
+
+use crate::error::{FeatureError, Result};
+use crate::net::{self, SuperPointNet};
+use crate::postprocess::{self, padded_size, PostConfig, RawMaps, CELL};
+use crate::types::{DescriptorKind, Descriptors, Extractor, Features, GrayImage, LabelMap};
+use crate::weights::{self, Arch, WeightMeta, WeightSet};
+
+/// Smallest accepted image side: one 8x8 SuperPoint cell.
+pub const MIN_IMAGE_SIDE: usize = CELL;
+
+/// Arithmetic precision of the network.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Precision {
+    /// 32-bit floats.
+    #[default]
+    F32,
+    /// bfloat16 (CPU with AVX-512 BF16 / AMX, or CUDA).
+    Bf16,
+    /// IEEE half (CUDA only).
+    F16,
+}
+
+impl Precision {
+    /// Parses `f32`, `bf16`, `f16`.
+    pub fn parse(s: &str) -> Result<Self> {
+        match s {
+            "f32" | "fp32" => Ok(Self::F32),
+            "bf16" => Ok(Self::Bf16),
+            "f16" | "fp16" | "half" => Ok(Self::F16),
+            other => Err(FeatureError::InvalidConfig {
+                name: "precision",
+                value: other.into(),
+                reason: "expected f32, bf16 or f16".into(),
+            }),
+        }
+    }
+
+    fn kind(self) -> Kind {
+        match self {
+            Self::F32 => Kind::Float,
+            Self::Bf16 => Kind::BFloat16,
+            Self::F16 => Kind::Half,
+        }
+    }
+}
+
+/// Where the network runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum DeviceChoice {
+    /// CPU.
+    #[default]
+    Cpu,
+    /// CUDA device `n`.
+    Cuda(usize),
+}
+
+impl DeviceChoice {
+    /// Parses `cpu`, `cuda`, `cuda:N`.
+    pub fn parse(s: &str) -> Result<Self> {
+        match s {
+            "cpu" => Ok(Self::Cpu),
+            "cuda" => Ok(Self::Cuda(0)),
+            other => other
+                .strip_prefix("cuda:")
+                .and_then(|n| n.parse().ok())
+                .map(Self::Cuda)
+                .ok_or_else(|| FeatureError::InvalidConfig {
+                    name: "device",
+                    value: other.into(),
+                    reason: "expected cpu, cuda or cuda:N".into(),
+                }),
+        }
+    }
+
+    /// The tch device, or an error if libtorch has no such device.
+    pub fn to_tch(self) -> Result<Device> {
+        match self {
+            Self::Cpu => Ok(Device::Cpu),
+            Self::Cuda(n) => {
+                if tch::Cuda::is_available() && (n as i64) < tch::Cuda::device_count() {
+                    Ok(Device::Cuda(n))
+                } else {
+                    Err(FeatureError::DeviceUnavailable(format!(
+                        "cuda:{n} (CUDA available: {}, devices: {})",
+                        tch::Cuda::is_available(),
+                        tch::Cuda::device_count()
+                    )))
+                }
+            }
+        }
+    }
+}
+
+/// Options of the SuperPoint extractor.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SuperPointOptions {
+    /// Device.
+    pub device: DeviceChoice,
+    /// Precision.
+    pub precision: Precision,
+    /// Intra-op threads of libtorch (global setting; `None` keeps libtorch's default).
+    pub threads: Option<usize>,
+    /// Post-processing.
+    pub post: PostConfig,
+    /// Run the semantic head (`ssp` only): per-keypoint classes and the label map.
+    pub semantic: bool,
+}
+
+impl Default for SuperPointOptions {
+    fn default() -> Self {
+        Self {
+            device: DeviceChoice::Cpu,
+            precision: Precision::F32,
+            threads: None,
+            post: PostConfig::default(),
+            semantic: false,
+        }
+    }
+}
+
+/// Network output of one image as plain arrays.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RawOutput {
+    /// Detector logits and coarse descriptors.
+    pub maps: RawMaps,
+    /// Label map of the original image size (semantic head).
+    pub labels: Option<LabelMap>,
+    /// Seconds spent in the network (including tensor transfers).
+    pub network_seconds: f64,
+}
+
+/// SuperPoint / SSp extractor.
+pub struct SuperPointExtractor {
+    arch: Arch,
+    meta: WeightMeta,
+    net: Box<dyn SuperPointNet>,
+    _vs: nn::VarStore,
+    device: Device,
+    options: SuperPointOptions,
+}
+
+impl std::fmt::Debug for SuperPointExtractor {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SuperPointExtractor")
+            .field("arch", &self.arch)
+            .field("device", &self.device)
+            .field("options", &self.options)
+            .finish()
+    }
+}
+
+/// Reads weights from `.gguf` (Magic Leap's file) or safetensors; `arch` checks/overrides the
+/// file's architecture.
+pub fn load_weights(path: &Path, arch: Option<Arch>) -> Result<WeightSet> {
+    let is_gguf = path
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("gguf"));
+    let w = if is_gguf {
+        weights::import_gguf(path)?
+    } else {
+        weights::read_safetensors(path, arch)?
+    };
+    if let Some(a) = arch {
+        if a != w.meta.arch {
+            return Err(FeatureError::WeightsFormat {
+                path: path.to_path_buf(),
+                format: if is_gguf { "GGUF" } else { "safetensors" },
+                offset: 0,
+                reason: format!(
+                    "file holds architecture {} but {} was asked for",
+                    w.meta.arch.name(),
+                    a.name()
+                ),
+            });
+        }
+    }
+    Ok(w)
+}
+
+impl SuperPointExtractor {
+    /// Builds the network for `w` and loads it.
+    pub fn new(w: &WeightSet, options: SuperPointOptions) -> Result<Self> {
+        options.post.validate()?;
+        let device = options.device.to_tch()?;
+        if options.precision == Precision::F16 && device == Device::Cpu {
+            return Err(FeatureError::InvalidConfig {
+                name: "precision",
+                value: "f16".into(),
+                reason: "half precision needs CUDA; use bf16 on the CPU".into(),
+            });
+        }
+        if let Some(t) = options.threads {
+            if t == 0 {
+                return Err(FeatureError::InvalidConfig {
+                    name: "threads",
+                    value: "0".into(),
+                    reason: "need at least one thread".into(),
+                });
+            }
+            tch::set_num_threads(t as i32);
+        }
+        if options.semantic && w.meta.arch != Arch::Ssp {
+            return Err(FeatureError::InvalidConfig {
+                name: "semantic",
+                value: w.meta.arch.name().into(),
+                reason: "only ssp has a semantic head".into(),
+            });
+        }
+        let mut vs = nn::VarStore::new(device);
+        let net = net::build(&vs, w.meta.arch, w.meta.num_classes);
+        net::load_into(&mut vs, w)?;
+        match options.precision {
+            Precision::F32 => {}
+            Precision::Bf16 => vs.bfloat16(),
+            Precision::F16 => vs.half(),
+        }
+        vs.freeze();
+        Ok(Self {
+            arch: w.meta.arch,
+            meta: w.meta.clone(),
+            net,
+            _vs: vs,
+            device,
+            options,
+        })
+    }
+
+    /// Loads weights from a file (see [`load_weights`]) and builds the extractor.
+    pub fn from_file(path: &Path, arch: Option<Arch>, options: SuperPointOptions) -> Result<Self> {
+        Self::new(&load_weights(path, arch)?, options)
+    }
+
+    /// The architecture.
+    pub fn arch(&self) -> Arch {
+        self.arch
+    }
+
+    /// The options.
+    pub fn options(&self) -> &SuperPointOptions {
+        &self.options
+    }
+
+    /// Changes the post-processing parameters.
+    pub fn set_post(&mut self, post: PostConfig) -> Result<()> {
+        post.validate()?;
+        self.options.post = post;
+        Ok(())
+    }
+
+    /// Runs the network on `image` (padded to a multiple of 8) and returns its raw maps.
+    pub fn forward_raw(&self, image: &GrayImage) -> Result<RawOutput> {
+        let (w, h) = (image.width(), image.height());
+        if w < MIN_IMAGE_SIDE || h < MIN_IMAGE_SIDE {
+            return Err(FeatureError::ImageTooSmall {
+                what: "input".into(),
+                width: w,
+                height: h,
+                min_width: MIN_IMAGE_SIDE,
+                min_height: MIN_IMAGE_SIDE,
+            });
+        }
+        let t0 = Instant::now();
+        let (w8, h8) = padded_size(w, h);
+        let mut padded = vec![0.0f32; w8 * h8];
+        let src = image.data();
+        for y in 0..h8 {
+            let sy = y.min(h - 1);
+            let row = &src[sy * w..(sy + 1) * w];
+            let dst = &mut padded[y * w8..(y + 1) * w8];
+            dst[..w].copy_from_slice(row);
+            let last = row[w - 1];
+            dst[w..].fill(last);
+        }
+        let kind = self.options.precision.kind();
+        let semantic = self.options.semantic;
+        let out = tch::no_grad(|| -> Result<_> {
+            let x = Tensor::from_slice(&padded)
+                .view([1, 1, h8 as i64, w8 as i64])
+                .to_device(self.device)
+                .to_kind(kind);
+            let o = self.net.forward(&x, false, semantic);
+            let logits = o
+                .logits
+                .to_kind(Kind::Float)
+                .to_device(Device::Cpu)
+                .contiguous()
+                .flatten(0, -1);
+            let desc = o
+                .descriptors
+                .permute([0, 2, 3, 1])
+                .to_kind(Kind::Float)
+                .to_device(Device::Cpu)
+                .contiguous()
+                .flatten(0, -1);
+            let labels = match o.semantic {
+                Some(s) => {
+                    let lab = s
+                        .argmax(1, false)
+                        .narrow(1, 0, h as i64)
+                        .narrow(2, 0, w as i64)
+                        .to_device(Device::Cpu)
+                        .contiguous()
+                        .flatten(0, -1);
+                    Some(Vec::<i64>::try_from(&lab)?)
+                }
+                None => None,
+            };
+            Ok((Vec::<f32>::try_from(&logits)?, Vec::<f32>::try_from(&desc)?, labels))
+        })?;
+        let (logits, descriptors, labels) = out;
+        let maps = RawMaps {
+            hc: h8 / CELL,
+            wc: w8 / CELL,
+            logits,
+            dim: weights::DESCRIPTOR_DIM,
+            descriptors,
+        };
+        let labels = labels.map(|l| LabelMap {
+            width: w,
+            height: h,
+            labels: l.into_iter().map(|v| v.clamp(0, i64::from(u16::MAX)) as u16).collect(),
+            class_names: self.meta.class_names.clone(),
+        });
+        Ok(RawOutput {
+            maps,
+            labels,
+            network_seconds: t0.elapsed().as_secs_f64(),
+        })
+    }
+
+    /// Post-processes raw maps of an image of `width x height`.
+    pub fn finish(&self, raw: RawOutput, width: usize, height: usize) -> Result<Features> {
+        let (mut keypoints, desc) =
+            postprocess::postprocess(&raw.maps, width, height, &self.options.post)?;
+        if let Some(l) = &raw.labels {
+            for k in &mut keypoints {
+                let x = (k.x.round().max(0.0) as usize).min(width - 1);
+                let y = (k.y.round().max(0.0) as usize).min(height - 1);
+                k.class = l.labels.get(y * width + x).copied();
+            }
+        }
+        Ok(Features {
+            width,
+            height,
+            keypoints,
+            descriptors: Descriptors::Float {
+                dim: raw.maps.dim,
+                data: desc,
+            },
+            labels: raw.labels,
+        })
+    }
+}
+
+impl Extractor for SuperPointExtractor {
+    fn name(&self) -> &str {
+        self.arch.name()
+    }
+
+    fn descriptor_kind(&self) -> DescriptorKind {
+        DescriptorKind::Float
+    }
+
+    fn extract(&mut self, image: &GrayImage) -> Result<Features> {
+        let raw = self.forward_raw(image)?;
+        self.finish(raw, image.width(), image.height())
+    }
+}

@@ -1,0 +1,49 @@
+//! The error type of the SLAM crate.
+
+use crate::map::{KeyFrameId, MapPointId};
+
+/// Everything that can go wrong in the SLAM core.
+#[derive(Debug, thiserror::Error, Clone, PartialEq)]
+pub enum SlamError {
+    /// A geometric computation failed (camera, pose, alignment).
+    #[error("geometry: {0}")]
+    Geometry(#[from] ssp_geometry::GeometryError),
+    /// An optimisation problem is malformed (index out of range, non-finite input...).
+    #[error("optimisation problem: {0}")]
+    InvalidProblem(String),
+    /// The reduced camera system was not positive definite even after damping.
+    #[error("linear solve failed: {0}")]
+    LinearSolve(String),
+    /// A keyframe id that is not (or no longer) in the map.
+    #[error("unknown keyframe {0:?}")]
+    UnknownKeyFrame(KeyFrameId),
+    /// A map point id that is not (or no longer) in the map.
+    #[error("unknown map point {0:?}")]
+    UnknownMapPoint(MapPointId),
+    /// A keypoint index outside a keyframe's keypoints.
+    #[error("keyframe {kf:?} has {len} keypoints, index {index} is out of range")]
+    KeyPointIndex {
+        /// The keyframe.
+        kf: KeyFrameId,
+        /// Its number of keypoints.
+        len: usize,
+        /// The offending index.
+        index: usize,
+    },
+    /// An input image or frame is unusable (size mismatch, empty...).
+    #[error("bad input: {0}")]
+    BadInput(String),
+    /// A configuration value is out of its valid range.
+    #[error("configuration: {field} = {value}: {reason}")]
+    Config {
+        /// The configuration field.
+        field: &'static str,
+        /// Its value, printed.
+        value: String,
+        /// Why it was rejected.
+        reason: &'static str,
+    },
+}
+
+/// Result alias of the SLAM crate.
+pub type Result<T> = std::result::Result<T, SlamError>;

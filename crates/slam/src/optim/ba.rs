@@ -1,0 +1,711 @@
+//! Levenberg–Marquardt bundle adjustment with a Schur complement on the points.
+//!
+//! Unknowns: the free poses `T_c_w` (6-dof left updates δᵢ) and all points `p_j` (3-dof additive
+//! updates). Cost `F = Σ ρ(rᵀ Ω r)` (Huber `ρ` per observation, see [`super::robust`]). Each
+//! iteration linearises `r ≈ r₀ + Jᵢ δᵢ + J_j δp_j` and builds the IRLS normal equations
+//!
+//! ```text
+//! [ U + λI   W      ] [δc]   [−b_c]      U = Σ Jᵢᵀ w Ω Jᵢ (block diagonal, 6x6 per pose)
+//! [ Wᵀ       V + λI ] [δp] = [−b_p]      V = Σ J_jᵀ w Ω J_j (block diagonal, 3x3 per point)
+//!                                         W_ij = Jᵢᵀ w Ω J_j,  b = Σ Jᵀ w Ω r
+//! ```
+//!
+//! The point blocks are eliminated (Schur complement): `S = U + λI − W (V + λI)⁻¹ Wᵀ`,
+//! `S δc = −b_c + W (V + λI)⁻¹ b_p`, solved with faer's dense Cholesky (LLT); then
+//! `δp_j = (V_j + λI)⁻¹ (−b_p,j − Σᵢ W_ijᵀ δcᵢ)`. Fixed poses contribute to `V`, `b_p` only.
+//!
+//! Damping follows Nielsen's rule: with gain ratio `ϱ = (F − F_new) / (λ|δ|² − bᵀδ)` an
+//! accepted step scales `λ ← λ · max(1/3, 1 − (2ϱ − 1)³)`, a rejected one `λ ← λ ν`, `ν ← 2ν`.
+//! The initial `λ = τ · max diag(H)` with `τ` = [`BaOptions::initial_lambda_factor`].
+
+use super::{linearize, residual, Measurement};
+use crate::{Result, SlamError};
+use faer::linalg::solvers::Solve;
+use faer::{Mat, Side};
+use nalgebra::{Matrix3, Matrix3x6, Matrix6, Matrix6x3, Vector3, Vector6};
+use rayon::prelude::*;
+use ssp_geometry::{Se3, StereoRig, Vec3};
+
+/// Cost charged to an observation whose point falls behind its camera during a trial step
+/// (the squared error of a 1000-pixel residual), so that such steps are rejected.
+const BEHIND_CAMERA_CHI2: f64 = 1e6;
+/// Smallest damping, below which λ is clamped (keeps single-observation point blocks invertible).
+const MIN_LAMBDA: f64 = 1e-12;
+/// Largest damping; beyond it the problem is considered converged/stuck.
+const MAX_LAMBDA: f64 = 1e16;
+
+/// One observation of point `point` by pose `pose`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BaObservation {
+    /// Index into [`BaProblem::poses`].
+    pub pose: usize,
+    /// Index into [`BaProblem::points`].
+    pub point: usize,
+    /// The measurement.
+    pub measurement: Measurement,
+    /// Scalar information `σ⁻²` (ORB-SLAM2: `1 / scale_factor(octave)²`).
+    pub information: f64,
+    /// Whether the observation takes part (outliers are switched off between rounds).
+    pub active: bool,
+    /// Whether the Huber kernel applies to it.
+    pub robust: bool,
+}
+
+impl BaObservation {
+    /// An active, robust observation.
+    pub fn new(pose: usize, point: usize, measurement: Measurement, information: f64) -> Self {
+        Self {
+            pose,
+            point,
+            measurement,
+            information,
+            active: true,
+            robust: true,
+        }
+    }
+}
+
+/// A bundle-adjustment problem; solving updates `poses` and `points` in place.
+#[derive(Debug, Clone)]
+pub struct BaProblem {
+    /// The rectified stereo rig (mono observations use its left camera).
+    pub rig: StereoRig,
+    /// Camera poses `T_c_w`.
+    pub poses: Vec<Se3>,
+    /// Whether each pose is held fixed.
+    pub pose_fixed: Vec<bool>,
+    /// Points in the world frame.
+    pub points: Vec<Vec3>,
+    /// Observations.
+    pub observations: Vec<BaObservation>,
+}
+
+/// Solver options.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BaOptions {
+    /// Maximum number of LM iterations (linearisations).
+    pub max_iterations: usize,
+    /// `τ` in `λ₀ = τ · max diag(H)` (g2o/Nielsen use 1e-5 .. 1e-3).
+    pub initial_lambda_factor: f64,
+    /// Stop when an accepted step decreases the cost by less than this fraction.
+    pub relative_tolerance: f64,
+    /// Maximum rejected trial steps per iteration.
+    pub max_rejections: usize,
+}
+
+impl Default for BaOptions {
+    fn default() -> Self {
+        Self {
+            // ORB-SLAM2's local BA runs 5 + 10 iterations; 10 is the usual single-stage figure.
+            max_iterations: 10,
+            initial_lambda_factor: 1e-5,
+            relative_tolerance: 1e-9,
+            max_rejections: 10,
+        }
+    }
+}
+
+/// What the solver did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BaReport {
+    /// Robust cost before.
+    pub initial_cost: f64,
+    /// Robust cost after.
+    pub final_cost: f64,
+    /// Linearisations performed.
+    pub iterations: usize,
+    /// Accepted steps.
+    pub accepted_steps: usize,
+}
+
+/// The linear blocks of one linearisation.
+struct Normal {
+    /// Per free camera: U (6x6) and b_c.
+    u: Vec<Matrix6<f64>>,
+    bc: Vec<Vector6<f64>>,
+    /// Per point: V (3x3) and b_p.
+    v: Vec<Matrix3<f64>>,
+    bp: Vec<Vector3<f64>>,
+    /// Per observation: W (6x3); zero for fixed cameras / inactive observations.
+    w: Vec<Matrix6x3<f64>>,
+}
+
+/// Observation indices grouped by point (CSR layout).
+struct PointIndex {
+    offsets: Vec<usize>,
+    obs: Vec<usize>,
+}
+
+impl PointIndex {
+    fn new(n_points: usize, observations: &[BaObservation]) -> Self {
+        let mut counts = vec![0usize; n_points + 1];
+        for o in observations {
+            counts[o.point + 1] += 1;
+        }
+        for i in 0..n_points {
+            counts[i + 1] += counts[i];
+        }
+        let mut fill = counts.clone();
+        let mut obs = vec![0usize; observations.len()];
+        for (k, o) in observations.iter().enumerate() {
+            obs[fill[o.point]] = k;
+            fill[o.point] += 1;
+        }
+        Self {
+            offsets: counts,
+            obs,
+        }
+    }
+
+    fn of(&self, j: usize) -> &[usize] {
+        &self.obs[self.offsets[j]..self.offsets[j + 1]]
+    }
+}
+
+impl BaProblem {
+    /// Checks indices, lengths and finiteness.
+    pub fn validate(&self) -> Result<()> {
+        if self.pose_fixed.len() != self.poses.len() {
+            return Err(SlamError::InvalidProblem(format!(
+                "{} poses but {} fixed flags",
+                self.poses.len(),
+                self.pose_fixed.len()
+            )));
+        }
+        for (k, o) in self.observations.iter().enumerate() {
+            if o.pose >= self.poses.len() || o.point >= self.points.len() {
+                return Err(SlamError::InvalidProblem(format!(
+                    "observation {k} refers to pose {} / point {} (have {} poses, {} points)",
+                    o.pose,
+                    o.point,
+                    self.poses.len(),
+                    self.points.len()
+                )));
+            }
+            if !(o.information.is_finite() && o.information > 0.0) {
+                return Err(SlamError::InvalidProblem(format!(
+                    "observation {k} has information {}",
+                    o.information
+                )));
+            }
+        }
+        if let Some(j) = self.points.iter().position(|p| !p.iter().all(|v| v.is_finite())) {
+            return Err(SlamError::InvalidProblem(format!("point {j} is not finite")));
+        }
+        Ok(())
+    }
+
+    /// `χ² = rᵀ Ω r` of observation `k` at the current estimate; `None` if its point is behind
+    /// the camera.
+    pub fn chi2(&self, k: usize) -> Option<f64> {
+        let o = self.observations.get(k)?;
+        let r = residual(
+            &self.rig,
+            &self.poses[o.pose],
+            &self.points[o.point],
+            &o.measurement,
+        )?;
+        Some(o.information * r.norm_squared())
+    }
+
+    /// Robust cost of the active observations at the given estimate.
+    fn cost_at(&self, poses: &[Se3], points: &[Vec3]) -> f64 {
+        self.observations
+            .par_iter()
+            .filter(|o| o.active)
+            .map(|o| {
+                let s = residual(&self.rig, &poses[o.pose], &points[o.point], &o.measurement)
+                    .map_or(BEHIND_CAMERA_CHI2, |r| o.information * r.norm_squared());
+                if o.robust {
+                    o.measurement.huber().rho(s)
+                } else {
+                    s
+                }
+            })
+            .sum()
+    }
+
+    /// Robust cost of the active observations.
+    pub fn cost(&self) -> f64 {
+        self.cost_at(&self.poses, &self.points)
+    }
+}
+
+/// Runs Levenberg–Marquardt on `problem`, updating it in place.
+pub fn bundle_adjust(problem: &mut BaProblem, options: &BaOptions) -> Result<BaReport> {
+    problem.validate()?;
+    let n_points = problem.points.len();
+    // Free cameras get consecutive block indices.
+    let mut cam_block = vec![usize::MAX; problem.poses.len()];
+    let mut n_cams = 0;
+    for (i, fixed) in problem.pose_fixed.iter().enumerate() {
+        if !fixed {
+            cam_block[i] = n_cams;
+            n_cams += 1;
+        }
+    }
+    let index = PointIndex::new(n_points, &problem.observations);
+    let mut cost = problem.cost();
+    let initial_cost = cost;
+    let mut report = BaReport {
+        initial_cost,
+        final_cost: cost,
+        iterations: 0,
+        accepted_steps: 0,
+    };
+    if problem.observations.is_empty() {
+        return Ok(report);
+    }
+    let mut lambda = f64::NAN;
+    let mut nu = 2.0;
+    for _ in 0..options.max_iterations {
+        report.iterations += 1;
+        let normal = build_normal(problem, &cam_block, n_cams, &index);
+        if lambda.is_nan() {
+            let max_diag = normal
+                .u
+                .iter()
+                .flat_map(|u| (0..6).map(move |i| u[(i, i)]))
+                .chain(normal.v.iter().flat_map(|v| (0..3).map(move |i| v[(i, i)])))
+                .fold(0.0_f64, f64::max);
+            lambda = (options.initial_lambda_factor * max_diag).max(MIN_LAMBDA);
+        }
+        let mut accepted = false;
+        for _ in 0..options.max_rejections {
+            let step = solve_damped(&normal, &index, problem, &cam_block, n_cams, lambda);
+            let Some((dc, dp)) = step else {
+                lambda *= nu;
+                nu *= 2.0;
+                continue;
+            };
+            let poses: Vec<Se3> = problem
+                .poses
+                .iter()
+                .enumerate()
+                .map(|(i, T)| match cam_block[i] {
+                    usize::MAX => *T,
+                    c => T.retract_left(&dc[c]),
+                })
+                .collect();
+            let points: Vec<Vec3> = problem
+                .points
+                .iter()
+                .zip(&dp)
+                .map(|(p, d)| p + d)
+                .collect();
+            let new_cost = problem.cost_at(&poses, &points);
+            // Predicted decrease of F = Σ rᵀΩr under the damped model: λ|δ|² − bᵀδ.
+            let mut predicted = 0.0;
+            for (c, d) in dc.iter().enumerate() {
+                predicted += lambda * d.norm_squared() - normal.bc[c].dot(d);
+            }
+            for (j, d) in dp.iter().enumerate() {
+                predicted += lambda * d.norm_squared() - normal.bp[j].dot(d);
+            }
+            if new_cost.is_finite() && new_cost < cost {
+                let gain = (cost - new_cost) / predicted.max(f64::MIN_POSITIVE);
+                lambda *= (1.0_f64 / 3.0).max(1.0 - (2.0 * gain - 1.0).powi(3));
+                lambda = lambda.max(MIN_LAMBDA);
+                nu = 2.0;
+                let rel = (cost - new_cost) / cost.max(f64::MIN_POSITIVE);
+                problem.poses = poses;
+                problem.points = points;
+                cost = new_cost;
+                report.accepted_steps += 1;
+                accepted = rel > options.relative_tolerance;
+                if !accepted {
+                    // Converged: the step was tiny.
+                    report.final_cost = cost;
+                    return Ok(report);
+                }
+                break;
+            }
+            lambda *= nu;
+            nu *= 2.0;
+            if lambda > MAX_LAMBDA {
+                break;
+            }
+        }
+        if !accepted {
+            break;
+        }
+    }
+    report.final_cost = cost;
+    Ok(report)
+}
+
+/// Linearises every active observation and accumulates U, V, W, b.
+fn build_normal(
+    problem: &BaProblem,
+    cam_block: &[usize],
+    n_cams: usize,
+    index: &PointIndex,
+) -> Normal {
+    let n_points = problem.points.len();
+    // Per point (in parallel): V_j, b_p,j, and for each of its observations W and the camera part.
+    struct PointPart {
+        v: Matrix3<f64>,
+        bp: Vector3<f64>,
+        cams: Vec<(usize, usize, Matrix6<f64>, Vector6<f64>, Matrix6x3<f64>)>,
+    }
+    let parts: Vec<PointPart> = (0..n_points)
+        .into_par_iter()
+        .map(|j| {
+            let mut part = PointPart {
+                v: Matrix3::zeros(),
+                bp: Vector3::zeros(),
+                cams: Vec::new(),
+            };
+            for &k in index.of(j) {
+                let o = &problem.observations[k];
+                if !o.active {
+                    continue;
+                }
+                let Some(lin) = linearize(
+                    &problem.rig,
+                    &problem.poses[o.pose],
+                    &problem.points[j],
+                    &o.measurement,
+                ) else {
+                    continue;
+                };
+                let s = o.information * lin.residual.norm_squared();
+                let w = if o.robust {
+                    o.measurement.huber().weight(s)
+                } else {
+                    1.0
+                } * o.information;
+                let wj_point: Matrix3<f64> = lin.j_point * w;
+                part.v += lin.j_point.transpose() * wj_point;
+                part.bp += wj_point.transpose() * lin.residual;
+                let c = cam_block[o.pose];
+                if c != usize::MAX {
+                    let jpt: Matrix6x3<f64> = lin.j_pose.transpose();
+                    let wjp: Matrix3x6<f64> = lin.j_pose * w;
+                    part.cams.push((
+                        k,
+                        c,
+                        jpt * wjp,
+                        wjp.transpose() * lin.residual,
+                        jpt * wj_point,
+                    ));
+                }
+            }
+            part
+        })
+        .collect();
+    let mut normal = Normal {
+        u: vec![Matrix6::zeros(); n_cams],
+        bc: vec![Vector6::zeros(); n_cams],
+        v: Vec::with_capacity(n_points),
+        bp: Vec::with_capacity(n_points),
+        w: vec![Matrix6x3::zeros(); problem.observations.len()],
+    };
+    for part in parts {
+        normal.v.push(part.v);
+        normal.bp.push(part.bp);
+        for (k, c, u, b, w) in part.cams {
+            normal.u[c] += u;
+            normal.bc[c] += b;
+            normal.w[k] = w;
+        }
+    }
+    normal
+}
+
+/// Solves the damped system by the Schur complement; `None` if the Cholesky fails.
+#[allow(clippy::type_complexity)]
+fn solve_damped(
+    normal: &Normal,
+    index: &PointIndex,
+    problem: &BaProblem,
+    cam_block: &[usize],
+    n_cams: usize,
+    lambda: f64,
+) -> Option<(Vec<Vector6<f64>>, Vec<Vector3<f64>>)> {
+    let n_points = normal.v.len();
+    let dim = 6 * n_cams;
+    // (V_j + λI)⁻¹ for every point.
+    let v_inv: Vec<Matrix3<f64>> = normal
+        .v
+        .par_iter()
+        .map(|v| {
+            let damped = v + Matrix3::identity() * lambda;
+            damped.cholesky().map(|c| c.inverse())
+        })
+        .collect::<Option<Vec<_>>>()?;
+    // Reduced system, accumulated per thread into dense column-major buffers (lower triangle).
+    let free_obs = |j: usize| {
+        index.of(j).iter().copied().filter(|&k| {
+            let o = &problem.observations[k];
+            o.active && cam_block[o.pose] != usize::MAX
+        })
+    };
+    let (s_buf, rhs_buf) = (0..n_points)
+        .into_par_iter()
+        .fold(
+            || (vec![0.0; dim * dim], vec![0.0; dim]),
+            |(mut s, mut rhs), j| {
+                let vinv = &v_inv[j];
+                for a in free_obs(j) {
+                    let ca = cam_block[problem.observations[a].pose];
+                    let y: Matrix6x3<f64> = normal.w[a] * vinv;
+                    let r = y * normal.bp[j];
+                    for (i, ri) in r.iter().enumerate() {
+                        rhs[6 * ca + i] += ri;
+                    }
+                    for b in free_obs(j) {
+                        let cb = cam_block[problem.observations[b].pose];
+                        if cb > ca {
+                            continue;
+                        }
+                        let blk: Matrix6<f64> = y * normal.w[b].transpose();
+                        for col in 0..6 {
+                            let base = (6 * cb + col) * dim + 6 * ca;
+                            for row in 0..6 {
+                                s[base + row] -= blk[(row, col)];
+                            }
+                        }
+                    }
+                }
+                (s, rhs)
+            },
+        )
+        .reduce(
+            || (vec![0.0; dim * dim], vec![0.0; dim]),
+            |(mut s1, mut r1), (s2, r2)| {
+                s1.iter_mut().zip(&s2).for_each(|(a, b)| *a += b);
+                r1.iter_mut().zip(&r2).for_each(|(a, b)| *a += b);
+                (s1, r1)
+            },
+        );
+    let mut s = Mat::<f64>::from_fn(dim, dim, |r, c| s_buf[c * dim + r]);
+    let mut rhs = Mat::<f64>::from_fn(dim, 1, |r, _| rhs_buf[r]);
+    for c in 0..n_cams {
+        for col in 0..6 {
+            for row in col..6 {
+                let add = normal.u[c][(row, col)] + if row == col { lambda } else { 0.0 };
+                s[(6 * c + row, 6 * c + col)] += add;
+            }
+            rhs[(6 * c + col, 0)] -= normal.bc[c][col];
+        }
+    }
+    let dc: Vec<Vector6<f64>> = if dim > 0 {
+        let llt = s.llt(Side::Lower).ok()?;
+        llt.solve_in_place(rhs.as_mut());
+        (0..n_cams)
+            .map(|c| Vector6::from_fn(|i, _| rhs[(6 * c + i, 0)]))
+            .collect()
+    } else {
+        Vec::new()
+    };
+    if dc.iter().any(|d| !d.iter().all(|v| v.is_finite())) {
+        return None;
+    }
+    // Back-substitution for the points.
+    let dp: Vec<Vector3<f64>> = (0..n_points)
+        .into_par_iter()
+        .map(|j| {
+            let mut g = -normal.bp[j];
+            for a in free_obs(j) {
+                let ca = cam_block[problem.observations[a].pose];
+                g -= normal.w[a].transpose() * dc[ca];
+            }
+            v_inv[j] * g
+        })
+        .collect();
+    Some((dc, dp))
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+    use ssp_geometry::{PinholeCamera, Vec2};
+
+    pub(crate) fn kitti_rig() -> StereoRig {
+        // KITTI 00-02 calibration as in ORB-SLAM2's KITTI00-02.yaml.
+        let cam = PinholeCamera::new(718.856, 718.856, 607.1928, 185.2157, 1241, 376).unwrap();
+        StereoRig::new(cam, 386.1448 / 718.856).unwrap()
+    }
+
+    /// A forward-moving camera looking at points spread ahead; returns ground truth and a
+    /// perturbed copy. `mono_every`: every n-th observation is monocular.
+    pub(crate) fn synthetic_problem(
+        seed: u64,
+        n_poses: usize,
+        n_points: usize,
+        pixel_noise: f64,
+    ) -> (BaProblem, BaProblem) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let rig = kitti_rig();
+        let poses: Vec<Se3> = (0..n_poses)
+            .map(|i| {
+                // T_w_c: forward along z, slight yaw; T_c_w is its inverse.
+                let xi = Vector6::new(0.05 * i as f64, 0.0, 1.0 * i as f64, 0.0, 0.01 * i as f64, 0.0);
+                Se3::exp(&xi).inverse()
+            })
+            .collect();
+        let mut points = Vec::new();
+        let mut observations = Vec::new();
+        while points.len() < n_points {
+            let p = Vec3::new(
+                rng.random_range(-15.0..15.0),
+                rng.random_range(-3.0..2.0),
+                rng.random_range(6.0..60.0),
+            );
+            let mut obs = Vec::new();
+            for (i, T) in poses.iter().enumerate() {
+                let p_c = T.transform_point(&p);
+                let Some(s) = rig.project_stereo(&p_c) else { continue };
+                if !rig.left.contains(&Vec2::new(s.x, s.y), 1.0) || p_c.z < 2.0 {
+                    continue;
+                }
+                let octave = rng.random_range(0..4);
+                let info = 1.0 / 1.2_f64.powi(2 * octave);
+                let sigma = pixel_noise * 1.2_f64.powi(octave);
+                let n = Vec3::new(
+                    rng.random_range(-1.0..1.0),
+                    rng.random_range(-1.0..1.0),
+                    rng.random_range(-1.0..1.0),
+                ) * sigma;
+                let z = if (points.len() + i) % 3 == 0 {
+                    Measurement::Mono(Vec2::new(s.x + n.x, s.y + n.y))
+                } else {
+                    Measurement::Stereo(s + n)
+                };
+                obs.push(BaObservation::new(i, points.len(), z, info));
+            }
+            if obs.len() >= 2 {
+                observations.extend(obs);
+                points.push(p);
+            }
+        }
+        let mut pose_fixed = vec![false; n_poses];
+        pose_fixed[0] = true;
+        let truth = BaProblem {
+            rig,
+            poses,
+            pose_fixed,
+            points,
+            observations,
+        };
+        let mut perturbed = truth.clone();
+        for (i, T) in perturbed.poses.iter_mut().enumerate() {
+            if i > 0 {
+                let d = Vector6::from_fn(|k, _| {
+                    rng.random_range(-1.0..1.0) * if k < 3 { 0.1 } else { 0.01 }
+                });
+                *T = T.retract_left(&d);
+            }
+        }
+        for p in perturbed.points.iter_mut() {
+            *p += Vec3::new(
+                rng.random_range(-0.2..0.2),
+                rng.random_range(-0.2..0.2),
+                rng.random_range(-0.2..0.2),
+            );
+        }
+        (truth, perturbed)
+    }
+
+    #[test]
+    fn recovers_perturbed_problem_without_noise() {
+        let (truth, mut problem) = synthetic_problem(7, 5, 300, 0.0);
+        let before = problem.cost();
+        let report = bundle_adjust(
+            &mut problem,
+            &BaOptions {
+                max_iterations: 50,
+                ..BaOptions::default()
+            },
+        )
+        .unwrap();
+        assert!(before > 1e3, "perturbation too small: {before}");
+        assert!(report.final_cost < 1e-8, "{report:?}");
+        for (a, b) in problem.poses.iter().zip(&truth.poses) {
+            let err = (a.compose(&b.inverse())).log().norm();
+            assert!(err < 1e-6, "pose error {err}");
+        }
+        for (a, b) in problem.points.iter().zip(&truth.points) {
+            assert!((a - b).norm() < 1e-4, "point error {}", (a - b).norm());
+        }
+        // The fixed pose did not move.
+        assert_eq!(problem.poses[0], truth.poses[0]);
+    }
+
+    #[test]
+    fn noisy_problem_converges_close_to_truth() {
+        let (truth, mut problem) = synthetic_problem(11, 6, 500, 0.5);
+        let report = bundle_adjust(&mut problem, &BaOptions::default()).unwrap();
+        assert!(report.final_cost < report.initial_cost * 1e-2, "{report:?}");
+        for (a, b) in problem.poses.iter().zip(&truth.poses) {
+            let e = (a.compose(&b.inverse())).log();
+            assert!(e.fixed_rows::<3>(0).norm() < 0.05, "translation error {e:?}");
+            assert!(e.fixed_rows::<3>(3).norm() < 2e-3, "rotation error {e:?}");
+        }
+    }
+
+    #[test]
+    fn huber_limits_the_influence_of_gross_outliers() {
+        let (truth, mut problem) = synthetic_problem(3, 4, 300, 0.0);
+        problem.poses = truth.poses.clone();
+        problem.points = truth.points.clone();
+        // Corrupt 5 % of the observations by 40 pixels.
+        for o in problem.observations.iter_mut().step_by(20) {
+            o.measurement = match o.measurement {
+                Measurement::Mono(uv) => Measurement::Mono(uv + Vec2::new(40.0, -40.0)),
+                Measurement::Stereo(s) => Measurement::Stereo(s + Vec3::new(40.0, -40.0, 40.0)),
+            };
+        }
+        let report = bundle_adjust(&mut problem, &BaOptions::default()).unwrap();
+        assert!(report.final_cost <= report.initial_cost);
+        for (a, b) in problem.poses.iter().zip(&truth.poses) {
+            let e = (a.compose(&b.inverse())).log();
+            assert!(e.fixed_rows::<3>(0).norm() < 0.05, "translation error {e:?}");
+        }
+        // The outliers stand out by χ².
+        let n_out = (0..problem.observations.len())
+            .filter(|&k| problem.chi2(k).unwrap() > problem.observations[k].measurement.chi2_threshold())
+            .count();
+        let expected = problem.observations.len().div_ceil(20);
+        assert!(n_out >= expected, "{n_out} flagged, {expected} corrupted");
+    }
+
+    #[test]
+    fn bad_indices_are_rejected() {
+        let (_, mut problem) = synthetic_problem(1, 2, 10, 0.0);
+        problem.observations[0].point = 999;
+        assert!(matches!(
+            bundle_adjust(&mut problem, &BaOptions::default()),
+            Err(SlamError::InvalidProblem(_))
+        ));
+    }
+
+    /// Timing of a local-BA-sized problem (10 keyframes, ~3000 points); run with
+    /// `cargo test -p ssp-slam --release -- --ignored --nocapture local_ba_timing`.
+    #[test]
+    #[ignore]
+    fn local_ba_timing() {
+        let (_, problem) = synthetic_problem(5, 10, 3000, 1.0);
+        let n_obs = problem.observations.len();
+        let runs = 10;
+        let mut times = Vec::new();
+        for _ in 0..runs {
+            let mut p = problem.clone();
+            let t0 = std::time::Instant::now();
+            let report = bundle_adjust(&mut p, &BaOptions::default()).unwrap();
+            times.push(t0.elapsed().as_secs_f64() * 1e3);
+            assert!(report.final_cost < report.initial_cost);
+        }
+        times.sort_by(f64::total_cmp);
+        println!(
+            "local BA: 10 keyframes, {} points, {n_obs} observations, 10 LM iterations: median {:.2} ms (min {:.2}, max {:.2})",
+            problem.points.len(),
+            times[runs / 2],
+            times[0],
+            times[runs - 1]
+        );
+    }
+}

@@ -1,1 +1,493 @@
-//! `ssp eval` (being written).
+//! `ssp eval`: trajectory evaluation (APE, RPE, KITTI devkit metrics, repeated-run comparison).
+//!
+//! The metrics are those of `ssp_eval` (evo 1.38.1 definitions; see that crate's docs). This
+//! module only parses arguments, pairs files, prints a table or one JSON object on stdout, and
+//! writes plots:
+//!
+//! ```text
+//! ssp eval ape GT EST [--format kitti|tum|euroc] [--gt-format ...] [--gt-times TIMES.txt]
+//!                     [--align none|se3|sim3|scale] [--relation trans|angle_deg|rot|full] [--json] [--plot OUT.png|svg]
+//! ssp eval rpe GT EST [--delta N] [--unit frames|meters] [--all-pairs] [--relation ...] [--align ...] [--json]
+//! ssp eval kitti GT EST [--json]
+//! ssp eval compare --gt GT [--gt-times TIMES.txt] --group NAME=GLOB [--group ...] [--metric ape|rpe]
+//!                  [--align sim3] [--stat mean|rmse] [--json] [--plot OUT.png|svg]
+//! ```
+//!
+//! JSON: `ape`/`rpe` print `{"rmse","mean","median","std","min","max","sse","n","scale"}`;
+//! `kitti` prints `{"t_rel","r_rel"}`; `compare` prints one entry per group (in the order given)
+//! `{"NAME": {"runs": [per-run statistic...], "mean", "std", "p_value"}, ...}` where `p_value`
+//! is the Kruskal–Wallis p-value between all groups (null with a single group).
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Subcommand};
+use serde_json::json;
+use ssp_datasets::trajectory::{TrajectoryFormat, DEFAULT_MAX_TIME_DIFF};
+use ssp_eval::compare::{compare, CompareOptions, RunMetric, RunStat};
+use ssp_eval::input::{load_ground_truth, pair_with, LoadOptions, Paired};
+use ssp_eval::kitti::kitti_odometry;
+use ssp_eval::metrics::{parse_alignment, DeltaUnit, PoseErrors, Relation, RpeOptions};
+use ssp_eval::{ape, plot, rpe, AlignmentKind};
+use std::path::{Path, PathBuf};
+
+/// `ssp eval` subcommands.
+#[derive(Debug, Subcommand)]
+pub enum EvalCommand {
+    /// Absolute pose error (evo_ape), optionally after Umeyama alignment.
+    Ape(ApeArgs),
+    /// Relative pose error (evo_rpe).
+    Rpe(RpeArgs),
+    /// KITTI odometry devkit metrics t_rel (%) and r_rel (deg/100 m).
+    Kitti(KittiArgs),
+    /// Repeated runs: per-run statistic, per-group mean ± std, Kruskal–Wallis p-value.
+    Compare(CompareArgs),
+}
+
+/// Options shared by `ape` and `rpe` for reading and pairing the two files.
+#[derive(Debug, Args)]
+pub struct PairArgs {
+    /// Ground-truth trajectory file.
+    pub gt: PathBuf,
+    /// Estimated trajectory file.
+    pub est: PathBuf,
+    /// Format of the estimate (default: detected from the file).
+    #[arg(long, value_parser = parse_format)]
+    pub format: Option<TrajectoryFormat>,
+    /// Format of the ground truth (default: detected from the file).
+    #[arg(long, value_parser = parse_format)]
+    pub gt_format: Option<TrajectoryFormat>,
+    /// KITTI times.txt of the ground truth: the estimate is a TUM keyframe trajectory, GT is
+    /// sampled at its timestamps (match within 1e-5 s) and compared by index.
+    #[arg(long)]
+    pub gt_times: Option<PathBuf>,
+    /// Maximum timestamp difference for TUM/EuRoC association, seconds (evo's default).
+    #[arg(long, default_value_t = DEFAULT_MAX_TIME_DIFF)]
+    pub t_max_diff: f64,
+    /// Time offset added to the estimate's timestamps before association, seconds.
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub t_offset: f64,
+    /// Alignment of the estimate onto the ground truth (Umeyama on positions).
+    #[arg(long, default_value = "none", value_parser = parse_alignment)]
+    pub align: AlignmentKind,
+    /// Which error: translation (m), rotation angle (deg), ‖R−I‖_F, ‖E−I‖_F.
+    #[arg(long, default_value = "trans", value_parser = parse_relation)]
+    pub relation: Relation,
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    pub json: bool,
+    /// Write a figure (top view coloured by error, error over time); `.png` or `.svg`.
+    /// May be given several times.
+    #[arg(long)]
+    pub plot: Vec<PathBuf>,
+}
+
+/// `ssp eval ape`.
+#[derive(Debug, Args)]
+pub struct ApeArgs {
+    #[command(flatten)]
+    pub pair: PairArgs,
+}
+
+/// `ssp eval rpe`.
+#[derive(Debug, Args)]
+pub struct RpeArgs {
+    #[command(flatten)]
+    pub pair: PairArgs,
+    /// Pair distance δ.
+    #[arg(long, default_value_t = 1.0)]
+    pub delta: f64,
+    /// Unit of δ.
+    #[arg(long, default_value = "frames", value_parser = parse_unit)]
+    pub unit: DeltaUnit,
+    /// Use all pairs at distance δ instead of consecutive ones.
+    #[arg(long)]
+    pub all_pairs: bool,
+}
+
+/// `ssp eval kitti`.
+#[derive(Debug, Args)]
+pub struct KittiArgs {
+    /// Ground-truth KITTI poses file.
+    pub gt: PathBuf,
+    /// Estimated KITTI poses file (one pose per ground-truth pose).
+    pub est: PathBuf,
+    /// Format of the estimate (default: detected).
+    #[arg(long, value_parser = parse_format)]
+    pub format: Option<TrajectoryFormat>,
+    /// Format of the ground truth (default: detected).
+    #[arg(long, value_parser = parse_format)]
+    pub gt_format: Option<TrajectoryFormat>,
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `ssp eval compare`.
+#[derive(Debug, Args)]
+pub struct CompareArgs {
+    /// Ground-truth trajectory file.
+    #[arg(long)]
+    pub gt: PathBuf,
+    /// KITTI times.txt of the ground truth (the runs are TUM keyframe trajectories).
+    #[arg(long)]
+    pub gt_times: Option<PathBuf>,
+    /// A group of runs: NAME=GLOB (quote the glob). Repeat for each group.
+    #[arg(long = "group", required = true, value_parser = parse_group)]
+    pub groups: Vec<(String, String)>,
+    /// Metric of each run.
+    #[arg(long, default_value = "ape", value_parser = parse_metric)]
+    pub metric: RunMetric,
+    /// Alignment of each run (the paper: sim3).
+    #[arg(long, default_value = "sim3", value_parser = parse_alignment)]
+    pub align: AlignmentKind,
+    /// Statistic kept per run.
+    #[arg(long, default_value = "mean", value_parser = parse_stat)]
+    pub stat: RunStat,
+    /// Which error.
+    #[arg(long, default_value = "trans", value_parser = parse_relation)]
+    pub relation: Relation,
+    /// Format of the runs (default: detected).
+    #[arg(long, value_parser = parse_format)]
+    pub format: Option<TrajectoryFormat>,
+    /// Format of the ground truth (default: detected).
+    #[arg(long, value_parser = parse_format)]
+    pub gt_format: Option<TrajectoryFormat>,
+    /// Maximum timestamp difference for TUM/EuRoC association, seconds.
+    #[arg(long, default_value_t = DEFAULT_MAX_TIME_DIFF)]
+    pub t_max_diff: f64,
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    pub json: bool,
+    /// Write a box plot of the per-run statistics per group; `.png` or `.svg`.
+    #[arg(long)]
+    pub plot: Vec<PathBuf>,
+}
+
+fn parse_format(s: &str) -> std::result::Result<TrajectoryFormat, String> {
+    s.parse()
+}
+fn parse_relation(s: &str) -> std::result::Result<Relation, String> {
+    s.parse()
+}
+fn parse_unit(s: &str) -> std::result::Result<DeltaUnit, String> {
+    s.parse()
+}
+fn parse_metric(s: &str) -> std::result::Result<RunMetric, String> {
+    s.parse()
+}
+fn parse_stat(s: &str) -> std::result::Result<RunStat, String> {
+    s.parse()
+}
+fn parse_group(s: &str) -> std::result::Result<(String, String), String> {
+    match s.split_once('=') {
+        Some((name, pattern)) if !name.is_empty() && !pattern.is_empty() => {
+            Ok((name.to_string(), pattern.to_string()))
+        }
+        _ => Err(format!("expected NAME=GLOB, got '{s}'")),
+    }
+}
+
+/// Runs an `ssp eval` subcommand.
+pub fn run(cmd: EvalCommand) -> Result<()> {
+    match cmd {
+        EvalCommand::Ape(a) => run_ape(a),
+        EvalCommand::Rpe(a) => run_rpe(a),
+        EvalCommand::Kitti(a) => run_kitti(a),
+        EvalCommand::Compare(a) => run_compare(a),
+    }
+}
+
+fn load_options(p: &PairArgs) -> LoadOptions {
+    LoadOptions {
+        est_format: p.format,
+        gt_format: p.gt_format,
+        gt_times: p.gt_times.clone(),
+        max_diff: p.t_max_diff,
+        offset: p.t_offset,
+    }
+}
+
+fn load(p: &PairArgs) -> Result<Paired> {
+    let opts = load_options(p);
+    let gt = load_ground_truth(&p.gt, &opts)
+        .with_context(|| format!("reading ground truth {}", p.gt.display()))?;
+    pair_with(&gt, &p.est, &opts)
+        .with_context(|| format!("pairing {} with {}", p.est.display(), p.gt.display()))
+}
+
+fn relation_name(r: Relation) -> &'static str {
+    match r {
+        Relation::Trans => "translation [m]",
+        Relation::AngleDeg => "rotation angle [deg]",
+        Relation::Rot => "‖R−I‖_F",
+        Relation::Full => "‖E−I‖_F",
+    }
+}
+
+fn print_errors(kind: &str, p: &PairArgs, r: &PoseErrors, json: bool) {
+    let s = &r.stats;
+    if json {
+        let v = json!({
+            "rmse": s.rmse, "mean": s.mean, "median": s.median, "std": s.std,
+            "min": s.min, "max": s.max, "sse": s.sse, "n": s.n, "scale": r.scale(),
+        });
+        println!("{v}");
+        return;
+    }
+    println!(
+        "{kind} w.r.t. {} ({:?} alignment)",
+        relation_name(p.relation),
+        p.align
+    );
+    println!("  reference: {}", p.gt.display());
+    println!("  estimate:  {}", p.est.display());
+    if p.align == AlignmentKind::Sim3 || p.align == AlignmentKind::Scale {
+        println!("  scale correction: {:.10}", r.scale());
+    }
+    for (name, v) in [
+        ("rmse", s.rmse),
+        ("mean", s.mean),
+        ("median", s.median),
+        ("std", s.std),
+        ("min", s.min),
+        ("max", s.max),
+        ("sse", s.sse),
+    ] {
+        println!("  {name:>8} {v:>14.6}");
+    }
+    println!("  {:>8} {:>14}", "n", s.n);
+}
+
+fn write_plots(
+    plots: &[PathBuf],
+    paired: &Paired,
+    r: &PoseErrors,
+    title: &str,
+    unit: &str,
+) -> Result<()> {
+    for path in plots {
+        plot::plot_ape(
+            path,
+            &paired.reference,
+            r,
+            paired.timestamps.as_deref(),
+            title,
+            unit,
+        )?;
+        eprintln!("wrote {}", path.display());
+    }
+    Ok(())
+}
+
+fn plot_title(kind: &str, p: &PairArgs, r: &PoseErrors) -> String {
+    let name = p
+        .est
+        .file_name()
+        .map(|f| f.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    format!(
+        "{kind} {name} ({:?} alignment): rmse {:.4}, mean {:.4} {}",
+        p.align,
+        r.stats.rmse,
+        r.stats.mean,
+        p.relation.unit()
+    )
+}
+
+fn run_ape(a: ApeArgs) -> Result<()> {
+    let p = &a.pair;
+    let paired = load(p)?;
+    let r = ape(&paired.reference, &paired.estimate, p.align, p.relation)
+        .with_context(|| format!("APE of {} against {}", p.est.display(), p.gt.display()))?;
+    print_errors("APE", p, &r, p.json);
+    write_plots(
+        &p.plot,
+        &paired,
+        &r,
+        &plot_title("APE", p, &r),
+        p.relation.unit(),
+    )
+}
+
+fn run_rpe(a: RpeArgs) -> Result<()> {
+    let p = &a.pair;
+    let paired = load(p)?;
+    let opts = RpeOptions {
+        delta: a.delta,
+        unit: a.unit,
+        all_pairs: a.all_pairs,
+        relation: p.relation,
+        align: p.align,
+    };
+    let r = rpe(&paired.reference, &paired.estimate, &opts)
+        .with_context(|| format!("RPE of {} against {}", p.est.display(), p.gt.display()))?;
+    print_errors("RPE", p, &r, p.json);
+    write_plots(
+        &p.plot,
+        &paired,
+        &r,
+        &plot_title("RPE", p, &r),
+        p.relation.unit(),
+    )
+}
+
+fn run_kitti(a: KittiArgs) -> Result<()> {
+    let opts = LoadOptions {
+        est_format: a.format,
+        gt_format: a.gt_format,
+        ..LoadOptions::default()
+    };
+    let gt = load_ground_truth(&a.gt, &opts)
+        .with_context(|| format!("reading ground truth {}", a.gt.display()))?;
+    let paired = pair_with(&gt, &a.est, &opts)?;
+    let m = kitti_odometry(&paired.reference, &paired.estimate).with_context(|| {
+        format!(
+            "KITTI metrics of {} against {}",
+            a.est.display(),
+            a.gt.display()
+        )
+    })?;
+    if a.json {
+        println!("{}", json!({ "t_rel": m.t_rel, "r_rel": m.r_rel }));
+    } else {
+        println!(
+            "KITTI odometry devkit metrics ({} segments of 100..800 m)",
+            m.segments
+        );
+        println!("  t_rel {:>10.4} %", m.t_rel);
+        println!("  r_rel {:>10.4} deg/100 m", m.r_rel);
+    }
+    Ok(())
+}
+
+/// Sort key that orders `2.txt` before `10.txt` (runs are usually numbered).
+fn natural_key(p: &Path) -> Vec<(String, u64)> {
+    let s = p.to_string_lossy();
+    let mut out = Vec::new();
+    let mut text = String::new();
+    let mut num: Option<u64> = None;
+    for ch in s.chars() {
+        if let Some(d) = ch.to_digit(10) {
+            num = Some(
+                num.unwrap_or(0)
+                    .saturating_mul(10)
+                    .saturating_add(u64::from(d)),
+            );
+        } else {
+            if let Some(n) = num.take() {
+                out.push((std::mem::take(&mut text), n));
+            }
+            text.push(ch);
+        }
+    }
+    out.push((text, num.unwrap_or(0)));
+    out
+}
+
+fn expand_glob(name: &str, pattern: &str) -> Result<Vec<PathBuf>> {
+    let mut files: Vec<PathBuf> = glob::glob(pattern)
+        .with_context(|| format!("group '{name}': invalid glob '{pattern}'"))?
+        .collect::<std::result::Result<Vec<_>, _>>()
+        .with_context(|| format!("group '{name}': reading '{pattern}'"))?;
+    files.retain(|f| f.is_file());
+    if files.is_empty() {
+        bail!("group '{name}': the glob '{pattern}' matches no files");
+    }
+    files.sort_by_cached_key(|f| natural_key(f));
+    Ok(files)
+}
+
+fn run_compare(a: CompareArgs) -> Result<()> {
+    let load = LoadOptions {
+        est_format: a.format,
+        gt_format: a.gt_format,
+        gt_times: a.gt_times.clone(),
+        max_diff: a.t_max_diff,
+        offset: 0.0,
+    };
+    let gt = load_ground_truth(&a.gt, &load)
+        .with_context(|| format!("reading ground truth {}", a.gt.display()))?;
+    let mut groups = Vec::with_capacity(a.groups.len());
+    for (name, pattern) in &a.groups {
+        if groups
+            .iter()
+            .any(|(n, _): &(String, Vec<PathBuf>)| n == name)
+        {
+            bail!("group '{name}' is given twice");
+        }
+        groups.push((name.clone(), expand_glob(name, pattern)?));
+    }
+    let opts = CompareOptions {
+        metric: a.metric,
+        align: a.align,
+        stat: a.stat,
+        relation: a.relation,
+    };
+    let c = compare(&gt, &groups, &load, &opts)?;
+    let p_value = c.test.map(|t| t.p_value);
+    let metric = match a.metric {
+        RunMetric::Ape => "APE",
+        RunMetric::Rpe => "RPE",
+    };
+    let stat = match a.stat {
+        RunStat::Mean => "mean",
+        RunStat::Rmse => "rmse",
+    };
+    if a.json {
+        // Built by hand to keep the groups in the order given (serde_json's map sorts keys).
+        let entries: Vec<String> = c
+            .groups
+            .iter()
+            .map(|g| {
+                let v = json!({ "runs": g.runs, "mean": g.mean, "std": g.std, "p_value": p_value });
+                format!("{}:{}", serde_json::Value::String(g.name.clone()), v)
+            })
+            .collect();
+        println!("{{{}}}", entries.join(","));
+    } else {
+        println!(
+            "{metric} {stat} of each run ({:?} alignment, {}), mean ± population std over runs",
+            a.align,
+            relation_name(a.relation)
+        );
+        println!(
+            "  {:<10} {:>5} {:>12} {:>12}",
+            "group", "runs", "mean", "std"
+        );
+        for g in &c.groups {
+            println!(
+                "  {:<10} {:>5} {:>12.6} {:>12.6}",
+                g.name,
+                g.runs.len(),
+                g.mean,
+                g.std
+            );
+        }
+        match c.test {
+            Some(t) => println!(
+                "  Kruskal-Wallis H = {:.6} (dof {}), p = {:.6e}",
+                t.h, t.dof, t.p_value
+            ),
+            None => println!("  (one group: no test)"),
+        }
+    }
+    if !a.plot.is_empty() {
+        let data: Vec<(String, Vec<f64>)> = c
+            .groups
+            .iter()
+            .map(|g| (g.name.clone(), g.runs.clone()))
+            .collect();
+        let title = match p_value {
+            Some(p) => format!(
+                "per-run {metric} {stat} ({:?} aligned), Kruskal-Wallis p = {p:.3e}",
+                a.align
+            ),
+            None => format!("per-run {metric} {stat} ({:?} aligned)", a.align),
+        };
+        let y = format!("{metric} {stat} [{}]", a.relation.unit());
+        for path in &a.plot {
+            plot::plot_box(path, &data, &y, &title)?;
+            eprintln!("wrote {}", path.display());
+        }
+    }
+    Ok(())
+}

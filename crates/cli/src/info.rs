@@ -54,7 +54,10 @@ pub fn run(args: InfoArgs) -> Result<()> {
         c.fx, c.fy, c.cx, c.cy
     );
     match baseline {
-        Some(b) => println!("stereo        yes, baseline {b:.4} m (bf = {:.4})", b * c.fx),
+        Some(b) => println!(
+            "stereo        yes, baseline {b:.4} m (bf = {:.4})",
+            b * c.fx
+        ),
         None => println!("stereo        no (monocular)"),
     }
     println!("duration      {:.3} s", seq.duration());

@@ -6,8 +6,17 @@
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 
+mod bench;
+mod demo;
 mod eval;
+mod extract;
+mod hpatches;
 mod info;
+mod run;
+mod synth;
+mod train;
+mod vocab;
+mod weights;
 
 /// ssp-slam: ORB-SLAM2-style visual SLAM with learned (Semantic) SuperPoint features.
 #[derive(Debug, Parser)]
@@ -25,26 +34,73 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// Run the demo: the parts of the system end to end on the embedded defaults (demo-out/).
+    Demo(demo::DemoArgs),
     /// Describe a sequence folder (KITTI odometry or KITTI raw layout).
     Info(info::InfoArgs),
     /// Trajectory evaluation: APE, RPE, KITTI devkit metrics, repeated-run comparison.
     #[command(subcommand)]
     Eval(eval::EvalCommand),
+    /// Render a synthetic KITTI-format stereo sequence with ground truth (semantic, depth).
+    Synth(synth::SynthArgs),
+    /// Keypoints and descriptors of one image (SuperPoint, SSp, ORB, SIFT).
+    Extract(extract::ExtractArgs),
+    /// Import or describe network weights (safetensors with metadata).
+    #[command(subcommand)]
+    Weights(weights::WeightsCommand),
+    /// Benchmarks (extractor speed, side by side with PyTorch).
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
+    /// HPatches-style extractor evaluation (homography estimation, repeatability, MLE, NN mAP,
+    /// matching score) and synthetic HPatches-format sequences.
+    #[command(subcommand)]
+    Hpatches(hpatches::HpatchesCommand),
+    /// Bag-of-words vocabularies: build (hierarchical k-means), info, score images.
+    #[command(subcommand)]
+    Vocab(vocab::VocabCommand),
+    /// Training: Synthetic Shapes, MagicPoint, homographic adaptation, joint sp/ssp.
+    #[command(subcommand)]
+    Train(train::TrainCommand),
+    /// Stereo SLAM over a KITTI-format sequence: trajectory.txt, keyframes.txt, stats.json.
+    Run(run::RunArgs),
 }
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     init_logging(cli.verbose, cli.quiet);
-    let result: Result<()> = match cli.command {
-        Command::Info(args) => info::run(args),
-        Command::Eval(cmd) => eval::run(cmd),
-    };
+    let quiet = cli.quiet;
+    let result = dispatch(cli.command, quiet);
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
             std::process::ExitCode::FAILURE
         }
+    }
+}
+
+/// Runs one parsed command.
+fn dispatch(command: Command, quiet: bool) -> Result<()> {
+    let cli = Cli {
+        verbose: 0,
+        quiet,
+        command,
+    };
+    match cli.command {
+        Command::Demo(args) => demo::run(args, &|argv: &[String]| {
+            let parsed = Cli::try_parse_from(argv)?;
+            dispatch(parsed.command, quiet)
+        }),
+        Command::Info(args) => info::run(args),
+        Command::Eval(cmd) => eval::run(cmd),
+        Command::Synth(args) => synth::run(args, cli.quiet),
+        Command::Extract(args) => extract::run(args),
+        Command::Weights(cmd) => weights::run(cmd),
+        Command::Bench(cmd) => bench::run(cmd),
+        Command::Hpatches(cmd) => hpatches::run(cmd),
+        Command::Vocab(cmd) => vocab::run(cmd, cli.quiet),
+        Command::Train(cmd) => train::run(cmd, cli.quiet),
+        Command::Run(args) => run::run(args, cli.quiet),
     }
 }
 

@@ -52,9 +52,9 @@ pub fn open(path: &Path) -> Result<DynamicImage> {
 pub fn to_gray(img: &DynamicImage) -> GrayImage {
     match img {
         DynamicImage::ImageLuma8(g) => g.clone(),
-        DynamicImage::ImageLuma16(_) | DynamicImage::ImageLumaA8(_) | DynamicImage::ImageLumaA16(_) => {
-            img.to_luma8()
-        }
+        DynamicImage::ImageLuma16(_)
+        | DynamicImage::ImageLumaA8(_)
+        | DynamicImage::ImageLumaA16(_) => img.to_luma8(),
         _ => rgb_to_gray(&img.to_rgb8()),
     }
 }
@@ -63,7 +63,8 @@ pub fn to_gray(img: &DynamicImage) -> GrayImage {
 pub fn rgb_to_gray(rgb: &RgbImage) -> GrayImage {
     let mut out = GrayImage::new(rgb.width(), rgb.height());
     for (o, p) in out.pixels_mut().zip(rgb.pixels()) {
-        let y = LUMA_BT601[0] * p[0] as f32 + LUMA_BT601[1] * p[1] as f32 + LUMA_BT601[2] * p[2] as f32;
+        let y =
+            LUMA_BT601[0] * p[0] as f32 + LUMA_BT601[1] * p[1] as f32 + LUMA_BT601[2] * p[2] as f32;
         o[0] = y.round().clamp(0.0, 255.0) as u8;
     }
     out

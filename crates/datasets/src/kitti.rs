@@ -23,9 +23,12 @@ use std::path::{Path, PathBuf};
 
 /// KITTI raw frame rate (Hz), used when a layout has no timestamps.
 pub const KITTI_RAW_FPS: f64 = 10.0;
-/// Marker file that the synthetic generator writes last; if a `world.json` exists but this
-/// marker does not, the sequence is incomplete.
+/// Marker file: a sequence folder holding it is incomplete (a writer that cannot render into a
+/// temporary folder writes it first and removes it last).
 pub const INCOMPLETE_MARKER: &str = ".incomplete";
+/// Suffix of the temporary folder the synthetic generator renders into
+/// (`sequences/NN.partial/`, renamed to `sequences/NN/` when complete).
+pub const PARTIAL_SUFFIX: &str = ".partial";
 
 /// Which on-disk layout a sequence uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
@@ -67,7 +70,11 @@ impl KittiSequence {
         if !dir.is_dir() {
             return Err(DatasetError::invalid(dir, "not a folder"));
         }
-        if dir.join(INCOMPLETE_MARKER).exists() {
+        let partial_name = dir
+            .file_name()
+            .and_then(|n| n.to_str())
+            .is_some_and(|n| n.ends_with(PARTIAL_SUFFIX));
+        if partial_name || dir.join(INCOMPLETE_MARKER).exists() {
             return Err(DatasetError::invalid(
                 dir,
                 "the sequence is incomplete (its generation was interrupted); generate it again",
@@ -104,12 +111,22 @@ impl KittiSequence {
         let calib = read_calib(&calib_path)?;
         let (width, height) = image_io::dimensions(&left[0])?;
         let p0 = calib.p[0];
-        let camera = PinholeCamera::new(p0[(0, 0)], p0[(1, 1)], p0[(0, 2)], p0[(1, 2)], width, height)
-            .map_err(|e| DatasetError::invalid(&calib_path, format!("P0: {e}")))?;
+        let camera = PinholeCamera::new(
+            p0[(0, 0)],
+            p0[(1, 1)],
+            p0[(0, 2)],
+            p0[(1, 2)],
+            width,
+            height,
+        )
+        .map_err(|e| DatasetError::invalid(&calib_path, format!("P0: {e}")))?;
         let rig = match (&right, calib.p.get(1)) {
             (Some(_), Some(p1)) => {
                 let baseline = -p1[(0, 3)] / p1[(0, 0)];
-                Some(StereoRig::new(camera, baseline).map_err(|e| DatasetError::invalid(&calib_path, format!("P1: {e}")))?)
+                Some(
+                    StereoRig::new(camera, baseline)
+                        .map_err(|e| DatasetError::invalid(&calib_path, format!("P1: {e}")))?,
+                )
             }
             _ => None,
         };
@@ -118,7 +135,11 @@ impl KittiSequence {
         if times.len() != left.len() {
             return Err(DatasetError::invalid(
                 &times_path,
-                format!("{} timestamps but {} images in image_0/", times.len(), left.len()),
+                format!(
+                    "{} timestamps but {} images in image_0/",
+                    times.len(),
+                    left.len()
+                ),
             ));
         }
         let gt_path = match gt {
@@ -185,7 +206,10 @@ impl KittiSequence {
 
     /// Loads frame `i` of the left camera as 8-bit grey.
     pub fn left_image(&self, i: usize) -> Result<image::GrayImage> {
-        let p = self.left.get(i).ok_or_else(|| DatasetError::invalid(&self.dir, format!("no frame {i}")))?;
+        let p = self
+            .left
+            .get(i)
+            .ok_or_else(|| DatasetError::invalid(&self.dir, format!("no frame {i}")))?;
         image_io::load_gray(p)
     }
 
@@ -212,7 +236,12 @@ impl KittiSequence {
 /// `dataset/sequences/NN` → `dataset/poses/NN.txt`.
 fn default_odometry_gt(dir: &Path) -> Option<PathBuf> {
     let name = dir.file_name()?.to_str()?;
-    Some(dir.parent()?.parent()?.join("poses").join(format!("{name}.txt")))
+    Some(
+        dir.parent()?
+            .parent()?
+            .join("poses")
+            .join(format!("{name}.txt")),
+    )
 }
 
 fn load_gt(path: Option<&Path>, frames: usize) -> Result<Option<Vec<Se3>>> {
@@ -237,20 +266,28 @@ pub fn list_frames(dir: &Path, ext: &str) -> Result<Vec<PathBuf>> {
         if path.extension().and_then(|e| e.to_str()) != Some(ext) {
             continue;
         }
-        let Some(stem) = path.file_stem().and_then(|s| s.to_str()) else { continue };
+        let Some(stem) = path.file_stem().and_then(|s| s.to_str()) else {
+            continue;
+        };
         if let Ok(n) = stem.parse::<u64>() {
             frames.push((n, path));
         }
     }
     if frames.is_empty() {
-        return Err(DatasetError::invalid(dir, format!("no `NNNNNN.{ext}` frames found")));
+        return Err(DatasetError::invalid(
+            dir,
+            format!("no `NNNNNN.{ext}` frames found"),
+        ));
     }
     frames.sort();
     for (i, (n, p)) in frames.iter().enumerate() {
         if *n != i as u64 {
             return Err(DatasetError::invalid(
                 dir,
-                format!("frame numbers are not contiguous: expected frame {i}, found {}", p.display()),
+                format!(
+                    "frame numbers are not contiguous: expected frame {i}, found {}",
+                    p.display()
+                ),
             ));
         }
     }
@@ -275,7 +312,11 @@ pub fn read_calib(path: &Path) -> Result<Calib> {
             continue;
         }
         let Some((key, rest)) = line.split_once(':') else {
-            return Err(DatasetError::parse(path, line_no, format!("expected `KEY: numbers`, got {line:?}")));
+            return Err(DatasetError::parse(
+                path,
+                line_no,
+                format!("expected `KEY: numbers`, got {line:?}"),
+            ));
         };
         let idx = match key.trim() {
             "P0" => 0,
@@ -328,7 +369,11 @@ fn parse_numbers(path: &Path, line_no: usize, s: &str) -> Result<Vec<f64>> {
     s.split_whitespace()
         .map(|tok| match tok.parse::<f64>() {
             Ok(v) if v.is_finite() => Ok(v),
-            _ => Err(DatasetError::parse(path, line_no, format!("not a finite number: {tok:?}"))),
+            _ => Err(DatasetError::parse(
+                path,
+                line_no,
+                format!("not a finite number: {tok:?}"),
+            )),
         })
         .collect()
 }
@@ -344,9 +389,16 @@ fn read_matrix3(path: &Path) -> Result<[[f64; 3]; 3]> {
         .flatten()
         .collect();
     if nums.len() != 9 {
-        return Err(DatasetError::invalid(path, format!("expected a 3x3 matrix (9 numbers), got {}", nums.len())));
+        return Err(DatasetError::invalid(
+            path,
+            format!("expected a 3x3 matrix (9 numbers), got {}", nums.len()),
+        ));
     }
-    Ok([[nums[0], nums[1], nums[2]], [nums[3], nums[4], nums[5]], [nums[6], nums[7], nums[8]]])
+    Ok([
+        [nums[0], nums[1], nums[2]],
+        [nums[3], nums[4], nums[5]],
+        [nums[6], nums[7], nums[8]],
+    ])
 }
 
 #[cfg(test)]
@@ -356,7 +408,8 @@ mod tests {
     use nalgebra::Vector6;
 
     fn raw_dir() -> Option<PathBuf> {
-        let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/kitti/raw_2011_09_26_drive_0001_sync_02");
+        let p = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../../shared/data/kitti/raw_2011_09_26_drive_0001_sync_02");
         if p.is_dir() {
             Some(p)
         } else {
@@ -371,14 +424,23 @@ mod tests {
         std::fs::create_dir_all(seq.join("image_0")).unwrap();
         std::fs::create_dir_all(seq.join("image_1")).unwrap();
         std::fs::create_dir_all(root.join("poses")).unwrap();
-        let img = image::GrayImage::from_fn(64, 24, |x, y| image::Luma([((x * 7 + y * 3) % 256) as u8]));
+        let img =
+            image::GrayImage::from_fn(64, 24, |x, y| image::Luma([((x * 7 + y * 3) % 256) as u8]));
         for i in 0..frames {
-            img.save(seq.join("image_0").join(format!("{i:06}.png"))).unwrap();
-            img.save(seq.join("image_1").join(format!("{i:06}.png"))).unwrap();
+            img.save(seq.join("image_0").join(format!("{i:06}.png")))
+                .unwrap();
+            img.save(seq.join("image_1").join(format!("{i:06}.png")))
+                .unwrap();
         }
-        let rig = StereoRig::new(PinholeCamera::new(718.856, 718.856, 607.1928, 185.2157, 64, 24).unwrap(), 0.5372).unwrap();
+        let rig = StereoRig::new(
+            PinholeCamera::new(718.856, 718.856, 607.1928, 185.2157, 64, 24).unwrap(),
+            0.5372,
+        )
+        .unwrap();
         write_calib(&seq.join("calib.txt"), &rig).unwrap();
-        let times: String = (0..frames).map(|i| format!("{:e}\n", i as f64 * 0.1)).collect();
+        let times: String = (0..frames)
+            .map(|i| format!("{:e}\n", i as f64 * 0.1))
+            .collect();
         std::fs::write(seq.join("times.txt"), times).unwrap();
         let poses: Vec<Se3> = (0..frames)
             .map(|i| {
@@ -427,21 +489,30 @@ mod tests {
         let seq = build_odometry(dir.path(), 4);
         std::fs::write(seq.join("times.txt"), "0.0\n0.1\n0.2\n").unwrap();
         let e = KittiSequence::open(&seq, None).unwrap_err().to_string();
-        assert!(e.contains("times.txt") && e.contains("3 timestamps but 4 images"), "{e}");
+        assert!(
+            e.contains("times.txt") && e.contains("3 timestamps but 4 images"),
+            "{e}"
+        );
 
         // A calib line with 11 numbers.
         let dir = tempfile::tempdir().unwrap();
         let seq = build_odometry(dir.path(), 3);
         std::fs::write(seq.join("calib.txt"), "P0: 1 0 0 0 0 1 0 0 0 0 1\n").unwrap();
         let e = KittiSequence::open(&seq, None).unwrap_err().to_string();
-        assert!(e.contains("calib.txt:1") && e.contains("expected 12 numbers, got 11"), "{e}");
+        assert!(
+            e.contains("calib.txt:1") && e.contains("expected 12 numbers, got 11"),
+            "{e}"
+        );
 
         // A missing image (gap in the numbering).
         let dir = tempfile::tempdir().unwrap();
         let seq = build_odometry(dir.path(), 4);
         std::fs::remove_file(seq.join("image_0/000002.png")).unwrap();
         let e = KittiSequence::open(&seq, None).unwrap_err().to_string();
-        assert!(e.contains("not contiguous") && e.contains("expected frame 2"), "{e}");
+        assert!(
+            e.contains("not contiguous") && e.contains("expected frame 2"),
+            "{e}"
+        );
 
         // Right camera with fewer images.
         let dir = tempfile::tempdir().unwrap();
@@ -488,10 +559,17 @@ mod tests {
         std::fs::write(seq.join(INCOMPLETE_MARKER), "").unwrap();
         let e = KittiSequence::open(&seq, None).unwrap_err().to_string();
         assert!(e.contains("incomplete"), "{e}");
+        std::fs::remove_file(seq.join(INCOMPLETE_MARKER)).unwrap();
+        let partial = seq.with_file_name("07.partial");
+        std::fs::rename(&seq, &partial).unwrap();
+        let e = KittiSequence::open(&partial, None).unwrap_err().to_string();
+        assert!(e.contains("incomplete"), "{e}");
 
         // Not a sequence at all.
         let dir = tempfile::tempdir().unwrap();
-        let e = KittiSequence::open(dir.path(), None).unwrap_err().to_string();
+        let e = KittiSequence::open(dir.path(), None)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("not a KITTI sequence"), "{e}");
     }
 }

@@ -8,6 +8,7 @@
 #![allow(non_snake_case)]
 
 pub mod error;
+pub mod hpatches;
 pub mod image_io;
 pub mod kitti;
 pub mod settings;

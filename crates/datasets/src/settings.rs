@@ -49,7 +49,12 @@ impl CameraSettings {
     /// The pinhole camera.
     pub fn camera(&self) -> Result<PinholeCamera> {
         Ok(PinholeCamera::new(
-            self.fx, self.fy, self.cx, self.cy, self.width, self.height,
+            self.fx,
+            self.fy,
+            self.cx,
+            self.cy,
+            self.width,
+            self.height,
         )?)
     }
 
@@ -91,15 +96,27 @@ impl OpenCvYaml {
                 if in_block {
                     continue;
                 }
-                return Err(DatasetError::parse(path, line_no, format!("unexpected indentation: {raw:?}")));
+                return Err(DatasetError::parse(
+                    path,
+                    line_no,
+                    format!("unexpected indentation: {raw:?}"),
+                ));
             }
             in_block = false;
             let Some((key, value)) = line.split_once(':') else {
-                return Err(DatasetError::parse(path, line_no, format!("expected `key: value`, got {raw:?}")));
+                return Err(DatasetError::parse(
+                    path,
+                    line_no,
+                    format!("expected `key: value`, got {raw:?}"),
+                ));
             };
             let key = key.trim().to_string();
             let value = value.trim();
-            if value.is_empty() || value.starts_with("!!") || value.starts_with('{') || value.starts_with('[') {
+            if value.is_empty()
+                || value.starts_with("!!")
+                || value.starts_with('{')
+                || value.starts_with('[')
+            {
                 // A nested map / matrix: skip its indented lines.
                 in_block = value.is_empty() || value.starts_with("!!");
                 continue;
@@ -124,15 +141,20 @@ impl OpenCvYaml {
             None => Ok(None),
             Some((v, line)) => match v.parse::<f64>() {
                 Ok(x) if x.is_finite() => Ok(Some(x)),
-                _ => Err(DatasetError::parse(&self.path, *line, format!("{key}: not a finite number: {v:?}"))),
+                _ => Err(DatasetError::parse(
+                    &self.path,
+                    *line,
+                    format!("{key}: not a finite number: {v:?}"),
+                )),
             },
         }
     }
 
     /// A required number.
     pub fn required(&self, key: &str) -> Result<f64> {
-        self.number(key)?
-            .ok_or_else(|| DatasetError::invalid(&self.path, format!("missing required key `{key}`")))
+        self.number(key)?.ok_or_else(|| {
+            DatasetError::invalid(&self.path, format!("missing required key `{key}`"))
+        })
     }
 
     /// A non-negative integer, `None` if absent.
@@ -142,7 +164,11 @@ impl OpenCvYaml {
             Some(x) if x >= 0.0 && x.fract() == 0.0 && x <= u32::MAX as f64 => Ok(Some(x as u32)),
             Some(x) => {
                 let line = self.entries.get(key).map(|(_, l)| *l).unwrap_or(0);
-                Err(DatasetError::parse(&self.path, line, format!("{key}: expected a non-negative integer, got {x}")))
+                Err(DatasetError::parse(
+                    &self.path,
+                    line,
+                    format!("{key}: expected a non-negative integer, got {x}"),
+                ))
             }
         }
     }
@@ -162,12 +188,18 @@ pub fn read_orbslam_settings(path: &Path) -> Result<CameraSettings> {
     let fx = y.required("Camera.fx")?;
     let fy = y.required("Camera.fy")?;
     if fx <= 0.0 || fy <= 0.0 {
-        return Err(DatasetError::invalid(path, format!("focal lengths must be positive (fx = {fx}, fy = {fy})")));
+        return Err(DatasetError::invalid(
+            path,
+            format!("focal lengths must be positive (fx = {fx}, fy = {fy})"),
+        ));
     }
     let bf = y.number("Camera.bf")?;
     if let Some(b) = bf {
         if b <= 0.0 {
-            return Err(DatasetError::invalid(path, format!("Camera.bf must be positive, got {b}")));
+            return Err(DatasetError::invalid(
+                path,
+                format!("Camera.bf must be positive, got {b}"),
+            ));
         }
     }
     Ok(CameraSettings {
@@ -201,18 +233,25 @@ mod tests {
     use super::*;
 
     fn shared(name: &str) -> Option<PathBuf> {
-        let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/kitti/settings").join(name);
+        let p = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../../shared/data/kitti/settings")
+            .join(name);
         if p.exists() {
             Some(p)
         } else {
-            eprintln!("skipping: {} not found (the shared data folder is missing)", p.display());
+            eprintln!(
+                "skipping: {} not found (the shared data folder is missing)",
+                p.display()
+            );
             None
         }
     }
 
     #[test]
     fn reads_shared_kitti_settings() {
-        let Some(p) = shared("KITTI00-02.yaml") else { return };
+        let Some(p) = shared("KITTI00-02.yaml") else {
+            return;
+        };
         let s = read_orbslam_settings(&p).unwrap();
         assert_eq!((s.fx, s.cx, s.cy), (718.856, 607.1928, 185.2157));
         assert_eq!((s.width, s.height), (1241, 376));
@@ -221,7 +260,9 @@ mod tests {
         assert!((rig.baseline - 0.537165).abs() < 1e-5, "{}", rig.baseline);
         assert_eq!(s.th_depth, Some(35.0));
         assert_eq!(s.n_features, Some(2000));
-        let Some(p) = shared("KITTI04-12.yaml") else { return };
+        let Some(p) = shared("KITTI04-12.yaml") else {
+            return;
+        };
         let s = read_orbslam_settings(&p).unwrap();
         assert_eq!((s.fx, s.width, s.th_depth), (707.0912, 1226, Some(40.0)));
     }
@@ -243,7 +284,11 @@ mod tests {
     fn errors_name_key_and_line() {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("bad.yaml");
-        std::fs::write(&p, "Camera.fx: abc\nCamera.fy: 1\nCamera.cx: 1\nCamera.cy: 1\n").unwrap();
+        std::fs::write(
+            &p,
+            "Camera.fx: abc\nCamera.fy: 1\nCamera.cx: 1\nCamera.cy: 1\n",
+        )
+        .unwrap();
         let e = read_orbslam_settings(&p).unwrap_err().to_string();
         assert!(e.contains("bad.yaml:1") && e.contains("Camera.fx"), "{e}");
         std::fs::write(&p, "Camera.fy: 1\nCamera.cx: 1\nCamera.cy: 1\n").unwrap();

@@ -82,7 +82,10 @@ impl Trajectory {
                 .timestamps
                 .as_ref()
                 .map(|t| ids.iter().filter_map(|&i| t.get(i).copied()).collect()),
-            poses: ids.iter().filter_map(|&i| self.poses.get(i).copied()).collect(),
+            poses: ids
+                .iter()
+                .filter_map(|&i| self.poses.get(i).copied())
+                .collect(),
         }
     }
 }
@@ -105,7 +108,9 @@ impl std::str::FromStr for TrajectoryFormat {
             "kitti" => Ok(Self::Kitti),
             "tum" => Ok(Self::Tum),
             "euroc" => Ok(Self::Euroc),
-            other => Err(format!("unknown trajectory format '{other}' (kitti, tum, euroc)")),
+            other => Err(format!(
+                "unknown trajectory format '{other}' (kitti, tum, euroc)"
+            )),
         }
     }
 }
@@ -133,7 +138,11 @@ fn parse_fields<'a>(
         .enumerate()
         .map(|(col, f)| {
             let v: f64 = f.trim().parse().map_err(|_| {
-                DatasetError::parse(path, line_no, format!("column {}: '{f}' is not a number", col + 1))
+                DatasetError::parse(
+                    path,
+                    line_no,
+                    format!("column {}: '{f}' is not a number", col + 1),
+                )
             })?;
             if !v.is_finite() {
                 return Err(DatasetError::parse(
@@ -177,11 +186,17 @@ pub fn detect_format(path: impl AsRef<Path>) -> Result<TrajectoryFormat> {
             )),
         };
     }
-    Err(DatasetError::invalid(path, "empty trajectory file (no data lines)"))
+    Err(DatasetError::invalid(
+        path,
+        "empty trajectory file (no data lines)",
+    ))
 }
 
 /// Reads a trajectory, detecting the format when `format` is `None`.
-pub fn read_trajectory(path: impl AsRef<Path>, format: Option<TrajectoryFormat>) -> Result<Trajectory> {
+pub fn read_trajectory(
+    path: impl AsRef<Path>,
+    format: Option<TrajectoryFormat>,
+) -> Result<Trajectory> {
     let path = path.as_ref();
     let format = match format {
         Some(f) => f,
@@ -205,7 +220,15 @@ fn pose_from_rt(path: &Path, line_no: usize, r: Mat3, t: Vec3) -> Result<Se3> {
     Ok(Se3::new(r, t))
 }
 
-fn pose_from_quaternion(path: &Path, line_no: usize, t: Vec3, qw: f64, qx: f64, qy: f64, qz: f64) -> Result<Se3> {
+fn pose_from_quaternion(
+    path: &Path,
+    line_no: usize,
+    t: Vec3,
+    qw: f64,
+    qx: f64,
+    qy: f64,
+    qz: f64,
+) -> Result<Se3> {
     let q = nalgebra::Quaternion::new(qw, qx, qy, qz);
     let norm = q.norm();
     if (norm - 1.0).abs() > QUATERNION_NORM_TOLERANCE {
@@ -225,7 +248,10 @@ fn check_monotonic(path: &Path, stamps: &[(usize, f64)]) -> Result<()> {
             return Err(DatasetError::parse(
                 path,
                 w[1].0,
-                format!("timestamp {} is before the previous one ({}): timestamps must not decrease", w[1].1, w[0].1),
+                format!(
+                    "timestamp {} is before the previous one ({}): timestamps must not decrease",
+                    w[1].1, w[0].1
+                ),
             ));
         }
     }
@@ -243,7 +269,10 @@ pub fn read_kitti_poses(path: impl AsRef<Path>) -> Result<Vec<Se3>> {
             return Err(DatasetError::parse(
                 path,
                 line_no,
-                format!("expected {KITTI_COLUMNS} numbers (KITTI 3x4 pose), found {}", v.len()),
+                format!(
+                    "expected {KITTI_COLUMNS} numbers (KITTI 3x4 pose), found {}",
+                    v.len()
+                ),
             ));
         }
         let r = Mat3::new(v[0], v[1], v[2], v[4], v[5], v[6], v[8], v[9], v[10]);
@@ -291,11 +320,16 @@ pub fn read_tum(path: impl AsRef<Path>) -> Result<Trajectory> {
             return Err(DatasetError::parse(
                 path,
                 line_no,
-                format!("expected {TUM_COLUMNS} numbers (TUM: t tx ty tz qx qy qz qw), found {}", v.len()),
+                format!(
+                    "expected {TUM_COLUMNS} numbers (TUM: t tx ty tz qx qy qz qw), found {}",
+                    v.len()
+                ),
             ));
         }
         let t = Vec3::new(v[1], v[2], v[3]);
-        poses.push(pose_from_quaternion(path, line_no, t, v[7], v[4], v[5], v[6])?);
+        poses.push(pose_from_quaternion(
+            path, line_no, t, v[7], v[4], v[5], v[6],
+        )?);
         stamps.push((line_no, v[0]));
     }
     finish_timed(path, stamps, poses)
@@ -317,7 +351,9 @@ pub fn read_euroc(path: impl AsRef<Path>) -> Result<Trajectory> {
             ));
         }
         let t = Vec3::new(v[1], v[2], v[3]);
-        poses.push(pose_from_quaternion(path, line_no, t, v[4], v[5], v[6], v[7])?);
+        poses.push(pose_from_quaternion(
+            path, line_no, t, v[4], v[5], v[6], v[7],
+        )?);
         stamps.push((line_no, v[0] / NANOSECONDS_PER_SECOND));
     }
     finish_timed(path, stamps, poses)
@@ -345,7 +381,18 @@ pub fn write_kitti(path: impl AsRef<Path>, poses: &[Se3]) -> Result<()> {
     for p in poses {
         let (r, t) = (&p.rotation, &p.translation);
         let vals = [
-            r[(0, 0)], r[(0, 1)], r[(0, 2)], t.x, r[(1, 0)], r[(1, 1)], r[(1, 2)], t.y, r[(2, 0)], r[(2, 1)], r[(2, 2)], t.z,
+            r[(0, 0)],
+            r[(0, 1)],
+            r[(0, 2)],
+            t.x,
+            r[(1, 0)],
+            r[(1, 1)],
+            r[(1, 2)],
+            t.y,
+            r[(2, 0)],
+            r[(2, 1)],
+            r[(2, 2)],
+            t.z,
         ];
         check_finite_out(path, &vals)?;
         let line: Vec<String> = vals.iter().map(|v| format!("{v:e}")).collect();
@@ -366,7 +413,16 @@ pub fn write_tum(path: impl AsRef<Path>, timestamps: &[f64], poses: &[Se3]) -> R
     let mut s = String::with_capacity(poses.len() * 8 * 24);
     for (t, p) in timestamps.iter().zip(poses) {
         let q = p.quaternion();
-        let vals = [*t, p.translation.x, p.translation.y, p.translation.z, q.i, q.j, q.k, q.w];
+        let vals = [
+            *t,
+            p.translation.x,
+            p.translation.y,
+            p.translation.z,
+            q.i,
+            q.j,
+            q.k,
+            q.w,
+        ];
         check_finite_out(path, &vals)?;
         let line: Vec<String> = vals.iter().map(|v| format!("{v:e}")).collect();
         let _ = writeln!(s, "{}", line.join(" "));
@@ -378,7 +434,10 @@ fn check_finite_out(path: &Path, vals: &[f64]) -> Result<()> {
     if vals.iter().all(|v| v.is_finite()) {
         Ok(())
     } else {
-        Err(DatasetError::invalid(path, "refusing to write a non-finite pose"))
+        Err(DatasetError::invalid(
+            path,
+            "refusing to write a non-finite pose",
+        ))
     }
 }
 
@@ -386,7 +445,12 @@ fn check_finite_out(path: &Path, vals: &[f64]) -> Result<()> {
 /// `matching_time_indices(stamps_a, stamps_b, max_diff, offset)`: each stamp of `a` is matched
 /// with the nearest stamp of `b + offset` if `|Δt| ≤ max_diff` (ties go to the earlier stamp of
 /// `b`). `b` must be non-decreasing (the readers guarantee it).
-pub fn matching_time_indices(a: &[f64], b: &[f64], max_diff: f64, offset: f64) -> Vec<(usize, usize)> {
+pub fn matching_time_indices(
+    a: &[f64],
+    b: &[f64],
+    max_diff: f64,
+    offset: f64,
+) -> Vec<(usize, usize)> {
     let mut out = Vec::new();
     let (Some(&b_first), Some(&b_last)) = (b.first(), b.last()) else {
         return out;
@@ -402,7 +466,11 @@ pub fn matching_time_indices(a: &[f64], b: &[f64], max_diff: f64, offset: f64) -
             ib = b.len() - 1;
         }
         let diff_ub = b[ib] + offset - ta;
-        let diff_lb = if ib > 0 { ta - (b[ib - 1] + offset) } else { f64::INFINITY };
+        let diff_lb = if ib > 0 {
+            ta - (b[ib - 1] + offset)
+        } else {
+            f64::INFINITY
+        };
         let best = if diff_ub <= max_diff && diff_ub < diff_lb {
             ib
         } else if diff_lb <= max_diff && diff_lb <= diff_ub {
@@ -426,9 +494,9 @@ pub fn associate(
     names: (&Path, &Path),
 ) -> Result<(Trajectory, Trajectory)> {
     let stamps = |t: &Trajectory, p: &Path| -> Result<Vec<f64>> {
-        t.timestamps
-            .clone()
-            .ok_or_else(|| DatasetError::invalid(p, "trajectory has no timestamps; cannot associate by time"))
+        t.timestamps.clone().ok_or_else(|| {
+            DatasetError::invalid(p, "trajectory has no timestamps; cannot associate by time")
+        })
     };
     let s1 = stamps(first, names.0)?;
     let s2 = stamps(second, names.1)?;
@@ -468,7 +536,11 @@ pub const KEYFRAME_TIME_TOLERANCE: f64 = 1e-5;
 /// keyframe time, the frame whose time is within [`KEYFRAME_TIME_TOLERANCE`] (nearest one).
 /// Returns the frame index of every keyframe; a keyframe with no such frame is an error naming
 /// the keyframe file, its index and time.
-pub fn frame_indices_at_times(times: &[f64], keyframe_times: &[f64], keyframe_file: &Path) -> Result<Vec<usize>> {
+pub fn frame_indices_at_times(
+    times: &[f64],
+    keyframe_times: &[f64],
+    keyframe_file: &Path,
+) -> Result<Vec<usize>> {
     let mut out = Vec::with_capacity(keyframe_times.len());
     for (k, &t) in keyframe_times.iter().enumerate() {
         let i = times.partition_point(|&x| x < t);
@@ -565,12 +637,18 @@ mod tests {
         let t = read_trajectory(root.join("freiburg1_xyz-groundtruth.txt"), None).unwrap();
         assert_eq!(t.len(), 3000);
         let e = read_trajectory(root.join("V102_groundtruth.csv"), None).unwrap();
-        assert_eq!(detect_format(root.join("V102_groundtruth.csv")).unwrap(), TrajectoryFormat::Euroc);
+        assert_eq!(
+            detect_format(root.join("V102_groundtruth.csv")).unwrap(),
+            TrajectoryFormat::Euroc
+        );
         assert_eq!(e.len(), 16702);
         let t0 = e.timestamps.as_ref().unwrap()[0];
-        assert!((t0 - 1403715524.907143168).abs() < 1e-6);
+        assert!((t0 - 1_403_715_524.907_143).abs() < 1e-6);
         // First EuRoC line: p = (0.515356, 1.996773, 0.971104).
-        assert_eq!(e.poses[0].translation, Vec3::new(0.515356, 1.996773, 0.971104));
+        assert_eq!(
+            e.poses[0].translation,
+            Vec3::new(0.515356, 1.996773, 0.971104)
+        );
         let times = read_times(root.join("KITTI_00_gt_times.txt")).unwrap();
         assert_eq!(times.len(), 4541);
         assert!((times[1] - 1.037359e-01).abs() < 1e-15);
@@ -579,7 +657,11 @@ mod tests {
     #[test]
     fn wrong_column_count_names_line() {
         let dir = tempfile::tempdir().unwrap();
-        let p = write(&dir, "k.txt", "1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 0 0 1 0 0 0 0 1\n");
+        let p = write(
+            &dir,
+            "k.txt",
+            "1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 0 0 1 0 0 0 0 1\n",
+        );
         let (line, msg) = parse_err_line(read_kitti_poses(&p).unwrap_err());
         assert_eq!(line, 2);
         assert!(msg.contains("found 11"), "{msg}");
@@ -595,7 +677,11 @@ mod tests {
     #[test]
     fn nan_and_garbage_are_errors() {
         let dir = tempfile::tempdir().unwrap();
-        let p = write(&dir, "k.txt", "1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 NaN 0 1 0 0 0 0 1 0\n");
+        let p = write(
+            &dir,
+            "k.txt",
+            "1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 NaN 0 1 0 0 0 0 1 0\n",
+        );
         let (line, msg) = parse_err_line(read_kitti_poses(&p).unwrap_err());
         assert_eq!(line, 2);
         assert!(msg.contains("column 4") && msg.contains("NaN"), "{msg}");
@@ -610,7 +696,11 @@ mod tests {
     #[test]
     fn non_orthonormal_rotation_is_error() {
         let dir = tempfile::tempdir().unwrap();
-        let p = write(&dir, "k.txt", "1 0 0 0 0 1 0 0 0 0 1 0\n1.1 0 0 0 0 1 0 0 0 0 1 0\n");
+        let p = write(
+            &dir,
+            "k.txt",
+            "1 0 0 0 0 1 0 0 0 0 1 0\n1.1 0 0 0 0 1 0 0 0 0 1 0\n",
+        );
         let (line, msg) = parse_err_line(read_kitti_poses(&p).unwrap_err());
         assert_eq!(line, 2);
         assert!(msg.contains("not a rotation"), "{msg}");
@@ -626,7 +716,11 @@ mod tests {
     #[test]
     fn decreasing_timestamps_are_errors() {
         let dir = tempfile::tempdir().unwrap();
-        let p = write(&dir, "t.txt", "0 0 0 0 0 0 0 1\n0.2 0 0 0 0 0 0 1\n0.2 0 0 0 0 0 0 1\n0.1 0 0 0 0 0 0 1\n");
+        let p = write(
+            &dir,
+            "t.txt",
+            "0 0 0 0 0 0 0 1\n0.2 0 0 0 0 0 0 1\n0.2 0 0 0 0 0 0 1\n0.1 0 0 0 0 0 0 1\n",
+        );
         let (line, msg) = parse_err_line(read_tum(&p).unwrap_err());
         assert_eq!(line, 4);
         assert!(msg.contains("before the previous"), "{msg}");
@@ -638,8 +732,14 @@ mod tests {
     fn empty_file_is_error() {
         let dir = tempfile::tempdir().unwrap();
         let p = write(&dir, "e.txt", "# only a comment\n\n");
-        assert!(matches!(detect_format(&p), Err(DatasetError::Invalid { .. })));
-        assert!(matches!(read_kitti_poses(&p), Err(DatasetError::Invalid { .. })));
+        assert!(matches!(
+            detect_format(&p),
+            Err(DatasetError::Invalid { .. })
+        ));
+        assert!(matches!(
+            read_kitti_poses(&p),
+            Err(DatasetError::Invalid { .. })
+        ));
     }
 
     #[test]
@@ -661,9 +761,23 @@ mod tests {
             timestamps: Some((0..5).map(|i| t0 + i as f64).collect()),
             poses: vec![Se3::identity(); 5],
         };
-        let e = associate(&mk(0.0), &mk(100.0), DEFAULT_MAX_TIME_DIFF, 0.0, (Path::new("a"), Path::new("b"))).unwrap_err();
+        let e = associate(
+            &mk(0.0),
+            &mk(100.0),
+            DEFAULT_MAX_TIME_DIFF,
+            0.0,
+            (Path::new("a"), Path::new("b")),
+        )
+        .unwrap_err();
         assert!(e.to_string().contains("no matching timestamps"), "{e}");
-        let (x, y) = associate(&mk(0.0), &mk(2.0), DEFAULT_MAX_TIME_DIFF, 0.0, (Path::new("a"), Path::new("b"))).unwrap();
+        let (x, y) = associate(
+            &mk(0.0),
+            &mk(2.0),
+            DEFAULT_MAX_TIME_DIFF,
+            0.0,
+            (Path::new("a"), Path::new("b")),
+        )
+        .unwrap();
         assert_eq!(x.timestamps.unwrap(), vec![2.0, 3.0, 4.0]);
         assert_eq!(y.timestamps.unwrap(), vec![2.0, 3.0, 4.0]);
     }

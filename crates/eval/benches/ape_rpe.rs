@@ -16,14 +16,30 @@ fn bench(c: &mut Criterion) {
     let est = read_kitti_poses(root.join("KITTI_00_ORB.txt")).expect("estimate");
     c.bench_function("ape_sim3+rpe_kitti00_4541", |b| {
         b.iter(|| {
-            let a = ape(black_box(&gt), black_box(&est), AlignmentKind::Sim3, Relation::Trans).expect("ape");
+            let a = ape(
+                black_box(&gt),
+                black_box(&est),
+                AlignmentKind::Sim3,
+                Relation::Trans,
+            )
+            .expect("ape");
             let r = rpe(black_box(&gt), black_box(&est), &RpeOptions::default()).expect("rpe");
             black_box((a.stats.rmse, r.stats.rmse))
         })
     });
     c.bench_function("rpe_angle_deg_kitti00_4541", |b| {
-        let opts = RpeOptions { relation: Relation::AngleDeg, ..RpeOptions::default() };
-        b.iter(|| black_box(rpe(black_box(&gt), black_box(&est), &opts).expect("rpe").stats.rmse))
+        let opts = RpeOptions {
+            relation: Relation::AngleDeg,
+            ..RpeOptions::default()
+        };
+        b.iter(|| {
+            black_box(
+                rpe(black_box(&gt), black_box(&est), &opts)
+                    .expect("rpe")
+                    .stats
+                    .rmse,
+            )
+        })
     });
 }
 

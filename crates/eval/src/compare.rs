@@ -100,10 +100,20 @@ pub struct Comparison {
 }
 
 /// The full error vector of one run.
-pub fn run_errors(gt: &GroundTruth, est: &Path, load: &LoadOptions, opts: &CompareOptions) -> Result<PoseErrors> {
+pub fn run_errors(
+    gt: &GroundTruth,
+    est: &Path,
+    load: &LoadOptions,
+    opts: &CompareOptions,
+) -> Result<PoseErrors> {
     let paired = pair_with(gt, est, load)?;
     match opts.metric {
-        RunMetric::Ape => ape(&paired.reference, &paired.estimate, opts.align, opts.relation),
+        RunMetric::Ape => ape(
+            &paired.reference,
+            &paired.estimate,
+            opts.align,
+            opts.relation,
+        ),
         RunMetric::Rpe => rpe(
             &paired.reference,
             &paired.estimate,
@@ -117,7 +127,12 @@ pub fn run_errors(gt: &GroundTruth, est: &Path, load: &LoadOptions, opts: &Compa
 }
 
 /// The statistic of one run; errors name the run file.
-pub fn run_statistic(gt: &GroundTruth, est: &Path, load: &LoadOptions, opts: &CompareOptions) -> Result<f64> {
+pub fn run_statistic(
+    gt: &GroundTruth,
+    est: &Path,
+    load: &LoadOptions,
+    opts: &CompareOptions,
+) -> Result<f64> {
     let r = run_errors(gt, est, load, opts).map_err(|e| EvalError::InFile {
         path: est.to_path_buf(),
         inner: Box::new(e),
@@ -141,7 +156,9 @@ pub fn compare(
     let mut out = Vec::with_capacity(groups.len());
     for (name, files) in groups {
         if files.is_empty() {
-            return Err(EvalError::Invalid(format!("group '{name}' has no trajectory files")));
+            return Err(EvalError::Invalid(format!(
+                "group '{name}' has no trajectory files"
+            )));
         }
         let runs = files
             .iter()

@@ -9,8 +9,9 @@ pub enum EvalError {
     #[error(transparent)]
     Dataset(#[from] ssp_datasets::DatasetError),
     /// An alignment or other geometric computation failed.
+    /// (Not a `#[source]`, so that error chains do not print the message twice.)
     #[error("alignment failed: {0}")]
-    Geometry(#[from] ssp_geometry::GeometryError),
+    Geometry(ssp_geometry::GeometryError),
     /// The two trajectories cannot be compared pose by pose.
     #[error("trajectories do not correspond: {0}")]
     Mismatch(String),
@@ -33,6 +34,14 @@ pub enum EvalError {
         /// What went wrong with it.
         inner: Box<EvalError>,
     },
+    /// An HPatches evaluation step failed on a file (image, extractor or OpenCV error).
+    #[error("{}: {message}", path.display())]
+    Hpatches {
+        /// The image or sequence involved.
+        path: PathBuf,
+        /// What went wrong.
+        message: String,
+    },
     /// Writing a plot failed.
     #[error("plot {}: {message}", path.display())]
     Plot {
@@ -41,6 +50,12 @@ pub enum EvalError {
         /// The backend's message.
         message: String,
     },
+}
+
+impl From<ssp_geometry::GeometryError> for EvalError {
+    fn from(e: ssp_geometry::GeometryError) -> Self {
+        Self::Geometry(e)
+    }
 }
 
 /// Result alias of the evaluation crate.

@@ -96,7 +96,12 @@ pub fn pair_with(gt: &GroundTruth, est_path: &Path, opts: &LoadOptions) -> Resul
 }
 
 /// Pairs two in-memory trajectories (see the module doc for the rules).
-pub fn pair_trajectories(gt: &GroundTruth, est: &Trajectory, est_path: &Path, opts: &LoadOptions) -> Result<Paired> {
+pub fn pair_trajectories(
+    gt: &GroundTruth,
+    est: &Trajectory,
+    est_path: &Path,
+    opts: &LoadOptions,
+) -> Result<Paired> {
     let g = &gt.trajectory;
     if gt.keyframe_mode {
         let (Some(gt_times), Some(kf_times)) = (&g.timestamps, &est.timestamps) else {

@@ -53,8 +53,11 @@ pub fn ln_gamma(x: f64) -> f64 {
 
 /// Regularised upper incomplete gamma function Q(a, x) = Γ(a, x) / Γ(a), a > 0, x ≥ 0.
 pub fn gamma_q(a: f64, x: f64) -> Result<f64> {
-    if !(a > 0.0 && a.is_finite()) || !(x >= 0.0) || x.is_nan() {
-        return Err(EvalError::Invalid(format!("gamma_q: need a > 0 and x >= 0, got a = {a}, x = {x}")));
+    let valid = a > 0.0 && a.is_finite() && x >= 0.0; // false for NaN too
+    if !valid {
+        return Err(EvalError::Invalid(format!(
+            "gamma_q: need a > 0 and x >= 0, got a = {a}, x = {x}"
+        )));
     }
     if x == 0.0 {
         return Ok(1.0);
@@ -76,7 +79,9 @@ pub fn gamma_q(a: f64, x: f64) -> Result<f64> {
                 return Ok((1.0 - sum * log_prefactor.exp()).clamp(0.0, 1.0));
             }
         }
-        Err(EvalError::Invalid(format!("gamma_q series did not converge (a = {a}, x = {x})")))
+        Err(EvalError::Invalid(format!(
+            "gamma_q series did not converge (a = {a}, x = {x})"
+        )))
     } else {
         // Q(a, x) = e^{−x} x^a / Γ(a) · 1/(x + 1 − a − 1·(1 − a)/(x + 3 − a − …)) (modified Lentz)
         let mut b = x + 1.0 - a;
@@ -101,14 +106,18 @@ pub fn gamma_q(a: f64, x: f64) -> Result<f64> {
                 return Ok((log_prefactor.exp() * h).clamp(0.0, 1.0));
             }
         }
-        Err(EvalError::Invalid(format!("gamma_q continued fraction did not converge (a = {a}, x = {x})")))
+        Err(EvalError::Invalid(format!(
+            "gamma_q continued fraction did not converge (a = {a}, x = {x})"
+        )))
     }
 }
 
 /// Chi-square survival function P(X > x) with `dof` degrees of freedom.
 pub fn chi2_sf(x: f64, dof: usize) -> Result<f64> {
     if dof == 0 {
-        return Err(EvalError::Invalid("chi-square with 0 degrees of freedom".into()));
+        return Err(EvalError::Invalid(
+            "chi-square with 0 degrees of freedom".into(),
+        ));
     }
     gamma_q(dof as f64 / 2.0, x.max(0.0) / 2.0)
 }
@@ -133,13 +142,18 @@ pub fn kruskal_wallis(groups: &[&[f64]]) -> Result<KruskalWallis> {
         )));
     }
     if let Some(i) = groups.iter().position(|g| g.is_empty()) {
-        return Err(EvalError::Invalid(format!("Kruskal-Wallis: group {i} is empty")));
+        return Err(EvalError::Invalid(format!(
+            "Kruskal-Wallis: group {i} is empty"
+        )));
     }
     let mut all: Vec<(f64, usize)> = Vec::new();
     for (gi, g) in groups.iter().enumerate() {
         for (index, &v) in g.iter().enumerate() {
             if !v.is_finite() {
-                return Err(EvalError::NonFinite { what: "Kruskal-Wallis value", index });
+                return Err(EvalError::NonFinite {
+                    what: "Kruskal-Wallis value",
+                    index,
+                });
             }
             all.push((v, gi));
         }
@@ -166,7 +180,9 @@ pub fn kruskal_wallis(groups: &[&[f64]]) -> Result<KruskalWallis> {
     }
     let correction = 1.0 - tie_sum / (nf * nf * nf - nf);
     if correction <= 0.0 {
-        return Err(EvalError::Invalid("Kruskal-Wallis: all values are identical".into()));
+        return Err(EvalError::Invalid(
+            "Kruskal-Wallis: all values are identical".into(),
+        ));
     }
     let h0: f64 = rank_sums
         .iter()
@@ -178,7 +194,11 @@ pub fn kruskal_wallis(groups: &[&[f64]]) -> Result<KruskalWallis> {
         - 3.0 * (nf + 1.0);
     let h = h0 / correction;
     let dof = groups.len() - 1;
-    Ok(KruskalWallis { h, p_value: chi2_sf(h, dof)?, dof })
+    Ok(KruskalWallis {
+        h,
+        p_value: chi2_sf(h, dof)?,
+        dof,
+    })
 }
 
 #[cfg(test)]

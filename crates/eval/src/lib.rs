@@ -6,11 +6,18 @@
 //! with the Kruskal–Wallis test ([`compare`], [`kruskal`]), pairing of ground truth and
 //! estimate by index, timestamp or keyframe times ([`input`]), and plots ([`plot`]).
 //!
-//! Not done yet: the HPatches extractor metrics named in the architecture (a later issue).
+//! Not implemented (evo has them, the issue does not ask for them): RPE deltas in degrees or
+//! radians, the `point_distance` relations, alignment on the first n poses only (`--n_to_align`),
+//! and association by interpolation (`--sync interpolation`); association is evo's default
+//! nearest-timestamp method.
+//!
+//! HPatches extractor metrics ([`hpatches`]): the metrics are plain Rust; the OpenCV steps
+//! (preprocessing, matching, RANSAC) and the driver need the cargo feature `hpatches`.
 #![allow(non_snake_case)]
 
 pub mod compare;
 pub mod error;
+pub mod hpatches;
 pub mod input;
 pub mod kitti;
 pub mod kruskal;

@@ -59,7 +59,9 @@ impl std::str::FromStr for Relation {
             "angle_deg" => Ok(Self::AngleDeg),
             "rot" => Ok(Self::Rot),
             "full" => Ok(Self::Full),
-            other => Err(format!("unknown relation '{other}' (trans, angle_deg, rot, full)")),
+            other => Err(format!(
+                "unknown relation '{other}' (trans, angle_deg, rot, full)"
+            )),
         }
     }
 }
@@ -71,7 +73,9 @@ pub fn parse_alignment(s: &str) -> std::result::Result<AlignmentKind, String> {
         "se3" => Ok(AlignmentKind::Se3),
         "sim3" => Ok(AlignmentKind::Sim3),
         "scale" => Ok(AlignmentKind::Scale),
-        other => Err(format!("unknown alignment '{other}' (none, se3, sim3, scale)")),
+        other => Err(format!(
+            "unknown alignment '{other}' (none, se3, sim3, scale)"
+        )),
     }
 }
 
@@ -148,7 +152,12 @@ impl PoseErrors {
 
 fn check_poses(poses: &[Se3], what: &'static str) -> Result<()> {
     for (index, p) in poses.iter().enumerate() {
-        if !p.rotation.iter().chain(p.translation.iter()).all(|v| v.is_finite()) {
+        if !p
+            .rotation
+            .iter()
+            .chain(p.translation.iter())
+            .all(|v| v.is_finite())
+        {
             return Err(EvalError::NonFinite { what, index });
         }
     }
@@ -172,7 +181,11 @@ fn check_pair(reference: &[Se3], estimate: &[Se3]) -> Result<()> {
 
 /// Aligns `estimate` onto `reference` (Umeyama on the positions, as evo's `align`):
 /// returns the aligned poses `S · Pᵢ` and `S`.
-pub fn align_trajectory(kind: AlignmentKind, estimate: &[Se3], reference: &[Se3]) -> Result<(Vec<Se3>, Sim3)> {
+pub fn align_trajectory(
+    kind: AlignmentKind,
+    estimate: &[Se3],
+    reference: &[Se3],
+) -> Result<(Vec<Se3>, Sim3)> {
     check_pair(reference, estimate)?;
     if kind == AlignmentKind::None {
         return Ok((estimate.to_vec(), Sim3::identity()));
@@ -203,7 +216,12 @@ pub fn rotation_angle(r: &Mat3) -> f64 {
         }
     }
     let (x, y, z, w) = if choice == 3 {
-        (m[(2, 1)] - m[(1, 2)], m[(0, 2)] - m[(2, 0)], m[(1, 0)] - m[(0, 1)], 1.0 + tr)
+        (
+            m[(2, 1)] - m[(1, 2)],
+            m[(0, 2)] - m[(2, 0)],
+            m[(1, 0)] - m[(0, 1)],
+            1.0 + tr,
+        )
     } else {
         let i = choice;
         let j = (i + 1) % 3;
@@ -230,7 +248,12 @@ pub fn relation_error(e: &Se3, relation: Relation) -> f64 {
 }
 
 /// Absolute pose error of `estimate` against `reference` (same length, corresponding poses).
-pub fn ape(reference: &[Se3], estimate: &[Se3], align: AlignmentKind, relation: Relation) -> Result<PoseErrors> {
+pub fn ape(
+    reference: &[Se3],
+    estimate: &[Se3],
+    align: AlignmentKind,
+    relation: Relation,
+) -> Result<PoseErrors> {
     let (aligned, alignment) = align_trajectory(align, estimate, reference)?;
     let errors: Vec<f64> = match relation {
         Relation::Trans => aligned
@@ -268,15 +291,24 @@ pub fn accumulated_distances(poses: &[Se3]) -> Vec<f64> {
 }
 
 /// Index pairs (i, j) at distance δ, as evo's `id_pairs_from_delta`.
-pub fn id_pairs(poses: &[Se3], delta: f64, unit: DeltaUnit, all_pairs: bool) -> Result<Vec<(usize, usize)>> {
+pub fn id_pairs(
+    poses: &[Se3],
+    delta: f64,
+    unit: DeltaUnit,
+    all_pairs: bool,
+) -> Result<Vec<(usize, usize)>> {
     if !(delta.is_finite() && delta > 0.0) {
-        return Err(EvalError::Invalid(format!("RPE delta must be positive, got {delta}")));
+        return Err(EvalError::Invalid(format!(
+            "RPE delta must be positive, got {delta}"
+        )));
     }
     let n = poses.len();
     let pairs: Vec<(usize, usize)> = match unit {
         DeltaUnit::Frames => {
             if delta.fract() != 0.0 {
-                return Err(EvalError::Invalid(format!("a delta in frames must be an integer, got {delta}")));
+                return Err(EvalError::Invalid(format!(
+                    "a delta in frames must be an integer, got {delta}"
+                )));
             }
             let d = delta as usize;
             if all_pairs {
@@ -377,8 +409,16 @@ mod tests {
         (0..n)
             .map(|_| {
                 let step = Se3::new(
-                    so3::exp(&Vec3::new(rng.random_range(-0.05..0.05), rng.random_range(-0.2..0.2), 0.0)),
-                    Vec3::new(rng.random_range(-0.3..0.3), rng.random_range(-0.1..0.1), rng.random_range(0.5..1.5)),
+                    so3::exp(&Vec3::new(
+                        rng.random_range(-0.05..0.05),
+                        rng.random_range(-0.2..0.2),
+                        0.0,
+                    )),
+                    Vec3::new(
+                        rng.random_range(-0.3..0.3),
+                        rng.random_range(-0.1..0.1),
+                        rng.random_range(0.5..1.5),
+                    ),
                 );
                 t = t * step;
                 t
@@ -397,7 +437,11 @@ mod tests {
     #[test]
     fn similarity_of_the_truth_aligns_to_zero_error() {
         let gt = random_traj(200, 1);
-        let s = Sim3::new(so3::exp(&Vec3::new(0.2, 1.0, -0.3)), Vec3::new(5.0, -1.0, 2.0), 0.37);
+        let s = Sim3::new(
+            so3::exp(&Vec3::new(0.2, 1.0, -0.3)),
+            Vec3::new(5.0, -1.0, 2.0),
+            0.37,
+        );
         let est: Vec<Se3> = gt.iter().map(|p| s.transform_pose(p)).collect();
         let r = ape(&gt, &est, AlignmentKind::Sim3, Relation::Trans).unwrap();
         assert!(r.stats.max < 1e-9, "{:?}", r.stats);
@@ -405,21 +449,50 @@ mod tests {
         let r = ape(&gt, &est, AlignmentKind::Sim3, Relation::AngleDeg).unwrap();
         assert!(r.stats.max < 1e-6);
         // Without alignment the error is large; SE3 cannot fix the scale.
-        assert!(ape(&gt, &est, AlignmentKind::None, Relation::Trans).unwrap().stats.mean > 1.0);
-        assert!(ape(&gt, &est, AlignmentKind::Se3, Relation::Trans).unwrap().stats.mean > 1.0);
+        assert!(
+            ape(&gt, &est, AlignmentKind::None, Relation::Trans)
+                .unwrap()
+                .stats
+                .mean
+                > 1.0
+        );
+        assert!(
+            ape(&gt, &est, AlignmentKind::Se3, Relation::Trans)
+                .unwrap()
+                .stats
+                .mean
+                > 1.0
+        );
         // RPE is invariant to the rigid part but not to the scale.
-        let opts = RpeOptions { align: AlignmentKind::Se3, ..RpeOptions::default() };
+        let opts = RpeOptions {
+            align: AlignmentKind::Se3,
+            ..RpeOptions::default()
+        };
         assert!(rpe(&gt, &est, &opts).unwrap().stats.mean > 0.1);
-        let opts = RpeOptions { align: AlignmentKind::Sim3, ..RpeOptions::default() };
+        let opts = RpeOptions {
+            align: AlignmentKind::Sim3,
+            ..RpeOptions::default()
+        };
         assert!(rpe(&gt, &est, &opts).unwrap().stats.max < 1e-9);
     }
 
     #[test]
     fn rpe_pairs_like_evo() {
-        let poses: Vec<Se3> = (0..10).map(|i| Se3::new(Mat3::identity(), Vec3::new(i as f64, 0.0, 0.0))).collect();
-        assert_eq!(id_pairs(&poses, 3.0, DeltaUnit::Frames, false).unwrap(), vec![(0, 3), (3, 6), (6, 9)]);
-        assert_eq!(id_pairs(&poses, 8.0, DeltaUnit::Frames, true).unwrap(), vec![(0, 8), (1, 9)]);
-        assert_eq!(id_pairs(&poses, 2.5, DeltaUnit::Meters, false).unwrap(), vec![(0, 3), (3, 6), (6, 9)]);
+        let poses: Vec<Se3> = (0..10)
+            .map(|i| Se3::new(Mat3::identity(), Vec3::new(i as f64, 0.0, 0.0)))
+            .collect();
+        assert_eq!(
+            id_pairs(&poses, 3.0, DeltaUnit::Frames, false).unwrap(),
+            vec![(0, 3), (3, 6), (6, 9)]
+        );
+        assert_eq!(
+            id_pairs(&poses, 8.0, DeltaUnit::Frames, true).unwrap(),
+            vec![(0, 8), (1, 9)]
+        );
+        assert_eq!(
+            id_pairs(&poses, 2.5, DeltaUnit::Meters, false).unwrap(),
+            vec![(0, 3), (3, 6), (6, 9)]
+        );
         // all pairs in metres: nearest to 2.2 m is 2 m (within 0.22 m tolerance).
         let p = id_pairs(&poses, 2.2, DeltaUnit::Meters, true).unwrap();
         assert_eq!(p, (0..8).map(|i| (i, i + 2)).collect::<Vec<_>>());
@@ -432,8 +505,12 @@ mod tests {
     #[test]
     fn known_rpe_value() {
         // Reference moves 1 m per frame; the estimate 1.1 m: every RPE trans error is 0.1 m.
-        let gt: Vec<Se3> = (0..5).map(|i| Se3::new(Mat3::identity(), Vec3::new(0.0, 0.0, i as f64))).collect();
-        let est: Vec<Se3> = (0..5).map(|i| Se3::new(Mat3::identity(), Vec3::new(0.0, 0.0, 1.1 * i as f64))).collect();
+        let gt: Vec<Se3> = (0..5)
+            .map(|i| Se3::new(Mat3::identity(), Vec3::new(0.0, 0.0, i as f64)))
+            .collect();
+        let est: Vec<Se3> = (0..5)
+            .map(|i| Se3::new(Mat3::identity(), Vec3::new(0.0, 0.0, 1.1 * i as f64)))
+            .collect();
         let r = rpe(&gt, &est, &RpeOptions::default()).unwrap();
         assert_eq!(r.errors.len(), 4);
         assert!(r.errors.iter().all(|e| (e - 0.1).abs() < 1e-12));
@@ -443,15 +520,22 @@ mod tests {
     #[test]
     fn bad_inputs_are_errors() {
         let gt = random_traj(10, 2);
-        assert!(matches!(ape(&gt, &gt[..9], AlignmentKind::None, Relation::Trans), Err(EvalError::Mismatch(_))));
+        assert!(matches!(
+            ape(&gt, &gt[..9], AlignmentKind::None, Relation::Trans),
+            Err(EvalError::Mismatch(_))
+        ));
         assert!(matches!(
             ape(&gt[..2], &gt[..2], AlignmentKind::Sim3, Relation::Trans),
-            Err(EvalError::Geometry(ssp_geometry::GeometryError::TooFew { .. }))
+            Err(EvalError::Geometry(
+                ssp_geometry::GeometryError::TooFew { .. }
+            ))
         ));
         let same = vec![Se3::new(Mat3::identity(), Vec3::new(1.0, 2.0, 3.0)); 10];
         assert!(matches!(
             ape(&same, &same, AlignmentKind::Se3, Relation::Trans),
-            Err(EvalError::Geometry(ssp_geometry::GeometryError::Degenerate(_)))
+            Err(EvalError::Geometry(
+                ssp_geometry::GeometryError::Degenerate(_)
+            ))
         ));
         let mut nan = gt.clone();
         nan[4].translation.y = f64::NAN;
@@ -460,5 +544,26 @@ mod tests {
             Err(EvalError::NonFinite { index: 4, .. })
         ));
         assert!(rpe(&gt[..1], &gt[..1], &RpeOptions::default()).is_err());
+        // Collinear positions (a straight diagonal drive, far from the origin): the rotation
+        // about the line is undetermined, so SE3/Sim3 alignment must refuse (evo: rank < 2).
+        let line: Vec<Se3> = (0..50)
+            .map(|i| {
+                let s = i as f64 * 0.731;
+                Se3::new(
+                    Mat3::identity(),
+                    Vec3::new(1000.0 + s, -2000.0 + 2.0 * s, 500.0 + 3.0 * s),
+                )
+            })
+            .collect();
+        let r = ape(&line, &line, AlignmentKind::Se3, Relation::Trans);
+        assert!(
+            matches!(
+                r,
+                Err(EvalError::Geometry(
+                    ssp_geometry::GeometryError::Degenerate(_)
+                ))
+            ),
+            "{r:?}"
+        );
     }
 }

@@ -5,8 +5,9 @@
 //!   with a colour bar); right, the error over time (or pose index) with the rmse, mean and
 //!   median as horizontal lines. The top view shows the two world axes with the largest extent
 //!   of the ground truth (x–z for KITTI, where y points down), with equal scale on both axes.
-//! - [`plot_box`]: one box per group (quartiles as computed by `plotters::data::Quartiles`,
-//!   whiskers at 1.5 IQR) with every run's value drawn as a dot, and the p-value in the title.
+//! - [`plot_box`]: one box per group (
+//!   quartiles by linear interpolation as numpy, whiskers to the most extreme run within
+//!   1.5 IQR as matplotlib) with every run's value drawn as a dot, and the p-value in the title.
 
 use crate::metrics::PoseErrors;
 use crate::{EvalError, Result};
@@ -20,7 +21,7 @@ const APE_SIZE: (u32, u32) = (1400, 640);
 /// Size of the box-plot figure.
 const BOX_SIZE: (u32, u32) = (800, 600);
 /// Width of the colour bar strip.
-const COLORBAR_WIDTH: u32 = 90;
+const COLORBAR_WIDTH: u32 = 110;
 /// Margin added around the data range (fraction of the range).
 const RANGE_MARGIN: f64 = 0.05;
 /// Anchor colours of the error colour map (low → high: blue, cyan, green, yellow, red).
@@ -36,7 +37,11 @@ type PlotResult<T> = std::result::Result<T, Box<dyn std::error::Error>>;
 
 /// Colour for a value in [0, 1] (clamped).
 pub fn colormap(u: f64) -> RGBColor {
-    let u = if u.is_finite() { u.clamp(0.0, 1.0) } else { 0.0 };
+    let u = if u.is_finite() {
+        u.clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
     let segments = (COLORMAP.len() - 1) as f64;
     let x = u * segments;
     let i = (x.floor() as usize).min(COLORMAP.len() - 2);
@@ -84,7 +89,11 @@ fn with_backend(
 fn top_view_axes(p: &[Vec3]) -> (usize, usize) {
     let mut ext = [0.0f64; 3];
     for (k, e) in ext.iter_mut().enumerate() {
-        let (lo, hi) = p.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), v| (l.min(v[k]), h.max(v[k])));
+        let (lo, hi) = p
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), v| {
+                (l.min(v[k]), h.max(v[k]))
+            });
         *e = if hi >= lo { hi - lo } else { 0.0 };
     }
     // Drop the axis with the smallest extent, keep the others in x, y, z order.
@@ -138,26 +147,48 @@ where
         .light_line_style(WHITE)
         .draw()?;
     chart
-        .draw_series(LineSeries::new(fig.reference.iter().map(|p| (p[a], p[b])), RGBColor(120, 120, 120).stroke_width(2)))?
+        .draw_series(LineSeries::new(
+            fig.reference.iter().map(|p| (p[a], p[b])),
+            RGBColor(120, 120, 120).stroke_width(2),
+        ))?
         .label("ground truth")
         .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RGBColor(120, 120, 120)));
     let (emin, emax) = (fig.stats.min, fig.stats.max);
     let span = (emax - emin).max(f64::MIN_POSITIVE);
-    // Error of each estimate pose: APE has one per pose; RPE-style ids map errors to poses.
+    // Error of each estimate pose: APE has one per pose; RPE errors belong to the pair's end
+    // pose, and the poses in between take the error of the next pair end (back-fill).
     let mut per_pose = vec![f64::NAN; fig.estimate.len()];
     for (e, &i) in fig.errors.iter().zip(fig.ids) {
         if let Some(slot) = per_pose.get_mut(i) {
             *slot = *e;
         }
     }
-    chart.draw_series(fig.estimate.windows(2).zip(per_pose.iter().skip(1)).map(|(seg, e)| {
-        let c = colormap((e - emin) / span);
-        PathElement::new(vec![(seg[0][a], seg[0][b]), (seg[1][a], seg[1][b])], c.stroke_width(3))
-    }))?;
+    let mut next = f64::NAN;
+    for v in per_pose.iter_mut().rev() {
+        if v.is_nan() {
+            *v = next;
+        } else {
+            next = *v;
+        }
+    }
+    chart.draw_series(
+        fig.estimate
+            .windows(2)
+            .zip(per_pose.iter().skip(1))
+            .map(|(seg, e)| {
+                let c = colormap((e - emin) / span);
+                PathElement::new(
+                    vec![(seg[0][a], seg[0][b]), (seg[1][a], seg[1][b])],
+                    c.stroke_width(3),
+                )
+            }),
+    )?;
     chart
         .draw_series(std::iter::once(PathElement::new(vec![], colormap(0.5))))?
         .label("estimate (aligned)")
-        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colormap(0.5).stroke_width(3)));
+        .legend(|(x, y)| {
+            PathElement::new(vec![(x, y), (x + 20, y)], colormap(0.5).stroke_width(3))
+        });
     chart
         .configure_series_labels()
         .background_style(WHITE.mix(0.8))
@@ -170,26 +201,36 @@ where
     let mut bar = ChartBuilder::on(&bar_area)
         .margin_top(50)
         .margin_bottom(50)
-        .margin_right(10)
-        .y_label_area_size(60)
+        .margin_right(20)
+        .y_label_area_size(75)
         .build_cartesian_2d(0.0..1.0, emin..emin + span)?;
     bar.configure_mesh()
         .disable_x_mesh()
+        .disable_y_mesh()
         .disable_x_axis()
+        .y_labels(6)
+        .y_label_formatter(&|v| format!("{v:.3}"))
+        .y_label_style(("sans-serif", 13))
+        .axis_desc_style(("sans-serif", 14))
         .y_desc(format!("error [{}]", fig.unit))
-        .light_line_style(WHITE)
         .draw()?;
     bar.draw_series((0..steps).map(|k| {
         let u0 = k as f64 / steps as f64;
         let u1 = (k + 1) as f64 / steps as f64;
-        Rectangle::new([(0.0, emin + u0 * span), (1.0, emin + u1 * span)], colormap(u0).filled())
+        Rectangle::new(
+            [(0.0, emin + u0 * span), (1.0, emin + u1 * span)],
+            colormap(u0).filled(),
+        )
     }))?;
 
     // Error over time.
     let xs: Vec<f64> = match fig.times {
         Some(t) => {
             let t0 = t.first().copied().unwrap_or(0.0);
-            fig.ids.iter().map(|&i| t.get(i).map_or(f64::NAN, |v| v - t0)).collect()
+            fig.ids
+                .iter()
+                .map(|&i| t.get(i).map_or(f64::NAN, |v| v - t0))
+                .collect()
         }
         None => fig.ids.iter().map(|&i| i as f64).collect(),
     };
@@ -199,14 +240,24 @@ where
         .x_label_area_size(40)
         .y_label_area_size(60)
         .caption("error over time", ("sans-serif", 18))
-        .build_cartesian_2d(0.0..xmax, 0.0..emax * (1.0 + RANGE_MARGIN) + f64::MIN_POSITIVE)?;
+        .build_cartesian_2d(
+            0.0..xmax,
+            0.0..emax * (1.0 + RANGE_MARGIN) + f64::MIN_POSITIVE,
+        )?;
     tchart
         .configure_mesh()
-        .x_desc(if fig.times.is_some() { "t [s]" } else { "pose index" })
+        .x_desc(if fig.times.is_some() {
+            "t [s]"
+        } else {
+            "pose index"
+        })
         .y_desc(format!("error [{}]", fig.unit))
         .draw()?;
     tchart
-        .draw_series(LineSeries::new(xs.iter().copied().zip(fig.errors.iter().copied()), RGBColor(40, 40, 40)))?
+        .draw_series(LineSeries::new(
+            xs.iter().copied().zip(fig.errors.iter().copied()),
+            RGBColor(40, 40, 40),
+        ))?
         .label("error")
         .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RGBColor(40, 40, 40)));
     for (name, v, c) in [
@@ -215,7 +266,10 @@ where
         ("median", fig.stats.median, RGBColor(0, 0, 200)),
     ] {
         tchart
-            .draw_series(LineSeries::new(vec![(0.0, v), (xmax, v)], c.stroke_width(2)))?
+            .draw_series(LineSeries::new(
+                vec![(0.0, v), (xmax, v)],
+                c.stroke_width(2),
+            ))?
             .label(format!("{name} {v:.4}"))
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
     }
@@ -254,7 +308,56 @@ pub fn plot_ape(
         unit,
         stats: result.stats,
     };
-    with_backend(path, APE_SIZE, &|root| draw_ape(root, &fig), &|root| draw_ape(root, &fig))
+    with_backend(path, APE_SIZE, &|root| draw_ape(root, &fig), &|root| {
+        draw_ape(root, &fig)
+    })
+}
+
+/// Colours of the groups in the box plot (cycled).
+const GROUP_COLORS: [RGBColor; 6] = [
+    RGBColor(31, 119, 180),
+    RGBColor(214, 39, 40),
+    RGBColor(44, 160, 44),
+    RGBColor(148, 103, 189),
+    RGBColor(255, 127, 14),
+    RGBColor(23, 190, 207),
+];
+/// Half width of a box, in group-index units.
+const BOX_HALF_WIDTH: f64 = 0.25;
+/// Whisker reach in interquartile ranges (Tukey; matplotlib's default).
+const WHISKER_IQR: f64 = 1.5;
+
+/// Percentile with linear interpolation between order statistics (numpy's default), q in [0, 1].
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    let pos = q * (sorted.len() - 1) as f64;
+    let lo = pos.floor() as usize;
+    let hi = pos.ceil() as usize;
+    sorted[lo] + (sorted[hi] - sorted[lo]) * (pos - lo as f64)
+}
+
+/// Box-plot numbers: (whisker low, q1, median, q3, whisker high); whiskers end at the most
+/// extreme values within 1.5 IQR of the box.
+pub fn box_stats(values: &[f64]) -> (f64, f64, f64, f64, f64) {
+    let mut v = values.to_vec();
+    v.sort_by(f64::total_cmp);
+    let (q1, med, q3) = (
+        percentile(&v, 0.25),
+        percentile(&v, 0.5),
+        percentile(&v, 0.75),
+    );
+    let iqr = q3 - q1;
+    let lo = v
+        .iter()
+        .copied()
+        .find(|x| *x >= q1 - WHISKER_IQR * iqr)
+        .unwrap_or(q1);
+    let hi = v
+        .iter()
+        .rev()
+        .copied()
+        .find(|x| *x <= q3 + WHISKER_IQR * iqr)
+        .unwrap_or(q3);
+    (lo, q1, med, q3, hi)
 }
 
 fn draw_box<DB: DrawingBackend>(
@@ -267,47 +370,87 @@ where
     DB::ErrorType: 'static,
 {
     root.fill(&WHITE)?;
-    let names: Vec<String> = groups.iter().map(|g| g.0.clone()).collect();
     let all = groups.iter().flat_map(|g| g.1.iter().copied());
-    let (lo, hi) = all.fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), v| (l.min(v), h.max(v)));
+    let (lo, hi) = all.fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), v| {
+        (l.min(v), h.max(v))
+    });
     let pad = ((hi - lo) * 0.1).max(1e-9);
-    let (ylo, yhi) = ((lo - pad) as f32, (hi + pad) as f32);
+    let k = groups.len();
+    let names: Vec<String> = groups.iter().map(|g| g.0.clone()).collect();
     let mut chart = ChartBuilder::on(root)
         .margin(20)
         .x_label_area_size(40)
         .y_label_area_size(70)
-        .caption(title, ("sans-serif", 22))
-        .build_cartesian_2d(names.as_slice().into_segmented(), ylo..yhi)?;
+        .caption(title, ("sans-serif", 20))
+        .build_cartesian_2d(-0.5..k as f64 - 0.5, lo - pad..hi + pad)?;
     chart
         .configure_mesh()
         .disable_x_mesh()
-        .y_desc(y_label)
+        .x_labels(k.max(2) * 2 + 1)
+        .x_label_formatter(&|x| {
+            let r = x.round();
+            if (x - r).abs() < 1e-6 && r >= 0.0 {
+                names.get(r as usize).cloned().unwrap_or_default()
+            } else {
+                String::new()
+            }
+        })
         .x_label_style(("sans-serif", 18))
+        .y_desc(y_label)
+        .axis_desc_style(("sans-serif", 16))
         .draw()?;
-    for (k, (name, values)) in groups.iter().enumerate() {
-        let q = plotters::data::Quartiles::new(values);
-        let c = Palette99::pick(k).to_rgba();
-        chart.draw_series(std::iter::once(
-            Boxplot::new_vertical(SegmentValue::CenterOf(name), &q)
-                .width(60)
-                .whisker_width(0.5)
-                .style(c.stroke_width(2)),
-        ))?;
-        chart.draw_series(
-            values
-                .iter()
-                .map(|v| Circle::new((SegmentValue::CenterOf(name), *v as f32), 4, c.filled())),
-        )?;
+    for (i, (_, values)) in groups.iter().enumerate() {
+        let c = GROUP_COLORS[i % GROUP_COLORS.len()];
+        let x = i as f64;
+        let (wl, q1, med, q3, wh) = box_stats(values);
+        let style = c.stroke_width(2);
+        chart.draw_series(std::iter::once(Rectangle::new(
+            [(x - BOX_HALF_WIDTH, q1), (x + BOX_HALF_WIDTH, q3)],
+            c.mix(0.15).filled(),
+        )))?;
+        chart.draw_series(std::iter::once(Rectangle::new(
+            [(x - BOX_HALF_WIDTH, q1), (x + BOX_HALF_WIDTH, q3)],
+            style,
+        )))?;
+        let lines = [
+            vec![(x - BOX_HALF_WIDTH, med), (x + BOX_HALF_WIDTH, med)],
+            vec![(x, q3), (x, wh)],
+            vec![(x, q1), (x, wl)],
+            vec![
+                (x - BOX_HALF_WIDTH / 2.0, wh),
+                (x + BOX_HALF_WIDTH / 2.0, wh),
+            ],
+            vec![
+                (x - BOX_HALF_WIDTH / 2.0, wl),
+                (x + BOX_HALF_WIDTH / 2.0, wl),
+            ],
+        ];
+        chart.draw_series(lines.into_iter().map(|l| PathElement::new(l, style)))?;
+        // Every run, spread a little sideways by its rank so that equal values stay visible.
+        let n = values.len().max(1) as f64;
+        chart.draw_series(values.iter().enumerate().map(|(j, v)| {
+            let dx = (j as f64 / n - 0.5) * BOX_HALF_WIDTH;
+            Circle::new((x + dx, *v), 4, BLACK.mix(0.7).filled())
+        }))?;
     }
     Ok(())
 }
 
 /// Writes a box plot of the per-run statistics of each group to `path` (`.png` or `.svg`).
-pub fn plot_box(path: &Path, groups: &[(String, Vec<f64>)], y_label: &str, title: &str) -> Result<()> {
+pub fn plot_box(
+    path: &Path,
+    groups: &[(String, Vec<f64>)],
+    y_label: &str,
+    title: &str,
+) -> Result<()> {
     if groups.is_empty() || groups.iter().any(|g| g.1.is_empty()) {
         return Err(plot_err(path, "every group needs at least one value"));
     }
-    if groups.iter().flat_map(|g| g.1.iter()).any(|v| !v.is_finite()) {
+    if groups
+        .iter()
+        .flat_map(|g| g.1.iter())
+        .any(|v| !v.is_finite())
+    {
         return Err(plot_err(path, "non-finite value"));
     }
     with_backend(
@@ -327,6 +470,18 @@ mod tests {
         assert_eq!(colormap(0.0), RGBColor(0, 0, 179));
         assert_eq!(colormap(1.0), RGBColor(217, 0, 0));
         assert_eq!(colormap(f64::NAN), colormap(0.0));
+    }
+
+    #[test]
+    fn box_stats_like_numpy() {
+        // numpy.percentile([1, 2, 3, 4, 100], [25, 50, 75]) = [2, 3, 4]; 100 is beyond
+        // 4 + 1.5 * 2 = 7, so the upper whisker stops at 4.
+        assert_eq!(
+            box_stats(&[100.0, 2.0, 1.0, 4.0, 3.0]),
+            (1.0, 2.0, 3.0, 4.0, 4.0)
+        );
+        // numpy.percentile([1, 2, 3, 4], 25) = 1.75
+        assert_eq!(box_stats(&[1.0, 2.0, 3.0, 4.0]).1, 1.75);
     }
 
     #[test]

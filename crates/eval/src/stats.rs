@@ -36,10 +36,15 @@ impl Statistics {
     /// Statistics of `errors`; an empty or non-finite input is an error.
     pub fn from_errors(errors: &[f64]) -> Result<Self> {
         if errors.is_empty() {
-            return Err(EvalError::Invalid("no errors to summarise (empty error vector)".into()));
+            return Err(EvalError::Invalid(
+                "no errors to summarise (empty error vector)".into(),
+            ));
         }
         if let Some(index) = errors.iter().position(|e| !e.is_finite()) {
-            return Err(EvalError::NonFinite { what: "pose error", index });
+            return Err(EvalError::NonFinite {
+                what: "pose error",
+                index,
+            });
         }
         let n = errors.len();
         let nf = n as f64;
@@ -71,7 +76,10 @@ pub fn mean_std(values: &[f64]) -> Result<(f64, f64)> {
         return Err(EvalError::Invalid("mean of an empty set".into()));
     }
     if let Some(index) = values.iter().position(|e| !e.is_finite()) {
-        return Err(EvalError::NonFinite { what: "value", index });
+        return Err(EvalError::NonFinite {
+            what: "value",
+            index,
+        });
     }
     let nf = values.len() as f64;
     let mean = values.iter().sum::<f64>() / nf;
@@ -86,11 +94,11 @@ mod tests {
     #[test]
     fn matches_numpy_definitions() {
         // numpy: e = [3, 1, 4, 1, 5, 9]; mean 3.8333333333333335, median 3.5,
-        // std 2.793842435706702 (ddof 0), rmse sqrt(133/6) = 4.708148963941845.
+        // std 2.733536577809454 (ddof 0), rmse sqrt(133/6) = 4.708148963941845.
         let s = Statistics::from_errors(&[3.0, 1.0, 4.0, 1.0, 5.0, 9.0]).unwrap();
         assert!((s.mean - 3.8333333333333335).abs() < 1e-15);
         assert_eq!(s.median, 3.5);
-        assert!((s.std - 2.793842435706702).abs() < 1e-14);
+        assert!((s.std - 2.733536577809454).abs() < 1e-14);
         assert!((s.rmse - 4.708148963941845).abs() < 1e-14);
         assert_eq!((s.min, s.max, s.sse, s.n), (1.0, 9.0, 133.0, 6));
         let odd = Statistics::from_errors(&[2.0, 7.0, 1.0]).unwrap();
@@ -99,7 +107,10 @@ mod tests {
 
     #[test]
     fn empty_and_nan_are_errors() {
-        assert!(matches!(Statistics::from_errors(&[]), Err(EvalError::Invalid(_))));
+        assert!(matches!(
+            Statistics::from_errors(&[]),
+            Err(EvalError::Invalid(_))
+        ));
         assert!(matches!(
             Statistics::from_errors(&[1.0, f64::NAN]),
             Err(EvalError::NonFinite { index: 1, .. })

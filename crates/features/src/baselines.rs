@@ -40,12 +40,7 @@ fn to_mat(image: &GrayImage) -> Result<Mat> {
     Ok(m.try_clone()?)
 }
 
-fn convert(
-    kps: &Vector<KeyPoint>,
-    desc: &Mat,
-    image: &GrayImage,
-    sift: bool,
-) -> Result<Features> {
+fn convert(kps: &Vector<KeyPoint>, desc: &Mat, image: &GrayImage, sift: bool) -> Result<Features> {
     let n = kps.len();
     let mut order: Vec<usize> = (0..n).collect();
     let resp: Vec<f32> = kps.iter().map(|k| k.response()).collect();
@@ -191,8 +186,13 @@ impl Extractor for SiftExtractor {
         let mat = to_mat(image)?;
         let mut kps = Vector::<KeyPoint>::new();
         let mut desc = Mat::default();
-        self.sift
-            .detect_and_compute(&mat, &opencv::core::no_array(), &mut kps, &mut desc, false)?;
+        self.sift.detect_and_compute(
+            &mat,
+            &opencv::core::no_array(),
+            &mut kps,
+            &mut desc,
+            false,
+        )?;
         if kps.is_empty() {
             return Ok(Features {
                 width: image.width(),
@@ -217,9 +217,11 @@ mod tests {
 
     fn kitti_frame() -> Option<GrayImage> {
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/kitti/frames");
-        let p = std::fs::read_dir(&dir).ok()?.flatten().map(|e| e.path()).find(|p| {
-            p.extension().is_some_and(|e| e == "png")
-        });
+        let p = std::fs::read_dir(&dir)
+            .ok()?
+            .flatten()
+            .map(|e| e.path())
+            .find(|p| p.extension().is_some_and(|e| e == "png"));
         match p {
             Some(p) => GrayImage::load(&p).ok(),
             None => {

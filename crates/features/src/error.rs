@@ -9,12 +9,12 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 pub enum FeatureError {
     /// An I/O error while reading or writing `path`.
-    #[error("{path}: {source}")]
+    #[error("{path}: {err}")]
     Io {
         /// The file.
         path: PathBuf,
         /// The underlying error.
-        source: std::io::Error,
+        err: std::io::Error,
     },
     /// An image file could not be decoded.
     #[error("{path}: cannot decode image: {reason}")]
@@ -61,7 +61,9 @@ pub enum FeatureError {
         reason: String,
     },
     /// A tensor that the architecture needs is missing from the weights file.
-    #[error("{path}: tensor `{name}` (shape {expected:?}) needed by architecture {arch} is missing")]
+    #[error(
+        "{path}: tensor `{name}` (shape {expected:?}) needed by architecture {arch} is missing"
+    )]
     MissingTensor {
         /// The file.
         path: PathBuf,
@@ -97,6 +99,16 @@ pub enum FeatureError {
         arch: String,
         /// Tensor name.
         name: String,
+    },
+    /// A weights file of another architecture than the one asked for.
+    #[error("{path}: weights are for architecture {found}, not {wanted}")]
+    ArchMismatch {
+        /// The file.
+        path: PathBuf,
+        /// Architecture in the file.
+        found: String,
+        /// Architecture asked for.
+        wanted: String,
     },
     /// An unknown architecture name.
     #[error("unknown architecture `{0}` (expected one of sp-v1, sp, ssp, orb, sift)")]

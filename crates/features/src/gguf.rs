@@ -241,8 +241,12 @@ pub fn parse(path: &Path, bytes: &[u8]) -> Result<GgufFile> {
             .iter()
             .try_fold(1u64, |a, &d| a.checked_mul(d))
             .filter(|&n| n <= MAX_COUNT * 16)
-            .ok_or_else(|| c.err(format!("tensor `{}` dims {:?} too large", info.name, info.dims)))?
-            as usize;
+            .ok_or_else(|| {
+                c.err(format!(
+                    "tensor `{}` dims {:?} too large",
+                    info.name, info.dims
+                ))
+            })? as usize;
         let elem = match info.ty {
             GGML_TYPE_F32 => 4,
             GGML_TYPE_F16 => 2,
@@ -296,9 +300,9 @@ pub fn parse(path: &Path, bytes: &[u8]) -> Result<GgufFile> {
 
 /// Reads and parses a GGUF file.
 pub fn read(path: &Path) -> Result<GgufFile> {
-    let bytes = std::fs::read(path).map_err(|source| FeatureError::Io {
+    let bytes = std::fs::read(path).map_err(|err| FeatureError::Io {
         path: PathBuf::from(path),
-        source,
+        err,
     })?;
     parse(path, &bytes)
 }
@@ -348,7 +352,9 @@ mod tests {
         assert_eq!(f.tensors[0].shape, vec![64, 1, 3, 3]);
         assert_eq!(f.tensors[19].shape, vec![1, 65, 1, 1]);
         // Means from the listing beside the file.
-        let mean = |t: &GgufTensor| t.data.iter().map(|&v| f64::from(v)).sum::<f64>() / t.data.len() as f64;
+        let mean = |t: &GgufTensor| {
+            t.data.iter().map(|&v| f64::from(v)).sum::<f64>() / t.data.len() as f64
+        };
         assert!((mean(&f.tensors[1]) - -0.00051).abs() < 1e-5);
         assert!((mean(&f.tensors[18]) - -0.35160).abs() < 1e-5);
     }
@@ -359,8 +365,13 @@ mod tests {
             return;
         };
         let bytes = std::fs::read(&p).unwrap();
-        let e = parse(&p, &bytes[..bytes.len() / 2]).unwrap_err().to_string();
-        assert!(e.contains("truncated") && e.contains("superpoint.gguf"), "{e}");
+        let e = parse(&p, &bytes[..bytes.len() / 2])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("truncated") && e.contains("superpoint.gguf"),
+            "{e}"
+        );
         let e = parse(&p, &bytes[..100]).unwrap_err().to_string();
         assert!(e.contains("truncated"), "{e}");
         let e = parse(&p, b"GGML\x03\0\0\0").unwrap_err().to_string();

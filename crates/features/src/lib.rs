@@ -11,17 +11,25 @@
 //! [`types`], [`matching`], [`postprocess`], [`gguf`] and [`weights`]: the SLAM crate depends on it
 //! that way and sees features only through [`Extractor`], [`Features`] and
 //! [`DescriptorDistance`].
+//!
+//! Status (what is partial): the CUDA path (`DeviceChoice::Cuda`, `Precision::F16`) is written
+//! but untested (no GPU on the development machine); there is no int8 path (bf16 on oneDNN/AMX
+//! only); `pth` reads zip-format `torch.save` files only (not the legacy pre-1.6 format); OpenCV's
+//! ORB stands in for ORB-SLAM2's own quadtree-distributed ORB extractor.
 #![allow(non_snake_case)]
 
 pub mod error;
 pub mod gguf;
 pub mod matching;
 pub mod postprocess;
+pub mod pth;
 pub mod types;
 pub mod weights;
 
 #[cfg(feature = "nn")]
 pub mod net;
+#[cfg(feature = "nn")]
+pub mod onednn;
 #[cfg(feature = "nn")]
 pub mod superpoint;
 

@@ -140,6 +140,9 @@ impl Best {
     }
 }
 
+/// Row bests of a query block and its column bests `(distance, query)`.
+type BlockBests = (Vec<Best>, Vec<(f32, usize)>);
+
 /// Brute-force nearest neighbours with a generic distance on a blocked, parallel loop.
 /// `dist(qi, tj)` returns the (squared, for L2) distance; `finish` maps it to the reported one.
 fn brute_force<F, G>(nq: usize, nt: usize, opts: &MatchOptions, dist: F, finish: G) -> Vec<Match>
@@ -151,7 +154,7 @@ where
         return Vec::new();
     }
     // Per block: row bests and the block's column bests (d, query).
-    let blocks: Vec<(Vec<Best>, Vec<(f32, usize)>)> = (0..nq.div_ceil(QUERY_BLOCK))
+    let blocks: Vec<BlockBests> = (0..nq.div_ceil(QUERY_BLOCK))
         .into_par_iter()
         .map(|b| {
             let q0 = b * QUERY_BLOCK;
@@ -214,7 +217,7 @@ where
 
 /// Brute-force L2 matching of `N x dim` float sets `a` (queries) and `b` (train).
 pub fn match_float(a: &[f32], b: &[f32], dim: usize, opts: &MatchOptions) -> Result<Vec<Match>> {
-    if dim == 0 || a.len() % dim != 0 || b.len() % dim != 0 {
+    if dim == 0 || !a.len().is_multiple_of(dim) || !b.len().is_multiple_of(dim) {
         return Err(FeatureError::DescriptorMismatch(format!(
             "buffers of {} and {} floats are not multiples of dim {dim}",
             a.len(),
@@ -237,7 +240,8 @@ pub fn match_float(a: &[f32], b: &[f32], dim: usize, opts: &MatchOptions) -> Res
         nb,
         opts,
         |i, j| {
-            let d = sa[i] + sb[j] - 2.0 * dot(&a[i * dim..(i + 1) * dim], &b[j * dim..(j + 1) * dim]);
+            let d =
+                sa[i] + sb[j] - 2.0 * dot(&a[i * dim..(i + 1) * dim], &b[j * dim..(j + 1) * dim]);
             d.max(0.0)
         },
         f32::sqrt,
@@ -246,7 +250,7 @@ pub fn match_float(a: &[f32], b: &[f32], dim: usize, opts: &MatchOptions) -> Res
 
 /// Brute-force Hamming matching of `N x bytes` bit-string sets.
 pub fn match_binary(a: &[u8], b: &[u8], bytes: usize, opts: &MatchOptions) -> Result<Vec<Match>> {
-    if bytes == 0 || a.len() % bytes != 0 || b.len() % bytes != 0 {
+    if bytes == 0 || !a.len().is_multiple_of(bytes) || !b.len().is_multiple_of(bytes) {
         return Err(FeatureError::DescriptorMismatch(format!(
             "buffers of {} and {} bytes are not multiples of {bytes}",
             a.len(),
@@ -258,24 +262,32 @@ pub fn match_binary(a: &[u8], b: &[u8], bytes: usize, opts: &MatchOptions) -> Re
         na,
         nb,
         opts,
-        |i, j| hamming(&a[i * bytes..(i + 1) * bytes], &b[j * bytes..(j + 1) * bytes]) as f32,
+        |i, j| {
+            hamming(
+                &a[i * bytes..(i + 1) * bytes],
+                &b[j * bytes..(j + 1) * bytes],
+            ) as f32
+        },
         |d| d,
     ))
 }
 
 /// Brute-force matching of two descriptor sets of the same kind and length.
-pub fn match_descriptors(a: &Descriptors, b: &Descriptors, opts: &MatchOptions) -> Result<Vec<Match>> {
+pub fn match_descriptors(
+    a: &Descriptors,
+    b: &Descriptors,
+    opts: &MatchOptions,
+) -> Result<Vec<Match>> {
     match (a, b) {
         (Descriptors::Float { dim: da, data: x }, Descriptors::Float { dim: db, data: y })
             if da == db =>
         {
             match_float(x, y, *da, opts)
         }
-        (Descriptors::Binary { bytes: ba, data: x }, Descriptors::Binary { bytes: bb, data: y })
-            if ba == bb =>
-        {
-            match_binary(x, y, *ba, opts)
-        }
+        (
+            Descriptors::Binary { bytes: ba, data: x },
+            Descriptors::Binary { bytes: bb, data: y },
+        ) if ba == bb => match_binary(x, y, *ba, opts),
         _ => Err(FeatureError::DescriptorMismatch(format!(
             "cannot match {:?} x {} with {:?} x {}",
             a.kind(),
@@ -488,7 +500,9 @@ mod tests {
         }
         let m = match_float(&a, &b, dim, &MatchOptions::default()).unwrap();
         assert_eq!(m.len(), 300);
-        assert!(m.iter().all(|x| x.train == 299 - x.query && x.distance < 0.2));
+        assert!(m
+            .iter()
+            .all(|x| x.train == 299 - x.query && x.distance < 0.2));
         // A ratio of 0 rejects everything; a threshold below the noise rejects everything.
         let none = MatchOptions {
             ratio: Some(0.0),
@@ -550,7 +564,11 @@ mod tests {
             octave: 0,
             class,
         };
-        let keypoints = vec![kp(10.0, 10.0, Some(1)), kp(50.0, 10.0, Some(2)), kp(13.0, 14.0, Some(2))];
+        let keypoints = vec![
+            kp(10.0, 10.0, Some(1)),
+            kp(50.0, 10.0, Some(2)),
+            kp(13.0, 14.0, Some(2)),
+        ];
         let descriptors = Descriptors::Float {
             dim: 2,
             data: vec![1.0, 0.0, 1.0, 0.0, 0.8, 0.6],
@@ -567,7 +585,11 @@ mod tests {
             class,
         };
         let m = match_guided(
-            &[mk(11.0, 6.0, None), mk(11.0, 6.0, Some(2)), mk(30.0, 3.0, None)],
+            &[
+                mk(11.0, 6.0, None),
+                mk(11.0, 6.0, Some(2)),
+                mk(30.0, 3.0, None),
+            ],
             &keypoints,
             &descriptors,
             &grid,

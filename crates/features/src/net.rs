@@ -76,8 +76,19 @@ pub struct SuperPointV1 {
 impl SuperPointV1 {
     /// Creates the variables under `p`.
     pub fn new(p: &nn::Path<'_>) -> Self {
-        let names = ["conv1a", "conv1b", "conv2a", "conv2b", "conv3a", "conv3b", "conv4a", "conv4b"];
-        let chans = [(1, 64), (64, 64), (64, 64), (64, 64), (64, 128), (128, 128), (128, 128), (128, 128)];
+        let names = [
+            "conv1a", "conv1b", "conv2a", "conv2b", "conv3a", "conv3b", "conv4a", "conv4b",
+        ];
+        let chans = [
+            (1, 64),
+            (64, 64),
+            (64, 64),
+            (64, 64),
+            (64, 128),
+            (128, 128),
+            (128, 128),
+            (128, 128),
+        ];
         let encoder = names
             .iter()
             .zip(chans)
@@ -156,7 +167,8 @@ impl Head {
             ca: conv(p / format!("conv{tag}a"), 128, 256, 3),
             ba: nn::batch_norm2d(p / format!("bn{tag}a"), 256, Default::default()),
             cb: conv(p / format!("conv{tag}b"), 256, out, 1),
-            bb: final_bn.then(|| nn::batch_norm2d(p / format!("bn{tag}b"), out, Default::default())),
+            bb: final_bn
+                .then(|| nn::batch_norm2d(p / format!("bn{tag}b"), out, Default::default())),
         }
     }
 
@@ -296,7 +308,10 @@ pub fn weights_from_varstore(
                 expected: shape,
             });
         };
-        let flat = v.to_kind(Kind::Float).to_device(tch::Device::Cpu).flatten(0, -1);
+        let flat = v
+            .to_kind(Kind::Float)
+            .to_device(tch::Device::Cpu)
+            .flatten(0, -1);
         let data = Vec::<f32>::try_from(&flat)?;
         tensors.push(crate::weights::NamedTensor { name, shape, data });
     }

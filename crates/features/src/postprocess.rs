@@ -297,8 +297,10 @@ fn select_uniform(
     let mut out = Vec::with_capacity(k);
     let mut round = 0;
     while out.len() < k {
-        let mut this_round: Vec<Candidate> =
-            buckets.iter().filter_map(|b| b.get(round).copied()).collect();
+        let mut this_round: Vec<Candidate> = buckets
+            .iter()
+            .filter_map(|b| b.get(round).copied())
+            .collect();
         if this_round.is_empty() {
             break;
         }
@@ -361,8 +363,10 @@ pub fn sample_descriptors(
         .for_each(|(d, &(x, y))| {
             match sampling {
                 Sampling::Bilinear => {
-                    let u = (x * (wc as f32 - 1.0) / (wc * CELL) as f32).clamp(0.0, wc as f32 - 1.0);
-                    let v = (y * (hc as f32 - 1.0) / (hc * CELL) as f32).clamp(0.0, hc as f32 - 1.0);
+                    let u =
+                        (x * (wc as f32 - 1.0) / (wc * CELL) as f32).clamp(0.0, wc as f32 - 1.0);
+                    let v =
+                        (y * (hc as f32 - 1.0) / (hc * CELL) as f32).clamp(0.0, hc as f32 - 1.0);
                     let (u0, v0) = (u.floor() as usize, v.floor() as usize);
                     let (u1, v1) = ((u0 + 1).min(wc - 1), (v0 + 1).min(hc - 1));
                     let (fu, fv) = (u - u0 as f32, v - v0 as f32);
@@ -422,14 +426,7 @@ pub fn postprocess(
         return Ok((Vec::new(), Vec::new()));
     }
     let heat = heatmap(&raw.logits, raw.hc, raw.wc);
-    let mut kept = detect(
-        &heat,
-        w8,
-        width,
-        height,
-        cfg.threshold,
-        cfg.nms_radius,
-    );
+    let mut kept = detect(&heat, w8, width, height, cfg.threshold, cfg.nms_radius);
     let b = cfg.border;
     kept.retain(|c| c.x >= b && c.y >= b && c.x + b < width && c.y + b < height);
     if let Some(k) = cfg.top_k {
@@ -523,7 +520,12 @@ mod tests {
         let raw = raw_with_peaks(
             4,
             4,
-            &[(12, 12, 14.0), (15, 14, 13.0), (17, 12, 12.0), (2, 20, 15.0)],
+            &[
+                (12, 12, 14.0),
+                (15, 14, 13.0),
+                (17, 12, 12.0),
+                (2, 20, 15.0),
+            ],
         );
         let cfg = PostConfig {
             border: 4,
@@ -602,7 +604,10 @@ mod tests {
             ..PostConfig::default()
         };
         let (kps, _) = postprocess(&raw, 16, 16, &cfg).unwrap();
-        assert!((kps[0].x - 5.5).abs() < 1e-3 && (kps[0].y - 5.0).abs() < 1e-3, "{kps:?}");
+        assert!(
+            (kps[0].x - 5.5).abs() < 1e-3 && (kps[0].y - 5.0).abs() < 1e-3,
+            "{kps:?}"
+        );
     }
 
     #[test]
@@ -643,7 +648,11 @@ mod tests {
         };
         let u_c = (x + 0.5) / 8.0 - 0.5;
         let expect: f32 = (1..=4).map(|j| keys(u_c - j as f32) * j as f32).sum();
-        assert!((ratio(&d) - expect).abs() < 1e-4, "{} vs {expect}", ratio(&d));
+        assert!(
+            (ratio(&d) - expect).abs() < 1e-4,
+            "{} vs {expect}",
+            ratio(&d)
+        );
         let n: f32 = d.iter().map(|v| v * v).sum();
         assert!((n - 1.0).abs() < 1e-5);
         // At a cell centre (x = 8 j + 3.5) bicubic returns that cell's descriptor.

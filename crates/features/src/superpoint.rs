@@ -58,6 +58,34 @@ impl Precision {
     }
 }
 
+/// Which executor runs the network.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Backend {
+    /// oneDNN on the CPU when libtorch has it, tch eager otherwise.
+    #[default]
+    Auto,
+    /// tch `nn` modules, eager (any device; the training path).
+    Eager,
+    /// The oneDNN executor of [`crate::onednn`] (CPU only).
+    OneDnn,
+}
+
+impl Backend {
+    /// Parses `auto`, `eager`, `onednn`.
+    pub fn parse(s: &str) -> Result<Self> {
+        match s {
+            "auto" => Ok(Self::Auto),
+            "eager" => Ok(Self::Eager),
+            "onednn" | "mkldnn" => Ok(Self::OneDnn),
+            other => Err(FeatureError::InvalidConfig {
+                name: "backend",
+                value: other.into(),
+                reason: "expected auto, eager or onednn".into(),
+            }),
+        }
+    }
+}
+
 /// Where the network runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum DeviceChoice {
@@ -118,6 +146,8 @@ pub struct SuperPointOptions {
     pub post: PostConfig,
     /// Run the semantic head (`ssp` only): per-keypoint classes and the label map.
     pub semantic: bool,
+    /// Executor.
+    pub backend: Backend,
 }
 
 impl Default for SuperPointOptions {
@@ -128,6 +158,7 @@ impl Default for SuperPointOptions {
             threads: None,
             post: PostConfig::default(),
             semantic: false,
+            backend: Backend::Auto,
         }
     }
 }
@@ -149,6 +180,7 @@ pub struct SuperPointExtractor {
     meta: WeightMeta,
     net: Box<dyn SuperPointNet>,
     _vs: nn::VarStore,
+    fast: Option<crate::onednn::OneDnnNet>,
     device: Device,
     options: SuperPointOptions,
 }
@@ -176,15 +208,10 @@ pub fn load_weights(path: &Path, arch: Option<Arch>) -> Result<WeightSet> {
     };
     if let Some(a) = arch {
         if a != w.meta.arch {
-            return Err(FeatureError::WeightsFormat {
+            return Err(FeatureError::ArchMismatch {
                 path: path.to_path_buf(),
-                format: if is_gguf { "GGUF" } else { "safetensors" },
-                offset: 0,
-                reason: format!(
-                    "file holds architecture {} but {} was asked for",
-                    w.meta.arch.name(),
-                    a.name()
-                ),
+                found: w.meta.arch.name().into(),
+                wanted: a.name().into(),
             });
         }
     }
@@ -229,11 +256,31 @@ impl SuperPointExtractor {
             Precision::F16 => vs.half(),
         }
         vs.freeze();
+        let use_onednn = match options.backend {
+            Backend::Eager => false,
+            Backend::Auto => device == Device::Cpu && tch::utils::has_mkldnn(),
+            Backend::OneDnn => {
+                if device != Device::Cpu {
+                    return Err(FeatureError::InvalidConfig {
+                        name: "backend",
+                        value: "onednn".into(),
+                        reason: "the oneDNN executor runs on the CPU only".into(),
+                    });
+                }
+                true
+            }
+        };
+        let fast = if use_onednn {
+            Some(crate::onednn::OneDnnNet::new(w, options.precision.kind())?)
+        } else {
+            None
+        };
         Ok(Self {
             arch: w.meta.arch,
             meta: w.meta.clone(),
             net,
             _vs: vs,
+            fast,
             device,
             options,
         })
@@ -288,11 +335,14 @@ impl SuperPointExtractor {
         let kind = self.options.precision.kind();
         let semantic = self.options.semantic;
         let out = tch::no_grad(|| -> Result<_> {
-            let x = Tensor::from_slice(&padded)
-                .view([1, 1, h8 as i64, w8 as i64])
-                .to_device(self.device)
-                .to_kind(kind);
-            let o = self.net.forward(&x, false, semantic);
+            let x = Tensor::from_slice(&padded).view([1, 1, h8 as i64, w8 as i64]);
+            let o = match &self.fast {
+                Some(f) => f.forward(&x, semantic)?,
+                None => {
+                    let x = x.to_device(self.device).to_kind(kind);
+                    self.net.forward(&x, false, semantic)
+                }
+            };
             let logits = o
                 .logits
                 .to_kind(Kind::Float)
@@ -319,7 +369,11 @@ impl SuperPointExtractor {
                 }
                 None => None,
             };
-            Ok((Vec::<f32>::try_from(&logits)?, Vec::<f32>::try_from(&desc)?, labels))
+            Ok((
+                Vec::<f32>::try_from(&logits)?,
+                Vec::<f32>::try_from(&desc)?,
+                labels,
+            ))
         })?;
         let (logits, descriptors, labels) = out;
         let maps = RawMaps {
@@ -332,7 +386,10 @@ impl SuperPointExtractor {
         let labels = labels.map(|l| LabelMap {
             width: w,
             height: h,
-            labels: l.into_iter().map(|v| v.clamp(0, i64::from(u16::MAX)) as u16).collect(),
+            labels: l
+                .into_iter()
+                .map(|v| v.clamp(0, i64::from(u16::MAX)) as u16)
+                .collect(),
             class_names: self.meta.class_names.clone(),
         });
         Ok(RawOutput {

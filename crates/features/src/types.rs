@@ -79,9 +79,9 @@ impl GrayImage {
 
     /// Reads an image file (PNG, JPEG, PNM); colour is converted to grey as above.
     pub fn load(path: &Path) -> Result<Self> {
-        let bytes = std::fs::read(path).map_err(|source| FeatureError::Io {
+        let bytes = std::fs::read(path).map_err(|err| FeatureError::Io {
             path: path.to_path_buf(),
-            source,
+            err,
         })?;
         let img = image::load_from_memory(&bytes).map_err(|e| FeatureError::ImageDecode {
             path: path.to_path_buf(),
@@ -397,7 +397,9 @@ mod tests {
         std::fs::write(&p, b"not a png").unwrap();
         let e = GrayImage::load(&p).unwrap_err().to_string();
         assert!(e.contains("bad.png") && e.contains("decode"), "{e}");
-        let e = GrayImage::load(&dir.path().join("missing.png")).unwrap_err().to_string();
+        let e = GrayImage::load(&dir.path().join("missing.png"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("missing.png"), "{e}");
     }
 }

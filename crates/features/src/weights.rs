@@ -66,10 +66,11 @@ impl Arch {
     /// for `Ssp`. Names are those of the tch `VarStore` built by the `net` module.
     pub fn parameters(self, num_classes: usize) -> Vec<(String, Vec<usize>)> {
         let mut p = Vec::new();
-        let conv = |p: &mut Vec<(String, Vec<usize>)>, name: &str, out: usize, inp: usize, k: usize| {
-            p.push((format!("{name}.weight"), vec![out, inp, k, k]));
-            p.push((format!("{name}.bias"), vec![out]));
-        };
+        let conv =
+            |p: &mut Vec<(String, Vec<usize>)>, name: &str, out: usize, inp: usize, k: usize| {
+                p.push((format!("{name}.weight"), vec![out, inp, k, k]));
+                p.push((format!("{name}.bias"), vec![out]));
+            };
         let bn = |p: &mut Vec<(String, Vec<usize>)>, name: &str, c: usize| {
             for t in ["weight", "bias", "running_mean", "running_var"] {
                 p.push((format!("{name}.{t}"), vec![c]));
@@ -77,17 +78,35 @@ impl Arch {
         };
         match self {
             Self::SpV1 => {
-                let chans = [(64, 1), (64, 64), (64, 64), (64, 64), (128, 64), (128, 128), (128, 128), (128, 128)];
+                let chans = [
+                    (64, 1),
+                    (64, 64),
+                    (64, 64),
+                    (64, 64),
+                    (128, 64),
+                    (128, 128),
+                    (128, 128),
+                    (128, 128),
+                ];
                 for (name, (o, i)) in GGUF_LAYERS.iter().zip(chans) {
                     conv(&mut p, name, o, i, 3);
                 }
                 conv(&mut p, "convPa", 256, 128, 3);
-                conv(&mut p, "convPb", crate::postprocess::DETECTOR_CHANNELS, 256, 1);
+                conv(
+                    &mut p,
+                    "convPb",
+                    crate::postprocess::DETECTOR_CHANNELS,
+                    256,
+                    1,
+                );
                 conv(&mut p, "convDa", 256, 128, 3);
                 conv(&mut p, "convDb", DESCRIPTOR_DIM, 256, 1);
             }
             Self::Sp | Self::Ssp => {
-                for (blk, (o, i)) in [(64, 1), (64, 64), (128, 64), (128, 128)].into_iter().enumerate() {
+                for (blk, (o, i)) in [(64, 1), (64, 64), (128, 64), (128, 128)]
+                    .into_iter()
+                    .enumerate()
+                {
                     let b = format!("enc{}", blk + 1);
                     conv(&mut p, &format!("{b}.conv1"), o, i, 3);
                     bn(&mut p, &format!("{b}.bn1"), o);
@@ -96,7 +115,13 @@ impl Arch {
                 }
                 conv(&mut p, "convPa", 256, 128, 3);
                 bn(&mut p, "bnPa", 256);
-                conv(&mut p, "convPb", crate::postprocess::DETECTOR_CHANNELS, 256, 1);
+                conv(
+                    &mut p,
+                    "convPb",
+                    crate::postprocess::DETECTOR_CHANNELS,
+                    256,
+                    1,
+                );
                 bn(&mut p, "bnPb", crate::postprocess::DETECTOR_CHANNELS);
                 conv(&mut p, "convDa", 256, 128, 3);
                 bn(&mut p, "bnDa", 256);
@@ -210,9 +235,9 @@ fn format_err(path: &Path, offset: u64, reason: impl Into<String>) -> FeatureErr
 }
 
 fn read_bytes(path: &Path) -> Result<Vec<u8>> {
-    std::fs::read(path).map_err(|source| FeatureError::Io {
+    std::fs::read(path).map_err(|err| FeatureError::Io {
         path: path.to_path_buf(),
-        source,
+        err,
     })
 }
 
@@ -229,7 +254,11 @@ pub fn read_safetensors_metadata(path: &Path) -> Result<BTreeMap<String, String>
         .collect())
 }
 
-fn parse_meta(path: &Path, map: &BTreeMap<String, String>, arch_override: Option<Arch>) -> Result<WeightMeta> {
+fn parse_meta(
+    path: &Path,
+    map: &BTreeMap<String, String>,
+    arch_override: Option<Arch>,
+) -> Result<WeightMeta> {
     let arch = match (arch_override, map.get("arch")) {
         (Some(a), _) => a,
         (None, Some(s)) => Arch::parse(s)?,
@@ -242,22 +271,34 @@ fn parse_meta(path: &Path, map: &BTreeMap<String, String>, arch_override: Option
         }
     };
     let num_classes = match map.get("num_classes") {
-        Some(s) => s
-            .parse::<usize>()
-            .map_err(|_| format_err(path, 0, format!("metadata num_classes = {s:?} is not a count")))?,
+        Some(s) => s.parse::<usize>().map_err(|_| {
+            format_err(
+                path,
+                0,
+                format!("metadata num_classes = {s:?} is not a count"),
+            )
+        })?,
         None if arch == Arch::Ssp => DEFAULT_NUM_CLASSES,
         None => 0,
     };
     let class_names = match map.get("class_names") {
-        Some(s) => serde_json::from_str::<Vec<String>>(s)
-            .map_err(|e| format_err(path, 0, format!("metadata class_names is not a JSON string array: {e}")))?,
+        Some(s) => serde_json::from_str::<Vec<String>>(s).map_err(|e| {
+            format_err(
+                path,
+                0,
+                format!("metadata class_names is not a JSON string array: {e}"),
+            )
+        })?,
         None => Vec::new(),
     };
     Ok(WeightMeta {
         arch,
         num_classes,
         class_names,
-        recipe_hash: map.get("recipe_hash").filter(|s| s.as_str() != "none").cloned(),
+        recipe_hash: map
+            .get("recipe_hash")
+            .filter(|s| s.as_str() != "none")
+            .cloned(),
         source: map.get("source").cloned().unwrap_or_default(),
     })
 }
@@ -266,19 +307,29 @@ fn parse_meta(path: &Path, map: &BTreeMap<String, String>, arch_override: Option
 /// (needed for files without metadata); a file of another architecture is an error.
 pub fn read_safetensors(path: &Path, arch: Option<Arch>) -> Result<WeightSet> {
     let bytes = read_bytes(path)?;
-    let st = safetensors::SafeTensors::deserialize(&bytes)
-        .map_err(|e| format_err(path, 0, format!("{e} (truncated or not a safetensors file?)")))?;
+    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| {
+        format_err(
+            path,
+            0,
+            format!("{e} (truncated or not a safetensors file?)"),
+        )
+    })?;
     let (_, m) = safetensors::SafeTensors::read_metadata(&bytes)
         .map_err(|e| format_err(path, 0, e.to_string()))?;
-    let map: BTreeMap<String, String> = m.metadata().clone().unwrap_or_default().into_iter().collect();
+    let map: BTreeMap<String, String> = m
+        .metadata()
+        .clone()
+        .unwrap_or_default()
+        .into_iter()
+        .collect();
     if let (Some(a), Some(s)) = (arch, map.get("arch")) {
         let file_arch = Arch::parse(s)?;
         if file_arch != a {
-            return Err(format_err(
-                path,
-                0,
-                format!("file holds architecture {} but {} was asked for", file_arch.name(), a.name()),
-            ));
+            return Err(FeatureError::ArchMismatch {
+                path: path.to_path_buf(),
+                found: file_arch.name().into(),
+                wanted: a.name().into(),
+            });
         }
     }
     let meta = parse_meta(path, &map, arch)?;
@@ -350,9 +401,9 @@ pub fn write_safetensors(path: &Path, w: &WeightSet) -> Result<()> {
     );
     meta.insert("source".to_string(), w.meta.source.clone());
     safetensors::serialize_to_file(views, &Some(meta), path).map_err(|e| match e {
-        safetensors::SafeTensorError::IoError(source) => FeatureError::Io {
+        safetensors::SafeTensorError::IoError(err) => FeatureError::Io {
             path: path.to_path_buf(),
-            source,
+            err,
         },
         other => format_err(path, 0, other.to_string()),
     })
@@ -364,14 +415,14 @@ pub fn import_gguf(path: &Path) -> Result<WeightSet> {
     let f = gguf::read(path)?;
     let mut tensors = Vec::with_capacity(f.tensors.len());
     for t in f.tensors {
-        let (layer, kind) = t
-            .name
-            .split_once('_')
-            .ok_or_else(|| FeatureError::UnexpectedTensor {
-                path: path.to_path_buf(),
-                arch: Arch::SpV1.name().into(),
-                name: t.name.clone(),
-            })?;
+        let (layer, kind) =
+            t.name
+                .split_once('_')
+                .ok_or_else(|| FeatureError::UnexpectedTensor {
+                    path: path.to_path_buf(),
+                    arch: Arch::SpV1.name().into(),
+                    name: t.name.clone(),
+                })?;
         let idx: Option<usize> = layer.strip_prefix('l').and_then(|s| s.parse().ok());
         let Some(base) = idx.and_then(|i| GGUF_LAYERS.get(i)) else {
             return Err(FeatureError::UnexpectedTensor {
@@ -405,7 +456,9 @@ pub fn import_gguf(path: &Path) -> Result<WeightSet> {
         recipe_hash: None,
         source: format!(
             "Magic Leap SuperPoint v1 (GGUF import of {})",
-            path.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default()
+            path.file_name()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_default()
         ),
     };
     WeightSet::checked(path, meta, tensors)
@@ -445,7 +498,8 @@ pub fn map_state_dict_name(name: &str) -> String {
 
 /// Path of the shared Magic Leap GGUF file relative to this crate (for tests and benches).
 pub fn shared_superpoint_gguf() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/weights/superpoint_v1/superpoint.gguf")
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../../shared/data/weights/superpoint_v1/superpoint.gguf")
 }
 
 #[cfg(test)]
@@ -454,7 +508,12 @@ mod tests {
 
     #[test]
     fn parameter_counts() {
-        let n = |a: Arch, c| a.parameters(c).iter().map(|(_, s)| s.iter().product::<usize>()).sum::<usize>();
+        let n = |a: Arch, c| {
+            a.parameters(c)
+                .iter()
+                .map(|(_, s)| s.iter().product::<usize>())
+                .sum::<usize>()
+        };
         // The number Magic Leap quotes for superpoint_v1 (and the GGUF listing's total).
         assert_eq!(n(Arch::SpV1, 0), 1_300_865);
         assert!(n(Arch::Ssp, 11) > n(Arch::Sp, 0));
@@ -462,8 +521,14 @@ mod tests {
 
     #[test]
     fn state_dict_names() {
-        assert_eq!(map_state_dict_name("inc.conv.conv.0.weight"), "enc1.conv1.weight");
-        assert_eq!(map_state_dict_name("module.down3.mpconv.1.conv.4.running_var"), "enc4.bn2.running_var");
+        assert_eq!(
+            map_state_dict_name("inc.conv.conv.0.weight"),
+            "enc1.conv1.weight"
+        );
+        assert_eq!(
+            map_state_dict_name("module.down3.mpconv.1.conv.4.running_var"),
+            "enc4.bn2.running_var"
+        );
         assert_eq!(map_state_dict_name("convPa.bias"), "convPa.bias");
     }
 
@@ -484,7 +549,9 @@ mod tests {
         let meta = read_safetensors_metadata(&out).unwrap();
         assert_eq!(meta.get("arch").map(String::as_str), Some("sp-v1"));
         // Wrong architecture: clear error.
-        let e = read_safetensors(&out, Some(Arch::Sp)).unwrap_err().to_string();
+        let e = read_safetensors(&out, Some(Arch::Sp))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("sp-v1") && e.contains("sp"), "{e}");
         // Truncated file: clear error naming the file.
         let bytes = std::fs::read(&out).unwrap();
@@ -499,6 +566,11 @@ mod tests {
         let badp = dir.path().join("bad.safetensors");
         write_safetensors(&badp, &bad).unwrap();
         let e = read_safetensors(&badp, None).unwrap_err().to_string();
-        assert!(e.contains("conv1b.weight") && e.contains("[64, 32, 3, 3]") && e.contains("[64, 64, 3, 3]"), "{e}");
+        assert!(
+            e.contains("conv1b.weight")
+                && e.contains("[64, 32, 3, 3]")
+                && e.contains("[64, 64, 3, 3]"),
+            "{e}"
+        );
     }
 }

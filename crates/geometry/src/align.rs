@@ -45,7 +45,11 @@ pub fn umeyama(x: &[Vec3], y: &[Vec3], with_scale: bool) -> Result<Sim3> {
             got: n,
         });
     }
-    if !x.iter().chain(y.iter()).all(|p| p.iter().all(|v| v.is_finite())) {
+    if !x
+        .iter()
+        .chain(y.iter())
+        .all(|p| p.iter().all(|v| v.is_finite()))
+    {
         return Err(GeometryError::NonFinite("umeyama input positions"));
     }
     let inv_n = 1.0 / n as f64;
@@ -60,10 +64,18 @@ pub fn umeyama(x: &[Vec3], y: &[Vec3], with_scale: bool) -> Result<Sim3> {
     let svd = cov.svd(true, true);
     let (u, vt) = match (svd.u, svd.v_t) {
         (Some(u), Some(vt)) => (u, vt),
-        _ => return Err(GeometryError::Degenerate("SVD of the covariance failed".into())),
+        _ => {
+            return Err(GeometryError::Degenerate(
+                "SVD of the covariance failed".into(),
+            ))
+        }
     };
     let d = svd.singular_values;
-    let rank = d.iter().filter(|v| **v > f64::EPSILON).count();
+    // Numerical rank as numpy's `matrix_rank` (which evo calls): singular values above
+    // σ_max · max(m, n) · ε. An absolute threshold would count rounding noise (~1e-14 for
+    // collinear positions far from the origin) as rank and return an arbitrary rotation.
+    let rank_tol = d.max() * 3.0 * f64::EPSILON;
+    let rank = d.iter().filter(|v| **v > rank_tol).count();
     if rank < 2 {
         return Err(GeometryError::Degenerate(format!(
             "covariance rank {rank} < 2 (all positions equal or collinear?); Umeyama alignment is not possible"
@@ -76,7 +88,9 @@ pub fn umeyama(x: &[Vec3], y: &[Vec3], with_scale: bool) -> Result<Sim3> {
     let r = u * s * vt;
     let c = if with_scale {
         if sigma_x <= f64::EPSILON {
-            return Err(GeometryError::Degenerate("zero variance of the estimate".into()));
+            return Err(GeometryError::Degenerate(
+                "zero variance of the estimate".into(),
+            ));
         }
         (Mat3::from_diagonal(&d) * s).trace() / sigma_x
     } else {
@@ -109,9 +123,19 @@ mod tests {
     #[test]
     fn recovers_known_similarity() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
-        let truth = Sim3::new(so3::exp(&Vec3::new(0.3, -1.1, 0.4)), Vec3::new(3.0, -2.0, 0.5), 1.7);
+        let truth = Sim3::new(
+            so3::exp(&Vec3::new(0.3, -1.1, 0.4)),
+            Vec3::new(3.0, -2.0, 0.5),
+            1.7,
+        );
         let x: Vec<Vec3> = (0..50)
-            .map(|_| Vec3::new(rng.random_range(-5.0..5.0), rng.random_range(-5.0..5.0), rng.random_range(-1.0..1.0)))
+            .map(|_| {
+                Vec3::new(
+                    rng.random_range(-5.0..5.0),
+                    rng.random_range(-5.0..5.0),
+                    rng.random_range(-1.0..1.0),
+                )
+            })
             .collect();
         let y: Vec<Vec3> = x.iter().map(|p| truth.transform_point(p)).collect();
         let est = umeyama(&x, &y, true).unwrap();
@@ -125,11 +149,32 @@ mod tests {
     #[test]
     fn degenerate_inputs_are_errors() {
         let x = vec![Vec3::new(1.0, 1.0, 1.0); 5];
-        assert!(matches!(umeyama(&x, &x, true), Err(GeometryError::Degenerate(_))));
+        assert!(matches!(
+            umeyama(&x, &x, true),
+            Err(GeometryError::Degenerate(_))
+        ));
         let two = vec![Vec3::zeros(), Vec3::x()];
-        assert!(matches!(umeyama(&two, &two, true), Err(GeometryError::TooFew { .. })));
+        assert!(matches!(
+            umeyama(&two, &two, true),
+            Err(GeometryError::TooFew { .. })
+        ));
         let mut nan = vec![Vec3::zeros(), Vec3::x(), Vec3::y()];
         nan[1].x = f64::NAN;
-        assert!(matches!(umeyama(&nan, &nan, false), Err(GeometryError::NonFinite(_))));
+        assert!(matches!(
+            umeyama(&nan, &nan, false),
+            Err(GeometryError::NonFinite(_))
+        ));
+        // Collinear points far from the origin: rounding leaves ~1e-14 singular values that
+        // must not count as rank (numpy's matrix_rank says 1 here, so evo refuses too).
+        let line: Vec<Vec3> = (0..50)
+            .map(|i| {
+                let s = i as f64 * 0.731;
+                Vec3::new(1000.0 + s, -2000.0 + 2.0 * s, 500.0 + 3.0 * s)
+            })
+            .collect();
+        assert!(matches!(
+            umeyama(&line, &line, false),
+            Err(GeometryError::Degenerate(_))
+        ));
     }
 }

@@ -128,7 +128,8 @@ impl PinholeCamera {
 /// `∂p_c/∂δ` for `p_c = exp(δ) T_c_w p_w` at δ = 0: `[I  −[p_c]ₓ]` (3x6).
 pub fn point_jacobian_pose(p_c: &Vec3) -> Matrix3x6<f64> {
     let mut j = Matrix3x6::zeros();
-    j.fixed_view_mut::<3, 3>(0, 0).copy_from(&Matrix3::identity());
+    j.fixed_view_mut::<3, 3>(0, 0)
+        .copy_from(&Matrix3::identity());
     j.fixed_view_mut::<3, 3>(0, 3).copy_from(&(-so3::hat(p_c)));
     j
 }

@@ -52,7 +52,11 @@ pub fn homography_dlt(src: &[Vec2], dst: &[Vec2]) -> Result<Mat3> {
             got: src.len(),
         });
     }
-    if !src.iter().chain(dst).all(|p| p.iter().all(|v| v.is_finite())) {
+    if !src
+        .iter()
+        .chain(dst)
+        .all(|p| p.iter().all(|v| v.is_finite()))
+    {
         return Err(GeometryError::NonFinite("homography correspondences"));
     }
     let t1 = normalisation(src)?;
@@ -77,11 +81,14 @@ pub fn homography_dlt(src: &[Vec2], dst: &[Vec2]) -> Result<Mat3> {
         .v_t
         .ok_or_else(|| GeometryError::Degenerate("SVD failed in homography DLT".into()))?;
     // Smallest singular value: nalgebra does not sort, so search for it.
-    let (imin, _) = svd
-        .singular_values
-        .iter()
-        .enumerate()
-        .fold((0, f64::INFINITY), |best, (i, &s)| if s < best.1 { (i, s) } else { best });
+    let (imin, _) =
+        svd.singular_values
+            .iter()
+            .enumerate()
+            .fold(
+                (0, f64::INFINITY),
+                |best, (i, &s)| if s < best.1 { (i, s) } else { best },
+            );
     let h = v_t.row(imin);
     let hn = Mat3::new(h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7], h[8]);
     let t2_inv = t2
@@ -92,7 +99,9 @@ pub fn homography_dlt(src: &[Vec2], dst: &[Vec2]) -> Result<Mat3> {
         hm /= hm[(2, 2)];
     }
     if hm.determinant().abs() < MIN_W {
-        return Err(GeometryError::Degenerate("estimated homography is singular".into()));
+        return Err(GeometryError::Degenerate(
+            "estimated homography is singular".into(),
+        ));
     }
     Ok(hm)
 }

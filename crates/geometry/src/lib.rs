@@ -12,10 +12,13 @@ pub mod align;
 pub mod camera;
 pub mod error;
 pub mod homography;
+pub mod horn;
+pub mod pnp;
 pub mod se3;
 pub mod sim3;
 pub mod so3;
 pub mod triangulation;
+pub mod two_view;
 
 pub use align::{umeyama, Alignment, AlignmentKind};
 pub use camera::{PinholeCamera, StereoRig};

@@ -43,11 +43,17 @@ impl Se3 {
     /// Builds from a rotation matrix that is checked to be a rotation within `tol`
     /// (max-abs of RᵀR − I) and re-orthonormalised.
     pub fn try_from_rt(rotation: Mat3, translation: Vec3, tol: f64) -> Result<Self> {
-        if !rotation.iter().chain(translation.iter()).all(|v| v.is_finite()) {
+        if !rotation
+            .iter()
+            .chain(translation.iter())
+            .all(|v| v.is_finite())
+        {
             return Err(GeometryError::NonFinite("pose"));
         }
         if !so3::is_rotation(&rotation, tol) {
-            let e = (rotation.transpose() * rotation - Mat3::identity()).abs().max();
+            let e = (rotation.transpose() * rotation - Mat3::identity())
+                .abs()
+                .max();
             return Err(GeometryError::NotRotation(format!(
                 "max |RᵀR − I| = {e:.3e}, det = {:.6}",
                 rotation.determinant()

@@ -128,7 +128,11 @@ mod tests {
 
     #[test]
     fn inverse_and_compose() {
-        let s = Sim3::new(so3::exp(&Vec3::new(0.1, -0.3, 0.7)), Vec3::new(1.0, 2.0, 3.0), 2.5);
+        let s = Sim3::new(
+            so3::exp(&Vec3::new(0.1, -0.3, 0.7)),
+            Vec3::new(1.0, 2.0, 3.0),
+            2.5,
+        );
         let p = Vec3::new(-0.4, 0.9, 5.0);
         let q = s.inverse().transform_point(&s.transform_point(&p));
         assert!((p - q).norm() < 1e-12);
@@ -140,7 +144,9 @@ mod tests {
     fn exp_matches_se3_at_unit_scale() {
         let zeta = SVector::<f64, 7>::from_row_slice(&[0.3, -0.2, 0.5, 0.1, 0.2, -0.3, 0.0]);
         let s = Sim3::exp(&zeta);
-        let t = Se3::exp(&nalgebra::Vector6::from_row_slice(&[0.3, -0.2, 0.5, 0.1, 0.2, -0.3]));
+        let t = Se3::exp(&nalgebra::Vector6::from_row_slice(&[
+            0.3, -0.2, 0.5, 0.1, 0.2, -0.3,
+        ]));
         assert!((s.translation - t.translation).norm() < 1e-12);
         assert!((s.rotation - t.rotation).norm() < 1e-12);
     }
@@ -157,6 +163,11 @@ mod tests {
         for _ in 0..n {
             acc = acc.compose(&step);
         }
-        assert!((acc.translation - s.translation).norm() < 1e-6, "{} vs {}", acc.translation, s.translation);
+        assert!(
+            (acc.translation - s.translation).norm() < 1e-6,
+            "{} vs {}",
+            acc.translation,
+            s.translation
+        );
     }
 }

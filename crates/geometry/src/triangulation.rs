@@ -51,11 +51,14 @@ pub fn triangulate_linear(a: &View, b: &View) -> Result<Vec3> {
     let v_t = svd
         .v_t
         .ok_or_else(|| GeometryError::Degenerate("SVD failed in triangulation".into()))?;
-    let (imin, _) = svd
-        .singular_values
-        .iter()
-        .enumerate()
-        .fold((0, f64::INFINITY), |best, (i, &s)| if s < best.1 { (i, s) } else { best });
+    let (imin, _) =
+        svd.singular_values
+            .iter()
+            .enumerate()
+            .fold(
+                (0, f64::INFINITY),
+                |best, (i, &s)| if s < best.1 { (i, s) } else { best },
+            );
     let x = v_t.row(imin);
     if x[3].abs() < 1e-12 {
         return Err(GeometryError::Degenerate("point at infinity".into()));
@@ -156,11 +159,20 @@ mod tests {
     #[test]
     fn linear_and_midpoint_recover_point() {
         let (cam, T1, T2, p) = setup();
-        let a = View { camera: &cam, T_c_w: T1, uv: cam.project(&T1.transform_point(&p)).unwrap() };
-        let b = View { camera: &cam, T_c_w: T2, uv: cam.project(&T2.transform_point(&p)).unwrap() };
+        let a = View {
+            camera: &cam,
+            T_c_w: T1,
+            uv: cam.project(&T1.transform_point(&p)).unwrap(),
+        };
+        let b = View {
+            camera: &cam,
+            T_c_w: T2,
+            uv: cam.project(&T2.transform_point(&p)).unwrap(),
+        };
         assert!((triangulate_linear(&a, &b).unwrap() - p).norm() < 1e-8);
         assert!((triangulate_midpoint(&a, &b).unwrap() - p).norm() < 1e-8);
-        let ok = triangulate_checked(&a, &b, DEFAULT_MAX_PARALLAX_COS, [1.0, 1.0], CHI2_MONO_95).unwrap();
+        let ok = triangulate_checked(&a, &b, DEFAULT_MAX_PARALLAX_COS, [1.0, 1.0], CHI2_MONO_95)
+            .unwrap();
         assert!((ok.unwrap() - p).norm() < 1e-8);
     }
 
@@ -168,15 +180,25 @@ mod tests {
     fn checks_reject_bad_points() {
         let (cam, T1, _, p) = setup();
         // Same camera twice: zero parallax.
-        let a = View { camera: &cam, T_c_w: T1, uv: cam.project(&p).unwrap() };
-        let r = triangulate_checked(&a, &a, DEFAULT_MAX_PARALLAX_COS, [1.0, 1.0], CHI2_MONO_95).unwrap();
+        let a = View {
+            camera: &cam,
+            T_c_w: T1,
+            uv: cam.project(&p).unwrap(),
+        };
+        let r = triangulate_checked(&a, &a, DEFAULT_MAX_PARALLAX_COS, [1.0, 1.0], CHI2_MONO_95)
+            .unwrap();
         assert_eq!(r, Err(Rejection::LowParallax));
         // A wrong pixel in the second view: reprojection check fails.
         let T2 = Se3::exp(&Vector6::new(-2.0, 0.0, 0.0, 0.0, 0.0, 0.0));
         let mut uv2 = cam.project(&T2.transform_point(&p)).unwrap();
         uv2.y += 25.0;
-        let b = View { camera: &cam, T_c_w: T2, uv: uv2 };
-        let r = triangulate_checked(&a, &b, DEFAULT_MAX_PARALLAX_COS, [1.0, 1.0], CHI2_MONO_95).unwrap();
+        let b = View {
+            camera: &cam,
+            T_c_w: T2,
+            uv: uv2,
+        };
+        let r = triangulate_checked(&a, &b, DEFAULT_MAX_PARALLAX_COS, [1.0, 1.0], CHI2_MONO_95)
+            .unwrap();
         assert_eq!(r, Err(Rejection::Reprojection));
     }
 }

@@ -33,6 +33,14 @@ pub enum SlamError {
     /// An input image or frame is unusable (size mismatch, empty...).
     #[error("bad input: {0}")]
     BadInput(String),
+    /// A bag-of-words vocabulary file is unreadable, truncated, corrupt or of another kind.
+    #[error("vocabulary {path}: {reason}")]
+    Vocabulary {
+        /// The file (or `<memory>`).
+        path: String,
+        /// What is wrong, with the offending value.
+        reason: String,
+    },
     /// A configuration value is out of its valid range.
     #[error("configuration: {field} = {value}: {reason}")]
     Config {

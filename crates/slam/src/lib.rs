@@ -1,24 +1,47 @@
 //! # ssp-slam
 //!
 //! The SLAM core of ssp-slam: an ORB-SLAM2-style (Mur-Artal & Tardós, 2017) stereo system that
-//! sees features only through keypoints + descriptors and a descriptor distance, so any
-//! extractor (ORB, SuperPoint, Semantic SuperPoint) can drive it. No tch, no OpenCV.
+//! sees features only through `ssp_features::Extractor`, keypoints + descriptors and a
+//! descriptor distance, so any extractor (ORB, SuperPoint, Semantic SuperPoint) can drive it.
+//! It depends on `ssp-features` without its `nn`/`opencv` features: no tch, no OpenCV.
 //!
-//! Status (see each module's doc for what is partial):
-//! - [`optim`]: Levenberg–Marquardt bundle adjustment (Huber, Schur complement, faer LLT) and
-//!   pose-only optimisation — complete and tested.
-//! - [`map`]: keyframe / map point arenas with typed ids, covisibility graph, spanning tree,
-//!   map point normal, depth range and medoid descriptor.
+//! Modules and their status:
+//! - [`optim`]: Levenberg–Marquardt bundle adjustment (Huber, Schur complement on the points,
+//!   faer dense LLT on the reduced camera system) and pose-only optimisation (ORB-SLAM2's 4
+//!   rounds with outlier re-classification) — complete, tested against finite differences and
+//!   synthetic ground truth.
+//! - [`map`]: keyframe / map point arenas with typed ids, observations, covisibility graph,
+//!   spanning tree, map point normal, depth range and medoid descriptor — complete.
+//! - [`frame`]: stereo matching along the rows with SAD + parabola sub-pixel refinement, close
+//!   points, grid — complete.
+//! - [`matcher`]: projection-guided matching (last frame, local map) and the brute-force
+//!   reference-keyframe matching that stands in for bag-of-words.
+//! - [`triangulation`]: new map points between covisible keyframes for stereo keypoints.
+//! - [`system`]: `System::new(config, extractor)`, `track_stereo`, `shutdown`, trajectory
+//!   accessors, per-component timings. **Partial**: local mapping runs inline (the deterministic
+//!   order) — there is no separate thread yet; no fusion of duplicates, no
+//!   triangulation of mono keypoints, no relocalisation (a lost frame is retried against the
+//!   reference keyframe), no loop closing (another issue).
+//! - [`bow`]: bag of words (vocabulary tree, TF-IDF, L1 score, direct/inverted index, binary
+//!   file format, `SearchByBoW`) — complete and tested; not yet wired into tracking/loop closing.
 //!
-//! Frames follow the convention `T_c_w` = world → camera (what the optimiser estimates) and
+//! Frames follow the convention `T_c_w` = world → camera (what the optimisers estimate) and
 //! `T_w_c` = its inverse (the camera pose written to trajectory files).
 #![allow(non_snake_case)]
 
+pub mod bow;
 pub mod descriptor;
 pub mod error;
+pub mod frame;
 pub mod map;
+pub mod matcher;
 pub mod optim;
+pub mod system;
+pub mod triangulation;
 
-pub use descriptor::{Descriptor, DescriptorDistance, DescriptorKind, KeyPoint};
+pub use descriptor::{Descriptor, DescriptorDistance, DescriptorKind, Descriptors, Keypoint};
 pub use error::{Result, SlamError};
-pub use map::{KeyFrameId, Map, MapPointId};
+pub use map::{KeyFrameId, Map, MapPointId, ScalePyramid};
+pub use system::{
+    FrameTiming, NoExtractor, SlamConfig, System, TrackResult, TrackState, TrajectoryPose,
+};

@@ -14,7 +14,8 @@
 //!   the observing keyframes (`O_k` = camera centre); from the reference keyframe's distance
 //!   `d` and octave `l` the scale-invariance range is `d_max = d·sˡ`, `d_min = d_max / s^(L−1)`,
 //!   and the predicted octave at distance `d'` is `⌈log(d_max/d') / log s⌉` clamped to
-//!   `[0, L−1]`.
+//!   `[0, L−1]`. For a single-scale extractor (`L = 1`) the range is `[d / R, d · R]` with
+//!   `R` = [`SINGLE_SCALE_RANGE`].
 //! - The map point descriptor is the medoid of its observations' descriptors
 //!   ([`crate::descriptor::medoid`]).
 //!
@@ -22,7 +23,7 @@
 //! inside are `BTreeMap`s so that iteration order (and therefore the whole system) is
 //! deterministic.
 
-use crate::descriptor::{medoid, Descriptor, KeyPoint};
+use crate::descriptor::{medoid, Descriptor, Descriptors, Keypoint};
 use crate::{Result, SlamError};
 use serde::{Deserialize, Serialize};
 use ssp_geometry::{Se3, Vec3};
@@ -30,6 +31,10 @@ use std::collections::{BTreeMap, BTreeSet};
 
 /// Minimum number of shared map points for a covisibility edge (ORB-SLAM2 `UpdateConnections`).
 pub const COVISIBILITY_MIN_WEIGHT: usize = 15;
+
+/// Distance ratio a single-scale extractor (SuperPoint) is assumed to tolerate either way:
+/// `1.2⁷ ≈ 3.58`, the range ORB-SLAM2's 8-level ORB pyramid covers (an assumption, not tuned).
+pub const SINGLE_SCALE_RANGE: f64 = 3.583_180_8;
 
 /// Id of a keyframe in a [`Map`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
@@ -98,17 +103,17 @@ pub struct StereoMatch {
 }
 
 /// The features of a keyframe's left image with their stereo matches.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-pub struct Features {
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameFeatures {
     /// Keypoints (undistorted, rectified left image).
-    pub keypoints: Vec<KeyPoint>,
+    pub keypoints: Vec<Keypoint>,
     /// One descriptor per keypoint.
-    pub descriptors: Vec<Descriptor>,
+    pub descriptors: Descriptors,
     /// One entry per keypoint: its stereo match, if any.
     pub stereo: Vec<Option<StereoMatch>>,
 }
 
-impl Features {
+impl FrameFeatures {
     /// Number of keypoints.
     pub fn len(&self) -> usize {
         self.keypoints.len()
@@ -145,7 +150,7 @@ pub struct KeyFrame {
     /// World → camera pose.
     pub T_c_w: Se3,
     /// Features of the left image.
-    pub features: Features,
+    pub features: FrameFeatures,
     /// Per keypoint: the map point it observes.
     map_points: Vec<Option<MapPointId>>,
     /// Covisibility weights of the connected keyframes.
@@ -201,13 +206,16 @@ impl KeyFrame {
         &self.children
     }
 
-    /// Number of keypoints with a map point observed by at least `min_obs` keyframes (given a
-    /// lookup of observation counts).
+    /// Number of keypoints whose map point has at least `min_obs` observations, counted as
+    /// ORB-SLAM2 does (a stereo observation counts twice).
     pub fn tracked_points(&self, map: &Map, min_obs: usize) -> usize {
         self.map_points
             .iter()
             .flatten()
-            .filter(|m| map.map_point(**m).is_ok_and(|p| p.num_observations() >= min_obs))
+            .filter(|m| {
+                map.map_point(**m)
+                    .is_ok_and(|p| map.weighted_observations(p) >= min_obs)
+            })
             .count()
     }
 
@@ -293,7 +301,7 @@ impl Map {
         frame_index: usize,
         timestamp: f64,
         T_c_w: Se3,
-        features: Features,
+        features: FrameFeatures,
     ) -> Result<KeyFrameId> {
         features.validate()?;
         let id = KeyFrameId(self.keyframes.len() as u32);
@@ -321,8 +329,8 @@ impl Map {
         let descriptor = k
             .features
             .descriptors
-            .get(index)
-            .cloned()
+            .row(index)
+            .map(|d| d.to_owned_descriptor())
             .ok_or(SlamError::KeyPointIndex {
                 kf,
                 len: k.features.len(),
@@ -535,9 +543,13 @@ impl Map {
             .observations
             .get(&p.ref_kf)
             .and_then(|&i| ref_kf.features.keypoints.get(i))
-            .map_or(0, |k| k.octave);
-        let max_distance = dist * self.pyramid.scale(level);
-        let min_distance = max_distance / self.pyramid.scale(self.pyramid.n_levels - 1);
+            .map_or(0, |k| u32::from(k.octave));
+        let (min_distance, max_distance) = if self.pyramid.n_levels > 1 {
+            let max = dist * self.pyramid.scale(level);
+            (max / self.pyramid.scale(self.pyramid.n_levels - 1), max)
+        } else {
+            (dist / SINGLE_SCALE_RANGE, dist * SINGLE_SCALE_RANGE)
+        };
         let p = self.map_point_mut(mp)?;
         if n > 0 && normal.norm() > 0.0 {
             p.normal = normal.normalize();
@@ -552,15 +564,32 @@ impl Map {
         let p = self.map_point(mp)?;
         let mut descs = Vec::with_capacity(p.observations.len());
         for (&kf, &i) in &p.observations {
-            if let Some(d) = self.keyframe(kf)?.features.descriptors.get(i) {
+            if let Some(d) = self.keyframe(kf)?.features.descriptors.row(i) {
                 descs.push(d);
             }
         }
         if let Some(best) = medoid(&descs) {
-            let d = descs[best].clone();
+            let d = descs[best].to_owned_descriptor();
             self.map_point_mut(mp)?.descriptor = d;
         }
         Ok(())
+    }
+
+    /// Observations of `mp` counted as ORB-SLAM2 does: 2 for a stereo keypoint, 1 for a mono one.
+    pub fn weighted_observations(&self, mp: &MapPoint) -> usize {
+        mp.observations
+            .iter()
+            .map(|(&k, &i)| {
+                match self
+                    .keyframe(k)
+                    .ok()
+                    .and_then(|kf| kf.features.stereo.get(i).copied())
+                {
+                    Some(Some(_)) => 2,
+                    _ => 1,
+                }
+            })
+            .sum()
     }
 
     /// Predicted pyramid level of `mp` seen from distance `dist`.
@@ -689,17 +718,21 @@ mod tests {
     use super::*;
     use nalgebra::Vector6;
 
-    fn features(n: usize) -> Features {
-        Features {
+    fn features(n: usize) -> FrameFeatures {
+        FrameFeatures {
             keypoints: (0..n)
-                .map(|i| KeyPoint {
-                    x: i as f64,
+                .map(|i| Keypoint {
+                    x: i as f32,
                     y: 0.0,
-                    octave: (i % 3) as u32,
+                    octave: (i % 3) as u8,
                     score: 1.0,
+                    class: None,
                 })
                 .collect(),
-            descriptors: (0..n).map(|i| Descriptor::Float(vec![i as f32])).collect(),
+            descriptors: Descriptors::Float {
+                dim: 1,
+                data: (0..n).map(|i| i as f32).collect(),
+            },
             stereo: vec![None; n],
         }
     }

@@ -40,7 +40,10 @@
 //!
 //! Limitations (left for later): no cast shadows, no moving objects, a single ground plane
 //! (KITTI paths with hills are fitted by one plane; the residual is in `world.json`), and the
-//! ORB-keypoint acceptance test lives in the cli tests once the features crate exists.
+//! speed: ≈ 0.3 CPU s per stereo frame at 1241x376, i.e. 6-7 stereo frames/s on two idle cores
+//! instead of the 10 asked for (see [`render`] and docs/RESULTS.md). The ORB acceptance test
+//! (≥ 500 keypoints, matches consistent with the ground-truth essential matrix) is
+//! `crates/cli/tests/synth_features.rs`.
 
 pub mod path;
 pub mod render;
@@ -78,8 +81,9 @@ pub const KITTI_CY: f64 = 185.2157;
 pub const KITTI_WIDTH: u32 = 1241;
 /// KITTI image height.
 pub const KITTI_HEIGHT: u32 = 376;
-/// KITTI stereo baseline (metres): `−P1[0,3]/fx = 386.1448/718.856`.
-pub const KITTI_BASELINE_M: f64 = 0.5372;
+/// KITTI stereo baseline (metres): `−P1[0,3]/fx = 386.1448/718.856 ≈ 0.5372` (sequences
+/// 00-02 calib.txt), so that the written P1 equals KITTI's.
+pub const KITTI_BASELINE_M: f64 = 386.1448 / 718.856;
 /// KITTI frame rate.
 pub const FRAME_RATE_HZ: f64 = 10.0;
 /// Smallest image side accepted.
@@ -148,7 +152,9 @@ pub fn parse_faults(spec: &str) -> Result<Vec<Fault>> {
         let bad = |msg: &str| {
             DatasetError::invalid(
                 here,
-                format!("bad fault '{item}': {msg} (expected black:I[-J], frozen:I[-J] or drop:I-J)"),
+                format!(
+                    "bad fault '{item}': {msg} (expected black:I[-J], frozen:I[-J] or drop:I-J)"
+                ),
             )
         };
         let (kind, range) = item.split_once(':').ok_or_else(|| bad("missing ':'"))?;
@@ -269,8 +275,8 @@ enum ImageSpec {
 /// The left camera and stereo rig of the options.
 pub fn stereo_rig(preset_scale: f64, width: Option<u32>, height: Option<u32>) -> Result<StereoRig> {
     let here = Path::new("--width/--height");
-    let w = width.unwrap_or((KITTI_WIDTH as f64 * preset_scale).round() as u32);
-    let h = height.unwrap_or((KITTI_HEIGHT as f64 * preset_scale).round() as u32);
+    let w = width.unwrap_or((KITTI_WIDTH as f64 * preset_scale).floor() as u32);
+    let h = height.unwrap_or((KITTI_HEIGHT as f64 * preset_scale).floor() as u32);
     for (name, v) in [("width", w), ("height", h)] {
         if !(MIN_IMAGE_SIDE..=MAX_IMAGE_SIDE).contains(&v) {
             return Err(DatasetError::invalid(
@@ -279,17 +285,27 @@ pub fn stereo_rig(preset_scale: f64, width: Option<u32>, height: Option<u32>) ->
             ));
         }
     }
-    // Intrinsics scale with the image like a resize of KITTI's images.
-    let sx = w as f64 / KITTI_WIDTH as f64;
-    let sy = h as f64 / KITTI_HEIGHT as f64;
-    let cam = PinholeCamera::new(KITTI_FX * sx, KITTI_FY * sy, KITTI_CX * sx, KITTI_CY * sy, w, h)?;
+    // Intrinsics scale with the image like a resize of KITTI's images (exactly by the preset's
+    // scale when no size is given: tiny is 620x188 with fx = 718.856/2).
+    let sx = width.map_or(preset_scale, |w| w as f64 / KITTI_WIDTH as f64);
+    let sy = height.map_or(preset_scale, |h| h as f64 / KITTI_HEIGHT as f64);
+    let cam = PinholeCamera::new(
+        KITTI_FX * sx,
+        KITTI_FY * sy,
+        KITTI_CX * sx,
+        KITTI_CY * sy,
+        w,
+        h,
+    )?;
     Ok(StereoRig::new(cam, KITTI_BASELINE_M)?)
 }
 
 /// KITTI's `calib.txt` for a rig.
 pub fn calib_text(rig: &StereoRig) -> String {
     let c = &rig.left;
-    let p0 = [c.fx, 0.0, c.cx, 0.0, 0.0, c.fy, c.cy, 0.0, 0.0, 0.0, 1.0, 0.0];
+    let p0 = [
+        c.fx, 0.0, c.cx, 0.0, 0.0, c.fy, c.cy, 0.0, 0.0, 0.0, 1.0, 0.0,
+    ];
     let mut p1 = p0;
     p1[3] = -rig.bf();
     let tr = [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0];
@@ -297,7 +313,14 @@ pub fn calib_text(rig: &StereoRig) -> String {
         let nums: Vec<String> = v.iter().map(|&x| path::format_e(x, 12)).collect();
         format!("{name}: {}\n", nums.join(" "))
     };
-    [line("P0", &p0), line("P1", &p1), line("P2", &p0), line("P3", &p1), line("Tr", &tr)].concat()
+    [
+        line("P0", &p0),
+        line("P1", &p1),
+        line("P2", &p0),
+        line("P3", &p1),
+        line("Tr", &tr),
+    ]
+    .concat()
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> DatasetError + '_ {
@@ -305,7 +328,13 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> DatasetError + '_ {
 }
 
 /// Writes a grey 8- or 16-bit PNG.
-fn write_png(path: &Path, w: u32, h: u32, data: &[u8], colour: image::ExtendedColorType) -> Result<()> {
+fn write_png(
+    path: &Path,
+    w: u32,
+    h: u32,
+    data: &[u8],
+    colour: image::ExtendedColorType,
+) -> Result<()> {
     let mut buf = Vec::with_capacity(data.len() / 2);
     PngEncoder::new_with_quality(&mut buf, CompressionType::Fast, FilterType::Adaptive)
         .write_image(data, w, h, colour)
@@ -347,7 +376,9 @@ fn prepare_output(root: &Path, seq: u32) -> Result<(PathBuf, PathBuf, PathBuf)> 
     }
     let name = format!("{seq:02}");
     let seq_dir = root.join("sequences").join(&name);
-    let partial = root.join("sequences").join(format!("{name}{PARTIAL_SUFFIX}"));
+    let partial = root
+        .join("sequences")
+        .join(format!("{name}{PARTIAL_SUFFIX}"));
     let poses = root.join("poses").join(format!("{name}.txt"));
     if seq_dir.exists() {
         return Err(DatasetError::invalid(
@@ -375,23 +406,31 @@ fn prepare_output(root: &Path, seq: u32) -> Result<(PathBuf, PathBuf, PathBuf)> 
 
 /// Generates a sequence. `progress(done, total)` is called after each frame and may return
 /// `false` to interrupt (the partial output is then left unfinished, never complete).
-pub fn generate(opt: &SynthOptions, progress: &(dyn Fn(usize, usize) -> bool + Sync)) -> Result<SynthSummary> {
+pub fn generate(
+    opt: &SynthOptions,
+    progress: &(dyn Fn(usize, usize) -> bool + Sync),
+) -> Result<SynthSummary> {
     let here = Path::new("synth options");
     if opt.seq > 99 {
-        return Err(DatasetError::invalid(here, format!("--seq {} is not in 0..=99", opt.seq)));
+        return Err(DatasetError::invalid(
+            here,
+            format!("--seq {} is not in 0..=99", opt.seq),
+        ));
     }
     if opt.frames == Some(0) {
         return Err(DatasetError::invalid(here, "--frames must be at least 1"));
     }
-    if opt.motion_blur == 0 || opt.motion_blur % 2 == 0 {
+    if opt.motion_blur == 0 || opt.motion_blur.is_multiple_of(2) {
         return Err(DatasetError::invalid(
             here,
             format!("--motion-blur {} must be odd (1 = off)", opt.motion_blur),
         ));
     }
-    if !(opt.noise_sigma.is_finite() && opt.noise_sigma >= 0.0)
-        || !(opt.exposure_sigma.is_finite() && opt.exposure_sigma >= 0.0)
-        || !(opt.shutter.is_finite() && (0.0..=1.0).contains(&opt.shutter))
+    let finite_non_negative = |v: f64| v.is_finite() && v >= 0.0;
+    let shutter_ok = opt.shutter.is_finite() && (0.0..=1.0).contains(&opt.shutter);
+    if !(finite_non_negative(opt.noise_sigma as f64)
+        && finite_non_negative(opt.exposure_sigma)
+        && shutter_ok)
     {
         return Err(DatasetError::invalid(
             here,
@@ -431,7 +470,10 @@ pub fn generate(opt: &SynthOptions, progress: &(dyn Fn(usize, usize) -> bool + S
         if to >= n {
             return Err(DatasetError::invalid(
                 Path::new("--faults"),
-                format!("fault {f:?} reaches frame {to}, but the sequence has {n} frames (0..{})", n - 1),
+                format!(
+                    "fault {f:?} reaches frame {to}, but the sequence has {n} frames (0..{})",
+                    n - 1
+                ),
             ));
         }
     }
@@ -442,7 +484,10 @@ pub fn generate(opt: &SynthOptions, progress: &(dyn Fn(usize, usize) -> bool + S
     };
     let written: Vec<usize> = (0..n).filter(|&k| !dropped(k)).collect();
     if written.is_empty() {
-        return Err(DatasetError::invalid(Path::new("--faults"), "the faults drop every frame"));
+        return Err(DatasetError::invalid(
+            Path::new("--faults"),
+            "the faults drop every frame",
+        ));
     }
     let spec = {
         let mut spec = Vec::with_capacity(n);
@@ -482,7 +527,10 @@ pub fn generate(opt: &SynthOptions, progress: &(dyn Fn(usize, usize) -> bool + S
         tex: &tex,
     };
     let T_g_w = world.T_g_w;
-    let T_cl_cr = Se3::new(ssp_geometry::Mat3::identity(), Vec3::new(rig.baseline, 0.0, 0.0));
+    let T_cl_cr = Se3::new(
+        ssp_geometry::Mat3::identity(),
+        Vec3::new(rig.baseline, 0.0, 0.0),
+    );
 
     // Exposure gains: a mean-reverting random walk of the log gain.
     let mut rng = ChaCha8Rng::seed_from_u64(opt.seed ^ 0xE4905E);
@@ -509,7 +557,11 @@ pub fn generate(opt: &SynthOptions, progress: &(dyn Fn(usize, usize) -> bool + S
         let mid = m / 2;
         (0..m)
             .map(|i| {
-                let s = if m == 1 { 0.0 } else { (i as f64 - mid as f64) / (m - 1) as f64 * opt.shutter };
+                let s = if m == 1 {
+                    0.0
+                } else {
+                    (i as f64 - mid as f64) / (m - 1) as f64 * opt.shutter
+                };
                 let T = if s > 0.0 && k + 1 < n {
                     render::interpolate(&poses_w_c[k], &poses_w_c[k + 1], s)
                 } else if s < 0.0 && k > 0 {
@@ -545,13 +597,32 @@ pub fn generate(opt: &SynthOptions, progress: &(dyn Fn(usize, usize) -> bool + S
                 let ((l, r), gt) = rayon::join(
                     || {
                         rayon::join(
-                            || render_view(&tracer, &cam, &blur_poses(k_img, false), &view_opts(0, k_img, k_img == k)),
-                            || render_view(&tracer, &cam, &blur_poses(k_img, true), &view_opts(1, k_img, false)),
+                            || {
+                                render_view(
+                                    &tracer,
+                                    &cam,
+                                    &blur_poses(k_img, false),
+                                    &view_opts(0, k_img, k_img == k),
+                                )
+                            },
+                            || {
+                                render_view(
+                                    &tracer,
+                                    &cam,
+                                    &blur_poses(k_img, true),
+                                    &view_opts(1, k_img, false),
+                                )
+                            },
                         )
                     },
                     || {
                         (k_img != k).then(|| {
-                            render_view(&tracer, &cam, &blur_poses(k, false), &view_opts(0, k, true))
+                            render_view(
+                                &tracer,
+                                &cam,
+                                &blur_poses(k, false),
+                                &view_opts(0, k, true),
+                            )
                         })
                     },
                 );
@@ -602,7 +673,16 @@ pub fn generate(opt: &SynthOptions, progress: &(dyn Fn(usize, usize) -> bool + S
     let poses_tmp = poses_dir.join(format!("{:02}.txt{PARTIAL_SUFFIX}", opt.seq));
     std::fs::write(&poses_tmp, poses_text).map_err(io_err(&poses_tmp))?;
 
-    let world_json = world_json(opt, &source_name, &source_indices, &written, &gains, &rig, &world, &tex);
+    let world_json = world_json(
+        opt,
+        &source_name,
+        &source_indices,
+        &written,
+        &gains,
+        &rig,
+        &world,
+        &tex,
+    );
     let world_file = partial.join("world.json");
     let text = serde_json::to_string_pretty(&world_json).map_err(|e| {
         DatasetError::invalid(&world_file, format!("could not serialise the world: {e}"))
@@ -652,7 +732,9 @@ fn world_json(
         TextureSource::Procedural => json!("procedural"),
     };
     let m = world.T_g_w.to_matrix3x4();
-    let T_g_w: Vec<Vec<f64>> = (0..3).map(|r| (0..4).map(|c| m[(r, c)]).collect()).collect();
+    let T_g_w: Vec<Vec<f64>> = (0..3)
+        .map(|r| (0..4).map(|c| m[(r, c)]).collect())
+        .collect();
     let c = &rig.left;
     json!({
         "format": WORLD_FORMAT,
@@ -691,4 +773,32 @@ fn world_json(
         "streets": world.segments,
         "primitives": world.prims,
     })
+}
+
+/// Writes `synth_frame.png` (the left image) and `synth_semantic.png` (classes coloured with
+/// [`CLASS_COLOURS`]) of frame `frame` of a written sequence into `out_dir`; returns both paths.
+pub fn write_preview(seq_dir: &Path, frame: usize, out_dir: &Path) -> Result<(PathBuf, PathBuf)> {
+    let name = format!("{frame:06}.png");
+    let load = |sub: &str| -> Result<image::GrayImage> {
+        let p = seq_dir.join(sub).join(&name);
+        image::open(&p)
+            .map(|i| i.to_luma8())
+            .map_err(|e| DatasetError::Image {
+                path: p.clone(),
+                message: e.to_string(),
+            })
+    };
+    let grey = load("image_0")?;
+    let sem = load("semantic_0")?;
+    std::fs::create_dir_all(out_dir).map_err(io_err(out_dir))?;
+    let frame_png = out_dir.join("synth_frame.png");
+    write_grey_png(&frame_png, grey.width(), grey.height(), grey.as_raw())?;
+    let sem_png = out_dir.join("synth_semantic.png");
+    write_rgb_png(
+        &sem_png,
+        sem.width(),
+        sem.height(),
+        &render::colour_semantic(sem.as_raw()),
+    )?;
+    Ok((frame_png, sem_png))
 }

@@ -109,7 +109,11 @@ pub fn parse_pose_line(path: &Path, line_no: usize, line: &str) -> Result<Se3> {
             ));
         }
         let x: f64 = tok.parse().map_err(|_| {
-            DatasetError::parse(path, line_no, format!("value {} '{tok}' is not a number", k + 1))
+            DatasetError::parse(
+                path,
+                line_no,
+                format!("value {} '{tok}' is not a number", k + 1),
+            )
         })?;
         if !x.is_finite() {
             return Err(DatasetError::parse(
@@ -384,11 +388,7 @@ mod tests {
     fn nan_in_poses_is_an_error_with_line() {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("bad.txt");
-        std::fs::write(
-            &p,
-            "1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 nan 0 1 0 0 0 0 1 0\n",
-        )
-        .unwrap();
+        std::fs::write(&p, "1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 nan 0 1 0 0 0 0 1 0\n").unwrap();
         let err = read_kitti_poses(&p).unwrap_err().to_string();
         assert!(err.contains("bad.txt:2"), "{err}");
         assert!(err.contains("not finite"), "{err}");

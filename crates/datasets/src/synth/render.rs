@@ -24,7 +24,16 @@
 //! differs from a 4-neighbour's — are re-rendered with four rotated-grid sub-samples.
 //! Motion blur averages renders from poses interpolated on SE(3) over the shutter interval
 //! (`T(s) = T_a · exp(s · log(T_a⁻¹ T_b))`).
+//!
+//! **Speed (partial).** About 0.27-0.31 CPU seconds per stereo frame at 1241x376 (≈ 250 ns
+//! per ray, scalar f64; see docs/RESULTS.md): 6-7 stereo frames/s on two idle cores, short of
+//! the 10 the issue asks for. Left to try: column-coherent traversal (for a level camera all
+//! rays of an image column share their (x, z) direction, so the grid walk and the horizontal
+//! slabs could be done once per column), SIMD ray packets, and f32 textures in u8/u16. A
+//! 4x4-cell block skip for rays passing above low objects was tried and gave no measurable
+//! gain under the machine's load, so it is not in.
 
+use super::texture::fast_floor;
 use super::world::{Class, MatKind, Material, Shape, TextureSet, World};
 use super::world::{
     DASH_LENGTH_M, DASH_PERIOD_M, EDGE_LINE_M, KERB_M, LANE_LINE_M, LINE_WIDTH_M, PAVEMENT_M,
@@ -43,6 +52,10 @@ const FAR_M: f64 = 400.0;
 const T_EPS: f64 = 1e-6;
 /// Smallest |cos θ| used in the footprint estimate.
 const MIN_COS: f64 = 0.05;
+/// Radiance step (about 5 grey levels) above which a primitive boundary is anti-aliased.
+const EDGE_CONTRAST: f32 = 0.02;
+/// Entries of the per-ray mailbox of tested primitives.
+const MAILBOX: usize = 8;
 /// Identifier of the ground in the primitive-id buffer.
 const ID_GROUND: u32 = u32::MAX - 1;
 /// Identifier of the sky.
@@ -54,6 +67,14 @@ const RGSS: [(f64, f64); 4] = [
     (0.125, 0.375),
     (-0.375, 0.125),
 ];
+
+/// Per-ray cache of the ray direction in the local frame of the last box axis tested.
+struct RayCache {
+    axis: [f64; 2],
+    ld: [f64; 2],
+    inv: [f64; 2],
+    inv_y: f64,
+}
 
 /// What one ray sees.
 #[derive(Debug, Clone, Copy)]
@@ -82,13 +103,17 @@ pub struct Tracer<'a> {
 #[inline]
 fn pulse(x: f64, period: f64, start: f64, width: f64, fw: f64) -> f64 {
     let integral = |y: f64| {
-        let k = (y / period).floor();
+        let k = fast_floor(y / period);
         let r = y - k * period;
         k * width + (r - start).clamp(0.0, width)
     };
     if fw < 1e-9 {
         let r = x.rem_euclid(period);
-        return if r >= start && r < start + width { 1.0 } else { 0.0 };
+        return if r >= start && r < start + width {
+            1.0
+        } else {
+            0.0
+        };
     }
     ((integral(x + 0.5 * fw) - integral(x - 0.5 * fw)) / fw).clamp(0.0, 1.0)
 }
@@ -130,14 +155,16 @@ impl Tracer<'_> {
                 let cu = pulse(u, spacing, 0.5 * (spacing - ww), ww, fw);
                 let cv = pulse(v, floor, 0.45 * (floor - wh), wh, fw);
                 // The ground floor has wide shop windows.
-                let shop = band(v, 0.4, 0.75 * floor, fw) * pulse(u, spacing, 0.1 * spacing, 0.8 * spacing, fw);
+                let shop = band(v, 0.4, 0.75 * floor, fw)
+                    * pulse(u, spacing, 0.1 * spacing, 0.8 * spacing, fw);
                 let upper = band(v, floor, f64::INFINITY, fw);
                 let glass_mask = upper * cu * cv + (1.0 - upper) * shop;
                 // Window frames: a thin lighter rim around the glass.
                 let fu = pulse(u, spacing, 0.5 * (spacing - ww) - 0.08, ww + 0.16, fw);
                 let fv = pulse(v, floor, 0.45 * (floor - wh) - 0.08, wh + 0.16, fw);
                 let frame_mask = (upper * fu * fv - upper * cu * cv).max(0.0);
-                let glass = 0.08 + 0.25 * (self.tex_value(m, 0.37 * u + 11.0, 0.37 * v, fw) / m.albedo.max(0.05) as f64 - 0.5).abs();
+                // Glass: dark, with a reflection derived from the wall texture's value.
+                let glass = 0.08 + 0.3 * (base / m.albedo.max(0.05) as f64 - 1.0).abs();
                 let wall = base * (1.0 - frame_mask) + 0.85 * frame_mask;
                 lerp(wall, glass, glass_mask)
             }
@@ -209,8 +236,8 @@ impl Tracer<'_> {
         }
         let px = o.x + d.x * t0;
         let pz = o.z + d.z * t0;
-        let mut i = (((px - gx0) / g.cell).floor() as i64).clamp(0, g.nx as i64 - 1);
-        let mut j = (((pz - gz0) / g.cell).floor() as i64).clamp(0, g.nz as i64 - 1);
+        let mut i = (fast_floor((px - gx0) / g.cell) as i64).clamp(0, g.nx as i64 - 1);
+        let mut j = (fast_floor((pz - gz0) / g.cell) as i64).clamp(0, g.nz as i64 - 1);
         let (step_i, dt_i, mut next_i) = if d.x > 0.0 {
             (1, g.cell / d.x, (gx0 + (i + 1) as f64 * g.cell - o.x) / d.x)
         } else if d.x < 0.0 {
@@ -227,14 +254,35 @@ impl Tracer<'_> {
         };
         let mut best: Option<(f64, u32, Vec3)> = None;
         let mut best_t = t_max;
+        let mut cache = RayCache {
+            axis: [f64::NAN, f64::NAN],
+            ld: [0.0; 2],
+            inv: [0.0; 2],
+            inv_y: if d.y.abs() < 1e-15 { 0.0 } else { 1.0 / d.y },
+        };
+        let mut enter = t0;
+        let mut mailbox = [u32::MAX; MAILBOX];
+        let mut mail_next = 0usize;
         loop {
-            for &k in g.cell_items(i as usize, j as usize) {
-                if let Some((t, n)) = self.hit_prim(k, o, d, best_t) {
-                    best_t = t;
-                    best = Some((t, k, n));
+            let exit = next_i.min(next_j);
+            // Skip the cell when the ray passes above everything in it.
+            let cell = j as usize * g.nx + i as usize;
+            let y_low = (o.y + d.y * enter).min(o.y + d.y * exit.min(t1));
+            if y_low <= self.world.cell_top[cell] {
+                for &k in g.cell_items(i as usize, j as usize) {
+                    // Mailbox: a primitive spanning several cells is tested once per ray.
+                    if mailbox.contains(&k) {
+                        continue;
+                    }
+                    mailbox[mail_next % MAILBOX] = k;
+                    mail_next += 1;
+                    if let Some((t, n)) = self.hit_prim(k, o, d, best_t, &mut cache) {
+                        best_t = t;
+                        best = Some((t, k, n));
+                    }
                 }
             }
-            let exit = next_i.min(next_j);
+            enter = exit;
             if best_t <= exit || exit > t1 {
                 break;
             }
@@ -257,7 +305,14 @@ impl Tracer<'_> {
 
     /// Ray–primitive test: (t, outward normal in G) with `T_EPS < t < t_max`.
     #[inline]
-    fn hit_prim(&self, k: u32, o: &Vec3, d: &Vec3, t_max: f64) -> Option<(f64, Vec3)> {
+    fn hit_prim(
+        &self,
+        k: u32,
+        o: &Vec3,
+        d: &Vec3,
+        t_max: f64,
+        cache: &mut RayCache,
+    ) -> Option<(f64, Vec3)> {
         match self.world.prims[k as usize].shape {
             Shape::Box {
                 centre,
@@ -266,16 +321,29 @@ impl Tracer<'_> {
                 y0,
                 y1,
             } => {
+                // Objects along one straight street share their axis: reuse the local ray.
+                if axis != cache.axis {
+                    cache.axis = axis;
+                    cache.ld = [
+                        d.x * axis[0] + d.z * axis[1],
+                        -d.x * axis[1] + d.z * axis[0],
+                    ];
+                    cache.inv = cache
+                        .ld
+                        .map(|v| if v.abs() < 1e-15 { 0.0 } else { 1.0 / v });
+                }
                 let (rx, rz) = (o.x - centre[0], o.z - centre[1]);
-                // Local axes: a = (ax, az), b = (−az, ax).
-                let lo = [rx * axis[0] + rz * axis[1], o.y, -rx * axis[1] + rz * axis[0]];
-                let ld = [
-                    d.x * axis[0] + d.z * axis[1],
-                    d.y,
-                    -d.x * axis[1] + d.z * axis[0],
+                // Local axes: a = (ax, az), b = (−az, ax). The vertical slab first: it rejects
+                // most rays that pass above low objects.
+                let lo = [
+                    o.y,
+                    rx * axis[0] + rz * axis[1],
+                    -rx * axis[1] + rz * axis[0],
                 ];
-                let lo_b = [-half[0], y0, -half[1]];
-                let hi_b = [half[0], y1, half[1]];
+                let ld = [d.y, cache.ld[0], cache.ld[1]];
+                let invs = [cache.inv_y, cache.inv[0], cache.inv[1]];
+                let lo_b = [y0, -half[0], -half[1]];
+                let hi_b = [y1, half[0], half[1]];
                 let mut t_near = f64::NEG_INFINITY;
                 let mut t_far = f64::INFINITY;
                 let mut near_axis = 0usize;
@@ -286,7 +354,7 @@ impl Tracer<'_> {
                         }
                         continue;
                     }
-                    let inv = 1.0 / ld[c];
+                    let inv = invs[c];
                     let (mut ta, mut tb) = ((lo_b[c] - lo[c]) * inv, (hi_b[c] - lo[c]) * inv);
                     if ta > tb {
                         std::mem::swap(&mut ta, &mut tb);
@@ -305,8 +373,8 @@ impl Tracer<'_> {
                 }
                 let s = -ld[near_axis].signum();
                 let n = match near_axis {
-                    0 => Vec3::new(s * axis[0], 0.0, s * axis[1]),
-                    1 => Vec3::new(0.0, s, 0.0),
+                    0 => Vec3::new(0.0, s, 0.0),
+                    1 => Vec3::new(s * axis[0], 0.0, s * axis[1]),
                     _ => Vec3::new(-s * axis[1], 0.0, s * axis[0]),
                 };
                 Some((t_near, n))
@@ -525,7 +593,12 @@ pub const MAX_DEPTH_MM: f64 = 65535.0;
 
 /// Renders a view from one or more poses `T_g_c` (several = motion blur; ground truth comes
 /// from the middle one).
-pub fn render_view(tracer: &Tracer, cam: &PinholeCamera, poses_g_c: &[Se3], opt: &ViewOptions) -> View {
+pub fn render_view(
+    tracer: &Tracer,
+    cam: &PinholeCamera,
+    poses_g_c: &[Se3],
+    opt: &ViewOptions,
+) -> View {
     let (w, h) = (cam.width as usize, cam.height as usize);
     let pixel_angle = 1.0 / cam.fx;
     let mid = poses_g_c.len() / 2;
@@ -536,8 +609,16 @@ pub fn render_view(tracer: &Tracer, cam: &PinholeCamera, poses_g_c: &[Se3], opt:
     let n = w * h;
     let mut radiance = vec![0.0f32; n];
     let mut ids = vec![0u32; n];
-    let mut semantic = if opt.ground_truth { vec![0u8; n] } else { Vec::new() };
-    let mut depth_mm = if opt.ground_truth { vec![0u16; n] } else { Vec::new() };
+    let mut semantic = if opt.ground_truth {
+        vec![0u8; n]
+    } else {
+        Vec::new()
+    };
+    let mut depth_mm = if opt.ground_truth {
+        vec![0u16; n]
+    } else {
+        Vec::new()
+    };
     let blur = poses_g_c.len() as f32;
     let row_pass = |y: usize, rad: &mut [f32], id: &mut [u32], sem: &mut [u8], dep: &mut [u16]| {
         for x in 0..w {
@@ -555,8 +636,12 @@ pub fn render_view(tracer: &Tracer, cam: &PinholeCamera, poses_g_c: &[Se3], opt:
             id[x] = s.id;
             if !sem.is_empty() {
                 sem[x] = s.class;
-                let mm = (s.depth * 1000.0).round();
-                dep[x] = if s.depth > 0.0 && mm <= MAX_DEPTH_MM { mm as u16 } else { 0 };
+                let mm = s.depth * 1000.0 + 0.5;
+                dep[x] = if s.depth > 0.0 && mm < MAX_DEPTH_MM + 0.5 {
+                    mm as u16
+                } else {
+                    0
+                };
             }
         }
     };
@@ -577,14 +662,17 @@ pub fn render_view(tracer: &Tracer, cam: &PinholeCamera, poses_g_c: &[Se3], opt:
     // Edge anti-aliasing and conversion to 8 bits.
     let mut grey = vec![0u8; n];
     grey.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-        for x in 0..w {
+        for (x, out) in row.iter_mut().enumerate() {
             let i = y * w + x;
             let id = ids[i];
+            let r0 = radiance[i];
+            // An edge: a 4-neighbour shows another primitive and differs visibly.
+            let differs = |k: usize| ids[k] != id && (radiance[k] - r0).abs() > EDGE_CONTRAST;
             let edge = opt.aa_edges
-                && ((x > 0 && ids[i - 1] != id)
-                    || (x + 1 < w && ids[i + 1] != id)
-                    || (y > 0 && ids[i - w] != id)
-                    || (y + 1 < h && ids[i + w] != id));
+                && ((x > 0 && differs(i - 1))
+                    || (x + 1 < w && differs(i + 1))
+                    || (y > 0 && differs(i - w))
+                    || (y + 1 < h && differs(i + w)));
             let mut r = radiance[i];
             if edge {
                 let mut acc = 0.0f32;
@@ -597,12 +685,16 @@ pub fn render_view(tracer: &Tracer, cam: &PinholeCamera, poses_g_c: &[Se3], opt:
                 r = acc / (RGSS.len() as f32 * blur);
             }
             let noise = if opt.noise_sigma > 0.0 {
-                opt.noise_sigma * gaussian(splitmix(opt.noise_seed ^ (i as u64).wrapping_mul(0x2545_F491_4F6C_DD1D)))
+                opt.noise_sigma
+                    * gaussian(splitmix(
+                        opt.noise_seed ^ (i as u64).wrapping_mul(0x2545_F491_4F6C_DD1D),
+                    ))
             } else {
                 0.0
             };
             let value = 255.0 * opt.gain * r + noise;
-            row[x] = value.round().clamp(0.0, 255.0) as u8;
+            // Round half up (positive after the clamp) without a libm call.
+            *out = (value.clamp(0.0, 255.0) + 0.5) as u8;
         }
     });
     View {
@@ -655,6 +747,9 @@ mod tests {
         }
         let mean = s / n as f64;
         let var = s2 / n as f64 - mean * mean;
-        assert!(mean.abs() < 0.01 && (var - 1.0).abs() < 0.02, "{mean} {var}");
+        assert!(
+            mean.abs() < 0.01 && (var - 1.0).abs() < 0.02,
+            "{mean} {var}"
+        );
     }
 }

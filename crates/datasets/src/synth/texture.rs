@@ -22,7 +22,9 @@ pub const PHOTO_MEAN: f32 = 0.5;
 pub const PHOTO_STD: f32 = 0.17;
 /// Photographs larger than this (pixels on the longer side) are box-downsampled on load.
 const MAX_PHOTO_SIDE: u32 = 1024;
-/// Side of the procedural noise textures (texels).
+/// Smallest photo side accepted.
+const MIN_PHOTO_SIDE: u32 = 16;
+/// Side of the procedural noise textures (texels, a power of two).
 const NOISE_SIDE: usize = 256;
 /// Image file extensions loaded from the photo folder.
 const PHOTO_EXTENSIONS: [&str; 4] = ["png", "jpg", "jpeg", "ppm"];
@@ -35,27 +37,44 @@ struct Level {
     data: Vec<f32>,
 }
 
-impl Level {
-    #[inline]
-    fn at(&self, x: i64, y: i64) -> f32 {
-        let xi = mirror(x, self.width);
-        let yi = mirror(y, self.height);
-        self.data[yi * self.width + xi]
+/// `⌊x⌋` without a libm call (the x86-64 baseline has no `roundsd`); valid for |x| < 2⁶³.
+#[inline]
+pub fn fast_floor(x: f64) -> f64 {
+    let t = x as i64 as f64;
+    if t > x {
+        t - 1.0
+    } else {
+        t
     }
+}
 
+/// Piecewise-linear `log2 x` for x ≥ 1 (exponent plus mantissa − 1; error < 0.09), enough to
+/// pick a mip level.
+#[inline]
+fn fast_log2(x: f64) -> f64 {
+    let bits = x.to_bits();
+    let exponent = ((bits >> 52) & 0x7ff) as i64 - 1023;
+    let mantissa = f64::from_bits((bits & 0x000f_ffff_ffff_ffff) | 0x3ff0_0000_0000_0000);
+    exponent as f64 + (mantissa - 1.0)
+}
+
+impl Level {
     #[inline]
     fn bilinear(&self, x: f64, y: f64) -> f32 {
         let xf = x - 0.5;
         let yf = y - 0.5;
-        let x0 = xf.floor();
-        let y0 = yf.floor();
+        let x0 = fast_floor(xf);
+        let y0 = fast_floor(yf);
         let ax = (xf - x0) as f32;
         let ay = (yf - y0) as f32;
         let (xi, yi) = (x0 as i64, y0 as i64);
-        let a = self.at(xi, yi);
-        let b = self.at(xi + 1, yi);
-        let c = self.at(xi, yi + 1);
-        let d = self.at(xi + 1, yi + 1);
+        let (c0, c1) = (mirror(xi, self.width), mirror(xi + 1, self.width));
+        let r0 = mirror(yi, self.height) * self.width;
+        let r1 = mirror(yi + 1, self.height) * self.width;
+        let a = self.data[r0 + c0];
+        let b = self.data[r0 + c1];
+        let c = self.data[r1 + c0];
+        let d = self.data[r1 + c1];
         let top = a + (b - a) * ax;
         let bottom = c + (d - c) * ax;
         top + (bottom - top) * ay
@@ -85,12 +104,16 @@ impl Level {
     }
 }
 
-/// Mirrored-repeat addressing: `… 2 1 0 | 0 1 2 … w−1 | w−1 …`.
+/// Mirrored-repeat addressing: `… 2 1 0 | 0 1 2 … w−1 | w−1 …`; `n` is a power of two, so
+/// `i mod 2n` is a bit mask (two's complement makes it right for negative `i` too).
 #[inline]
 fn mirror(i: i64, n: usize) -> usize {
-    let n = n as i64;
-    let m = i.rem_euclid(2 * n);
-    (if m >= n { 2 * n - 1 - m } else { m }) as usize
+    let m = (i as u64 & (2 * n as u64 - 1)) as usize;
+    if m >= n {
+        2 * n - 1 - m
+    } else {
+        m
+    }
 }
 
 /// A mip-mapped grey texture.
@@ -118,7 +141,7 @@ impl Texture {
     /// Trilinear sample at level-0 texel coordinates with a footprint of `footprint` texels.
     #[inline]
     pub fn sample(&self, x: f64, y: f64, footprint: f64) -> f32 {
-        let lod = footprint.max(1.0).log2();
+        let lod = fast_log2(footprint.max(1.0));
         let top = (self.levels.len() - 1) as f64;
         if lod >= top {
             return self.levels[self.levels.len() - 1].data[0];
@@ -150,18 +173,24 @@ impl Texture {
                 image::imageops::FilterType::Triangle,
             );
         }
-        let (w, h) = (rgb.width() as usize, rgb.height() as usize);
-        if w < 8 || h < 8 {
+        let (w, h) = (rgb.width(), rgb.height());
+        if w < MIN_PHOTO_SIDE || h < MIN_PHOTO_SIDE {
             return Err(DatasetError::invalid(
                 path,
-                format!("photo too small for a texture ({w}x{h})"),
+                format!("photo too small for a texture ({w}x{h}, at least {MIN_PHOTO_SIDE})"),
             ));
         }
+        // Power-of-two sides make the mirrored addressing a bit mask and the pyramid exact.
+        let (w2, h2) = (prev_power_of_two(w), prev_power_of_two(h));
+        let rgb = if (w2, h2) != (w, h) {
+            image::imageops::resize(&rgb, w2, h2, image::imageops::FilterType::Triangle)
+        } else {
+            rgb
+        };
+        let (w, h) = (w2 as usize, h2 as usize);
         let mut data: Vec<f32> = rgb
             .pixels()
-            .map(|p| {
-                (0.299 * p[0] as f32 + 0.587 * p[1] as f32 + 0.114 * p[2] as f32) / 255.0
-            })
+            .map(|p| (0.299 * p[0] as f32 + 0.587 * p[1] as f32 + 0.114 * p[2] as f32) / 255.0)
             .collect();
         normalise(&mut data);
         let name = path
@@ -215,6 +244,11 @@ impl Texture {
             format!("noise:{name}"),
         )
     }
+}
+
+/// Largest power of two ≤ v (v ≥ 1).
+fn prev_power_of_two(v: u32) -> u32 {
+    1 << (31 - v.leading_zeros())
 }
 
 /// Smoothstep weight `3t² − 2t³`.
@@ -278,8 +312,16 @@ mod tests {
 
     #[test]
     fn mirror_addressing() {
-        let v: Vec<usize> = (-3..7).map(|i| mirror(i, 3)).collect();
-        assert_eq!(v, vec![2, 1, 0, 0, 1, 2, 2, 1, 0, 0]);
+        let v: Vec<usize> = (-3..9).map(|i| mirror(i, 4)).collect();
+        assert_eq!(v, vec![2, 1, 0, 0, 1, 2, 3, 3, 2, 1, 0, 0]);
+        assert_eq!(prev_power_of_two(600), 512);
+        assert_eq!(prev_power_of_two(512), 512);
+        for x in [-2.5, -2.0, -0.1, 0.0, 0.3, 7.0, 1e9 + 0.5] {
+            assert_eq!(fast_floor(x), x.floor());
+        }
+        for x in [1.0f64, 1.5, 2.0, 3.0, 100.0, 1e6] {
+            assert!((fast_log2(x) - x.log2()).abs() < 0.09, "{x}");
+        }
     }
 
     #[test]
@@ -299,15 +341,15 @@ mod tests {
     fn photo_loading_normalises() {
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/photos");
         if !dir.is_dir() {
-            eprintln!("skipping: shared photos folder {} is missing", dir.display());
+            eprintln!(
+                "skipping: shared photos folder {} is missing",
+                dir.display()
+            );
             return;
         }
         let photos = list_photos(&dir).unwrap();
         assert!(photos.len() >= 20);
-        let brick = photos
-            .iter()
-            .find(|p| p.ends_with("brick.png"))
-            .unwrap();
+        let brick = photos.iter().find(|p| p.ends_with("brick.png")).unwrap();
         let t = Texture::from_photo(brick).unwrap();
         let d = &t.levels[0].data;
         let mean: f32 = d.iter().sum::<f32>() / d.len() as f32;

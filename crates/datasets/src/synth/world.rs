@@ -3,9 +3,9 @@
 //! **Ground frame G.** Everything is built in a frame G with y *up*, the ground being the plane
 //! `y_G = 0`. The ground plane in the (y-down) world frame W of the path is `n·p = d` with `n`
 //! the "down" normal: the least-squares plane normal of the camera centres when that is well
-//! conditioned (smallest singular value of the centred centres clearly below the others and the
-//! normal within [`MAX_NORMAL_TILT_DEG`] of the mean camera y axis), else the mean camera y axis;
-//! `d = mean(n·c_k) + CAMERA_HEIGHT_M`. G's axes are `y_G = −n`, `z_G` = the world z axis
+//! conditioned (smallest singular value of the centred centres clearly below the others and
+//! the normal within `MAX_NORMAL_TILT_DEG` (10°) of the mean camera y axis), else the mean
+//! camera y axis; `d = mean(n·c_k) + CAMERA_HEIGHT_M`. G's axes are `y_G = −n`, `z_G` = the world z axis
 //! projected on the plane, `x_G = y_G × z_G`; its origin is the foot of the first camera on the
 //! plane: `p_G = R_g_w (p_W − o_W)`.
 //!
@@ -109,7 +109,7 @@ const DEDUP_MIN_COS: f64 = 0.7;
 /// Cell size of the 2-D acceleration grids.
 const GRID_CELL_M: f64 = 4.0;
 /// Road distance queries look this far from a segment (ground beyond is verge).
-const ROAD_QUERY_M: f64 = 14.0;
+const ROAD_QUERY_M: f64 = 9.5;
 /// Camera clearance queries look this far.
 const PATH_QUERY_M: f64 = 10.0;
 /// A tilt of the fitted ground normal beyond this from the cameras' mean y axis is rejected.
@@ -118,6 +118,14 @@ const MAX_NORMAL_TILT_DEG: f64 = 10.0;
 const SUN_ELEVATION_DEG: f64 = 40.0;
 /// Road segments shorter than this (stationary frames) are skipped.
 const MIN_SEGMENT_M: f64 = 1e-3;
+/// Length of the streets added beyond both ends of the path (metres).
+const EXTEND_M: f64 = 80.0;
+/// The end directions are taken from the first track point this far from an end.
+const EXTEND_DIRECTION_M: f64 = 2.0;
+/// Largest deviation of the simplified street centreline from the camera track.
+const SIMPLIFY_TOLERANCE_M: f64 = 0.02;
+/// Longest simplified street segment.
+const MAX_SEGMENT_M: f64 = 12.0;
 /// Segments of the same run this recent are not treated as revisits of each other.
 const DEDUP_SKIP_RECENT: usize = 40;
 
@@ -207,7 +215,12 @@ impl Prim {
                 let ex = (axis[0] * half[0]).abs() + (axis[1] * half[1]).abs();
                 let ez = (axis[1] * half[0]).abs() + (axis[0] * half[1]).abs();
                 (
-                    [centre[0] - ex, centre[1] - ez, centre[0] + ex, centre[1] + ez],
+                    [
+                        centre[0] - ex,
+                        centre[1] - ez,
+                        centre[0] + ex,
+                        centre[1] + ez,
+                    ],
                     y1,
                 )
             }
@@ -248,6 +261,18 @@ impl Segment {
         let px = self.a[0] + t * dx - q[0];
         let pz = self.a[1] + t * dz - q[1];
         ((px * px + pz * pz).sqrt(), self.s0 + t * len2.sqrt())
+    }
+
+    /// Squared distance from q.
+    #[inline]
+    fn distance2(&self, q: [f64; 2]) -> f64 {
+        let dx = self.b[0] - self.a[0];
+        let dz = self.b[1] - self.a[1];
+        let len2 = dx * dx + dz * dz;
+        let t = (((q[0] - self.a[0]) * dx + (q[1] - self.a[1]) * dz) / len2).clamp(0.0, 1.0);
+        let px = self.a[0] + t * dx - q[0];
+        let pz = self.a[1] + t * dz - q[1];
+        px * px + pz * pz
     }
 
     fn length(&self) -> f64 {
@@ -398,7 +423,10 @@ impl TextureSet {
         for p in &paths {
             // Ground-truth disparity maps are not photographs.
             let stem = p.file_stem().map(|s| s.to_string_lossy().to_lowercase());
-            if stem.as_deref().is_some_and(|s| s.ends_with("gt") || s.contains("disp")) {
+            if stem
+                .as_deref()
+                .is_some_and(|s| s.ends_with("gt") || s.contains("disp"))
+            {
                 continue;
             }
             textures.push(Texture::from_photo(p)?);
@@ -489,6 +517,8 @@ pub struct World {
     pub max_height: f64,
     /// Grid over the primitives (exact footprints).
     pub prim_grid: Grid2,
+    /// Top of the tallest primitive of each grid cell (row-major, like the grid).
+    pub cell_top: Vec<f64>,
     /// Grid over the segments, grown by the road query distance.
     pub road_grid: Grid2,
     /// Number of objects per class name (for world.json).
@@ -508,14 +538,20 @@ impl World {
     /// Nearest street segment of a ground point (within the road query distance).
     #[inline]
     pub fn road_at(&self, q: [f64; 2]) -> Option<RoadQuery> {
-        let mut best: Option<RoadQuery> = None;
+        let mut best = f64::INFINITY;
+        let mut best_k = u32::MAX;
         for &k in self.road_grid.items_at(q) {
-            let (d, s) = self.segments[k as usize].distance(q);
-            if best.is_none_or(|b| d < b.d) {
-                best = Some(RoadQuery { d, s });
+            let d2 = self.segments[k as usize].distance2(q);
+            if d2 < best {
+                best = d2;
+                best_k = k;
             }
         }
-        best
+        if best_k == u32::MAX {
+            return None;
+        }
+        let (d, s) = self.segments[best_k as usize].distance(q);
+        Some(RoadQuery { d, s })
     }
 }
 
@@ -555,7 +591,11 @@ pub fn ground_frame(poses_w_c: &[Se3]) -> Result<(Se3, f64)> {
         } else {
             candidate
         };
-        let tilt = candidate.dot(&mean_down).clamp(-1.0, 1.0).acos().to_degrees();
+        let tilt = candidate
+            .dot(&mean_down)
+            .clamp(-1.0, 1.0)
+            .acos()
+            .to_degrees();
         // Well conditioned: the path spans a plane (mid ≫ small).
         if mid > 100.0 * small.max(1e-12) && mid > 1.0 && tilt < MAX_NORMAL_TILT_DEG {
             normal = candidate.normalize();
@@ -610,18 +650,14 @@ impl Footprint {
     fn overlaps(&self, o: &Footprint) -> bool {
         let pa = rect_corners(self.c, self.a, self.h);
         let pb = rect_corners(o.c, o.a, o.h);
-        let axes = [
-            self.a,
-            [-self.a[1], self.a[0]],
-            o.a,
-            [-o.a[1], o.a[0]],
-        ];
+        let axes = [self.a, [-self.a[1], self.a[0]], o.a, [-o.a[1], o.a[0]]];
         for ax in axes {
             let proj = |p: &[[f64; 2]; 4]| {
-                p.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), q| {
-                    let v = q[0] * ax[0] + q[1] * ax[1];
-                    (lo.min(v), hi.max(v))
-                })
+                p.iter()
+                    .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), q| {
+                        let v = q[0] * ax[0] + q[1] * ax[1];
+                        (lo.min(v), hi.max(v))
+                    })
             };
             let (a0, a1) = proj(&pa);
             let (b0, b1) = proj(&pb);
@@ -727,7 +763,10 @@ impl Street {
     /// Position and unit tangent at arc length `s`.
     fn at(&self, s: f64) -> ([f64; 2], [f64; 2]) {
         let s = s.clamp(0.0, self.length());
-        let k = self.s.partition_point(|&v| v <= s).clamp(1, self.pts.len() - 1);
+        let k = self
+            .s
+            .partition_point(|&v| v <= s)
+            .clamp(1, self.pts.len() - 1);
         let (a, b) = (self.pts[k - 1], self.pts[k]);
         let len = (self.s[k] - self.s[k - 1]).max(1e-12);
         let t = (s - self.s[k - 1]) / len;
@@ -803,7 +842,89 @@ fn build_streets(track: &[[f64; 2]]) -> (Vec<Segment>, Vec<Street>) {
     if let Some(st) = current.take() {
         streets.push(st);
     }
-    (kept, streets)
+    // Simplify each street (fewer, longer segments: faster ground queries) and cut it into
+    // the final segments, arc length measured along the simplified polyline.
+    let streets: Vec<Street> = streets.into_iter().map(simplify).collect();
+    let mut segments = Vec::new();
+    for (k, st) in streets.iter().enumerate() {
+        for i in 1..st.pts.len() {
+            segments.push(Segment {
+                a: st.pts[i - 1],
+                b: st.pts[i],
+                s0: st.s[i - 1],
+                street: k as u32,
+            });
+        }
+    }
+    drop(kept);
+    (segments, streets)
+}
+
+/// Greedy polyline simplification: each output segment spans as many input points as stay
+/// within [`SIMPLIFY_TOLERANCE_M`] of it, up to [`MAX_SEGMENT_M`] long.
+fn simplify(st: Street) -> Street {
+    let pts = st.pts;
+    let mut out = vec![pts[0]];
+    let mut anchor = 0usize;
+    while anchor + 1 < pts.len() {
+        let mut best = anchor + 1;
+        for j in anchor + 2..pts.len() {
+            let chord = Segment {
+                a: pts[anchor],
+                b: pts[j],
+                s0: 0.0,
+                street: 0,
+            };
+            if chord.length() > MAX_SEGMENT_M
+                || pts[anchor + 1..j]
+                    .iter()
+                    .any(|&q| chord.distance(q).0 > SIMPLIFY_TOLERANCE_M)
+            {
+                break;
+            }
+            best = j;
+        }
+        out.push(pts[best]);
+        anchor = best;
+    }
+    let mut s = vec![0.0];
+    for i in 1..out.len() {
+        let d = (out[i][0] - out[i - 1][0]).hypot(out[i][1] - out[i - 1][1]);
+        s.push(s[i - 1] + d);
+    }
+    Street { pts: out, s }
+}
+
+/// The track with straight streets of [`EXTEND_M`] added before its start and after its end
+/// (along the first and last directions), so the first and last frames look down a street
+/// rather than at an empty plain.
+fn extend_track(track: &[[f64; 2]]) -> Vec<[f64; 2]> {
+    fn direction(from: [f64; 2], mut pts: impl Iterator<Item = [f64; 2]>) -> Option<[f64; 2]> {
+        pts.find(|p| (p[0] - from[0]).hypot(p[1] - from[1]) > EXTEND_DIRECTION_M)
+            .map(|p| {
+                let l = (p[0] - from[0]).hypot(p[1] - from[1]);
+                [(from[0] - p[0]) / l, (from[1] - p[1]) / l]
+            })
+    }
+    let (Some(&first), Some(&last)) = (track.first(), track.last()) else {
+        return track.to_vec();
+    };
+    let n = EXTEND_M.ceil() as usize;
+    let mut out = Vec::with_capacity(track.len() + 2 * n);
+    if let Some(back) = direction(first, track.iter().copied()) {
+        for k in (1..=n).rev() {
+            let d = k as f64 * EXTEND_M / n as f64;
+            out.push([first[0] + d * back[0], first[1] + d * back[1]]);
+        }
+    }
+    out.extend_from_slice(track);
+    if let Some(ahead) = direction(last, track.iter().rev().copied()) {
+        for k in 1..=n {
+            let d = k as f64 * EXTEND_M / n as f64;
+            out.push([last[0] + d * ahead[0], last[1] + d * ahead[1]]);
+        }
+    }
+    out
 }
 
 /// A random material for a façade.
@@ -813,7 +934,11 @@ fn facade_material(rng: &mut ChaCha8Rng, tex: &TextureSet) -> Material {
     let floor = rng.random_range(2.9..3.8);
     let spacing = rng.random_range(2.0..4.2);
     Material {
-        kind: if windows { MatKind::Facade } else { MatKind::Plain },
+        kind: if windows {
+            MatKind::Facade
+        } else {
+            MatKind::Plain
+        },
         albedo: rng.random_range(0.35..0.85),
         contrast: rng.random_range(0.6..1.0),
         texture,
@@ -874,7 +999,7 @@ pub fn build_world(poses_w_c: &[Se3], seed: u64, tex: &TextureSet) -> Result<Wor
             [p.x, p.z]
         })
         .collect();
-    let (segments, streets) = build_streets(&track);
+    let (segments, streets) = build_streets(&extend_track(&track));
     let road_grid = Grid2::build(
         &segments.iter().map(Segment::bbox).collect::<Vec<_>>(),
         GRID_CELL_M,
@@ -944,7 +1069,6 @@ pub fn build_world(poses_w_c: &[Se3], seed: u64, tex: &TextureSet) -> Result<Wor
                 };
                 let setback = rng.random_range(SETBACK_RANGE_M.0..SETBACK_RANGE_M.1);
                 let material = facade_material(&mut rng, tex);
-                let roof_material = plain(0.3, 0.3, tex.grain, 5.0);
                 if big_gap {
                     let gap = rng.random_range(8.0..18.0);
                     // A fence along the gap.
@@ -961,7 +1085,13 @@ pub fn build_world(poses_w_c: &[Se3], seed: u64, tex: &TextureSet) -> Result<Wor
                             params: [rng.random_range(0.12..0.3), 0.0, 0.0, 0.0],
                             ..plain(rng.random_range(0.3..0.7), 0.5, tex.grain, 2.0)
                         };
-                        prims.push(upright(&f, 0.0, rng.random_range(1.0..1.8), Class::Fence, m));
+                        prims.push(upright(
+                            &f,
+                            0.0,
+                            rng.random_range(1.0..1.8),
+                            Class::Fence,
+                            m,
+                        ));
                         counts[5].1 += 1;
                     }
                     s += gap;
@@ -979,8 +1109,6 @@ pub fn build_world(poses_w_c: &[Se3], seed: u64, tex: &TextureSet) -> Result<Wor
                     if placer.fits(&f, BUILDING_CLEARANCE_M, 7.0) {
                         placer.occupy(f);
                         prims.push(upright(&f, 0.0, height, Class::Building, material));
-                        // A flat roof slab of another material (rarely seen, but closes the box).
-                        let _ = roof_material;
                         counts[0].1 += 1;
                         s += w + rng.random_range(0.3..4.0);
                         placed = true;
@@ -1018,7 +1146,13 @@ pub fn build_world(poses_w_c: &[Se3], seed: u64, tex: &TextureSet) -> Result<Wor
                         a: tan,
                         h: [0.18, 0.3],
                     };
-                    prims.push(upright(&head, h - 0.3, h - 0.1, Class::Pole, plain(0.8, 0.1, tex.grain, 1.0)));
+                    prims.push(upright(
+                        &head,
+                        h - 0.3,
+                        h - 0.1,
+                        Class::Pole,
+                        plain(0.8, 0.1, tex.grain, 1.0),
+                    ));
                     counts[2].1 += 1;
                 }
                 s += rng.random_range(18.0..32.0);
@@ -1076,7 +1210,13 @@ pub fn build_world(poses_w_c: &[Se3], seed: u64, tex: &TextureSet) -> Result<Wor
                     };
                     if placer.fits(&f, KERB_M, 2.5) && placer.fits(&crown, 0.0, 2.6) {
                         placer.occupy(f);
-                        prims.push(upright(&f, 0.0, trunk_h + 0.5, Class::Tree, plain(0.3, 0.7, tex.grain, 0.7)));
+                        prims.push(upright(
+                            &f,
+                            0.0,
+                            trunk_h + 0.5,
+                            Class::Tree,
+                            plain(0.3, 0.7, tex.grain, 0.7),
+                        ));
                         let leaves = Material {
                             offset: [rng.random_range(0.0..20.0), rng.random_range(0.0..20.0)],
                             ..plain(rng.random_range(0.3..0.5), 0.9, tex.leaves, 1.2)
@@ -1117,20 +1257,32 @@ pub fn build_world(poses_w_c: &[Se3], seed: u64, tex: &TextureSet) -> Result<Wor
                         };
                         let glass = Material {
                             kind: MatKind::Glass,
-                            ..plain(0.12, 0.5, tex.facades[rng.random_range(0..tex.facades.len())], 3.0)
+                            ..plain(
+                                0.12,
+                                0.5,
+                                tex.facades[rng.random_range(0..tex.facades.len())],
+                                3.0,
+                            )
                         };
-                        prims.push(upright(&cabin, 1.0, rng.random_range(1.4..1.6), Class::Car, glass));
-                        for (ax, az) in [(0.7, 1.0), (-0.7, 1.0), (0.7, -1.0), (-0.7, -1.0)] {
-                            let w = Footprint {
-                                c: [
-                                    body.c[0] + ax * body.h[0] * dir[0] - az * 0.72 * dir[1],
-                                    body.c[1] + ax * body.h[0] * dir[1] + az * 0.72 * dir[0],
-                                ],
-                                a: dir,
-                                h: [0.32, 0.12],
-                            };
-                            prims.push(upright(&w, 0.0, 0.62, Class::Car, plain(0.05, 0.2, tex.grain, 1.0)));
-                        }
+                        prims.push(upright(
+                            &cabin,
+                            1.0,
+                            rng.random_range(1.4..1.6),
+                            Class::Car,
+                            glass,
+                        ));
+                        // Wheels and shadowed underbody: one dark box, a little narrower.
+                        let under = Footprint {
+                            h: [body.h[0] * 0.8, body.h[1] - 0.05],
+                            ..body
+                        };
+                        prims.push(upright(
+                            &under,
+                            0.0,
+                            0.3,
+                            Class::Car,
+                            plain(0.05, 0.2, tex.grain, 1.0),
+                        ));
                         counts[1].1 += 1;
                     }
                     s += 2.0 * body.h[0] + rng.random_range(0.8..3.0);
@@ -1143,7 +1295,11 @@ pub fn build_world(poses_w_c: &[Se3], seed: u64, tex: &TextureSet) -> Result<Wor
             while s < length {
                 let (p, tan) = street.at(s);
                 let cyclist = rng.random_bool(0.3);
-                let lateral = if cyclist { 6.3 } else { rng.random_range(6.0..8.0) };
+                let lateral = if cyclist {
+                    6.3
+                } else {
+                    rng.random_range(6.0..8.0)
+                };
                 let f = Footprint {
                     c: offset(p, tan, side, lateral, 0.0),
                     a: tan,
@@ -1158,17 +1314,38 @@ pub fn build_world(poses_w_c: &[Se3], seed: u64, tex: &TextureSet) -> Result<Wor
                         0.8,
                     );
                     let (class, base) = if cyclist {
-                        let frame = Footprint { h: [0.85, 0.05], ..f };
-                        prims.push(upright(&frame, 0.05, 0.75, Class::Bicyclist, plain(0.2, 0.3, tex.grain, 1.0)));
+                        let frame = Footprint {
+                            h: [0.85, 0.05],
+                            ..f
+                        };
+                        prims.push(upright(
+                            &frame,
+                            0.05,
+                            0.75,
+                            Class::Bicyclist,
+                            plain(0.2, 0.3, tex.grain, 1.0),
+                        ));
                         counts[7].1 += 1;
                         (Class::Bicyclist, 0.75)
                     } else {
-                        let legs = Footprint { h: [0.15, 0.12], ..f };
-                        prims.push(upright(&legs, 0.0, 0.85, Class::Pedestrian, plain(0.15, 0.3, tex.grain, 1.0)));
+                        let legs = Footprint {
+                            h: [0.15, 0.12],
+                            ..f
+                        };
+                        prims.push(upright(
+                            &legs,
+                            0.0,
+                            0.85,
+                            Class::Pedestrian,
+                            plain(0.15, 0.3, tex.grain, 1.0),
+                        ));
                         counts[6].1 += 1;
                         (Class::Pedestrian, 0.85)
                     };
-                    let torso = Footprint { h: [0.2, 0.14], ..f };
+                    let torso = Footprint {
+                        h: [0.2, 0.14],
+                        ..f
+                    };
                     prims.push(upright(&torso, base, base + 0.65, class, cloth));
                     prims.push(Prim {
                         shape: Shape::Sphere {
@@ -1187,6 +1364,16 @@ pub fn build_world(poses_w_c: &[Se3], seed: u64, tex: &TextureSet) -> Result<Wor
     let bounds: Vec<[f64; 4]> = prims.iter().map(|p| p.bounds().0).collect();
     let max_height = prims.iter().map(|p| p.bounds().1).fold(0.0, f64::max);
     let prim_grid = Grid2::build(&bounds, GRID_CELL_M, 0.0);
+    let mut cell_top = vec![f64::NEG_INFINITY; prim_grid.nx * prim_grid.nz];
+    for j in 0..prim_grid.nz {
+        for i in 0..prim_grid.nx {
+            for &k in prim_grid.cell_items(i, j) {
+                let top = prims[k as usize].bounds().1;
+                let c = &mut cell_top[j * prim_grid.nx + i];
+                *c = c.max(top);
+            }
+        }
+    }
     let sun_az: f64 = rng.random_range(0.0..std::f64::consts::TAU);
     let el = SUN_ELEVATION_DEG.to_radians();
     let sun_g = Vec3::new(el.cos() * sun_az.cos(), el.sin(), el.cos() * sun_az.sin());
@@ -1198,6 +1385,7 @@ pub fn build_world(poses_w_c: &[Se3], seed: u64, tex: &TextureSet) -> Result<Wor
         prims,
         max_height,
         prim_grid,
+        cell_top,
         road_grid,
         object_counts: counts,
     })
@@ -1215,7 +1403,10 @@ mod tests {
         assert!(residual < 1e-5, "{residual}");
         // First camera stands 1.65 m above the origin of G, y up.
         let c0 = T_g_w.transform_point(&Vec3::zeros());
-        assert!((c0 - Vec3::new(0.0, CAMERA_HEIGHT_M, 0.0)).norm() < 1e-6, "{c0}");
+        assert!(
+            (c0 - Vec3::new(0.0, CAMERA_HEIGHT_M, 0.0)).norm() < 1e-6,
+            "{c0}"
+        );
         // Straight path: degenerate plane fit falls back to the camera axes.
         let poses = rebase_and_round(&procedural_poses(Preset::Straight, 300)).unwrap();
         let (T_g_w, _) = ground_frame(&poses).unwrap();
@@ -1228,9 +1419,12 @@ mod tests {
         let poses = rebase_and_round(&procedural_poses(Preset::Loop, 600)).unwrap();
         let tex = TextureSet::procedural(1);
         let world = build_world(&poses, 1, &tex).unwrap();
-        // The 600-frame drive is ≈ 540 m; the loop itself ≈ 499 m: the revisit is dropped.
+        // The 600-frame drive is ≈ 540 m, plus 2 × 80 m of street extended beyond its ends;
+        // the loop itself is ≈ 499 m. Revisits are dropped: the extension before the start
+        // lies on the loop's last straight except for the ≈ 24 m past its corner, and the end
+        // and its extension run along the first straight.
         let total: f64 = world.segments.iter().map(Segment::length).sum();
-        assert!(total > 490.0 && total < 505.0, "road length {total}");
+        assert!(total > 515.0 && total < 560.0, "road length {total}");
         assert!(world.object_counts[0].1 > 20, "{:?}", world.object_counts);
         // No primitive footprint comes within 1.5 m of a camera.
         for T in &poses {
@@ -1241,7 +1435,11 @@ mod tests {
                     let dx = (x0 - c.x).max(c.x - x1).max(0.0);
                     let dz = (z0 - c.z).max(c.z - z1).max(0.0);
                     // Axis-aligned bounds are conservative; only flag clear intrusions.
-                    assert!(dx.hypot(dz) > 0.5, "object at {:?} touches camera {c}", p.bounds());
+                    assert!(
+                        dx.hypot(dz) > 0.5,
+                        "object at {:?} touches camera {c}",
+                        p.bounds()
+                    );
                 }
             }
         }

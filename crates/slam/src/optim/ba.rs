@@ -22,7 +22,7 @@ use super::{linearize, residual, Measurement};
 use crate::{Result, SlamError};
 use faer::linalg::solvers::Solve;
 use faer::{Mat, Side};
-use nalgebra::{Matrix3, Matrix3x6, Matrix6, Matrix6x3, Vector3, Vector6};
+use nalgebra::{Matrix3, Matrix6, Matrix6x3, Vector3, Vector6};
 use rayon::prelude::*;
 use ssp_geometry::{Se3, StereoRig, Vec3};
 
@@ -33,6 +33,11 @@ const BEHIND_CAMERA_CHI2: f64 = 1e6;
 const MIN_LAMBDA: f64 = 1e-12;
 /// Largest damping; beyond it the problem is considered converged/stuck.
 const MAX_LAMBDA: f64 = 1e16;
+/// Smallest number of observations per rayon task when linearising.
+const OBS_PER_TASK: usize = 1024;
+/// Smallest number of points per rayon task in the Schur complement (each task owns a dense
+/// copy of the reduced system, so tasks must not be too small).
+const POINTS_PER_TASK: usize = 256;
 
 /// One observation of point `point` by pose `pose`.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -130,14 +135,17 @@ struct Normal {
     w: Vec<Matrix6x3<f64>>,
 }
 
-/// Observation indices grouped by point (CSR layout).
+/// Observation indices grouped by point (CSR layout), and the (observation, camera block)
+/// pairs of the active observations by free cameras, grouped the same way.
 struct PointIndex {
     offsets: Vec<usize>,
     obs: Vec<usize>,
+    free_offsets: Vec<usize>,
+    free: Vec<(usize, usize)>,
 }
 
 impl PointIndex {
-    fn new(n_points: usize, observations: &[BaObservation]) -> Self {
+    fn new(n_points: usize, observations: &[BaObservation], cam_block: &[usize]) -> Self {
         let mut counts = vec![0usize; n_points + 1];
         for o in observations {
             counts[o.point + 1] += 1;
@@ -151,10 +159,28 @@ impl PointIndex {
             obs[fill[o.point]] = k;
             fill[o.point] += 1;
         }
+        let mut free_offsets = Vec::with_capacity(n_points + 1);
+        let mut free = Vec::with_capacity(observations.len());
+        free_offsets.push(0);
+        for j in 0..n_points {
+            for &k in &obs[counts[j]..counts[j + 1]] {
+                let o = &observations[k];
+                if o.active && cam_block[o.pose] != usize::MAX {
+                    free.push((k, cam_block[o.pose]));
+                }
+            }
+            free_offsets.push(free.len());
+        }
         Self {
             offsets: counts,
             obs,
+            free_offsets,
+            free,
         }
+    }
+
+    fn free_of(&self, j: usize) -> &[(usize, usize)] {
+        &self.free[self.free_offsets[j]..self.free_offsets[j + 1]]
     }
 
     fn of(&self, j: usize) -> &[usize] {
@@ -189,8 +215,14 @@ impl BaProblem {
                 )));
             }
         }
-        if let Some(j) = self.points.iter().position(|p| !p.iter().all(|v| v.is_finite())) {
-            return Err(SlamError::InvalidProblem(format!("point {j} is not finite")));
+        if let Some(j) = self
+            .points
+            .iter()
+            .position(|p| !p.iter().all(|v| v.is_finite()))
+        {
+            return Err(SlamError::InvalidProblem(format!(
+                "point {j} is not finite"
+            )));
         }
         Ok(())
     }
@@ -210,19 +242,28 @@ impl BaProblem {
 
     /// Robust cost of the active observations at the given estimate.
     fn cost_at(&self, poses: &[Se3], points: &[Vec3]) -> f64 {
-        self.observations
-            .par_iter()
-            .filter(|o| o.active)
-            .map(|o| {
-                let s = residual(&self.rig, &poses[o.pose], &points[o.point], &o.measurement)
-                    .map_or(BEHIND_CAMERA_CHI2, |r| o.information * r.norm_squared());
-                if o.robust {
-                    o.measurement.huber().rho(s)
-                } else {
-                    s
-                }
+        // Per-chunk sums collected in order, then added sequentially (reproducible).
+        let partial: Vec<f64> = self
+            .observations
+            .par_chunks(OBS_PER_TASK)
+            .map(|chunk| {
+                chunk
+                    .iter()
+                    .filter(|o| o.active)
+                    .map(|o| {
+                        let s =
+                            residual(&self.rig, &poses[o.pose], &points[o.point], &o.measurement)
+                                .map_or(BEHIND_CAMERA_CHI2, |r| o.information * r.norm_squared());
+                        if o.robust {
+                            o.measurement.huber().rho(s)
+                        } else {
+                            s
+                        }
+                    })
+                    .sum::<f64>()
             })
-            .sum()
+            .collect();
+        partial.iter().sum()
     }
 
     /// Robust cost of the active observations.
@@ -244,7 +285,7 @@ pub fn bundle_adjust(problem: &mut BaProblem, options: &BaOptions) -> Result<BaR
             n_cams += 1;
         }
     }
-    let index = PointIndex::new(n_points, &problem.observations);
+    let index = PointIndex::new(n_points, &problem.observations, &cam_block);
     let mut cost = problem.cost();
     let initial_cost = cost;
     let mut report = BaReport {
@@ -272,7 +313,7 @@ pub fn bundle_adjust(problem: &mut BaProblem, options: &BaOptions) -> Result<BaR
         }
         let mut accepted = false;
         for _ in 0..options.max_rejections {
-            let step = solve_damped(&normal, &index, problem, &cam_block, n_cams, lambda);
+            let step = solve_damped(&normal, &index, n_cams, lambda);
             let Some((dc, dp)) = step else {
                 lambda *= nu;
                 nu *= 2.0;
@@ -287,12 +328,7 @@ pub fn bundle_adjust(problem: &mut BaProblem, options: &BaOptions) -> Result<BaR
                     c => T.retract_left(&dc[c]),
                 })
                 .collect();
-            let points: Vec<Vec3> = problem
-                .points
-                .iter()
-                .zip(&dp)
-                .map(|(p, d)| p + d)
-                .collect();
+            let points: Vec<Vec3> = problem.points.iter().zip(&dp).map(|(p, d)| p + d).collect();
             let new_cost = problem.cost_at(&poses, &points);
             // Predicted decrease of F = Σ rᵀΩr under the damped model: λ|δ|² − bᵀδ.
             let mut predicted = 0.0;
@@ -341,74 +377,67 @@ fn build_normal(
     n_cams: usize,
     index: &PointIndex,
 ) -> Normal {
-    let n_points = problem.points.len();
-    // Per point (in parallel): V_j, b_p,j, and for each of its observations W and the camera part.
-    struct PointPart {
-        v: Matrix3<f64>,
-        bp: Vector3<f64>,
-        cams: Vec<(usize, usize, Matrix6<f64>, Vector6<f64>, Matrix6x3<f64>)>,
-    }
-    let parts: Vec<PointPart> = (0..n_points)
+    let n_obs = problem.observations.len();
+    // Per observation (in parallel): its contributions to U, b_c, V, b_p and W.
+    let mut u_obs = vec![Matrix6::zeros(); n_obs];
+    let mut bc_obs = vec![Vector6::zeros(); n_obs];
+    let mut v_obs = vec![Matrix3::zeros(); n_obs];
+    let mut bp_obs = vec![Vector3::zeros(); n_obs];
+    let mut w = vec![Matrix6x3::zeros(); n_obs];
+    (
+        &mut u_obs[..],
+        &mut bc_obs[..],
+        &mut v_obs[..],
+        &mut bp_obs[..],
+        &mut w[..],
+        &problem.observations[..],
+    )
         .into_par_iter()
-        .map(|j| {
-            let mut part = PointPart {
-                v: Matrix3::zeros(),
-                bp: Vector3::zeros(),
-                cams: Vec::new(),
-            };
-            for &k in index.of(j) {
-                let o = &problem.observations[k];
-                if !o.active {
-                    continue;
-                }
-                let Some(lin) = linearize(
-                    &problem.rig,
-                    &problem.poses[o.pose],
-                    &problem.points[j],
-                    &o.measurement,
-                ) else {
-                    continue;
-                };
-                let s = o.information * lin.residual.norm_squared();
-                let w = if o.robust {
-                    o.measurement.huber().weight(s)
-                } else {
-                    1.0
-                } * o.information;
-                let wj_point: Matrix3<f64> = lin.j_point * w;
-                part.v += lin.j_point.transpose() * wj_point;
-                part.bp += wj_point.transpose() * lin.residual;
-                let c = cam_block[o.pose];
-                if c != usize::MAX {
-                    let jpt: Matrix6x3<f64> = lin.j_pose.transpose();
-                    let wjp: Matrix3x6<f64> = lin.j_pose * w;
-                    part.cams.push((
-                        k,
-                        c,
-                        jpt * wjp,
-                        wjp.transpose() * lin.residual,
-                        jpt * wj_point,
-                    ));
-                }
+        .with_min_len(OBS_PER_TASK)
+        .for_each(|(u, bc, v, bp, w, o)| {
+            if !o.active {
+                return;
             }
-            part
-        })
-        .collect();
+            let Some(lin) = linearize(
+                &problem.rig,
+                &problem.poses[o.pose],
+                &problem.points[o.point],
+                &o.measurement,
+            ) else {
+                return;
+            };
+            let s = o.information * lin.residual.norm_squared();
+            let weight = if o.robust {
+                o.measurement.huber().weight(s)
+            } else {
+                1.0
+            } * o.information;
+            let jpt_t: Matrix3<f64> = lin.j_point.transpose();
+            *v = (jpt_t * lin.j_point) * weight;
+            *bp = (jpt_t * lin.residual) * weight;
+            if cam_block[o.pose] != usize::MAX {
+                let jp_t: Matrix6x3<f64> = lin.j_pose.transpose();
+                *u = (jp_t * lin.j_pose) * weight;
+                *bc = (jp_t * lin.residual) * weight;
+                *w = (jp_t * lin.j_point) * weight;
+            }
+        });
     let mut normal = Normal {
         u: vec![Matrix6::zeros(); n_cams],
         bc: vec![Vector6::zeros(); n_cams],
-        v: Vec::with_capacity(n_points),
-        bp: Vec::with_capacity(n_points),
-        w: vec![Matrix6x3::zeros(); problem.observations.len()],
+        v: vec![Matrix3::zeros(); problem.points.len()],
+        bp: vec![Vector3::zeros(); problem.points.len()],
+        w,
     };
-    for part in parts {
-        normal.v.push(part.v);
-        normal.bp.push(part.bp);
-        for (k, c, u, b, w) in part.cams {
-            normal.u[c] += u;
-            normal.bc[c] += b;
-            normal.w[k] = w;
+    for (j, (v, bp)) in normal.v.iter_mut().zip(normal.bp.iter_mut()).enumerate() {
+        for &k in index.of(j) {
+            *v += v_obs[k];
+            *bp += bp_obs[k];
         }
+    }
+    for &(k, c) in &index.free {
+        normal.u[c] += u_obs[k];
+        normal.bc[c] += bc_obs[k];
     }
     normal
 }
@@ -418,8 +447,6 @@ fn build_normal(
 fn solve_damped(
     normal: &Normal,
     index: &PointIndex,
-    problem: &BaProblem,
-    cam_block: &[usize],
     n_cams: usize,
     lambda: f64,
 ) -> Option<(Vec<Vector6<f64>>, Vec<Vector3<f64>>)> {
@@ -435,27 +462,24 @@ fn solve_damped(
         })
         .collect::<Option<Vec<_>>>()?;
     // Reduced system, accumulated per thread into dense column-major buffers (lower triangle).
-    let free_obs = |j: usize| {
-        index.of(j).iter().copied().filter(|&k| {
-            let o = &problem.observations[k];
-            o.active && cam_block[o.pose] != usize::MAX
-        })
-    };
-    let (s_buf, rhs_buf) = (0..n_points)
-        .into_par_iter()
-        .fold(
-            || (vec![0.0; dim * dim], vec![0.0; dim]),
-            |(mut s, mut rhs), j| {
+    // Fixed chunks, summed in order afterwards: the result does not depend on rayon's
+    // scheduling (bitwise-reproducible runs).
+    let chunks: Vec<(Vec<f64>, Vec<f64>)> = (0..n_points)
+        .collect::<Vec<usize>>()
+        .par_chunks(POINTS_PER_TASK)
+        .map(|js| {
+            let mut s = vec![0.0; dim * dim];
+            let mut rhs = vec![0.0; dim];
+            for &j in js {
                 let vinv = &v_inv[j];
-                for a in free_obs(j) {
-                    let ca = cam_block[problem.observations[a].pose];
+                let pairs = index.free_of(j);
+                for &(a, ca) in pairs {
                     let y: Matrix6x3<f64> = normal.w[a] * vinv;
                     let r = y * normal.bp[j];
                     for (i, ri) in r.iter().enumerate() {
                         rhs[6 * ca + i] += ri;
                     }
-                    for b in free_obs(j) {
-                        let cb = cam_block[problem.observations[b].pose];
+                    for &(b, cb) in pairs {
                         if cb > ca {
                             continue;
                         }
@@ -468,17 +492,16 @@ fn solve_damped(
                         }
                     }
                 }
-                (s, rhs)
-            },
-        )
-        .reduce(
-            || (vec![0.0; dim * dim], vec![0.0; dim]),
-            |(mut s1, mut r1), (s2, r2)| {
-                s1.iter_mut().zip(&s2).for_each(|(a, b)| *a += b);
-                r1.iter_mut().zip(&r2).for_each(|(a, b)| *a += b);
-                (s1, r1)
-            },
-        );
+            }
+            (s, rhs)
+        })
+        .collect();
+    let mut s_buf = vec![0.0; dim * dim];
+    let mut rhs_buf = vec![0.0; dim];
+    for (s2, r2) in &chunks {
+        s_buf.iter_mut().zip(s2).for_each(|(a, b)| *a += b);
+        rhs_buf.iter_mut().zip(r2).for_each(|(a, b)| *a += b);
+    }
     let mut s = Mat::<f64>::from_fn(dim, dim, |r, c| s_buf[c * dim + r]);
     let mut rhs = Mat::<f64>::from_fn(dim, 1, |r, _| rhs_buf[r]);
     for c in 0..n_cams {
@@ -507,8 +530,7 @@ fn solve_damped(
         .into_par_iter()
         .map(|j| {
             let mut g = -normal.bp[j];
-            for a in free_obs(j) {
-                let ca = cam_block[problem.observations[a].pose];
+            for &(a, ca) in index.free_of(j) {
                 g -= normal.w[a].transpose() * dc[ca];
             }
             v_inv[j] * g
@@ -518,101 +540,14 @@ fn solve_damped(
 }
 
 #[cfg(test)]
-pub(crate) mod tests {
+mod tests {
     use super::*;
-    use rand::{Rng, SeedableRng};
-    use rand_chacha::ChaCha8Rng;
-    use ssp_geometry::{PinholeCamera, Vec2};
-
-    pub(crate) fn kitti_rig() -> StereoRig {
-        // KITTI 00-02 calibration as in ORB-SLAM2's KITTI00-02.yaml.
-        let cam = PinholeCamera::new(718.856, 718.856, 607.1928, 185.2157, 1241, 376).unwrap();
-        StereoRig::new(cam, 386.1448 / 718.856).unwrap()
-    }
-
-    /// A forward-moving camera looking at points spread ahead; returns ground truth and a
-    /// perturbed copy. `mono_every`: every n-th observation is monocular.
-    pub(crate) fn synthetic_problem(
-        seed: u64,
-        n_poses: usize,
-        n_points: usize,
-        pixel_noise: f64,
-    ) -> (BaProblem, BaProblem) {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let rig = kitti_rig();
-        let poses: Vec<Se3> = (0..n_poses)
-            .map(|i| {
-                // T_w_c: forward along z, slight yaw; T_c_w is its inverse.
-                let xi = Vector6::new(0.05 * i as f64, 0.0, 1.0 * i as f64, 0.0, 0.01 * i as f64, 0.0);
-                Se3::exp(&xi).inverse()
-            })
-            .collect();
-        let mut points = Vec::new();
-        let mut observations = Vec::new();
-        while points.len() < n_points {
-            let p = Vec3::new(
-                rng.random_range(-15.0..15.0),
-                rng.random_range(-3.0..2.0),
-                rng.random_range(6.0..60.0),
-            );
-            let mut obs = Vec::new();
-            for (i, T) in poses.iter().enumerate() {
-                let p_c = T.transform_point(&p);
-                let Some(s) = rig.project_stereo(&p_c) else { continue };
-                if !rig.left.contains(&Vec2::new(s.x, s.y), 1.0) || p_c.z < 2.0 {
-                    continue;
-                }
-                let octave = rng.random_range(0..4);
-                let info = 1.0 / 1.2_f64.powi(2 * octave);
-                let sigma = pixel_noise * 1.2_f64.powi(octave);
-                let n = Vec3::new(
-                    rng.random_range(-1.0..1.0),
-                    rng.random_range(-1.0..1.0),
-                    rng.random_range(-1.0..1.0),
-                ) * sigma;
-                let z = if (points.len() + i) % 3 == 0 {
-                    Measurement::Mono(Vec2::new(s.x + n.x, s.y + n.y))
-                } else {
-                    Measurement::Stereo(s + n)
-                };
-                obs.push(BaObservation::new(i, points.len(), z, info));
-            }
-            if obs.len() >= 2 {
-                observations.extend(obs);
-                points.push(p);
-            }
-        }
-        let mut pose_fixed = vec![false; n_poses];
-        pose_fixed[0] = true;
-        let truth = BaProblem {
-            rig,
-            poses,
-            pose_fixed,
-            points,
-            observations,
-        };
-        let mut perturbed = truth.clone();
-        for (i, T) in perturbed.poses.iter_mut().enumerate() {
-            if i > 0 {
-                let d = Vector6::from_fn(|k, _| {
-                    rng.random_range(-1.0..1.0) * if k < 3 { 0.1 } else { 0.01 }
-                });
-                *T = T.retract_left(&d);
-            }
-        }
-        for p in perturbed.points.iter_mut() {
-            *p += Vec3::new(
-                rng.random_range(-0.2..0.2),
-                rng.random_range(-0.2..0.2),
-                rng.random_range(-0.2..0.2),
-            );
-        }
-        (truth, perturbed)
-    }
+    use crate::optim::synthetic::{synthetic_problem, LOCAL_BA_MAX_TRACK};
+    use ssp_geometry::Vec2;
 
     #[test]
     fn recovers_perturbed_problem_without_noise() {
-        let (truth, mut problem) = synthetic_problem(7, 5, 300, 0.0);
+        let (truth, mut problem) = synthetic_problem(7, 5, 300, 0.0, 5);
         let before = problem.cost();
         let report = bundle_adjust(
             &mut problem,
@@ -637,19 +572,22 @@ pub(crate) mod tests {
 
     #[test]
     fn noisy_problem_converges_close_to_truth() {
-        let (truth, mut problem) = synthetic_problem(11, 6, 500, 0.5);
+        let (truth, mut problem) = synthetic_problem(11, 6, 500, 0.5, 6);
         let report = bundle_adjust(&mut problem, &BaOptions::default()).unwrap();
         assert!(report.final_cost < report.initial_cost * 1e-2, "{report:?}");
         for (a, b) in problem.poses.iter().zip(&truth.poses) {
             let e = (a.compose(&b.inverse())).log();
-            assert!(e.fixed_rows::<3>(0).norm() < 0.05, "translation error {e:?}");
+            assert!(
+                e.fixed_rows::<3>(0).norm() < 0.05,
+                "translation error {e:?}"
+            );
             assert!(e.fixed_rows::<3>(3).norm() < 2e-3, "rotation error {e:?}");
         }
     }
 
     #[test]
     fn huber_limits_the_influence_of_gross_outliers() {
-        let (truth, mut problem) = synthetic_problem(3, 4, 300, 0.0);
+        let (truth, mut problem) = synthetic_problem(3, 4, 300, 0.0, 4);
         problem.poses = truth.poses.clone();
         problem.points = truth.points.clone();
         // Corrupt 5 % of the observations by 40 pixels.
@@ -663,11 +601,16 @@ pub(crate) mod tests {
         assert!(report.final_cost <= report.initial_cost);
         for (a, b) in problem.poses.iter().zip(&truth.poses) {
             let e = (a.compose(&b.inverse())).log();
-            assert!(e.fixed_rows::<3>(0).norm() < 0.05, "translation error {e:?}");
+            assert!(
+                e.fixed_rows::<3>(0).norm() < 0.05,
+                "translation error {e:?}"
+            );
         }
         // The outliers stand out by χ².
         let n_out = (0..problem.observations.len())
-            .filter(|&k| problem.chi2(k).unwrap() > problem.observations[k].measurement.chi2_threshold())
+            .filter(|&k| {
+                problem.chi2(k).unwrap() > problem.observations[k].measurement.chi2_threshold()
+            })
             .count();
         let expected = problem.observations.len().div_ceil(20);
         assert!(n_out >= expected, "{n_out} flagged, {expected} corrupted");
@@ -675,7 +618,7 @@ pub(crate) mod tests {
 
     #[test]
     fn bad_indices_are_rejected() {
-        let (_, mut problem) = synthetic_problem(1, 2, 10, 0.0);
+        let (_, mut problem) = synthetic_problem(1, 2, 10, 0.0, 2);
         problem.observations[0].point = 999;
         assert!(matches!(
             bundle_adjust(&mut problem, &BaOptions::default()),
@@ -688,7 +631,7 @@ pub(crate) mod tests {
     #[test]
     #[ignore]
     fn local_ba_timing() {
-        let (_, problem) = synthetic_problem(5, 10, 3000, 1.0);
+        let (_, problem) = synthetic_problem(5, 10, 3000, 1.0, LOCAL_BA_MAX_TRACK);
         let n_obs = problem.observations.len();
         let runs = 10;
         let mut times = Vec::new();
@@ -700,6 +643,33 @@ pub(crate) mod tests {
             assert!(report.final_cost < report.initial_cost);
         }
         times.sort_by(f64::total_cmp);
+        {
+            let mut p = problem.clone();
+            let report = bundle_adjust(&mut p, &BaOptions::default()).unwrap();
+            println!("{report:?}");
+            let mut cam_block = vec![usize::MAX; p.poses.len()];
+            let mut n = 0;
+            for (i, f) in p.pose_fixed.iter().enumerate() {
+                if !f {
+                    cam_block[i] = n;
+                    n += 1;
+                }
+            }
+            let index = PointIndex::new(p.points.len(), &p.observations, &cam_block);
+            let t0 = std::time::Instant::now();
+            let normal = build_normal(&p, &cam_block, n, &index);
+            let t1 = std::time::Instant::now();
+            let _ = solve_damped(&normal, &index, n, 1e-3);
+            let t2 = std::time::Instant::now();
+            let _ = p.cost();
+            let t3 = std::time::Instant::now();
+            println!(
+                "build {:.2} ms, solve {:.2} ms, cost {:.2} ms",
+                (t1 - t0).as_secs_f64() * 1e3,
+                (t2 - t1).as_secs_f64() * 1e3,
+                (t3 - t2).as_secs_f64() * 1e3
+            );
+        }
         println!(
             "local BA: 10 keyframes, {} points, {n_obs} observations, 10 LM iterations: median {:.2} ms (min {:.2}, max {:.2})",
             problem.points.len(),

@@ -17,6 +17,7 @@
 pub mod ba;
 pub mod pose;
 pub mod robust;
+pub mod synthetic;
 
 pub use ba::{bundle_adjust, BaObservation, BaOptions, BaProblem, BaReport};
 pub use pose::{optimize_pose, PoseObservation, PoseOptOptions, PoseOptResult};

@@ -137,7 +137,7 @@ pub fn optimize_pose(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::optim::ba::tests::kitti_rig;
+    use crate::optim::synthetic::kitti_rig;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
     use ssp_geometry::Vec2;
@@ -156,12 +156,18 @@ mod tests {
                 rng.random_range(5.0..50.0),
             );
             let p_c = truth.transform_point(&p_w);
-            let Some(s) = rig.project_stereo(&p_c) else { continue };
+            let Some(s) = rig.project_stereo(&p_c) else {
+                continue;
+            };
             if !rig.left.contains(&Vec2::new(s.x, s.y), 0.0) {
                 continue;
             }
             let bad = obs.len() % 10 == 0;
-            let off = if bad { 30.0 } else { rng.random_range(-0.5..0.5) };
+            let off = if bad {
+                30.0
+            } else {
+                rng.random_range(-0.5..0.5)
+            };
             let measurement = if obs.len() % 2 == 0 {
                 Measurement::Stereo(s + Vec3::new(off, -off, off))
             } else {
@@ -177,7 +183,10 @@ mod tests {
         let start = truth.retract_left(&Vector6::new(0.3, 0.1, -0.4, 0.02, -0.02, 0.01));
         let res = optimize_pose(&rig, &start, &obs, &PoseOptOptions::default());
         let e = res.T_c_w.compose(&truth.inverse()).log();
-        assert!(e.fixed_rows::<3>(0).norm() < 0.02, "translation error {e:?}");
+        assert!(
+            e.fixed_rows::<3>(0).norm() < 0.02,
+            "translation error {e:?}"
+        );
         assert!(e.fixed_rows::<3>(3).norm() < 1e-3, "rotation error {e:?}");
         assert_eq!(res.inliers.len(), obs.len());
         for (k, (&inl, &bad)) in res.inliers.iter().zip(&corrupted).enumerate() {

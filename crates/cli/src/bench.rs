@@ -1,0 +1,314 @@
+//! `ssp bench extract`: SuperPoint speed at 480x640 and 1241x376, network and post-processing
+//! timed separately, for each requested precision; agreement of reduced precision with f32
+//! (fraction of keypoints within 1 px, median descriptor cosine); achieved GFLOP/s of the network
+//! (FLOPs counted analytically, `2 Cin Cout k^2 Hout Wout` per convolution) against the GFLOP/s of
+//! a large matrix multiply on the same threads; and, with `--python`, the same network in
+//! PyTorch from `benches/superpoint_torch_bench.py` in the same run.
+//!
+//! Figures are medians over `--iters` runs after `--warmup` runs.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Subcommand};
+use ssp_features::postprocess::PostConfig;
+use ssp_features::superpoint::{Precision, SuperPointExtractor};
+use ssp_features::{Arch, Descriptors, Features, GrayImage};
+
+use crate::extract::ExtractorArgs;
+
+/// Keypoint budget of the post-processing timing the issue asks for.
+const POST_TOP_K: usize = 1000;
+/// Side of the square matrices of the reference matmul.
+const MATMUL_N: i64 = 2048;
+/// Default test images (project-root relative): a 640x480 photo and a 1241x376 KITTI-size frame.
+const DEFAULT_IMAGES: [&str; 2] = [
+    "../shared/data/weights/superpoint_v1/dog_color.jpg",
+    "../shared/data/stereo/slambook2_kitti_like/left.png",
+];
+/// Benchmark sizes (width, height).
+const SIZES: [(u32, u32); 2] = [(640, 480), (1241, 376)];
+
+/// `ssp bench` subcommands.
+#[derive(Debug, Subcommand)]
+pub enum BenchCommand {
+    /// Time the SuperPoint extractor.
+    Extract(BenchExtractArgs),
+}
+
+/// Arguments of `ssp bench extract`.
+#[derive(Debug, Args)]
+pub struct BenchExtractArgs {
+    #[command(flatten)]
+    pub extractor: ExtractorArgs,
+    /// Precisions to time, comma-separated (f32, bf16, f16).
+    #[arg(long, value_delimiter = ',', default_value = "f32,bf16")]
+    pub precisions: Vec<String>,
+    /// Timed runs per case.
+    #[arg(long, default_value_t = 10)]
+    pub iters: usize,
+    /// Untimed warm-up runs per case.
+    #[arg(long, default_value_t = 2)]
+    pub warmup: usize,
+    /// Python interpreter with torch: also run benches/superpoint_torch_bench.py.
+    #[arg(long)]
+    pub python: Option<PathBuf>,
+    /// Print one JSON object.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Runs `ssp bench`.
+pub fn run(cmd: BenchCommand) -> Result<()> {
+    match cmd {
+        BenchCommand::Extract(a) => extract(a),
+    }
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn load_resized(path: &Path, w: u32, h: u32) -> Result<GrayImage> {
+    let img = image::open(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let img = if (img.width(), img.height()) == (w, h) {
+        img
+    } else {
+        img.resize_exact(w, h, image::imageops::FilterType::Triangle)
+    };
+    let rgb = img.to_rgb8();
+    Ok(GrayImage::from_rgb8(w as usize, h as usize, rgb.as_raw())?)
+}
+
+/// Network FLOPs (multiply-adds count 2) of `arch` on a padded `w8 x h8` input.
+pub fn network_flops(arch: Arch, w8: usize, h8: usize) -> f64 {
+    arch.parameters(0)
+        .iter()
+        .filter(|(n, s)| n.ends_with(".weight") && s.len() == 4)
+        .map(|(n, s)| {
+            let scale = if n.starts_with("conv1") || n.starts_with("enc1") {
+                1
+            } else if n.starts_with("conv2") || n.starts_with("enc2") {
+                2
+            } else if n.starts_with("conv3") || n.starts_with("enc3") {
+                4
+            } else {
+                8
+            };
+            let pixels = (w8 / scale) * (h8 / scale);
+            2.0 * (s[0] * s[1] * s[2] * s[3]) as f64 * pixels as f64
+        })
+        .sum()
+}
+
+fn matmul_gflops(kind: tch::Kind, iters: usize) -> f64 {
+    let opts = (kind, tch::Device::Cpu);
+    let a = tch::Tensor::randn([MATMUL_N, MATMUL_N], opts);
+    let b = tch::Tensor::randn([MATMUL_N, MATMUL_N], opts);
+    let _ = a.matmul(&b);
+    let mut t = Vec::new();
+    for _ in 0..iters.max(3) {
+        let t0 = Instant::now();
+        let c = a.matmul(&b);
+        let _ = c.sum(kind);
+        t.push(t0.elapsed().as_secs_f64());
+    }
+    2.0 * (MATMUL_N as f64).powi(3) / median(&mut t) / 1e9
+}
+
+/// (fraction of reference keypoints with a keypoint within 1 px, median descriptor cosine there).
+fn agreement(reference: &Features, other: &Features) -> (f64, f64) {
+    let (Descriptors::Float { dim, data: dr }, Descriptors::Float { data: d2, .. }) =
+        (&reference.descriptors, &other.descriptors)
+    else {
+        return (0.0, 0.0);
+    };
+    let mut found = 0usize;
+    let mut cos = Vec::new();
+    for (i, k) in reference.keypoints.iter().enumerate() {
+        let best = other
+            .keypoints
+            .iter()
+            .enumerate()
+            .map(|(j, o)| (j, (o.x - k.x).hypot(o.y - k.y)))
+            .min_by(|a, b| a.1.total_cmp(&b.1));
+        if let Some((j, d)) = best {
+            if d <= 1.0 {
+                found += 1;
+                let c: f32 = dr[i * dim..(i + 1) * dim]
+                    .iter()
+                    .zip(&d2[j * dim..(j + 1) * dim])
+                    .map(|(a, b)| a * b)
+                    .sum();
+                cos.push(f64::from(c));
+            }
+        }
+    }
+    let med = if cos.is_empty() {
+        0.0
+    } else {
+        median(&mut cos)
+    };
+    (found as f64 / reference.keypoints.len().max(1) as f64, med)
+}
+
+fn extract(a: BenchExtractArgs) -> Result<()> {
+    if a.iters == 0 {
+        bail!("--iters must be at least 1");
+    }
+    let Some(arch) = a.extractor.sp_arch() else {
+        bail!("ssp bench extract times the SuperPoint networks (sp-v1, sp, ssp)");
+    };
+    let threads = a
+        .extractor
+        .threads
+        .unwrap_or_else(|| tch::get_num_threads().max(1) as usize);
+    tch::set_num_threads(threads as i32);
+    let mut rows = Vec::new();
+    let mut reference: Vec<Option<Features>> = vec![None; SIZES.len()];
+    for p in &a.precisions {
+        let precision = Precision::parse(p)?;
+        let mut args = a.extractor.clone();
+        args.precision = p.clone();
+        args.threads = Some(threads);
+        let ex: SuperPointExtractor = args.superpoint()?;
+        let mut ex_post = args.superpoint()?;
+        ex_post.set_post(PostConfig {
+            top_k: Some(POST_TOP_K),
+            ..args.post()
+        })?;
+        for (si, &(w, h)) in SIZES.iter().enumerate() {
+            let img = load_resized(Path::new(DEFAULT_IMAGES[si]), w, h)?;
+            for _ in 0..a.warmup {
+                let raw = ex.forward_raw(&img)?;
+                ex.finish(raw, img.width(), img.height())?;
+            }
+            let (mut net_t, mut post_t, mut post1k_t) = (Vec::new(), Vec::new(), Vec::new());
+            let mut last = None;
+            let mut n1k = 0;
+            for _ in 0..a.iters {
+                let raw = ex.forward_raw(&img)?;
+                net_t.push(raw.network_seconds);
+                let t0 = Instant::now();
+                let f = ex.finish(raw.clone(), img.width(), img.height())?;
+                post_t.push(t0.elapsed().as_secs_f64());
+                let t1 = Instant::now();
+                let f1k = ex_post.finish(raw, img.width(), img.height())?;
+                post1k_t.push(t1.elapsed().as_secs_f64());
+                n1k = f1k.len();
+                last = Some(f);
+            }
+            let Some(f) = last else { continue };
+            let (w8, h8) = ssp_features::postprocess::padded_size(w as usize, h as usize);
+            let flops = network_flops(arch, w8, h8);
+            let net_ms = 1e3 * median(&mut net_t);
+            let (within, cosine) = match (&reference[si], precision) {
+                (Some(r), p) if p != Precision::F32 => agreement(r, &f),
+                _ => (1.0, 1.0),
+            };
+            rows.push(serde_json::json!({
+                "impl": "rust-tch",
+                "precision": p,
+                "width": w,
+                "height": h,
+                "threads": threads,
+                "network_ms": net_ms,
+                "post_ms": 1e3 * median(&mut post_t),
+                "post_1000_ms": 1e3 * median(&mut post1k_t),
+                "post_1000_keypoints": n1k,
+                "keypoints": f.len(),
+                "gflop": flops / 1e9,
+                "gflops_per_s": flops / 1e9 / (net_ms / 1e3),
+                "within_1px_of_f32": within,
+                "median_cosine_to_f32": cosine,
+            }));
+            if precision == Precision::F32 {
+                reference[si] = Some(f);
+            }
+        }
+    }
+    let mm32 = matmul_gflops(tch::Kind::Float, a.iters);
+    let mm16 = matmul_gflops(tch::Kind::BFloat16, a.iters);
+    let python = match &a.python {
+        Some(py) => Some(run_python(py, &a, threads)?),
+        None => None,
+    };
+    let out = serde_json::json!({
+        "arch": arch.name(),
+        "threads": threads,
+        "matmul_2048_gflops_f32": mm32,
+        "matmul_2048_gflops_bf16": mm16,
+        "rust": rows,
+        "python": python,
+    });
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&out)?);
+        return Ok(());
+    }
+    println!(
+        "{} on {threads} threads; matmul {MATMUL_N}^3: {mm32:.1} GFLOP/s f32, {mm16:.1} GFLOP/s bf16",
+        arch.name()
+    );
+    println!(
+        "{:<10} {:<5} {:>10} {:>8} {:>8} {:>9} {:>6} {:>8} {:>7} {:>7}",
+        "impl", "prec", "size", "net ms", "post ms", "post1k ms", "kps", "GFLOP/s", "<=1px", "cos"
+    );
+    let print = |r: &serde_json::Value| {
+        let f = |k: &str| r[k].as_f64().unwrap_or(f64::NAN);
+        println!(
+            "{:<10} {:<5} {:>10} {:>8.1} {:>8.2} {:>9.2} {:>6} {:>8.1} {:>7.3} {:>7.4}",
+            r["impl"].as_str().unwrap_or("?"),
+            r["precision"].as_str().unwrap_or("?"),
+            format!("{}x{}", r["width"], r["height"]),
+            f("network_ms"),
+            f("post_ms"),
+            f("post_1000_ms"),
+            r["keypoints"],
+            f("gflops_per_s"),
+            f("within_1px_of_f32"),
+            f("median_cosine_to_f32"),
+        );
+    };
+    rows.iter().for_each(print);
+    if let Some(serde_json::Value::Array(py)) = out.get("python").map(|p| &p["rows"]) {
+        py.iter().for_each(print);
+    }
+    Ok(())
+}
+
+/// Runs the PyTorch side of the comparison and returns its JSON.
+fn run_python(py: &Path, a: &BenchExtractArgs, threads: usize) -> Result<serde_json::Value> {
+    let weights = match &a.extractor.weights {
+        Some(p) => p.clone(),
+        None => PathBuf::from(crate::extract::DEFAULT_SP_V1_WEIGHTS),
+    };
+    let script =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../benches/superpoint_torch_bench.py");
+    let out = Command::new(py)
+        .arg(&script)
+        .arg("--weights")
+        .arg(&weights)
+        .arg("--threads")
+        .arg(threads.to_string())
+        .arg("--iters")
+        .arg(a.iters.to_string())
+        .arg("--warmup")
+        .arg(a.warmup.to_string())
+        .arg("--precisions")
+        .arg(a.precisions.join(","))
+        .arg("--images")
+        .arg(DEFAULT_IMAGES.join(","))
+        .output()
+        .with_context(|| format!("cannot run {} {}", py.display(), script.display()))?;
+    if !out.status.success() {
+        bail!(
+            "{} failed: {}",
+            script.display(),
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    serde_json::from_slice(&out.stdout).context("the Python benchmark printed no JSON")
+}

@@ -1,0 +1,177 @@
+//! `ssp synth`: render a synthetic KITTI-format stereo sequence with ground truth.
+//!
+//! Thin wrapper over [`ssp_datasets::synth::generate`]: resolves the default data folders
+//! (`../shared/data/...` relative to the project root), shows a progress bar and prints the
+//! rendering speed (stereo frames per second, including PNG writing).
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use ssp_datasets::synth::{self, PathSource, Preset, SynthOptions, TextureSource};
+use std::path::PathBuf;
+
+/// Arguments of `ssp synth`.
+#[derive(Debug, Args)]
+pub struct SynthArgs {
+    /// Built-in camera path: loop, kitti00, straight, eight, tiny.
+    #[arg(long, conflicts_with = "path", required_unless_present = "path")]
+    preset: Option<String>,
+    /// A KITTI poses file to drive along (camera poses, y down, z forward).
+    #[arg(long)]
+    path: Option<PathBuf>,
+    /// Dataset root: writes ROOT/sequences/NN/ and ROOT/poses/NN.txt.
+    #[arg(long)]
+    out: PathBuf,
+    /// Sequence number (two digits, 00..99).
+    #[arg(long)]
+    seq: String,
+    /// Number of frames (default: the preset's, or every pose of the file from --start).
+    #[arg(long)]
+    frames: Option<usize>,
+    /// First pose of the path.
+    #[arg(long, default_value_t = 0)]
+    start: usize,
+    /// Take every S-th pose.
+    #[arg(long, default_value_t = 1)]
+    stride: usize,
+    /// Seed of the world, the noise and the exposure walk.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Image width (default 1241, 620 for tiny); intrinsics scale with it.
+    #[arg(long)]
+    width: Option<u32>,
+    /// Image height (default 376, 188 for tiny).
+    #[arg(long)]
+    height: Option<u32>,
+    /// Faults, e.g. "black:10,frozen:20-22,drop:30-40" (path frame numbers).
+    #[arg(long)]
+    faults: Option<String>,
+    /// Folder of photographs for the textures [default: <project>/../shared/data/photos].
+    #[arg(long)]
+    photos: Option<PathBuf>,
+    /// Use procedural noise textures instead of photographs.
+    #[arg(long, conflicts_with = "photos")]
+    procedural_textures: bool,
+    /// Poses file of the kitti00 preset [default: <project>/../shared/data/kitti/poses/00.txt].
+    #[arg(long)]
+    kitti_poses: Option<PathBuf>,
+    /// Sensor noise, standard deviation in grey levels.
+    #[arg(long, default_value_t = 1.0)]
+    noise: f32,
+    /// Exposure changes: random-walk step of the log gain per frame (0 = constant).
+    #[arg(long, default_value_t = 0.0)]
+    exposure_sigma: f64,
+    /// Motion blur: odd number of sub-frame renders (1 = off).
+    #[arg(long, default_value_t = 1)]
+    motion_blur: usize,
+    /// Shutter time as a fraction of the frame interval (with --motion-blur).
+    #[arg(long, default_value_t = 0.3)]
+    shutter: f64,
+    /// Turn off the sub-sampling of geometric edges.
+    #[arg(long)]
+    no_edge_aa: bool,
+    /// Also write synth_frame.png and synth_semantic.png (coloured) of frame --preview-frame
+    /// into this folder.
+    #[arg(long)]
+    preview: Option<PathBuf>,
+    /// Frame of the preview.
+    #[arg(long, default_value_t = 0)]
+    preview_frame: usize,
+}
+
+/// The shared data folder: `<project root>/../shared/data`.
+fn shared_data() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data")
+}
+
+/// Runs `ssp synth`.
+pub fn run(args: SynthArgs, quiet: bool) -> Result<()> {
+    let seq: u32 = match args.seq.parse() {
+        Ok(v) if v <= 99 => v,
+        _ => bail!("--seq '{}' is not a sequence number 00..99", args.seq),
+    };
+    let source = match (&args.preset, &args.path) {
+        (Some(name), None) => PathSource::Preset(Preset::from_name(name).with_context(|| {
+            format!(
+                "unknown preset '{name}' (known: {})",
+                Preset::NAMES.join(", ")
+            )
+        })?),
+        (None, Some(p)) => PathSource::PosesFile(p.clone()),
+        _ => bail!("give exactly one of --preset and --path"),
+    };
+    let textures = if args.procedural_textures {
+        TextureSource::Procedural
+    } else {
+        let dir = args
+            .photos
+            .clone()
+            .unwrap_or_else(|| shared_data().join("photos"));
+        if !dir.is_dir() {
+            bail!(
+                "photo folder {} is missing: give --photos DIR, or --procedural-textures for \
+                 noise textures",
+                dir.display()
+            );
+        }
+        TextureSource::Photos(dir)
+    };
+    let mut opt = SynthOptions::new(source, args.out.clone(), seq, textures);
+    opt.kitti00_poses = args
+        .kitti_poses
+        .clone()
+        .unwrap_or_else(|| shared_data().join("kitti/poses/00.txt"));
+    opt.frames = args.frames;
+    opt.start = args.start;
+    opt.stride = args.stride;
+    opt.seed = args.seed;
+    opt.width = args.width;
+    opt.height = args.height;
+    opt.faults = match &args.faults {
+        Some(spec) => synth::parse_faults(spec)?,
+        None => Vec::new(),
+    };
+    opt.noise_sigma = args.noise;
+    opt.exposure_sigma = args.exposure_sigma;
+    opt.motion_blur = args.motion_blur;
+    opt.shutter = args.shutter;
+    opt.aa_edges = !args.no_edge_aa;
+
+    let bar = if quiet {
+        ProgressBar::hidden()
+    } else {
+        let bar = ProgressBar::new(0);
+        bar.set_style(
+            ProgressStyle::with_template(
+                "{msg} [{bar:40}] {pos}/{len} frames ({per_sec}, eta {eta})",
+            )
+            .context("progress bar template")?
+            .progress_chars("=> "),
+        );
+        bar.set_message("rendering");
+        bar
+    };
+    let summary = synth::generate(&opt, &|done, total| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
+        true
+    })
+    .with_context(|| format!("ssp synth into {}", args.out.display()))?;
+    bar.finish_and_clear();
+    println!(
+        "wrote {} stereo frames {}x{} ({} primitives) to {} and {} in {:.2} s: {:.1} stereo frames/s",
+        summary.frames_written,
+        summary.width,
+        summary.height,
+        summary.primitives,
+        summary.sequence_dir.display(),
+        summary.poses_file.display(),
+        summary.seconds,
+        summary.frames_written as f64 / summary.seconds.max(1e-9)
+    );
+    if let Some(dir) = &args.preview {
+        let (a, b) = synth::write_preview(&summary.sequence_dir, args.preview_frame, dir)?;
+        println!("preview: {} {}", a.display(), b.display());
+    }
+    Ok(())
+}

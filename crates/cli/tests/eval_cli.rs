@@ -1,0 +1,401 @@
+//! End-to-end tests of `ssp eval` on the shared real data: the CLI contract of issue 3 (flags,
+//! JSON keys), agreement with evo / scipy, and clear errors on bad input.
+
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn data() -> Option<PathBuf> {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data");
+    if p.exists() {
+        Some(p)
+    } else {
+        eprintln!("skipping: {} is missing", p.display());
+        None
+    }
+}
+
+fn ssp(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_ssp"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+fn json_ok(args: &[&str]) -> Value {
+    let out = ssp(args);
+    assert!(
+        out.status.success(),
+        "{args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+fn close(v: &Value, key: &str, want: f64) {
+    let got = v[key]
+        .as_f64()
+        .unwrap_or_else(|| panic!("missing {key} in {v}"));
+    assert!(
+        (got - want).abs() <= 1e-6 * want.abs().max(1e-9),
+        "{key}: {got} vs {want}"
+    );
+}
+
+fn keys(v: &Value) -> Vec<String> {
+    let mut k: Vec<String> = v.as_object().unwrap().keys().cloned().collect();
+    k.sort();
+    k
+}
+
+/// Fails with a non-zero exit, nothing on stdout, and a message containing `needle`.
+fn fails_with(args: &[&str], needle: &str) {
+    let out = ssp(args);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{args:?} should fail");
+    assert!(
+        out.stdout.is_empty(),
+        "{args:?} printed {:?}",
+        String::from_utf8_lossy(&out.stdout)
+    );
+    assert!(err.contains(needle), "{args:?}: '{needle}' not in: {err}");
+    assert!(!err.contains("panicked"), "{err}");
+}
+
+#[test]
+fn ape_json_matches_evo_reference() {
+    let Some(d) = data() else { return };
+    let (gt, est) = (
+        d.join("evo/KITTI_00_gt.txt"),
+        d.join("evo/KITTI_00_ORB.txt"),
+    );
+    // evo_ape kitti KITTI_00_gt.txt KITTI_00_ORB.txt -as (REFERENCE.md; full precision from
+    // evo's --save_results stats.json)
+    let v = json_ok(&["eval", "ape", s(&gt), s(&est), "--align", "sim3", "--json"]);
+    assert_eq!(
+        keys(&v),
+        ["max", "mean", "median", "min", "n", "rmse", "scale", "sse", "std"]
+    );
+    close(&v, "rmse", 0.937709073611404);
+    close(&v, "mean", 0.8726926319693136);
+    close(&v, "median", 0.8446910134863976);
+    close(&v, "std", 0.3430829008266512);
+    close(&v, "min", 0.17951466687995615);
+    close(&v, "max", 2.693499863613383);
+    close(&v, "sse", 3992.8936108752687);
+    close(&v, "scale", 1.0046980764526638);
+    assert_eq!(v["n"], 4541);
+    // evo_ape tum freiburg1_xyz-groundtruth.txt freiburg1_xyz-rgbdslam.txt -a (timestamp association)
+    let v = json_ok(&[
+        "eval",
+        "ape",
+        s(&d.join("evo/freiburg1_xyz-groundtruth.txt")),
+        s(&d.join("evo/freiburg1_xyz-rgbdslam.txt")),
+        "--align",
+        "se3",
+        "--json",
+    ]);
+    close(&v, "rmse", 0.013470088849733695);
+    assert_eq!(v["n"], 785);
+    close(&v, "scale", 1.0);
+}
+
+#[test]
+fn rpe_json_matches_evo_reference() {
+    let Some(d) = data() else { return };
+    let (gt, est) = (
+        d.join("evo/KITTI_00_gt.txt"),
+        d.join("evo/KITTI_00_ORB.txt"),
+    );
+    // evo_rpe kitti KITTI_00_gt.txt KITTI_00_ORB.txt --delta 1 --delta_unit f -r angle_deg
+    let v = json_ok(&[
+        "eval",
+        "rpe",
+        s(&gt),
+        s(&est),
+        "--delta",
+        "1",
+        "--unit",
+        "frames",
+        "--relation",
+        "angle_deg",
+        "--json",
+    ]);
+    close(&v, "rmse", 0.11497352125979227);
+    close(&v, "max", 2.196615406942412);
+    assert_eq!(v["n"], 4540);
+    // evo_rpe kitti KITTI_00_gt.txt KITTI_00_SPTAM.txt --delta 100 --delta_unit m --all_pairs
+    let v = json_ok(&[
+        "eval",
+        "rpe",
+        s(&gt),
+        s(&d.join("evo/KITTI_00_SPTAM.txt")),
+        "--delta",
+        "100",
+        "--unit",
+        "meters",
+        "--all-pairs",
+        "--json",
+    ]);
+    close(&v, "rmse", 2.714585998251639);
+    assert_eq!(v["n"], 4457);
+}
+
+#[test]
+fn kitti_json() {
+    let Some(d) = data() else { return };
+    let v = json_ok(&[
+        "eval",
+        "kitti",
+        s(&d.join("evo/KITTI_00_gt.txt")),
+        s(&d.join("evo/KITTI_00_ORB.txt")),
+        "--json",
+    ]);
+    assert_eq!(keys(&v), ["r_rel", "t_rel"]);
+    // Independent numpy transcription of the KITTI devkit (see crates/eval/tests/kitti_devkit.rs).
+    close(&v, "t_rel", 0.699728663858329);
+    close(&v, "r_rel", 0.2533302348329912);
+}
+
+/// The Semantic SuperPoint paper's runs: reference values from evo 1.38.1 + scipy 1.17.1
+/// (GT sampled at each keyframe's `times.txt` frame, `PosePath3D.align(correct_scale=True)`,
+/// `APE(translation_part)` mean per run; `np.mean`/`np.std` across runs;
+/// `scipy.stats.kruskal(sp_runs, ssp_runs)`).
+#[test]
+fn compare_reproduces_paper_runs() {
+    let Some(d) = data() else { return };
+    for (seq, sp, ssp_, p) in [
+        (
+            "00",
+            (6.767073705738154, 1.1126716710481095),
+            (6.651131376609934, 0.6149598711653284),
+            0.7053513720635086,
+        ),
+        (
+            "06",
+            (11.95283363282575, 0.9398350393038337),
+            (11.832666487725799, 0.41562551755296845),
+            0.40567889528505463,
+        ),
+    ] {
+        let gt = d.join(format!("kitti/poses/{seq}.txt"));
+        let times = d.join(format!("kitti/poses/{seq}_times.txt"));
+        let g_sp = format!("sp={}/ssp_paper_runs/{seq}/sp/*.txt", d.display());
+        let g_ssp = format!("ssp={}/ssp_paper_runs/{seq}/ssp/*.txt", d.display());
+        let v = json_ok(&[
+            "eval",
+            "compare",
+            "--gt",
+            s(&gt),
+            "--gt-times",
+            s(&times),
+            "--group",
+            &g_sp,
+            "--group",
+            &g_ssp,
+            "--metric",
+            "ape",
+            "--align",
+            "sim3",
+            "--stat",
+            "mean",
+            "--json",
+        ]);
+        assert_eq!(keys(&v), ["sp", "ssp"]);
+        for (name, (mean, std)) in [("sp", sp), ("ssp", ssp_)] {
+            let g = &v[name];
+            assert_eq!(g["runs"].as_array().unwrap().len(), 10, "{seq} {name}");
+            close(g, "mean", mean);
+            close(g, "std", std);
+            close(g, "p_value", p);
+        }
+    }
+}
+
+#[test]
+fn compare_three_groups_and_box_plot() {
+    let Some(d) = data() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let png = dir.path().join("box.png");
+    let groups: Vec<String> = ["orb", "sp", "ssp"]
+        .iter()
+        .map(|g| format!("{g}={}/ssp_paper_runs/00/{g}/*.txt", d.display()))
+        .collect();
+    let v = json_ok(&[
+        "eval",
+        "compare",
+        "--gt",
+        s(&d.join("kitti/poses/00.txt")),
+        "--gt-times",
+        s(&d.join("kitti/poses/00_times.txt")),
+        "--group",
+        &groups[0],
+        "--group",
+        &groups[1],
+        "--group",
+        &groups[2],
+        "--json",
+        "--plot",
+        s(&png),
+    ]);
+    // scipy.stats.kruskal(orb, sp, ssp) on the per-run means (see above): p = 0.002755339789989292.
+    close(&v["orb"], "p_value", 0.002755339789989292);
+    close(&v["orb"], "mean", 5.538573944555886);
+    close(&v["orb"], "std", 0.54610204714606);
+    assert!(std::fs::metadata(&png).unwrap().len() > 1000);
+    // Plain-text table.
+    let out = ssp(&[
+        "eval",
+        "compare",
+        "--gt",
+        s(&d.join("kitti/poses/00.txt")),
+        "--gt-times",
+        s(&d.join("kitti/poses/00_times.txt")),
+        "--group",
+        &groups[0],
+    ]);
+    assert!(out.status.success());
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("orb") && text.contains("5.538574"), "{text}");
+}
+
+#[test]
+fn ape_plot_and_keyframe_mode() {
+    let Some(d) = data() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let png = dir.path().join("ape.png");
+    let svg = dir.path().join("ape.svg");
+    let v = json_ok(&[
+        "eval",
+        "ape",
+        s(&d.join("kitti/poses/00.txt")),
+        s(&d.join("ssp_paper_runs/00/sp/0.txt")),
+        "--gt-times",
+        s(&d.join("kitti/poses/00_times.txt")),
+        "--align",
+        "sim3",
+        "--json",
+        "--plot",
+        s(&png),
+        "--plot",
+        s(&svg),
+    ]);
+    // First Sp run of KITTI 00 (evo, as in compare_reproduces_paper_runs): mean 8.851503236290347.
+    close(&v, "mean", 8.851503236290347);
+    assert_eq!(v["n"], 2546);
+    assert!(std::fs::metadata(&png).unwrap().len() > 1000);
+    assert!(std::fs::read_to_string(&svg).unwrap().starts_with("<svg"));
+}
+
+#[test]
+fn bad_inputs_are_clear_errors() {
+    let Some(d) = data() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let w = |name: &str, text: String| -> PathBuf {
+        let p = dir.path().join(name);
+        std::fs::write(&p, text).unwrap();
+        p
+    };
+    let gt = d.join("evo/KITTI_00_gt.txt");
+    let orb = std::fs::read_to_string(d.join("evo/KITTI_00_ORB.txt")).unwrap();
+    let short = w(
+        "short.txt",
+        orb.lines().take(100).map(|l| format!("{l}\n")).collect(),
+    );
+    fails_with(
+        &["eval", "ape", s(&gt), s(&short)],
+        "must have the same length",
+    );
+    fails_with(&["eval", "kitti", s(&gt), s(&short)], "same length");
+
+    // No overlapping timestamps: the estimate shifted by 1000 s.
+    let est = std::fs::read_to_string(d.join("evo/freiburg1_xyz-rgbdslam.txt")).unwrap();
+    let shifted: String = est
+        .lines()
+        .filter(|l| !l.starts_with('#'))
+        .map(|l| {
+            let mut f: Vec<String> = l.split_whitespace().map(String::from).collect();
+            f[0] = format!("{:.6}", f[0].parse::<f64>().unwrap() + 1000.0);
+            f.join(" ") + "\n"
+        })
+        .collect();
+    let shifted = w("shifted.txt", shifted);
+    let fr1 = d.join("evo/freiburg1_xyz-groundtruth.txt");
+    fails_with(
+        &["eval", "ape", s(&fr1), s(&shifted)],
+        "no matching timestamps",
+    );
+    // ... and the offset brings them back (evo --t_offset).
+    let v = json_ok(&[
+        "eval",
+        "ape",
+        s(&fr1),
+        s(&shifted),
+        "--t-offset",
+        "-1000",
+        "--json",
+    ]);
+    assert_eq!(v["n"], 785);
+
+    let two: String = orb.lines().take(2).map(|l| format!("{l}\n")).collect();
+    let two = w("two.txt", two);
+    fails_with(
+        &["eval", "ape", s(&two), s(&two), "--align", "sim3"],
+        "need at least 3, got 2",
+    );
+    let same = w("same.txt", "1 0 0 5 0 1 0 5 0 0 1 5\n".repeat(5));
+    fails_with(
+        &["eval", "ape", s(&same), s(&same), "--align", "se3"],
+        "degenerate",
+    );
+    fails_with(
+        &["eval", "ape", s(&same), s(&same), "--align", "scale"],
+        "degenerate",
+    );
+    let nan = w(
+        "nan.txt",
+        format!(
+            "{}1 0 0 nan 0 1 0 0 0 0 1 0\n",
+            orb.lines()
+                .take(3)
+                .map(|l| format!("{l}\n"))
+                .collect::<String>()
+        ),
+    );
+    fails_with(
+        &["eval", "ape", s(&nan), s(&nan)],
+        "nan.txt:4: column 4: non-finite value 'nan'",
+    );
+    fails_with(
+        &[
+            "eval",
+            "ape",
+            s(&gt),
+            s(&d.join("ssp_paper_runs/00/sp/0.txt")),
+        ],
+        "--gt-times",
+    );
+    fails_with(
+        &["eval", "rpe", s(&gt), s(&gt), "--delta", "100000"],
+        "no pose pairs",
+    );
+    fails_with(
+        &[
+            "eval",
+            "compare",
+            "--gt",
+            s(&gt),
+            "--group",
+            "a=/nonexistent/*.txt",
+        ],
+        "matches no files",
+    );
+    fails_with(
+        &["eval", "ape", s(&gt), s(&gt), "--align", "affine"],
+        "unknown alignment",
+    );
+}

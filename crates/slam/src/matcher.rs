@@ -1,0 +1,304 @@
+//! Descriptor matching guided by projection (ORB-SLAM2's `ORBmatcher`), for any descriptor kind.
+//!
+//! - [`search_by_projection_last`]: the map points of the last frame are projected with the
+//!   predicted pose of the current frame; candidates are the current keypoints in a window of
+//!   half size `th · s^l` (l = the last frame's octave) and within one octave; for a stereo
+//!   keypoint the predicted right column `u − fx·b/z` must also agree within the window. The
+//!   nearest descriptor wins if its distance is ≤ `high`.
+//! - [`search_local_points`]: the local map points that pass the frustum test
+//!   ([`project_in_frustum`]: in front, inside the image, distance in `[0.8 d_min, 1.2 d_max]`,
+//!   viewing angle to the mean normal below 60°) are matched in a window of half size
+//!   `th · r(cos) · s^l̂` around their projection, `r = 2.5` when the viewing direction is within
+//!   ~3.6° of the normal, 4 otherwise, `l̂` the predicted octave; Lowe's ratio test (0.8 of the
+//!   second best when it is on the same octave) as ORB-SLAM2.
+//! - [`search_by_descriptor`]: brute-force nearest neighbour of the keyframe's map-point
+//!   keypoints among the frame's keypoints (distance ≤ `low`, ratio 0.7). It replaces
+//!   ORB-SLAM2's bag-of-words `SearchByBoW` for the reference-keyframe fallback (no vocabulary
+//!   yet).
+
+use crate::descriptor::DescriptorKind;
+use crate::frame::Frame;
+use crate::map::{KeyFrame, Map, MapPoint, MapPointId};
+use ssp_geometry::{Se3, StereoRig, Vec2, Vec3};
+
+/// Minimum cosine between the viewing ray and the mean normal (ORB-SLAM2: 0.5, i.e. 60°).
+pub const MIN_VIEW_COS: f64 = 0.5;
+/// Distance tolerances of the frustum test (ORB-SLAM2: 0.8 d_min, 1.2 d_max).
+pub const DISTANCE_SLACK_MIN: f64 = 0.8;
+/// See [`DISTANCE_SLACK_MIN`].
+pub const DISTANCE_SLACK_MAX: f64 = 1.2;
+/// ORB-SLAM2 `RadiusByViewingCos`: viewing cosine above which the narrow window is used.
+const NARROW_VIEW_COS: f64 = 0.998;
+/// Narrow window factor (ORB-SLAM2: 2.5).
+const NARROW_RADIUS: f64 = 2.5;
+/// Wide window factor (ORB-SLAM2: 4.0).
+const WIDE_RADIUS: f64 = 4.0;
+/// Lowe ratio in `SearchByProjection` for the local map (ORB-SLAM2: 0.8).
+const LOCAL_MAP_RATIO: f32 = 0.8;
+/// Lowe ratio of the reference-keyframe matching (ORB-SLAM2 `SearchByBoW`: 0.7).
+const REFERENCE_RATIO: f32 = 0.7;
+
+/// Descriptor-distance thresholds (ORB-SLAM2's `TH_HIGH`/`TH_LOW`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MatchThresholds {
+    /// Loose threshold (projection-guided searches).
+    pub high: f32,
+    /// Strict threshold (unguided searches).
+    pub low: f32,
+}
+
+impl MatchThresholds {
+    /// ORB-SLAM2's values for ORB (Hamming on 256 bits: 100 / 50); for unit-norm float
+    /// descriptors (SuperPoint) 0.9 / 0.7 in L2, 0.7 being Magic Leap's demo threshold (not tuned
+    /// on SLAM sequences yet).
+    pub fn for_kind(kind: DescriptorKind) -> Self {
+        match kind {
+            DescriptorKind::Binary => Self {
+                high: 100.0,
+                low: 50.0,
+            },
+            DescriptorKind::Float => Self {
+                high: 0.9,
+                low: 0.7,
+            },
+        }
+    }
+
+    /// The stereo-matching threshold `(high + low) / 2` (ORB-SLAM2 `thOrbDist`).
+    pub fn stereo(&self) -> f32 {
+        0.5 * (self.high + self.low)
+    }
+}
+
+/// A map point's projection into a frame that passed the frustum test.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Projection {
+    /// Pixel in the left image.
+    pub uv: Vec2,
+    /// Predicted right column.
+    pub u_right: f64,
+    /// Predicted octave.
+    pub level: u32,
+    /// Cosine of the viewing angle to the mean normal.
+    pub view_cos: f64,
+}
+
+/// Frustum test of a map point for a camera at `T_c_w` (see the module doc).
+pub fn project_in_frustum(
+    map: &Map,
+    mp: &MapPoint,
+    T_c_w: &Se3,
+    rig: &StereoRig,
+) -> Option<Projection> {
+    let p_c = T_c_w.transform_point(&mp.p_w);
+    let uv = rig.left.project(&p_c)?;
+    if !rig.left.contains(&uv, 0.0) {
+        return None;
+    }
+    let o_w: Vec3 = T_c_w.inverse().translation;
+    let po = mp.p_w - o_w;
+    let dist = po.norm();
+    if dist < DISTANCE_SLACK_MIN * mp.min_distance || dist > DISTANCE_SLACK_MAX * mp.max_distance {
+        return None;
+    }
+    let view_cos = po.dot(&mp.normal) / dist;
+    if view_cos < MIN_VIEW_COS {
+        return None;
+    }
+    Some(Projection {
+        uv,
+        u_right: uv.x - rig.bf() / p_c.z,
+        level: map.predict_scale(mp, dist),
+        view_cos,
+    })
+}
+
+/// Whether keypoint `i` of `frame` already holds a map point that some keyframe observes.
+fn occupied(frame: &Frame, map: &Map, i: usize) -> bool {
+    frame.map_points[i]
+        .and_then(|m| map.map_point(m).ok())
+        .is_some_and(|p| p.num_observations() > 0)
+}
+
+/// A match candidate: keypoint index, descriptor distance, octave.
+type Candidate = (usize, f32, u8);
+
+/// Best and second-best candidate `(index, distance, octave)` among `candidates`.
+fn best_two(
+    frame: &Frame,
+    map: &Map,
+    mp: &MapPoint,
+    candidates: &[usize],
+    u_right: Option<f64>,
+    radius: f64,
+) -> (Option<Candidate>, Option<Candidate>) {
+    let mut best: Option<Candidate> = None;
+    let mut second: Option<Candidate> = None;
+    let d_mp = mp.descriptor.as_ref();
+    for &i in candidates {
+        if occupied(frame, map, i) {
+            continue;
+        }
+        if let (Some(ur), Some(s)) = (u_right, frame.features.stereo[i]) {
+            if (ur - s.u_right).abs() > radius {
+                continue;
+            }
+        }
+        let Some(d) = frame.features.descriptors.row(i) else {
+            continue;
+        };
+        let dist = d_mp.distance(&d).unwrap_or(f32::INFINITY);
+        let oct = frame.features.keypoints[i].octave;
+        if best.is_none_or(|b| dist < b.1) {
+            second = best;
+            best = Some((i, dist, oct));
+        } else if second.is_none_or(|s| dist < s.1) {
+            second = Some((i, dist, oct));
+        }
+    }
+    (best, second)
+}
+
+/// Projects the last frame's map points into `current` (pose `current.T_c_w`); returns the
+/// number of new matches.
+pub fn search_by_projection_last(
+    current: &mut Frame,
+    last: &Frame,
+    map: &Map,
+    rig: &StereoRig,
+    th: f64,
+    thresholds: &MatchThresholds,
+) -> usize {
+    let Some(T_c_w) = current.T_c_w else { return 0 };
+    let mut n = 0;
+    for (i, mp_id) in last.map_points.iter().enumerate() {
+        let Some(mp_id) = *mp_id else { continue };
+        if last.outliers[i] {
+            continue;
+        }
+        let Ok(mp) = map.map_point(mp_id) else {
+            continue;
+        };
+        let p_c = T_c_w.transform_point(&mp.p_w);
+        let Some(uv) = rig.left.project(&p_c) else {
+            continue;
+        };
+        if !rig.left.contains(&uv, 0.0) {
+            continue;
+        }
+        let last_oct = u32::from(last.features.keypoints[i].octave);
+        let radius = th * map.pyramid.scale(last_oct);
+        let candidates = current.grid.features_in_area(
+            &current.features.keypoints,
+            uv.x,
+            uv.y,
+            radius,
+            last_oct.saturating_sub(1),
+            last_oct + 1,
+        );
+        let u_right = uv.x - rig.bf() / p_c.z;
+        let (best, _) = best_two(current, map, mp, &candidates, Some(u_right), radius);
+        if let Some((j, d, _)) = best {
+            if d <= thresholds.high && current.map_points[j].is_none() {
+                current.map_points[j] = Some(mp_id);
+                n += 1;
+            }
+        }
+    }
+    n
+}
+
+/// Matches the local map points (with their frustum projections) into `frame`; returns the
+/// number of new matches.
+pub fn search_local_points(
+    frame: &mut Frame,
+    map: &Map,
+    points: &[(MapPointId, Projection)],
+    th: f64,
+    thresholds: &MatchThresholds,
+) -> usize {
+    let mut n = 0;
+    for &(mp_id, proj) in points {
+        let Ok(mp) = map.map_point(mp_id) else {
+            continue;
+        };
+        let r = if proj.view_cos > NARROW_VIEW_COS {
+            NARROW_RADIUS
+        } else {
+            WIDE_RADIUS
+        };
+        let radius = th * r * map.pyramid.scale(proj.level);
+        let candidates = frame.grid.features_in_area(
+            &frame.features.keypoints,
+            proj.uv.x,
+            proj.uv.y,
+            radius,
+            proj.level.saturating_sub(1),
+            proj.level,
+        );
+        let (best, second) = best_two(frame, map, mp, &candidates, Some(proj.u_right), radius);
+        let Some((j, d, oct)) = best else { continue };
+        if d > thresholds.high {
+            continue;
+        }
+        if let Some((_, d2, oct2)) = second {
+            if oct == oct2 && d > LOCAL_MAP_RATIO * d2 {
+                continue;
+            }
+        }
+        if frame.map_points[j].is_none() || !occupied(frame, map, j) {
+            frame.map_points[j] = Some(mp_id);
+            n += 1;
+        }
+    }
+    n
+}
+
+/// Brute-force matching of the keyframe's map points into the frame (reference-keyframe
+/// tracking); returns the number of matches.
+pub fn search_by_descriptor(
+    frame: &mut Frame,
+    kf: &KeyFrame,
+    map: &Map,
+    thresholds: &MatchThresholds,
+) -> usize {
+    let mut taken: Vec<Option<(f32, usize)>> = vec![None; frame.len()];
+    for (i, mp_id) in kf.map_points().iter().enumerate() {
+        let Some(mp_id) = *mp_id else { continue };
+        if !map.contains_point(mp_id) {
+            continue;
+        }
+        let Some(dk) = kf.features.descriptors.row(i) else {
+            continue;
+        };
+        let mut best = (usize::MAX, f32::INFINITY);
+        let mut second = f32::INFINITY;
+        for j in 0..frame.len() {
+            let Some(df) = frame.features.descriptors.row(j) else {
+                continue;
+            };
+            let d = dk.distance(&df).unwrap_or(f32::INFINITY);
+            if d < best.1 {
+                second = best.1;
+                best = (j, d);
+            } else if d < second {
+                second = d;
+            }
+        }
+        if best.0 == usize::MAX || best.1 > thresholds.low || best.1 > REFERENCE_RATIO * second {
+            continue;
+        }
+        // Keep the closest of several keyframe points claiming one keypoint.
+        if taken[best.0].is_none_or(|t| best.1 < t.0) {
+            taken[best.0] = Some((best.1, i));
+        }
+    }
+    let mut n = 0;
+    for (j, t) in taken.iter().enumerate() {
+        if let Some((_, i)) = t {
+            frame.map_points[j] = kf.map_points()[*i];
+            n += 1;
+        }
+    }
+    n
+}

@@ -1,0 +1,353 @@
+//! End-to-end tracking on a synthetic stereo world.
+//!
+//! Test fixture, not an extractor: a seeded set of 3-D points is projected into both cameras of
+//! the KITTI rig along a known trajectory; every point carries a unique random unit descriptor
+//! (plus per-observation noise) and the keypoints get ±0.3 px noise, with some clutter
+//! keypoints of random descriptors. The system is fed these features directly
+//! (`track_stereo_features`), so what is tested is stereo matching, tracking, keyframe
+//! insertion, local mapping and bundle adjustment — not feature extraction.
+#![allow(non_snake_case)]
+
+use nalgebra::Vector6;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use ssp_features::{Descriptors, Extractor, FeatureError, Features, GrayImage, Keypoint};
+use ssp_geometry::{Se3, Vec3};
+use ssp_slam::optim::synthetic::kitti_rig;
+use ssp_slam::{DescriptorKind, ScalePyramid, SlamConfig, System, TrackState};
+
+const DIM: usize = 32;
+const N_POINTS: usize = 9000;
+const PIXEL_NOISE: f32 = 0.3;
+const DESCRIPTOR_NOISE: f32 = 0.03;
+const CLUTTER: usize = 60;
+
+struct World {
+    points: Vec<Vec3>,
+    descriptors: Vec<[f32; DIM]>,
+}
+
+fn unit(rng: &mut ChaCha8Rng) -> [f32; DIM] {
+    let mut d = [0.0_f32; DIM];
+    for v in d.iter_mut() {
+        *v = rng.random_range(-1.0..1.0);
+    }
+    let n = d.iter().map(|v| v * v).sum::<f32>().sqrt();
+    d.iter_mut().for_each(|v| *v /= n);
+    d
+}
+
+fn world(seed: u64) -> World {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let points = (0..N_POINTS)
+        .map(|_| {
+            Vec3::new(
+                rng.random_range(-30.0..30.0),
+                rng.random_range(-5.0..2.0),
+                rng.random_range(-5.0..170.0),
+            )
+        })
+        .collect();
+    let descriptors = (0..N_POINTS).map(|_| unit(&mut rng)).collect();
+    World {
+        points,
+        descriptors,
+    }
+}
+
+/// Ground-truth camera → world pose at frame `t`: 1 m per frame forward with a slow weave.
+fn gt_pose(t: usize) -> Se3 {
+    let t = t as f64;
+    let yaw = 0.15 * (t / 15.0).sin();
+    Se3::exp(&Vector6::new(0.0, 0.0, 0.0, 0.0, yaw, 0.0))
+        .compose(&Se3::identity())
+        .retract_left(&Vector6::zeros())
+        .pipe(|r| Se3::new(r.rotation, Vec3::new(4.0 * (t / 15.0).cos() - 4.0, 0.0, t)))
+}
+
+trait Pipe: Sized {
+    fn pipe<T>(self, f: impl FnOnce(Self) -> T) -> T {
+        f(self)
+    }
+}
+impl Pipe for Se3 {}
+
+/// Left and right features of frame `t`.
+fn render(world: &World, t: usize, rng: &mut ChaCha8Rng) -> (Features, Features) {
+    let rig = kitti_rig();
+    let T_c_w = gt_pose(t).inverse();
+    let (w, h) = (rig.left.width as usize, rig.left.height as usize);
+    let mut lk = Vec::new();
+    let mut ld = Vec::new();
+    let mut rk = Vec::new();
+    let mut rd = Vec::new();
+    let push = |kps: &mut Vec<Keypoint>, ds: &mut Vec<f32>, x: f32, y: f32, d: &[f32]| {
+        kps.push(Keypoint {
+            x,
+            y,
+            score: 1.0,
+            octave: 0,
+            class: None,
+        });
+        ds.extend_from_slice(d);
+    };
+    for (p, d) in world.points.iter().zip(&world.descriptors) {
+        let p_c = T_c_w.transform_point(p);
+        if !(1.0..80.0).contains(&p_c.z) {
+            continue;
+        }
+        let Some(s) = rig.project_stereo(&p_c) else {
+            continue;
+        };
+        let margin = 2.0;
+        if !(s.x > margin && s.x < w as f64 - margin && s.y > margin && s.y < h as f64 - margin)
+            || s.z < margin
+        {
+            continue;
+        }
+        let noisy = |rng: &mut ChaCha8Rng| {
+            let mut n = *d;
+            n.iter_mut()
+                .for_each(|v| *v += rng.random_range(-DESCRIPTOR_NOISE..DESCRIPTOR_NOISE));
+            n
+        };
+        let dl = noisy(rng);
+        let dr = noisy(rng);
+        let (nx, ny, nr) = (
+            rng.random_range(-PIXEL_NOISE..PIXEL_NOISE),
+            rng.random_range(-PIXEL_NOISE..PIXEL_NOISE),
+            rng.random_range(-PIXEL_NOISE..PIXEL_NOISE),
+        );
+        push(&mut lk, &mut ld, s.x as f32 + nx, s.y as f32 + ny, &dl);
+        push(&mut rk, &mut rd, s.z as f32 + nr, s.y as f32 + ny, &dr);
+    }
+    for _ in 0..CLUTTER {
+        let d = unit(rng);
+        let (x, y) = (
+            rng.random_range(0.0..w as f32),
+            rng.random_range(0.0..h as f32),
+        );
+        push(&mut lk, &mut ld, x, y, &d);
+        let d = unit(rng);
+        let (x, y) = (
+            rng.random_range(0.0..w as f32),
+            rng.random_range(0.0..h as f32),
+        );
+        push(&mut rk, &mut rd, x, y, &d);
+    }
+    let f = |keypoints, data| Features {
+        width: w,
+        height: h,
+        keypoints,
+        descriptors: Descriptors::Float { dim: DIM, data },
+        labels: None,
+    };
+    (f(lk, ld), f(rk, rd))
+}
+
+fn config() -> SlamConfig {
+    let mut c = SlamConfig::new(kitti_rig(), ScalePyramid::new(1.0, 1).unwrap());
+    c.min_init_points = 300;
+    c
+}
+
+/// Runs `n` frames; returns the estimated and true camera → world poses.
+fn run(n: usize, seed: u64) -> (Vec<Se3>, Vec<Se3>, Vec<TrackState>, usize) {
+    let w = world(seed);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed + 1);
+    let mut sys = System::without_extractor(config(), DescriptorKind::Float).unwrap();
+    for t in 0..n {
+        let (l, r) = render(&w, t, &mut rng);
+        let nk = l.keypoints.len();
+        let res = sys
+            .track_stereo_features(l, r, None, t as f64 * 0.1)
+            .unwrap();
+        if std::env::var_os("SSP_SLAM_DEBUG").is_some() {
+            let gt = gt_pose(0).inverse().compose(&gt_pose(t));
+            println!(
+                "frame {t}: {nk} kps, err {:.3} m rot {:.4} orth {:.2e} gt_orth {:.2e} yaw {:.4}, {:?}, {} inliers, kf {:?}, {} points, {} kfs",
+                (res.T_w_c.translation - gt.translation).norm(),
+                res.T_w_c.compose(&gt.inverse()).rotation_angle(),
+                (res.T_w_c.rotation.transpose() * res.T_w_c.rotation - nalgebra::Matrix3::identity()).abs().max(),
+                (gt.rotation.transpose() * gt.rotation - nalgebra::Matrix3::identity()).abs().max(),
+                gt.rotation_angle(),
+                res.state,
+                res.inliers,
+                res.keyframe,
+                sys.map().num_map_points(),
+                sys.map().num_keyframes()
+            );
+        }
+    }
+    let traj = sys.trajectory().unwrap();
+    let median = |f: &dyn Fn(&ssp_slam::FrameTiming) -> f64, kf_only: bool| {
+        let mut v: Vec<f64> = sys
+            .timings()
+            .iter()
+            .filter(|t| !kf_only || t.local_ba_ms > 0.0)
+            .map(f)
+            .collect();
+        v.sort_by(f64::total_cmp);
+        v.get(v.len() / 2).copied().unwrap_or(0.0)
+    };
+    println!("culled keyframes: {}", sys.num_culled_keyframes());
+    println!(
+        "median ms per frame: stereo {:.2}, tracking {:.2}; per keyframe: local map {:.2}, local BA {:.2}",
+        median(&|t| t.stereo_ms, false),
+        median(&|t| t.tracking_ms, false),
+        median(&|t| t.local_map_ms, true),
+        median(&|t| t.local_ba_ms, true)
+    );
+    let T_w_c0 = gt_pose(0);
+    let gt: Vec<Se3> = (0..n)
+        .map(|t| T_w_c0.inverse().compose(&gt_pose(t)))
+        .collect();
+    (
+        traj.iter().map(|p| p.T_w_c).collect(),
+        gt,
+        traj.iter().map(|p| p.state).collect(),
+        sys.map().num_keyframes(),
+    )
+}
+
+#[test]
+fn tracks_a_synthetic_stereo_sequence() {
+    let n = 60;
+    let (est, gt, states, n_kf) = run(n, 3);
+    assert_eq!(est.len(), n);
+    assert!(states.iter().all(|&s| s == TrackState::Ok), "{states:?}");
+    let errs: Vec<f64> = est
+        .iter()
+        .zip(&gt)
+        .map(|(a, b)| (a.translation - b.translation).norm())
+        .collect();
+    let rmse = (errs.iter().map(|e| e * e).sum::<f64>() / n as f64).sqrt();
+    let path: f64 = gt
+        .windows(2)
+        .map(|w| (w[1].translation - w[0].translation).norm())
+        .sum();
+    println!("synthetic stereo: {n} frames, {n_kf} keyframes, path {path:.1} m, translation RMSE {rmse:.4} m, max {:.4} m",
+        errs.iter().cloned().fold(0.0, f64::max));
+    assert!(rmse < 0.01 * path, "RMSE {rmse} m over a {path} m path");
+    assert!(n_kf >= 3 && n_kf < n, "{n_kf} keyframes");
+}
+
+#[test]
+fn deterministic_runs_are_identical() {
+    let (a, _, _, _) = run(25, 9);
+    let (b, _, _, _) = run(25, 9);
+    assert_eq!(a, b);
+}
+
+/// Replays precomputed features; a test fixture standing in for an extractor.
+struct Replay(std::collections::VecDeque<Features>);
+
+impl Extractor for Replay {
+    fn name(&self) -> &str {
+        "replay"
+    }
+    fn descriptor_kind(&self) -> ssp_features::DescriptorKind {
+        ssp_features::DescriptorKind::Float
+    }
+    fn extract(&mut self, image: &GrayImage) -> ssp_features::Result<Features> {
+        self.0.pop_front().ok_or(FeatureError::ImageTooSmall {
+            what: "replay exhausted".into(),
+            width: image.width(),
+            height: image.height(),
+            min_width: 0,
+            min_height: 0,
+        })
+    }
+}
+
+#[test]
+fn bad_input_is_reported_and_keeps_one_pose_per_frame() {
+    let w = world(5);
+    let mut rng = ChaCha8Rng::seed_from_u64(6);
+    let mut queue = std::collections::VecDeque::new();
+    for t in 0..3 {
+        let (l, r) = render(&w, t, &mut rng);
+        queue.push_back(l);
+        queue.push_back(r);
+    }
+    let rig = kitti_rig();
+    let (iw, ih) = (rig.left.width as usize, rig.left.height as usize);
+    let img = GrayImage::new(iw, ih, vec![0.0; iw * ih]).unwrap();
+    let small = GrayImage::new(iw / 2, ih, vec![0.0; iw / 2 * ih]).unwrap();
+    let mut sys = System::new(config(), Replay(queue)).unwrap();
+    // Without SAD refinement on these black images the replayed features initialise the map.
+    let r = sys.track_stereo(&img, &img, 0.0).unwrap();
+    assert_eq!(
+        r.state,
+        TrackState::NotInitialized,
+        "black images reject every stereo match"
+    );
+    // A right image of another size: a clear error, and the frame still counts.
+    let e = sys.track_stereo(&img, &small, 0.1).unwrap_err().to_string();
+    assert!(e.contains("right image is 620x376"), "{e}");
+    assert_eq!(sys.trajectory().unwrap().len(), 2);
+    // Frames with no features (an all-black frame with a real extractor) do not panic.
+    let empty = Features {
+        width: iw,
+        height: ih,
+        keypoints: vec![],
+        descriptors: Descriptors::Float {
+            dim: DIM,
+            data: vec![],
+        },
+        labels: None,
+    };
+    let r = sys
+        .track_stereo_features(empty.clone(), empty, None, 0.2)
+        .unwrap();
+    assert_eq!(r.state, TrackState::NotInitialized);
+    assert_eq!(sys.trajectory().unwrap().len(), 3);
+    // Descriptors that do not match the keypoints: an error naming the counts, one more entry.
+    let (mut l, r) = render(&w, 0, &mut rng);
+    l.keypoints.pop();
+    let e = sys
+        .track_stereo_features(l, r, None, 0.3)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("keypoints") && e.contains("descriptors"), "{e}");
+    assert_eq!(sys.trajectory().unwrap().len(), 4);
+}
+
+#[test]
+fn lost_and_static_frames_do_not_panic() {
+    let w = world(7);
+    let mut rng = ChaCha8Rng::seed_from_u64(8);
+    let mut sys = System::without_extractor(config(), DescriptorKind::Float).unwrap();
+    let (l0, r0) = render(&w, 0, &mut rng);
+    for t in 0..3 {
+        // The same frame three times: no motion.
+        let r = sys
+            .track_stereo_features(l0.clone(), r0.clone(), None, t as f64)
+            .unwrap();
+        assert_eq!(r.state, TrackState::Ok);
+        assert!(r.T_w_c.translation.norm() < 0.05, "{:?}", r.T_w_c);
+    }
+    // A frame without features: lost, last pose repeated.
+    let empty = Features {
+        width: l0.width,
+        height: l0.height,
+        keypoints: vec![],
+        descriptors: Descriptors::Float {
+            dim: DIM,
+            data: vec![],
+        },
+        labels: None,
+    };
+    let r = sys
+        .track_stereo_features(empty.clone(), empty, None, 3.0)
+        .unwrap();
+    assert_eq!(r.state, TrackState::Lost);
+    // Back to the scene: recovered against the reference keyframe.
+    let (l1, r1) = render(&w, 1, &mut rng);
+    let r = sys.track_stereo_features(l1, r1, None, 4.0).unwrap();
+    assert_eq!(r.state, TrackState::Ok);
+    let traj = sys.trajectory().unwrap();
+    assert_eq!(traj.len(), 5);
+    assert_eq!(traj[3].state, TrackState::Lost);
+    assert_eq!(traj[3].T_w_c, traj[2].T_w_c);
+}

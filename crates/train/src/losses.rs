@@ -1,0 +1,325 @@
+//! Losses on tch tensors.
+//!
+//! * **Detector** (SuperPoint Eq. 2–3): per 8x8 cell a softmax over 65 classes (64 pixel positions +
+//!   dustbin) and the cross-entropy `l_p = −log softmax(x_hw)_{y_hw}` against the cell label
+//!   (see [`crate::augment::cell_labels`]), averaged over valid cells:
+//!   `L_p = Σ_hw v_hw l_p(x_hw, y_hw) / Σ_hw v_hw`.
+//! * **Descriptor** (SuperPoint Eq. 4–5): cell centres `p_hw = (8w + 3.5, 8h + 3.5)` of image 1
+//!   warped by the known homography `H_2_1` (image-1 pixels → image-2 pixels); a pair is positive,
+//!   `s = 1`, when `‖H_2_1 p_hw − p_h'w'‖ < r` (r = 8 px, i.e. within one cell; the strict
+//!   inequality keeps the four neighbours at exactly 8 px negative under the identity warp). With
+//!   `δ = d_hwᵀ d'_h'w'` the hinge terms are `ℓ⁺ = max(0, m_p − δ)` and `ℓ⁻ = max(0, δ − m_n)`
+//!   (m_p = 1, m_n = 0.2), each normalised by its own count over valid pairs:
+//!   `L_d = λ_d Σ s v ℓ⁺ / Σ s v + Σ (1−s) v ℓ⁻ / Σ (1−s) v`, `v = v¹_hw v²_h'w'`
+//!   (λ_d = 250 as SuperPoint; configurable, see [`DescriptorParams`]).
+//! * **Semantic**: pixel-wise cross-entropy with an ignore index (11 = CamVid void) and optional
+//!   class weights `w_c`: `L_s = Σ w_{y} ce / Σ w_{y}` over non-ignored pixels (PyTorch's
+//!   weighted mean); an image with no labelled pixel contributes 0.
+
+use serde::{Deserialize, Serialize};
+use tch::{Kind, Reduction, Tensor};
+
+use crate::augment::CELL;
+use crate::error::{Result, TrainError};
+
+/// Below this |w| a warped cell centre is treated as at infinity (never positive).
+const MIN_W: f64 = 1e-6;
+/// Distance given to cell centres warped to infinity.
+const FAR: f64 = 1e9;
+/// `Ignore_index` that never matches a class id (PyTorch's default).
+const NO_IGNORE: i64 = -100;
+
+/// Descriptor loss parameters.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DescriptorParams {
+    /// Positive margin `m_p`.
+    pub pos_margin: f64,
+    /// Negative margin `m_n`.
+    pub neg_margin: f64,
+    /// Weight of the positive term `λ_d`.
+    pub lambda_d: f64,
+    /// Correspondence radius (pixels).
+    pub radius: f64,
+}
+
+impl Default for DescriptorParams {
+    fn default() -> Self {
+        // SuperPoint §3.4 / Eq. 5: m_p = 1, m_n = 0.2, λ_d = 250; radius = one cell (8 px).
+        Self {
+            pos_margin: 1.0,
+            neg_margin: 0.2,
+            lambda_d: 250.0,
+            radius: 8.0,
+        }
+    }
+}
+
+fn shape_err(what: &'static str, reason: String) -> TrainError {
+    TrainError::Shape { what, reason }
+}
+
+/// Detector loss: `logits` `B x 65 x Hc x Wc`, `labels` `B x Hc x Wc` (int64 in 0..=64),
+/// `valid` `B x Hc x Wc` (float, 1 = counted).
+pub fn detector_loss(logits: &Tensor, labels: &Tensor, valid: &Tensor) -> Result<Tensor> {
+    let ls = logits.size();
+    let ys = labels.size();
+    if ls.len() != 4
+        || ys.len() != 3
+        || ls[0] != ys[0]
+        || ls[2] != ys[1]
+        || ls[3] != ys[2]
+        || valid.size() != ys
+    {
+        return Err(shape_err(
+            "detector loss",
+            format!("logits {ls:?}, labels {ys:?}, valid {:?}", valid.size()),
+        ));
+    }
+    let ce =
+        logits.f_cross_entropy_loss::<Tensor>(labels, None, Reduction::None, NO_IGNORE, 0.0)?;
+    let v = valid.to_kind(ce.kind());
+    let k = ce.kind();
+    Ok((ce * &v).sum(k) / v.sum(v.kind()).clamp_min(1.0))
+}
+
+/// The parts of the descriptor loss.
+#[derive(Debug)]
+pub struct DescriptorLoss {
+    /// `λ_d L⁺ + L⁻`.
+    pub total: Tensor,
+    /// Normalised positive hinge `L⁺` (without λ_d).
+    pub positive: Tensor,
+    /// Normalised negative hinge `L⁻`.
+    pub negative: Tensor,
+}
+
+/// Cell centres of an `hc x wc` grid as homogeneous `3 x N` (row-major cell order).
+fn cell_centres(hc: i64, wc: i64, kind: Kind, device: tch::Device) -> Tensor {
+    let half = (CELL as f64 - 1.0) / 2.0;
+    let mut v = Vec::with_capacity((3 * hc * wc) as usize);
+    let n = (hc * wc) as usize;
+    let xs: Vec<f64> = (0..n)
+        .map(|i| (i as i64 % wc) as f64 * CELL as f64 + half)
+        .collect();
+    let ys: Vec<f64> = (0..n)
+        .map(|i| (i as i64 / wc) as f64 * CELL as f64 + half)
+        .collect();
+    v.extend(xs);
+    v.extend(ys);
+    v.extend(std::iter::repeat_n(1.0, n));
+    Tensor::from_slice(&v)
+        .view([3, hc * wc])
+        .to_kind(kind)
+        .to_device(device)
+}
+
+/// Correspondence matrix `s` (`B x N x N`, 1.0 for positives) of cells of image 1 warped by
+/// `H_2_1` (`B x 3 x 3`) against cells of image 2.
+pub fn correspondences(H_2_1: &Tensor, hc: i64, wc: i64, radius: f64) -> Result<Tensor> {
+    let hs = H_2_1.size();
+    if hs.len() != 3 || hs[1] != 3 || hs[2] != 3 {
+        return Err(shape_err(
+            "correspondences",
+            format!("H {hs:?}, expected B x 3 x 3"),
+        ));
+    }
+    let dev = H_2_1.device();
+    let c = cell_centres(hc, wc, Kind::Double, dev);
+    let Hd = H_2_1.to_kind(Kind::Double);
+    let q = Hd.matmul(&c); // B x 3 x N
+    let w = q.narrow(1, 2, 1);
+    let ok = w.abs().ge(MIN_W);
+    let w_safe = w.where_self(&ok, &w.ones_like());
+    let xy = q.narrow(1, 0, 2) / &w_safe; // B x 2 x N
+    let c2 = c.narrow(0, 0, 2).unsqueeze(0); // 1 x 2 N
+                                             // Squared distances B x N x M.
+    let d2 = (xy.unsqueeze(3) - c2.unsqueeze(2))
+        .square()
+        .sum_dim_intlist(1, false, Kind::Double);
+    let far = Tensor::full_like(&d2, FAR);
+    let d2 = d2.where_self(&ok.squeeze_dim(1).unsqueeze(2).expand_as(&d2), &far);
+    Ok(d2.lt(radius * radius).to_kind(Kind::Float))
+}
+
+/// Descriptor hinge loss of `d1`, `d2` (`B x D x Hc x Wc`, unit columns), warp `H_2_1`
+/// (`B x 3 x 3`), cell validity `valid1`, `valid2` (`B x Hc x Wc`).
+pub fn descriptor_loss(
+    d1: &Tensor,
+    d2: &Tensor,
+    H_2_1: &Tensor,
+    valid1: &Tensor,
+    valid2: &Tensor,
+    p: &DescriptorParams,
+) -> Result<DescriptorLoss> {
+    let s1 = d1.size();
+    if s1.len() != 4 || d2.size() != s1 {
+        return Err(shape_err(
+            "descriptor loss",
+            format!("d1 {s1:?}, d2 {:?}", d2.size()),
+        ));
+    }
+    let (b, dim, hc, wc) = (s1[0], s1[1], s1[2], s1[3]);
+    if valid1.size() != [b, hc, wc]
+        || valid2.size() != [b, hc, wc]
+        || H_2_1.size().first() != Some(&b)
+    {
+        return Err(shape_err(
+            "descriptor loss",
+            format!(
+                "valid1 {:?}, valid2 {:?}, H {:?} for descriptors {s1:?}",
+                valid1.size(),
+                valid2.size(),
+                H_2_1.size()
+            ),
+        ));
+    }
+    let n = hc * wc;
+    let kind = d1.kind();
+    let s = correspondences(H_2_1, hc, wc, p.radius)?.to_kind(kind);
+    let a = d1.reshape([b, dim, n]).transpose(1, 2);
+    let bb = d2.reshape([b, dim, n]);
+    let dot = a.bmm(&bb); // B x N x M
+    let v = valid1.reshape([b, n, 1]).to_kind(kind) * valid2.reshape([b, 1, n]).to_kind(kind);
+    let pos = (-&dot + p.pos_margin).relu();
+    let neg = (&dot - p.neg_margin).relu();
+    let sv = &s * &v;
+    let nv = (-&s + 1.0) * &v;
+    let positive = (&sv * pos).sum(kind) / sv.sum(kind).clamp_min(1.0);
+    let negative = (&nv * neg).sum(kind) / nv.sum(kind).clamp_min(1.0);
+    let total = &positive * p.lambda_d + &negative;
+    Ok(DescriptorLoss {
+        total,
+        positive,
+        negative,
+    })
+}
+
+/// Semantic cross-entropy: `logits` `B x C x H x W`, `labels` `B x H x W` (int64), pixels with
+/// `ignore` skipped, optional class weights (`C`).
+pub fn semantic_loss(
+    logits: &Tensor,
+    labels: &Tensor,
+    weights: Option<&Tensor>,
+    ignore: i64,
+) -> Result<Tensor> {
+    let ls = logits.size();
+    let ys = labels.size();
+    if ls.len() != 4 || ys.len() != 3 || ls[0] != ys[0] || ls[2] != ys[1] || ls[3] != ys[2] {
+        return Err(shape_err(
+            "semantic loss",
+            format!("logits {ls:?}, labels {ys:?}"),
+        ));
+    }
+    if let Some(w) = weights {
+        if w.size() != [ls[1]] {
+            return Err(shape_err(
+                "semantic loss",
+                format!("class weights {:?} for {} classes", w.size(), ls[1]),
+            ));
+        }
+    }
+    let labelled = labels.ne(ignore).sum(Kind::Int64).int64_value(&[]);
+    if labelled == 0 {
+        return Ok(logits.sum(logits.kind()) * 0.0);
+    }
+    Ok(logits.f_cross_entropy_loss(labels, weights, Reduction::Mean, ignore, 0.0)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::Device;
+
+    fn close(t: &Tensor, v: f64) {
+        let x = t.double_value(&[]);
+        assert!((x - v).abs() < 1e-5, "{x} vs {v}");
+    }
+
+    #[test]
+    fn detector_loss_known_values() {
+        // 1 image, 1x2 cells. Cell 0: zero logits -> ln 65. Cell 1: logit 10 at its label 7.
+        let mut l = vec![0.0f32; 65 * 2];
+        l[7 * 2 + 1] = 10.0;
+        let logits = Tensor::from_slice(&l).view([1, 65, 1, 2]);
+        let labels = Tensor::from_slice(&[64i64, 7]).view([1, 1, 2]);
+        let c1 = (1.0 + 64.0 * (-10.0f64).exp()).ln();
+        let all = Tensor::from_slice(&[1.0f32, 1.0]).view([1, 1, 2]);
+        close(
+            &detector_loss(&logits, &labels, &all).unwrap(),
+            (65f64.ln() + c1) / 2.0,
+        );
+        let first = Tensor::from_slice(&[1.0f32, 0.0]).view([1, 1, 2]);
+        close(
+            &detector_loss(&logits, &labels, &first).unwrap(),
+            65f64.ln(),
+        );
+        let bad = Tensor::from_slice(&[1.0f32]).view([1, 1, 1]);
+        assert!(detector_loss(&logits, &labels, &bad).is_err());
+    }
+
+    fn unit(v: &[[f32; 2]]) -> Tensor {
+        // 2-D descriptors of a 1x2 cell grid: B x 2 x 1 x 2.
+        let d: Vec<f32> = (0..2).flat_map(|c| v.iter().map(move |x| x[c])).collect();
+        Tensor::from_slice(&d).view([1, 2, 1, 2])
+    }
+
+    #[test]
+    fn descriptor_hinge_terms_and_their_normalisation() {
+        let p = DescriptorParams::default();
+        let ones = Tensor::ones([1, 1, 2], (Kind::Float, Device::Cpu));
+        let id = Tensor::eye(3, (Kind::Float, Device::Cpu)).unsqueeze(0);
+        let d1 = unit(&[[1.0, 0.0], [0.0, 1.0]]);
+        // Same descriptors: positives at 1, negatives at 0 -> zero loss.
+        let l = descriptor_loss(&d1, &d1, &id, &ones, &ones, &p).unwrap();
+        close(&l.total, 0.0);
+        // Swapped: both positives have δ = 0 (ℓ⁺ = 1), both negatives δ = 1 (ℓ⁻ = 0.8).
+        let d2 = unit(&[[0.0, 1.0], [1.0, 0.0]]);
+        let l = descriptor_loss(&d1, &d2, &id, &ones, &ones, &p).unwrap();
+        close(&l.positive, 1.0);
+        close(&l.negative, 0.8);
+        close(&l.total, 250.0 + 0.8);
+        // Shift by one cell: only (cell 0 -> cell 1) is positive; 3 negatives, one with δ = 1.
+        let t =
+            Tensor::from_slice(&[1.0f32, 0.0, 8.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]).view([1, 3, 3]);
+        let l = descriptor_loss(&d1, &d2, &t, &ones, &ones, &p).unwrap();
+        close(&l.positive, 0.0);
+        close(&l.negative, 0.8 / 3.0);
+        // Invalid cell 1 of image 2: pairs with it are dropped -> no positive, negatives (0,0),(1,0).
+        let v2 = Tensor::from_slice(&[1.0f32, 0.0]).view([1, 1, 2]);
+        let l = descriptor_loss(&d1, &d2, &t, &ones, &v2, &p).unwrap();
+        close(&l.positive, 0.0);
+        close(&l.negative, 0.8 / 2.0);
+    }
+
+    #[test]
+    fn correspondences_use_strict_one_cell_radius() {
+        let id = Tensor::eye(3, (Kind::Float, Device::Cpu)).unsqueeze(0);
+        let s = correspondences(&id, 2, 2, 8.0).unwrap();
+        let want = Tensor::eye(4, (Kind::Float, Device::Cpu)).unsqueeze(0);
+        assert_eq!(s, want);
+    }
+
+    #[test]
+    fn semantic_loss_ignores_void_and_uses_weights() {
+        // 3 classes, 1x3 pixels: pixel 0 label 0 with logit 2, pixel 1 ignored, pixel 2 label 2.
+        let mut l = vec![0.0f32; 3 * 3];
+        l[0] = 2.0;
+        l[3 + 1] = 50.0; // huge logit at the ignored pixel must not matter
+        let logits = Tensor::from_slice(&l).view([1, 3, 1, 3]);
+        let labels = Tensor::from_slice(&[0i64, 11, 2]).view([1, 1, 3]);
+        let ce0 = -(2f64.exp() / (2f64.exp() + 2.0)).ln();
+        let ce2 = 3f64.ln();
+        close(
+            &semantic_loss(&logits, &labels, None, 11).unwrap(),
+            (ce0 + ce2) / 2.0,
+        );
+        let w = Tensor::from_slice(&[1.0f32, 1.0, 3.0]);
+        close(
+            &semantic_loss(&logits, &labels, Some(&w), 11).unwrap(),
+            (ce0 + 3.0 * ce2) / 4.0,
+        );
+        let void = Tensor::from_slice(&[11i64, 11, 11]).view([1, 1, 3]);
+        close(&semantic_loss(&logits, &void, None, 11).unwrap(), 0.0);
+    }
+}

@@ -9,7 +9,8 @@ Weights: Magic Leap's GGUF file (read here with numpy) or a safetensors file wri
 divided by 255, and resized (bilinear) to 640x480 and 1241x376, padded to multiples of 8 by edge
 replication, as the Rust side does. Post-processing is the straightforward NumPy version
 (softmax, depth-to-space, threshold, greedy NMS on a grid, border, bilinear grid_sample),
-timed separately. Rows `pytorch` use PyTorch's default NCHW layout, rows `pytorch-cl` the
+timed separately. `network_cpu_ms` is the process CPU time (all threads) per network pass,
+less sensitive than wall time to other processes on a shared machine. Rows `pytorch` use PyTorch's default NCHW layout, rows `pytorch-cl` the
 channels-last layout (PyTorch's own fast path to oneDNN).
 
 Run: benches/venv/bin/python benches/superpoint_torch_bench.py --weights W --threads 2
@@ -222,21 +223,25 @@ def main():
             img = pad8(load_grey(path, w, h))
             h8, w8 = img.shape
             net_t, post_t, post1k_t = [], [], []
+            net_cpu = 0.0
             n = 0
             with torch.inference_mode():
                 for it in range(a.warmup + a.iters):
                     t0 = time.perf_counter()
+                    c0 = time.process_time()
                     x = torch.from_numpy(img).view(1, 1, h8, w8).to(dtype).contiguous(memory_format=fmt)
                     semi, desc = m(x)
                     semi = semi.float().numpy()
                     desc = desc.float().numpy()
                     t1 = time.perf_counter()
+                    c1 = time.process_time()
                     pts, _ = postprocess(semi, desc, w, h)
                     t2 = time.perf_counter()
                     postprocess(semi, desc, w, h, top_k=1000)
                     t3 = time.perf_counter()
                     if it >= a.warmup:
                         net_t.append(t1 - t0)
+                        net_cpu += c1 - c0
                         post_t.append(t2 - t1)
                         post1k_t.append(t3 - t2)
                     n = len(pts)
@@ -249,6 +254,7 @@ def main():
                 "height": h,
                 "threads": a.threads,
                 "network_ms": net_ms,
+                "network_cpu_ms": 1e3 * net_cpu / a.iters,
                 "post_ms": 1e3 * float(np.median(post_t)),
                 "post_1000_ms": 1e3 * float(np.median(post1k_t)),
                 "keypoints": n,

@@ -16,4 +16,15 @@ if [ "${1:-}" = "--ignored" ]; then
 else
     cargo test --workspace --locked
 fi
+# The Rerun recording (`rerun` feature of ssp-cli): its own clippy and tests, with the pinned
+# viewer CLI (rerun-sdk 0.36.3) installed so that `rerun rrd verify` runs. Opt-in with
+# SSP_RERUN_TESTS=1 until the feature build has been verified once (see docs/RESULTS.md, issue
+# 10); the SDK's first build takes ~20 minutes on 2 cores.
+if [ "${SSP_RERUN_TESTS:-0}" = "1" ]; then
+    echo "== rerun feature: clippy and tests"
+    SSP_RERUN="$(bash scripts/setup-rerun.sh)"
+    export SSP_RERUN
+    cargo clippy -p ssp-cli --all-targets --features rerun --locked -- -D warnings
+    cargo test -p ssp-cli --features rerun --locked --test rerun_cli --test workflow
+fi
 echo "== all checks passed in $(( $(date +%s) - start )) s"

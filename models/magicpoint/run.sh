@@ -1,11 +1,14 @@
 #!/usr/bin/env bash
-# Continues (or starts) the shipped MagicPoint run: 1 libtorch thread, lowest priority, so that
-# other work on the machine keeps the CPU. Run from the project root:
-#   bash models/magicpoint/run.sh [SSP_BINARY]
+# Continues (or starts) the shipped MagicPoint run at the lowest priority, so that other work on
+# the machine keeps the CPU. Run from the project root (use a copy of the binary, e.g.
+# cp target/debug/ssp /tmp/ssp-train, so that rebuilds don't disturb it):
+#   bash models/magicpoint/run.sh [SSP_BINARY] [THREADS (default 2)]
 # Progress: models/magicpoint/log.csv (CSV), models/magicpoint/train.log (stdout/stderr).
 set -euo pipefail
 SSP="${1:-target/debug/ssp}"
 source ~/.cache/ssp-slam/env.sh
-export RAYON_NUM_THREADS=1 OMP_NUM_THREADS=1
+THREADS="${2:-2}"
+# glibc: no mmap for the large activations and no trimming (see docs/RESULTS.md, Training).
+export RAYON_NUM_THREADS="$THREADS" OMP_NUM_THREADS="$THREADS" MALLOC_MMAP_MAX_=0 MALLOC_TRIM_THRESHOLD_=68719476736
 exec nice -n 19 "$SSP" -q train magicpoint --recipe configs/train/magicpoint.toml \
-  --out models/magicpoint --resume --threads 1 >>models/magicpoint/train.log 2>&1
+  --out models/magicpoint --resume --threads "$THREADS" >>models/magicpoint/train.log 2>&1

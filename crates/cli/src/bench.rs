@@ -5,6 +5,11 @@
 //! a large matrix multiply on the same threads; and, with `--python`, the same network in
 //! PyTorch from `benches/superpoint_torch_bench.py` in the same run.
 //!
+//! Each requested executor (`--backends`, default the channels-last and the blocked oneDNN
+//! executors) is timed; agreement is measured against the f32 run of the same executor. The
+//! machine's load average (`/proc/loadavg`) is recorded before and after, since the machine is
+//! shared and timings are only meaningful at low load.
+//!
 //! Figures are medians over `--iters` runs after `--warmup` runs.
 
 use std::path::{Path, PathBuf};
@@ -46,6 +51,9 @@ pub struct BenchExtractArgs {
     /// Precisions to time, comma-separated (f32, bf16, f16).
     #[arg(long, value_delimiter = ',', default_value = "f32,bf16")]
     pub precisions: Vec<String>,
+    /// Executors to time, comma-separated (channels-last, onednn, eager, auto).
+    #[arg(long, value_delimiter = ',', default_value = "channels-last,onednn")]
+    pub backends: Vec<String>,
     /// Timed runs per case.
     #[arg(long, default_value_t = 10)]
     pub iters: usize,
@@ -70,6 +78,37 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
 fn median(v: &mut [f64]) -> f64 {
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
+}
+
+/// The 1, 5 and 15 minute load averages from `/proc/loadavg` (empty if unreadable).
+fn load_average() -> Vec<f64> {
+    std::fs::read_to_string("/proc/loadavg")
+        .unwrap_or_default()
+        .split_whitespace()
+        .take(3)
+        .filter_map(|v| v.parse().ok())
+        .collect()
+}
+
+/// CPU seconds used by this process so far, all threads (user + system, from `/proc/self/stat`,
+/// 10 ms ticks; summed over all timed runs before dividing). Less sensitive than wall time to
+/// other processes on a shared machine.
+fn cpu_seconds() -> f64 {
+    /// Clock ticks per second of `/proc/self/stat` (`sysconf(_SC_CLK_TCK)` on Linux x86-64).
+    const TICKS_PER_SECOND: f64 = 100.0;
+    /// Fields after the command name: `utime` is the 12th, `stime` the 13th (0-based 11, 12).
+    const UTIME: usize = 11;
+    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    let fields: Vec<f64> = stat
+        .rsplit_once(')')
+        .map(|(_, rest)| {
+            rest.split_whitespace()
+                .map(|v| v.parse().unwrap_or(0.0))
+                .collect()
+        })
+        .unwrap_or_default();
+    let get = |i: usize| fields.get(i).copied().unwrap_or(0.0);
+    (get(UTIME) + get(UTIME + 1)) / TICKS_PER_SECOND
 }
 
 fn load_resized(path: &Path, w: u32, h: u32) -> Result<GrayImage> {
@@ -167,78 +206,102 @@ fn extract(a: BenchExtractArgs) -> Result<()> {
         .threads
         .unwrap_or_else(|| tch::get_num_threads().max(1) as usize);
     tch::set_num_threads(threads as i32);
+    let load_before = load_average();
     let mut rows = Vec::new();
-    let mut reference: Vec<Option<Features>> = vec![None; SIZES.len()];
-    for p in &a.precisions {
-        let precision = Precision::parse(p)?;
-        let mut args = a.extractor.clone();
-        args.precision = p.clone();
-        args.threads = Some(threads);
-        let ex: SuperPointExtractor = args.superpoint()?;
-        let mut ex_post = args.superpoint()?;
-        ex_post.set_post(PostConfig {
-            top_k: Some(POST_TOP_K),
-            ..args.post()
-        })?;
-        for (si, &(w, h)) in SIZES.iter().enumerate() {
-            let img = load_resized(Path::new(DEFAULT_IMAGES[si]), w, h)?;
-            for _ in 0..a.warmup {
-                let raw = ex.forward_raw(&img)?;
-                ex.finish(raw, img.width(), img.height())?;
-            }
-            let (mut net_t, mut post_t, mut post1k_t) = (Vec::new(), Vec::new(), Vec::new());
-            let mut last = None;
-            let mut n1k = 0;
-            for _ in 0..a.iters {
-                let raw = ex.forward_raw(&img)?;
-                net_t.push(raw.network_seconds);
-                let t0 = Instant::now();
-                let f = ex.finish(raw.clone(), img.width(), img.height())?;
-                post_t.push(t0.elapsed().as_secs_f64());
-                let t1 = Instant::now();
-                let f1k = ex_post.finish(raw, img.width(), img.height())?;
-                post1k_t.push(t1.elapsed().as_secs_f64());
-                n1k = f1k.len();
-                last = Some(f);
-            }
-            let Some(f) = last else { continue };
-            let (w8, h8) = ssp_features::postprocess::padded_size(w as usize, h as usize);
-            let flops = network_flops(arch, w8, h8);
-            let net_ms = 1e3 * median(&mut net_t);
-            let (within, cosine) = match (&reference[si], precision) {
-                (Some(r), p) if p != Precision::F32 => agreement(r, &f),
-                _ => (1.0, 1.0),
-            };
-            rows.push(serde_json::json!({
-                "impl": "rust-tch",
-                "precision": p,
-                "width": w,
-                "height": h,
-                "threads": threads,
-                "network_ms": net_ms,
-                "post_ms": 1e3 * median(&mut post_t),
-                "post_1000_ms": 1e3 * median(&mut post1k_t),
-                "post_1000_keypoints": n1k,
-                "keypoints": f.len(),
-                "gflop": flops / 1e9,
-                "gflops_per_s": flops / 1e9 / (net_ms / 1e3),
-                "within_1px_of_f32": within,
-                "median_cosine_to_f32": cosine,
-            }));
-            if precision == Precision::F32 {
-                reference[si] = Some(f);
+    for backend in &a.backends {
+        let mut reference: Vec<Option<Features>> = vec![None; SIZES.len()];
+        for p in &a.precisions {
+            let precision = Precision::parse(p)?;
+            let mut args = a.extractor.clone();
+            args.precision = p.clone();
+            args.threads = Some(threads);
+            args.backend = backend.clone();
+            let ex: SuperPointExtractor = args.superpoint()?;
+            let mut ex_post = args.superpoint()?;
+            ex_post.set_post(PostConfig {
+                top_k: Some(POST_TOP_K),
+                ..args.post()
+            })?;
+            for (si, &(w, h)) in SIZES.iter().enumerate() {
+                let img = load_resized(Path::new(DEFAULT_IMAGES[si]), w, h)?;
+                for _ in 0..a.warmup {
+                    let raw = ex.forward_raw(&img)?;
+                    ex.finish(raw, img.width(), img.height())?;
+                }
+                let (mut net_t, mut post_t, mut post1k_t) = (Vec::new(), Vec::new(), Vec::new());
+                let mut last = None;
+                let mut n1k = 0;
+                let mut net_cpu = 0.0;
+                for _ in 0..a.iters {
+                    let c0 = cpu_seconds();
+                    let raw = ex.forward_raw(&img)?;
+                    net_cpu += cpu_seconds() - c0;
+                    net_t.push(raw.network_seconds);
+                    let raw1k = raw.clone();
+                    let t0 = Instant::now();
+                    let f = ex.finish(raw, img.width(), img.height())?;
+                    post_t.push(t0.elapsed().as_secs_f64());
+                    let t1 = Instant::now();
+                    let f1k = ex_post.finish(raw1k, img.width(), img.height())?;
+                    post1k_t.push(t1.elapsed().as_secs_f64());
+                    n1k = f1k.len();
+                    last = Some(f);
+                }
+                let Some(f) = last else { continue };
+                let (w8, h8) = ssp_features::postprocess::padded_size(w as usize, h as usize);
+                let flops = network_flops(arch, w8, h8);
+                let net_ms = 1e3 * median(&mut net_t);
+                let (within, cosine) = match (&reference[si], precision) {
+                    (Some(r), p) if p != Precision::F32 => agreement(r, &f),
+                    _ => (1.0, 1.0),
+                };
+                rows.push(serde_json::json!({
+                    "impl": "rust-tch",
+                    "backend": backend,
+                    "precision": p,
+                    "width": w,
+                    "height": h,
+                    "threads": threads,
+                    "network_ms": net_ms,
+                    "network_cpu_ms": 1e3 * net_cpu / a.iters as f64,
+                    "post_ms": 1e3 * median(&mut post_t),
+                    "post_1000_ms": 1e3 * median(&mut post1k_t),
+                    "post_1000_max_ms": 1e3 * post1k_t.iter().cloned().fold(0.0, f64::max),
+                    "post_1000_keypoints": n1k,
+                    "keypoints": f.len(),
+                    "gflop": flops / 1e9,
+                    "gflops_per_s": flops / 1e9 / (net_ms / 1e3),
+                    "within_1px_of_f32": within,
+                    "median_cosine_to_f32": cosine,
+                }));
+                if precision == Precision::F32 {
+                    reference[si] = Some(f);
+                }
             }
         }
     }
     let mm32 = matmul_gflops(tch::Kind::Float, a.iters);
     let mm16 = matmul_gflops(tch::Kind::BFloat16, a.iters);
-    let python = match &a.python {
+    let mut python = match &a.python {
         Some(py) => Some(run_python(py, &a, threads)?),
         None => None,
     };
+    let load_after = load_average();
+    let peak = |p: &str| if p == "bf16" { mm16 } else { mm32 };
+    let py_rows = python
+        .as_mut()
+        .and_then(|p| p.get_mut("rows"))
+        .and_then(|r| r.as_array_mut());
+    for r in rows.iter_mut().chain(py_rows.into_iter().flatten()) {
+        let frac = r["gflops_per_s"].as_f64().unwrap_or(0.0)
+            / peak(r["precision"].as_str().unwrap_or("f32"));
+        r["fraction_of_matmul_peak"] = serde_json::json!(frac);
+    }
     let out = serde_json::json!({
         "arch": arch.name(),
         "threads": threads,
+        "loadavg_before": load_before,
+        "loadavg_after": load_after,
         "matmul_2048_gflops_f32": mm32,
         "matmul_2048_gflops_bf16": mm16,
         "rust": rows,
@@ -249,25 +312,41 @@ fn extract(a: BenchExtractArgs) -> Result<()> {
         return Ok(());
     }
     println!(
-        "{} on {threads} threads; matmul {MATMUL_N}^3: {mm32:.1} GFLOP/s f32, {mm16:.1} GFLOP/s bf16",
+        "{} on {threads} threads; matmul {MATMUL_N}^3: {mm32:.1} GFLOP/s f32, {mm16:.1} GFLOP/s bf16; load average before {load_before:?}, after {load_after:?}",
         arch.name()
     );
     println!(
-        "{:<10} {:<5} {:>10} {:>8} {:>8} {:>9} {:>6} {:>8} {:>7} {:>7}",
-        "impl", "prec", "size", "net ms", "post ms", "post1k ms", "kps", "GFLOP/s", "<=1px", "cos"
+        "{:<18} {:<5} {:>10} {:>8} {:>8} {:>9} {:>6} {:>8} {:>6} {:>7} {:>7}",
+        "impl",
+        "prec",
+        "size",
+        "net ms",
+        "post ms",
+        "post1k ms",
+        "kps",
+        "GFLOP/s",
+        "peak",
+        "<=1px",
+        "cos"
     );
     let print = |r: &serde_json::Value| {
         let f = |k: &str| r[k].as_f64().unwrap_or(f64::NAN);
+        let name = match r["backend"].as_str() {
+            Some(b) => format!("rust-{b}"),
+            None => r["impl"].as_str().unwrap_or("?").to_string(),
+        };
         println!(
-            "{:<10} {:<5} {:>10} {:>8.1} {:>8.2} {:>9.2} {:>6} {:>8.1} {:>7.3} {:>7.4}",
-            r["impl"].as_str().unwrap_or("?"),
+            "{:<18} {:<5} {:>10} {:>8.1} {:>8.0} {:>8.2} {:>9.2} {:>6} {:>8.1} {:>6.2} {:>7.3} {:>7.4}",
+            name,
             r["precision"].as_str().unwrap_or("?"),
             format!("{}x{}", r["width"], r["height"]),
             f("network_ms"),
+            f("network_cpu_ms"),
             f("post_ms"),
             f("post_1000_ms"),
             r["keypoints"],
             f("gflops_per_s"),
+            f("fraction_of_matmul_peak"),
             f("within_1px_of_f32"),
             f("median_cosine_to_f32"),
         );

@@ -1,20 +1,30 @@
-//! `ssp demo`: the README's first command. Runs the parts of the system that exist, end to end,
-//! on the embedded default inputs, writing everything to `demo-out/`:
+//! `ssp demo`: the README's first command. Runs the system end to end on embedded defaults,
+//! writing everything to `demo-out/`:
 //!
-//! 1. renders a small synthetic KITTI-format stereo sequence with ground truth (reused if a
+//! 1. renders a synthetic KITTI-format stereo sequence **with a loop** (the `loop` preset, 300
+//!    frames taken every second pose of its 600, at half KITTI resolution 620×188; reused if a
 //!    complete one is already there),
-//! 2. describes it (`ssp info`),
-//! 3. extracts features on its first frame with ORB and, where the shared pretrained weights are
-//!    present, SuperPoint (`sp-v1`), drawing the keypoints,
-//! 4. runs stereo SLAM with ORB on it and evaluates the trajectory (APE, SE3 alignment, plot),
+//! 2. describes it (`ssp info`) and draws ORB and SuperPoint keypoints on its first frame,
+//! 3. runs stereo SLAM with the project's default model ([`crate::run::default_model`]: the
+//!    shipped `ssp` model, or `sp-v1` with the shared weights while none is shipped) into
+//!    `demo-out/`: `trajectory.txt`, `keyframes.txt`, `frames.csv`, `stats.json`, the saved map
+//!    `map.sspmap` and, when built with the `rerun` feature, the recording `run.rrd`,
+//! 4. evaluates it against the ground truth: APE and RPE (SE3 alignment; `ape_rpe.json`) and a
+//!    PNG of the trajectories (`trajectory.png`),
 //! 5. reproduces the Semantic SuperPoint paper's Table II comparison (ORB vs Sp vs SSp, APE after
-//!    Sim3 alignment, Kruskal–Wallis p) from its published runs when the shared data has them.
+//!    Sim3 alignment, Kruskal–Wallis p) from its published runs when the shared data has them,
+//! 6. prints a summary (frames, keyframes, loops closed, ATE, fps; also `summary.json`) and how
+//!    to open the recording.
 //!
-//! Not yet: SLAM with the project's own trained model (none is shipped yet), loop closing and
-//! the Rerun recording; the demo says so instead of pretending.
+//! Loop closures are counted from `stats.json`'s `loops` key when the SLAM system reports one
+//! (the summary says "not reported" otherwise).
 
 use anyhow::{Context, Result};
 use clap::Args;
+use serde_json::json;
+use ssp_eval::input::{load_pair, LoadOptions};
+use ssp_eval::metrics::{Relation, RpeOptions};
+use ssp_eval::{ape, rpe, AlignmentKind};
 use std::path::{Path, PathBuf};
 
 /// Arguments of `ssp demo`.
@@ -26,36 +36,77 @@ pub struct DemoArgs {
     /// The shared data folder (KITTI poses, paper runs, pretrained weights).
     #[arg(long, default_value = "../shared/data")]
     pub shared: PathBuf,
-    /// Synthetic preset to render.
-    #[arg(long, default_value = "tiny")]
+    /// Synthetic preset to render (it should contain a loop).
+    #[arg(long, default_value = "loop")]
     pub preset: String,
+    /// Frames to render.
+    #[arg(long, default_value_t = 300)]
+    pub frames: usize,
+    /// Take every S-th pose of the preset's path.
+    #[arg(long, default_value_t = 2)]
+    pub stride: usize,
+    /// Image width (intrinsics scale with it).
+    #[arg(long, default_value_t = 620)]
+    pub width: u32,
+    /// Image height.
+    #[arg(long, default_value_t = 188)]
+    pub height: u32,
+    /// Print the summary as one JSON object on stdout.
+    #[arg(long)]
+    pub json: bool,
 }
 
-fn step(title: &str) {
-    println!("\n=== {title}");
-}
+/// The demo's run settings (`demo-out/demo.toml`): `configs/synthetic.toml` except the
+/// initialisation threshold. SuperPoint keeps ~300 keypoints above its detection threshold at
+/// 620×188 where ORB keeps its 2000, fewer than ORB-SLAM2's 500 stereo points to initialise,
+/// so the demo initialises from 100.
+const DEMO_CONFIG: &str =
+    "# Written by `ssp demo`: configs/synthetic.toml with min_init_points 100 (see demo.rs).
+[slam]
+fps = 10.0
+th_depth = 35.0
+min_init_points = 100
+
+[orb]
+n_features = 2000
+scale_factor = 1.2
+n_levels = 8
+";
 
 fn s(p: &Path) -> String {
     p.display().to_string()
 }
 
 /// Runs the demo; `dispatch` runs one `ssp` command line.
-pub fn run(args: DemoArgs, dispatch: &dyn Fn(&[String]) -> Result<()>) -> Result<()> {
+pub fn run(args: DemoArgs, quiet: bool, dispatch: &dyn Fn(&[String]) -> Result<()>) -> Result<()> {
     let started = std::time::Instant::now();
+    let say = |text: &str| {
+        if !quiet && !args.json {
+            println!("{text}");
+        }
+    };
+    let step = |title: &str| say(&format!("\n=== {title}"));
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
     let synth_root = args.out.join("synth");
     let seq = synth_root.join("sequences").join("00");
+    // Sub-commands print their own results unless the demo is quiet or prints JSON.
+    let sub_quiet = quiet || args.json;
     let cmd = |parts: &[&str]| -> Vec<String> {
-        std::iter::once("ssp")
-            .chain(parts.iter().copied())
-            .map(String::from)
-            .collect()
+        let mut v = vec!["ssp".to_string()];
+        if sub_quiet {
+            v.push("-q".into());
+        }
+        v.extend(parts.iter().map(|p| p.to_string()));
+        v
     };
 
-    step("1. synthetic stereo sequence with ground truth");
+    step("1. synthetic stereo sequence with a loop, with ground truth");
     if ssp_datasets::kitti::KittiSequence::open(&seq, None).is_ok() {
-        println!("reusing the complete sequence in {}", seq.display());
+        say(&format!(
+            "reusing the complete sequence in {}",
+            seq.display()
+        ));
     } else {
         if synth_root.exists() {
             std::fs::remove_dir_all(&synth_root)
@@ -65,17 +116,24 @@ pub fn run(args: DemoArgs, dispatch: &dyn Fn(&[String]) -> Result<()>) -> Result
             "synth",
             "--preset",
             &args.preset,
+            "--frames",
+            &args.frames.to_string(),
+            "--stride",
+            &args.stride.to_string(),
+            "--width",
+            &args.width.to_string(),
+            "--height",
+            &args.height.to_string(),
             "--out",
             &s(&synth_root),
             "--seq",
             "00",
         ]))?;
     }
+    let t_synth = started.elapsed().as_secs_f64();
 
-    step("2. what the sequence holds");
+    step("2. what the sequence holds, and keypoints on its first left frame");
     dispatch(&cmd(&["info", &s(&seq)]))?;
-
-    step("3. features on the first left frame");
     let frame = seq.join("image_0").join("000000.png");
     let orb_png = args.out.join("keypoints_orb.png");
     dispatch(&cmd(&[
@@ -86,106 +144,199 @@ pub fn run(args: DemoArgs, dispatch: &dyn Fn(&[String]) -> Result<()>) -> Result
         "--draw",
         &s(&orb_png),
     ]))?;
-    println!("ORB keypoints drawn to {}", orb_png.display());
-    let sp_weights = args.shared.join("weights/superpoint_v1/superpoint.gguf");
-    if sp_weights.is_file() {
-        let sp_png = args.out.join("keypoints_sp-v1.png");
+    say(&format!("ORB keypoints drawn to {}", orb_png.display()));
+    let model = crate::run::default_model(None, None)?;
+    let model_arch = crate::run::arch_str(model.arch);
+    if let Some(w) = model.weights.as_ref().filter(|w| w.is_file()) {
+        let png = args.out.join(format!("keypoints_{model_arch}.png"));
         dispatch(&cmd(&[
             "extract",
             "--arch",
-            "sp-v1",
+            model_arch,
             "--weights",
-            &s(&sp_weights),
+            &s(w),
             &s(&frame),
             "--top-k",
             "1000",
             "--draw",
-            &s(&sp_png),
+            &s(&png),
         ]))?;
-        println!(
-            "SuperPoint (Magic Leap's pretrained weights, non-commercial licence) keypoints drawn to {}",
-            sp_png.display()
-        );
-    } else {
-        println!(
-            "(pretrained SuperPoint weights not found at {}: skipped)",
-            sp_weights.display()
-        );
+        say(&format!(
+            "{model_arch} keypoints drawn to {}",
+            png.display()
+        ));
     }
 
-    step("4. stereo SLAM (ORB, deterministic) on the sequence, evaluated against ground truth");
-    let run_dir = args.out.join("run");
-    dispatch(&cmd(&[
-        "run",
-        &s(&seq),
-        "--arch",
-        "orb",
-        "--deterministic",
-        "--out",
-        &s(&run_dir),
-    ]))?;
+    step(&format!(
+        "3. stereo SLAM with the default model ({model_arch}: {})",
+        model.source
+    ));
+    let recording = args.out.join("run.rrd");
+    let map_file = args.out.join("map.sspmap");
+    let config = args.out.join("demo.toml");
+    std::fs::write(&config, DEMO_CONFIG)
+        .with_context(|| format!("cannot write {}", config.display()))?;
+    let mut run = vec![
+        "run".to_string(),
+        s(&seq),
+        "--out".into(),
+        s(&args.out),
+        "--config".into(),
+        s(&config),
+    ];
+    run.extend(["--save-map".into(), s(&map_file)]);
+    let rerun_built = cfg!(feature = "rerun");
+    if rerun_built {
+        run.extend(["--rerun".into(), s(&recording)]);
+    }
+    let run_refs: Vec<&str> = run.iter().map(String::as_str).collect();
+    let t_run0 = std::time::Instant::now();
+    dispatch(&cmd(&run_refs))?;
+    let t_run = t_run0.elapsed().as_secs_f64();
+
+    step("4. APE and RPE against the ground truth (SE3 alignment)");
     let gt_poses = synth_root.join("poses").join("00.txt");
-    let ape_png = args.out.join("ape.png");
+    let traj = args.out.join("trajectory.txt");
+    let plot = args.out.join("trajectory.png");
     dispatch(&cmd(&[
         "eval",
         "ape",
         &s(&gt_poses),
-        &s(&run_dir.join("trajectory.txt")),
+        &s(&traj),
         "--align",
         "se3",
         "--plot",
-        &s(&ape_png),
+        &s(&plot),
     ]))?;
-    println!(
-        "trajectory, keyframes and stats in {}; trajectory plot {}",
-        run_dir.display(),
-        ape_png.display()
-    );
+    let paired = load_pair(&gt_poses, &traj, &LoadOptions::default())
+        .with_context(|| format!("pairing {} with {}", traj.display(), gt_poses.display()))?;
+    let ate = ape(
+        &paired.reference,
+        &paired.estimate,
+        AlignmentKind::Se3,
+        Relation::Trans,
+    )?;
+    let rpe_t = rpe(
+        &paired.reference,
+        &paired.estimate,
+        &RpeOptions {
+            align: AlignmentKind::Se3,
+            ..RpeOptions::default()
+        },
+    )?;
+    let path_length: f64 = paired
+        .reference
+        .windows(2)
+        .map(|w| (w[1].translation - w[0].translation).norm())
+        .sum();
+    let ape_rpe = json!({
+        "ape": {"rmse": ate.stats.rmse, "mean": ate.stats.mean, "max": ate.stats.max,
+                "n": ate.stats.n, "align": "se3"},
+        "rpe": {"rmse": rpe_t.stats.rmse, "mean": rpe_t.stats.mean, "n": rpe_t.stats.n,
+                "delta_frames": 1, "align": "se3"},
+        "path_length_m": path_length,
+    });
+    std::fs::write(
+        args.out.join("ape_rpe.json"),
+        serde_json::to_string_pretty(&ape_rpe)? + "\n",
+    )?;
 
     step("5. the paper's Table II from its published runs (KITTI 00, monocular, APE after Sim3)");
     let runs = args.shared.join("ssp_paper_runs/00");
     let gt = args.shared.join("kitti/poses/00.txt");
     let times = args.shared.join("kitti/poses/00_times.txt");
     if runs.is_dir() && gt.is_file() && times.is_file() {
-        let plot = args.out.join("table2_kitti00.png");
-        let groups: Vec<String> = ["orb", "sp", "ssp"]
-            .iter()
-            .map(|g| format!("{g}={}", runs.join(g).join("*.txt").display()))
-            .collect();
-        let mut c = cmd(&["eval", "compare", "--gt", &s(&gt), "--gt-times", &s(&times)]);
-        for g in &groups {
+        let box_png = args.out.join("table2_kitti00.png");
+        let mut c = vec![
+            "eval".to_string(),
+            "compare".into(),
+            "--gt".into(),
+            s(&gt),
+            "--gt-times".into(),
+            s(&times),
+        ];
+        for g in ["orb", "sp", "ssp"] {
             c.push("--group".into());
-            c.push(g.clone());
+            c.push(format!("{g}={}", runs.join(g).join("*.txt").display()));
         }
-        c.extend(
-            [
-                "--metric",
-                "ape",
-                "--align",
-                "sim3",
-                "--stat",
-                "mean",
-                "--plot",
-                &s(&plot),
-            ]
-            .iter()
-            .map(|x| x.to_string()),
-        );
-        dispatch(&c)?;
-        println!("box plot written to {}", plot.display());
+        c.extend(["--plot".into(), s(&box_png)]);
+        let refs: Vec<&str> = c.iter().map(String::as_str).collect();
+        dispatch(&cmd(&refs))?;
+        say(&format!("box plot written to {}", box_png.display()));
     } else {
-        println!(
+        say(&format!(
             "(paper runs not found under {}: skipped)",
             args.shared.display()
-        );
+        ));
     }
 
-    step("done");
+    let stats: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(args.out.join("stats.json")).context("reading stats.json")?,
+    )?;
+    let frames = stats["frames"].as_u64().unwrap_or(0);
+    let summary = json!({
+        "frames": frames,
+        "keyframes": stats["keyframes"],
+        "map_points": stats["map_points"],
+        "frames_lost": stats["frames_lost"],
+        "loops": stats.get("loops").cloned().unwrap_or(serde_json::Value::Null),
+        "ate_rmse_m": ate.stats.rmse,
+        "ate_percent_of_path": 100.0 * ate.stats.rmse / path_length.max(f64::MIN_POSITIVE),
+        "rpe_rmse_m": rpe_t.stats.rmse,
+        "fps": stats["fps"],
+        "model": stats["model"],
+        "recording": rerun_built.then(|| s(&recording)),
+        "map": s(&map_file),
+        "seconds": {"synth": t_synth, "slam": t_run, "total": started.elapsed().as_secs_f64()},
+    });
+    std::fs::write(
+        args.out.join("summary.json"),
+        serde_json::to_string_pretty(&summary)? + "\n",
+    )?;
+    if args.json {
+        println!("{summary}");
+        return Ok(());
+    }
+    if quiet {
+        return Ok(());
+    }
+    println!("\n=== summary");
     println!(
-        "outputs in {} ({:.1} s). Not yet in the demo: SLAM with our own trained model, loop \
-         closing, the Rerun recording; `ssp --help` lists what is there today.",
+        "{frames} frames, {} keyframes, {} map points, {} lost; loops closed: {}",
+        stats["keyframes"],
+        stats["map_points"],
+        stats["frames_lost"],
+        stats
+            .get("loops")
+            .map(|l| l.to_string())
+            .unwrap_or_else(|| "not reported by this SLAM build".into())
+    );
+    println!(
+        "ATE (SE3-aligned RMSE) {:.3} m = {:.2} % of the {:.0} m path; RPE {:.3} m/frame; \
+         {:.1} frames/s ({model_arch})",
+        ate.stats.rmse,
+        100.0 * ate.stats.rmse / path_length.max(f64::MIN_POSITIVE),
+        path_length,
+        rpe_t.stats.rmse,
+        stats["fps"].as_f64().unwrap_or(0.0)
+    );
+    println!(
+        "outputs in {} ({:.0} s): trajectory.txt, stats.json, ape_rpe.json, trajectory.png, \
+         map.sspmap, summary.json",
         args.out.display(),
         started.elapsed().as_secs_f64()
     );
+    if rerun_built {
+        println!(
+            "open the recording: rerun {}   (viewer: pip install rerun-sdk==0.36.3, or bash \
+             scripts/setup-rerun.sh)",
+            recording.display()
+        );
+    } else {
+        println!(
+            "no recording: this ssp was built without the `rerun` feature (scripts/demo.sh \
+             builds with it)"
+        );
+    }
     Ok(())
 }

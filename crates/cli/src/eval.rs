@@ -49,12 +49,8 @@ pub struct PairArgs {
     pub gt: PathBuf,
     /// Estimated trajectory file.
     pub est: PathBuf,
-    /// Format of the estimate (default: detected from the file).
-    #[arg(long, value_parser = parse_format)]
-    pub format: Option<TrajectoryFormat>,
-    /// Format of the ground truth (default: detected from the file).
-    #[arg(long, value_parser = parse_format)]
-    pub gt_format: Option<TrajectoryFormat>,
+    #[command(flatten)]
+    pub formats: FormatArgs,
     /// KITTI times.txt of the ground truth: the estimate is a TUM keyframe trajectory, GT is
     /// sampled at its timestamps (match within 1e-5 s) and compared by index.
     #[arg(long)]
@@ -71,11 +67,42 @@ pub struct PairArgs {
     /// Which error: translation (m), rotation angle (deg), ‖R−I‖_F, ‖E−I‖_F.
     #[arg(long, default_value = "trans", value_parser = parse_relation)]
     pub relation: Relation,
+    #[command(flatten)]
+    pub output: OutputArgs,
+}
+
+/// Formats of the two trajectory files (`ape`, `rpe`, `kitti`, `compare`).
+#[derive(Debug, Args)]
+pub struct FormatArgs {
+    /// Format of the estimate(s) (default: detected from the file).
+    #[arg(long, value_parser = parse_format)]
+    pub format: Option<TrajectoryFormat>,
+    /// Format of the ground truth (default: detected from the file).
+    #[arg(long, value_parser = parse_format)]
+    pub gt_format: Option<TrajectoryFormat>,
+}
+
+impl FormatArgs {
+    /// Load options with these formats and the given pairing parameters.
+    fn load_options(&self, gt_times: Option<PathBuf>, max_diff: f64, offset: f64) -> LoadOptions {
+        LoadOptions {
+            est_format: self.format,
+            gt_format: self.gt_format,
+            gt_times,
+            max_diff,
+            offset,
+        }
+    }
+}
+
+/// Output options of the commands that print results (`ape`, `rpe`, `compare`).
+#[derive(Debug, Args)]
+pub struct OutputArgs {
     /// Print one JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
-    /// Write a figure (top view coloured by error, error over time); `.png` or `.svg`.
-    /// May be given several times.
+    /// Write a figure (`ape`/`rpe`: top view coloured by error and error over time;
+    /// `compare`: box plot of the per-run statistics); `.png` or `.svg`. May be repeated.
     #[arg(long)]
     pub plot: Vec<PathBuf>,
 }
@@ -110,12 +137,8 @@ pub struct KittiArgs {
     pub gt: PathBuf,
     /// Estimated KITTI poses file (one pose per ground-truth pose).
     pub est: PathBuf,
-    /// Format of the estimate (default: detected).
-    #[arg(long, value_parser = parse_format)]
-    pub format: Option<TrajectoryFormat>,
-    /// Format of the ground truth (default: detected).
-    #[arg(long, value_parser = parse_format)]
-    pub gt_format: Option<TrajectoryFormat>,
+    #[command(flatten)]
+    pub formats: FormatArgs,
     /// Print one JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -145,21 +168,13 @@ pub struct CompareArgs {
     /// Which error.
     #[arg(long, default_value = "trans", value_parser = parse_relation)]
     pub relation: Relation,
-    /// Format of the runs (default: detected).
-    #[arg(long, value_parser = parse_format)]
-    pub format: Option<TrajectoryFormat>,
-    /// Format of the ground truth (default: detected).
-    #[arg(long, value_parser = parse_format)]
-    pub gt_format: Option<TrajectoryFormat>,
+    #[command(flatten)]
+    pub formats: FormatArgs,
     /// Maximum timestamp difference for TUM/EuRoC association, seconds.
     #[arg(long, default_value_t = DEFAULT_MAX_TIME_DIFF)]
     pub t_max_diff: f64,
-    /// Print one JSON object instead of a table.
-    #[arg(long)]
-    pub json: bool,
-    /// Write a box plot of the per-run statistics per group; `.png` or `.svg`.
-    #[arg(long)]
-    pub plot: Vec<PathBuf>,
+    #[command(flatten)]
+    pub output: OutputArgs,
 }
 
 fn parse_format(s: &str) -> std::result::Result<TrajectoryFormat, String> {
@@ -196,18 +211,10 @@ pub fn run(cmd: EvalCommand) -> Result<()> {
     }
 }
 
-fn load_options(p: &PairArgs) -> LoadOptions {
-    LoadOptions {
-        est_format: p.format,
-        gt_format: p.gt_format,
-        gt_times: p.gt_times.clone(),
-        max_diff: p.t_max_diff,
-        offset: p.t_offset,
-    }
-}
-
 fn load(p: &PairArgs) -> Result<Paired> {
-    let opts = load_options(p);
+    let opts = p
+        .formats
+        .load_options(p.gt_times.clone(), p.t_max_diff, p.t_offset);
     let gt = load_ground_truth(&p.gt, &opts)
         .with_context(|| format!("reading ground truth {}", p.gt.display()))?;
     pair_with(&gt, &p.est, &opts)
@@ -298,9 +305,9 @@ fn run_ape(a: ApeArgs) -> Result<()> {
     let paired = load(p)?;
     let r = ape(&paired.reference, &paired.estimate, p.align, p.relation)
         .with_context(|| format!("APE of {} against {}", p.est.display(), p.gt.display()))?;
-    print_errors("APE", p, &r, p.json);
+    print_errors("APE", p, &r, p.output.json);
     write_plots(
-        &p.plot,
+        &p.output.plot,
         &paired,
         &r,
         &plot_title("APE", p, &r),
@@ -320,9 +327,9 @@ fn run_rpe(a: RpeArgs) -> Result<()> {
     };
     let r = rpe(&paired.reference, &paired.estimate, &opts)
         .with_context(|| format!("RPE of {} against {}", p.est.display(), p.gt.display()))?;
-    print_errors("RPE", p, &r, p.json);
+    print_errors("RPE", p, &r, p.output.json);
     write_plots(
-        &p.plot,
+        &p.output.plot,
         &paired,
         &r,
         &plot_title("RPE", p, &r),
@@ -331,11 +338,7 @@ fn run_rpe(a: RpeArgs) -> Result<()> {
 }
 
 fn run_kitti(a: KittiArgs) -> Result<()> {
-    let opts = LoadOptions {
-        est_format: a.format,
-        gt_format: a.gt_format,
-        ..LoadOptions::default()
-    };
+    let opts = a.formats.load_options(None, DEFAULT_MAX_TIME_DIFF, 0.0);
     let gt = load_ground_truth(&a.gt, &opts)
         .with_context(|| format!("reading ground truth {}", a.gt.display()))?;
     let paired = pair_with(&gt, &a.est, &opts)?;
@@ -397,13 +400,9 @@ fn expand_glob(name: &str, pattern: &str) -> Result<Vec<PathBuf>> {
 }
 
 fn run_compare(a: CompareArgs) -> Result<()> {
-    let load = LoadOptions {
-        est_format: a.format,
-        gt_format: a.gt_format,
-        gt_times: a.gt_times.clone(),
-        max_diff: a.t_max_diff,
-        offset: 0.0,
-    };
+    let load = a
+        .formats
+        .load_options(a.gt_times.clone(), a.t_max_diff, 0.0);
     let gt = load_ground_truth(&a.gt, &load)
         .with_context(|| format!("reading ground truth {}", a.gt.display()))?;
     let mut groups = Vec::with_capacity(a.groups.len());
@@ -432,7 +431,7 @@ fn run_compare(a: CompareArgs) -> Result<()> {
         RunStat::Mean => "mean",
         RunStat::Rmse => "rmse",
     };
-    if a.json {
+    if a.output.json {
         // Built by hand to keep the groups in the order given (serde_json's map sorts keys).
         let entries: Vec<String> = c
             .groups
@@ -470,7 +469,7 @@ fn run_compare(a: CompareArgs) -> Result<()> {
             None => println!("  (one group: no test)"),
         }
     }
-    if !a.plot.is_empty() {
+    if !a.output.plot.is_empty() {
         let data: Vec<(String, Vec<f64>)> = c
             .groups
             .iter()
@@ -484,7 +483,7 @@ fn run_compare(a: CompareArgs) -> Result<()> {
             None => format!("per-run {metric} {stat} ({:?} aligned)", a.align),
         };
         let y = format!("{metric} {stat} [{}]", a.relation.unit());
-        for path in &a.plot {
+        for path in &a.output.plot {
             plot::plot_box(path, &data, &y, &title)?;
             eprintln!("wrote {}", path.display());
         }

@@ -84,7 +84,8 @@ pub struct ExtractorArgs {
     /// Run the semantic head (ssp): per-keypoint classes and the label map.
     #[arg(long)]
     pub semantic: bool,
-    /// Network executor: auto (oneDNN on the CPU), eager (tch nn), onednn.
+    /// Network executor: auto (channels-last oneDNN on the CPU), channels-last, onednn
+    /// (oneDNN blocked layout), eager (tch nn).
     #[arg(long, default_value = "auto")]
     pub backend: String,
 }

@@ -9,12 +9,17 @@ use clap::{Parser, Subcommand};
 mod bench;
 mod demo;
 mod eval;
+mod experiment;
 mod extract;
 mod hpatches;
 mod info;
+#[cfg(feature = "rerun")]
+mod rerun_log;
 mod run;
 mod synth;
 mod train;
+mod view;
+mod viz;
 mod vocab;
 mod weights;
 
@@ -63,6 +68,10 @@ enum Command {
     Train(train::TrainCommand),
     /// Stereo SLAM over a KITTI-format sequence: trajectory.txt, keyframes.txt, stats.json.
     Run(run::RunArgs),
+    /// Repeated-run experiments: sequences × extractors × N runs, then the paper's Table II.
+    Experiment(experiment::ExperimentArgs),
+    /// Turn a finished run folder into a Rerun recording (needs the `rerun` feature).
+    View(view::ViewArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -87,7 +96,7 @@ fn dispatch(command: Command, quiet: bool) -> Result<()> {
         command,
     };
     match cli.command {
-        Command::Demo(args) => demo::run(args, &|argv: &[String]| {
+        Command::Demo(args) => demo::run(args, quiet, &|argv: &[String]| {
             let parsed = Cli::try_parse_from(argv)?;
             dispatch(parsed.command, quiet)
         }),
@@ -101,6 +110,8 @@ fn dispatch(command: Command, quiet: bool) -> Result<()> {
         Command::Vocab(cmd) => vocab::run(cmd, cli.quiet),
         Command::Train(cmd) => train::run(cmd, cli.quiet),
         Command::Run(args) => run::run(args, cli.quiet),
+        Command::Experiment(args) => experiment::run(args, cli.quiet),
+        Command::View(args) => view::run(args, cli.quiet),
     }
 }
 

@@ -3,7 +3,8 @@
 //! ```text
 //! ssp run SEQUENCE_DIR [--config configs/KITTI00-02.toml | ORB-SLAM2.yaml] [--mode stereo]
 //!         [--arch orb|sp-v1|sp|ssp] [--weights FILE] [--out DIR] [--deterministic] [--seed S]
-//!         [--max-frames N]
+//!         [--max-frames N] [--rerun FILE.rrd | --rerun-connect ADDR | --spawn]
+//!         [--save-map FILE] [--load-map FILE [--localization-only]] [--json]
 //! ```
 //!
 //! Writes
@@ -13,18 +14,37 @@
 //!   in `stats.json`;
 //! - `OUT/keyframes.txt`: TUM format (`t tx ty tz qx qy qz qw`) of the keyframes left in the
 //!   map, with the sequence's `times.txt` timestamps;
-//! - `OUT/stats.json`: frames, keyframes, map points, lost frames, and per component the mean
-//!   and median milliseconds per frame.
+//! - `OUT/frames.csv`: per input frame its state, inliers, whether it made a keyframe and the
+//!   milliseconds per component (what `ssp view` plots);
+//! - `OUT/stats.json` (written last and atomically, so its presence marks a finished run):
+//!   frames, keyframes, map points, lost frames, and per component the mean and median
+//!   milliseconds per frame, plus the model used (`model`), the ground-truth file (`gt_poses`),
+//!   the recording and the saved map when asked for.
+//!
+//! The model: without `--arch` the project's default learned model, [`default_model`]: the
+//! shipped `ssp` model (`models/ssp*/*.safetensors` in a folder marked by a `SHIPPED` file)
+//! once one exists, else `sp-v1` with Magic
+//! Leap's shared weights; the run says which it used.
 //!
 //! The camera comes from `--config` (the project's TOML, see `configs/`, or an ORB-SLAM2
 //! settings YAML with `Camera.fx` … `Camera.bf`, `ThDepth`) or, without it or when the TOML has
 //! no `[camera]` table, from the sequence's `calib.txt` (P0 and the baseline from P1).
 //!
-//! **Partial**: `ssp_slam` runs local mapping inline (ORB-SLAM2's deterministic order), so
-//! `--deterministic` is always effectively on; the flag is accepted and recorded in the stats.
-//! Only `--mode stereo` exists. `--seed` seeds libtorch (the extractors are deterministic on
-//! the CPU; the seed matters only for stochastic CUDA kernels).
+//! Visualisation (`--rerun`, `--rerun-connect`, `--spawn`) goes through [`crate::viz`]; it
+//! needs the `rerun` cargo feature. Map files are [`ssp_slam::map_io`]'s; a map made with
+//! another extractor (name and weights file) or vocabulary is refused.
+//!
+//! Relocalisation and loop closing need a bag-of-words vocabulary: `--vocab FILE`, by default
+//! `vocab/<arch>.bin` when the project ships one (`orb`, `sp-v1`); `--no-loop-closing` keeps
+//! relocalisation only. `stats.json` then lists `loops` (keyframe id pairs `[current, loop]`),
+//! `loop_frames` (the same as frame indices), `relocalisations` and `recoveries` (frames
+//! tracked again by bag of words / by the motion-model prediction after an outage).
+//!
+//! **Partial**: only `--mode stereo` exists. `--seed` seeds libtorch (the extractors are
+//! deterministic on the CPU; in the threaded mode runs differ through thread timing).
+//! `--load-map` needs `System::from_map` in ssp-slam: see [`build_system`].
 
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -36,11 +56,15 @@ use ssp_datasets::kitti::KittiSequence;
 use ssp_datasets::settings::read_orbslam_settings;
 use ssp_datasets::trajectory::{write_kitti, write_tum};
 use ssp_features::baselines::OrbExtractor;
-use ssp_features::{DescriptorKind, Extractor, Features, GrayImage};
+use ssp_features::{DescriptorKind, Extractor, Features, GrayImage, Keypoint};
 use ssp_geometry::{PinholeCamera, Se3, StereoRig};
-use ssp_slam::{FrameTiming, ScalePyramid, SlamConfig, SlamError, System, TrackState};
+use ssp_slam::map_io::{self, MapHeader};
+use ssp_slam::{
+    FrameTiming, Map, MapPointId, ScalePyramid, SlamConfig, SlamError, System, TrackState,
+};
 
-use crate::extract::{ArchArg, ExtractorArgs};
+use crate::extract::{ArchArg, ExtractorArgs, DEFAULT_SP_V1_WEIGHTS};
+use crate::viz::{self, FrameRecord, MapSnapshot, Target, Visualizer};
 
 /// ORB-SLAM2's KITTI extractor settings (`KITTI00-02.yaml`: nFeatures 2000, scaleFactor 1.2,
 /// nLevels 8), the defaults of the `[orb]` table.
@@ -60,7 +84,7 @@ pub enum Mode {
 }
 
 /// Arguments of `ssp run`.
-#[derive(Debug, Args)]
+#[derive(Debug, Clone, Args)]
 pub struct RunArgs {
     /// Sequence folder (KITTI odometry `sequences/NN` or raw layout).
     pub sequence: PathBuf,
@@ -71,17 +95,19 @@ pub struct RunArgs {
     /// Sensor mode.
     #[arg(long, value_enum, default_value = "stereo")]
     pub mode: Mode,
-    /// Extractor: orb, sp-v1, sp, ssp.
-    #[arg(long, value_enum, default_value = "orb")]
-    pub arch: ArchArg,
-    /// Weights file (sp, ssp; sp-v1 defaults to the shared Magic Leap weights).
+    /// Extractor: orb, sp-v1, sp, ssp. Default: the project's default learned model (the
+    /// shipped ssp model, or sp-v1 with the shared weights while none is shipped).
+    #[arg(long, value_enum)]
+    pub arch: Option<ArchArg>,
+    /// Weights file (sp, ssp: default the shipped models/<arch>*/ weights; sp-v1: the shared
+    /// Magic Leap weights).
     #[arg(long)]
     pub weights: Option<PathBuf>,
     /// Output folder.
     #[arg(long, default_value = "run-out")]
     pub out: PathBuf,
     /// Deterministic mode: local mapping inline after each keyframe (identical trajectories
-    /// for the same input and seed). Currently the only mode of ssp-slam.
+    /// for the same input and seed) instead of in its own thread.
     #[arg(long)]
     pub deterministic: bool,
     /// Seed of libtorch's random generators.
@@ -90,8 +116,8 @@ pub struct RunArgs {
     /// Process only the first N frames.
     #[arg(long)]
     pub max_frames: Option<usize>,
-    /// Ground-truth poses file (default: the layout's, e.g. ../../poses/NN.txt); only its
-    /// presence is reported in the stats.
+    /// Ground-truth poses file (default: the layout's, e.g. ../../poses/NN.txt); recorded in
+    /// the stats and drawn in the recording.
     #[arg(long)]
     pub gt: Option<PathBuf>,
     /// Device of the SuperPoint network: cpu, cuda, cuda:N.
@@ -100,6 +126,188 @@ pub struct RunArgs {
     /// Keep at most K SuperPoint keypoints (default: the config's `n_features`).
     #[arg(long)]
     pub top_k: Option<usize>,
+    /// Save a Rerun recording to this .rrd file (needs the `rerun` feature).
+    #[arg(long, value_name = "FILE.rrd", conflicts_with_all = ["rerun_connect", "spawn"])]
+    pub rerun: Option<PathBuf>,
+    /// Stream to a running Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy.
+    #[arg(long, value_name = "ADDR", conflicts_with = "spawn")]
+    pub rerun_connect: Option<String>,
+    /// Spawn the Rerun viewer (`rerun` on PATH) and stream to it.
+    #[arg(long)]
+    pub spawn: bool,
+    /// Save the final map to this file (versioned binary with checksum).
+    #[arg(long, value_name = "FILE")]
+    pub save_map: Option<PathBuf>,
+    /// Start from a saved map (made with the same extractor, weights and vocabulary).
+    #[arg(long, value_name = "FILE")]
+    pub load_map: Option<PathBuf>,
+    /// Bag-of-words vocabulary for relocalisation and loop closing (default:
+    /// `vocab/<arch>.bin` of the project when it exists; without one, neither runs).
+    #[arg(long, value_name = "FILE")]
+    pub vocab: Option<PathBuf>,
+    /// Keep relocalisation but do not detect or close loops.
+    #[arg(long)]
+    pub no_loop_closing: bool,
+    /// With --load-map: track against the loaded map without adding keyframes.
+    #[arg(long, requires = "load_map")]
+    pub localization_only: bool,
+    /// Print the stats as one JSON object on stdout instead of the summary line.
+    #[arg(long)]
+    pub json: bool,
+}
+
+impl RunArgs {
+    /// Where the recording goes, if anywhere.
+    pub fn viz_target(&self) -> Option<Target> {
+        match (&self.rerun, &self.rerun_connect, self.spawn) {
+            (Some(f), _, _) => Some(Target::File(f.clone())),
+            (None, Some(a), _) => Some(Target::Connect(a.clone())),
+            (None, None, true) => Some(Target::Spawn),
+            (None, None, false) => None,
+        }
+    }
+}
+
+/// The project root as seen by this build (`crates/cli/../..`): relative default paths are
+/// looked up in the current folder first, then here.
+const PROJECT_ROOT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../..");
+
+/// A project-relative path: as given if it exists from the current folder, else under the
+/// project root of this build (so `ssp` works from any folder of a built tree).
+pub fn project_path(rel: &str) -> PathBuf {
+    let p = PathBuf::from(rel);
+    if p.exists() || p.is_absolute() {
+        p
+    } else {
+        Path::new(PROJECT_ROOT).join(rel)
+    }
+}
+
+/// The extractor a run uses and why.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct ModelChoice {
+    /// Architecture.
+    #[serde(serialize_with = "arch_name")]
+    pub arch: ArchArg,
+    /// Weights file (none for ORB).
+    pub weights: Option<PathBuf>,
+    /// Where the choice came from, for the user.
+    pub source: String,
+}
+
+fn arch_name<S: serde::Serializer>(a: &ArchArg, s: S) -> std::result::Result<S::Ok, S::Error> {
+    s.serialize_str(arch_str(*a))
+}
+
+/// The command-line name of an architecture.
+pub fn arch_str(a: ArchArg) -> &'static str {
+    match a {
+        ArchArg::SpV1 => "sp-v1",
+        ArchArg::Sp => "sp",
+        ArchArg::Ssp => "ssp",
+        ArchArg::Orb => "orb",
+        ArchArg::Sift => "sift",
+    }
+}
+
+/// Marker file of a model folder whose weights are released for use (one line: which run, and
+/// its evaluation). Training writes weight snapshots into its folder while it runs; only a
+/// folder holding this marker counts as shipped, so a run in progress is never the default.
+pub const SHIPPED_MARKER: &str = "SHIPPED";
+
+/// The trained weights shipped under `models_dir` for an architecture: the first
+/// `*.safetensors` (not a training checkpoint) in the folders `models_dir/<arch>*` that hold a
+/// [`SHIPPED_MARKER`], taking the folder named exactly `<arch>` first, then the others in name
+/// order.
+pub fn shipped_weights(models_dir: &Path, arch: &str) -> Option<PathBuf> {
+    let mut dirs: Vec<PathBuf> = std::fs::read_dir(models_dir)
+        .ok()?
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| {
+            p.join(SHIPPED_MARKER).is_file()
+                && p.file_name()
+                    .and_then(|n| n.to_str())
+                    .is_some_and(|n| n.starts_with(arch))
+        })
+        .collect();
+    dirs.sort_by_key(|d| {
+        (
+            d.file_name().and_then(|n| n.to_str()) != Some(arch),
+            d.clone(),
+        )
+    });
+    dirs.into_iter().find_map(|d| {
+        let mut files: Vec<PathBuf> = std::fs::read_dir(&d)
+            .ok()?
+            .flatten()
+            .map(|e| e.path())
+            .filter(|p| {
+                p.extension().is_some_and(|e| e == "safetensors")
+                    && p.file_name()
+                        .and_then(|n| n.to_str())
+                        .is_some_and(|n| !n.starts_with("checkpoint"))
+            })
+            .collect();
+        files.sort();
+        files.into_iter().next()
+    })
+}
+
+/// The one place that decides the model of a run (and of the demo): `--arch`/`--weights` when
+/// given; otherwise the project's default learned model, the shipped `ssp` model in
+/// `models/ssp*/`, falling back to `sp-v1` with Magic Leap's shared weights while no trained
+/// `ssp` model is shipped.
+pub fn default_model(arch: Option<ArchArg>, weights: Option<PathBuf>) -> Result<ModelChoice> {
+    let models = project_path("models");
+    let shared_sp_v1 = || project_path(DEFAULT_SP_V1_WEIGHTS);
+    Ok(match (arch, weights) {
+        (Some(ArchArg::Orb), _) => ModelChoice {
+            arch: ArchArg::Orb,
+            weights: None,
+            source: "--arch orb (OpenCV ORB, ORB-SLAM2's KITTI settings)".into(),
+        },
+        (Some(a), Some(w)) => ModelChoice {
+            arch: a,
+            weights: Some(w),
+            source: "--arch and --weights".into(),
+        },
+        (Some(ArchArg::SpV1), None) => ModelChoice {
+            arch: ArchArg::SpV1,
+            weights: Some(shared_sp_v1()),
+            source: "--arch sp-v1 with Magic Leap's shared weights".into(),
+        },
+        (Some(a), None) => match shipped_weights(&models, arch_str(a)) {
+            Some(w) => ModelChoice {
+                arch: a,
+                weights: Some(w),
+                source: format!("--arch {} with the shipped model", arch_str(a)),
+            },
+            None => bail!(
+                "--arch {} needs --weights FILE.safetensors: no trained model in {}/{}*/",
+                arch_str(a),
+                models.display(),
+                arch_str(a)
+            ),
+        },
+        (None, w) => match (shipped_weights(&models, "ssp"), w) {
+            (_, Some(w)) => bail!("--weights {} needs --arch (sp-v1, sp or ssp)", w.display()),
+            (Some(w), None) => ModelChoice {
+                arch: ArchArg::Ssp,
+                weights: Some(w),
+                source: "default: the project's shipped ssp model".into(),
+            },
+            (None, None) => ModelChoice {
+                arch: ArchArg::SpV1,
+                weights: Some(shared_sp_v1()),
+                source: format!(
+                    "default: no trained ssp model in {}/ssp*/ yet, so sp-v1 with Magic Leap's \
+                     shared weights (non-commercial licence)",
+                    models.display()
+                ),
+            },
+        },
+    })
 }
 
 /// `[camera]` table of the TOML config (ORB-SLAM2's `Camera.*` entries).
@@ -231,19 +439,42 @@ impl RunConfig {
         }
     }
 }
+/// `Box<dyn Extractor>` as an [`Extractor`] (the system is generic over its extractor). With
+/// `record` it keeps the keypoints of the last left image (the first of each left/right pair)
+/// for the visualisation.
+struct BoxedExtractor {
+    inner: Box<dyn Extractor>,
+    record: bool,
+    calls: usize,
+    last_left: Vec<Keypoint>,
+}
 
-/// `Box<dyn Extractor>` as an [`Extractor`] (the system is generic over its extractor).
-struct BoxedExtractor(Box<dyn Extractor>);
+impl BoxedExtractor {
+    fn new(inner: Box<dyn Extractor>) -> Self {
+        Self {
+            inner,
+            record: false,
+            calls: 0,
+            last_left: Vec::new(),
+        }
+    }
+}
 
 impl Extractor for BoxedExtractor {
     fn name(&self) -> &str {
-        self.0.name()
+        self.inner.name()
     }
     fn descriptor_kind(&self) -> DescriptorKind {
-        self.0.descriptor_kind()
+        self.inner.descriptor_kind()
     }
     fn extract(&mut self, image: &GrayImage) -> ssp_features::Result<Features> {
-        self.0.extract(image)
+        let f = self.inner.extract(image)?;
+        // `System::track_stereo` extracts the left image, then the right one.
+        if self.record && self.calls.is_multiple_of(2) {
+            self.last_left = f.keypoints.clone();
+        }
+        self.calls += 1;
+        Ok(f)
     }
 }
 
@@ -293,13 +524,44 @@ struct RunStats {
     /// Frames rejected as bad input (with the reason).
     bad_input: Vec<(usize, String)>,
     wall_s: f64,
+    /// Input frames per second over the whole run (wall clock).
+    fps: f64,
     ms: std::collections::BTreeMap<&'static str, MsStats>,
+    /// The model used and why.
+    model: ModelChoice,
+    /// The ground-truth poses file of the sequence, if any.
+    gt_poses: Option<PathBuf>,
+    /// The Rerun recording written, if any.
+    recording: Option<PathBuf>,
+    /// The map file saved, if any.
+    map_saved: Option<PathBuf>,
+    /// The map file the run started from, if any.
+    map_loaded: Option<PathBuf>,
+    /// The bag-of-words vocabulary (relocalisation, loop closing), if any.
+    vocabulary: Option<PathBuf>,
+    /// Whether loop closing ran.
+    loop_closing: bool,
+    /// Loops closed: `[current keyframe id, loop keyframe id]`.
+    loops: Vec<[u32; 2]>,
+    /// The same loops as input frame indices `[current, loop]`.
+    loop_frames: Vec<[usize; 2]>,
+    /// Frames relocalised by bag of words after tracking was lost.
+    relocalisations: Vec<usize>,
+    /// Frames recovered from the motion-model prediction after an outage.
+    recoveries: Vec<usize>,
+    /// Milliseconds spent in loop closing (detection, correction, global BA).
+    loop_closing_ms: f64,
 }
 
 /// Builds the extractor and the scale pyramid it detects on.
-fn build_extractor(args: &RunArgs, cfg: &RunConfig) -> Result<(BoxedExtractor, ScalePyramid)> {
+fn build_extractor(
+    args: &RunArgs,
+    model: &ModelChoice,
+    cfg: &RunConfig,
+    semantic: bool,
+) -> Result<(BoxedExtractor, ScalePyramid)> {
     let n_features = cfg.orb_value(|o| o.n_features, ORB_FEATURES);
-    match args.arch {
+    match model.arch {
         ArchArg::Orb => {
             let scale = cfg.orb_value(|o| o.scale_factor, ORB_SCALE);
             let levels = cfg.orb_value(|o| o.n_levels, ORB_LEVELS);
@@ -309,15 +571,15 @@ fn build_extractor(args: &RunArgs, cfg: &RunConfig) -> Result<(BoxedExtractor, S
                 i32::try_from(levels).context("n_levels too large")?,
             )?;
             Ok((
-                BoxedExtractor(Box::new(orb)),
+                BoxedExtractor::new(Box::new(orb)),
                 ScalePyramid::new(scale, levels)?,
             ))
         }
         ArchArg::Sift => bail!("--arch sift is not supported by ssp run (orb, sp-v1, sp, ssp)"),
-        _ => {
+        arch => {
             let ex = ExtractorArgs {
-                arch: args.arch,
-                weights: args.weights.clone(),
+                arch,
+                weights: model.weights.clone(),
                 threshold: ssp_features::postprocess::DEFAULT_THRESHOLD,
                 nms: ssp_features::postprocess::DEFAULT_NMS_RADIUS,
                 border: ssp_features::postprocess::DEFAULT_BORDER,
@@ -328,15 +590,74 @@ fn build_extractor(args: &RunArgs, cfg: &RunConfig) -> Result<(BoxedExtractor, S
                 device: args.device.clone(),
                 precision: "f32".into(),
                 threads: None,
-                semantic: false,
+                semantic: semantic && arch == ArchArg::Ssp,
                 backend: "auto".into(),
             };
             Ok((
-                BoxedExtractor(Box::new(ex.superpoint()?)),
+                BoxedExtractor::new(Box::new(ex.superpoint()?)),
                 ScalePyramid::new(SINGLE_SCALE, 1)?,
             ))
         }
     }
+}
+
+/// Descriptor length of each kind as our extractors make them: ORB's 256-bit strings (32
+/// bytes) and SuperPoint's 256 floats.
+fn descriptor_dim(kind: DescriptorKind) -> usize {
+    const ORB_DESCRIPTOR_BYTES: usize = 32;
+    const SUPERPOINT_DESCRIPTOR_DIM: usize = 256;
+    match kind {
+        DescriptorKind::Binary => ORB_DESCRIPTOR_BYTES,
+        DescriptorKind::Float => SUPERPOINT_DESCRIPTOR_DIM,
+    }
+}
+
+/// What this run's maps are made with: the extractor name plus its weights file name (two
+/// weight files of one architecture give incompatible descriptors), descriptor kind and
+/// length, and the vocabulary file name (relocalisation and loop closing use it).
+fn map_header(
+    extractor: &str,
+    kind: DescriptorKind,
+    model: &ModelChoice,
+    vocabulary: Option<&Path>,
+) -> MapHeader {
+    let weights = model
+        .weights
+        .as_ref()
+        .and_then(|w| w.file_name())
+        .map(|n| n.to_string_lossy().into_owned());
+    MapHeader {
+        extractor: match weights {
+            Some(w) => format!("{extractor}:{w}"),
+            None => extractor.to_string(),
+        },
+        descriptor_kind: kind,
+        descriptor_dim: descriptor_dim(kind),
+        vocabulary: vocabulary
+            .and_then(|v| v.file_name())
+            .map(|n| n.to_string_lossy().into_owned()),
+    }
+}
+
+/// Builds the system, from scratch or from a loaded map.
+///
+/// **Partial**: starting from a loaded map needs a constructor `System::from_map` in ssp-slam
+/// (whose tracking then relocalises in that map); until it exists a loaded map is validated
+/// (format, checksum, extractor and vocabulary) and then refused with a clear error.
+fn build_system(
+    config: SlamConfig,
+    extractor: BoxedExtractor,
+    loaded: Option<(PathBuf, Map)>,
+    _localization_only: bool,
+) -> Result<System<BoxedExtractor>> {
+    if let Some((path, _map)) = loaded {
+        bail!(
+            "{}: the map is valid, but this build of ssp-slam cannot start tracking from a \
+             loaded map yet (System::from_map is missing)",
+            path.display()
+        );
+    }
+    Ok(System::new(config, extractor)?)
 }
 
 fn to_gray(img: &image::GrayImage) -> Result<GrayImage> {
@@ -345,6 +666,92 @@ fn to_gray(img: &image::GrayImage) -> Result<GrayImage> {
         img.height() as usize,
         img.as_raw(),
     )?)
+}
+
+/// The keypoints of the last tracked frame with their map points. **Partial**: needs an
+/// accessor of ssp-slam's last frame; until then the keypoints come from the recording
+/// extractor and the tracked flags are unknown.
+fn frame_observations(
+    _system: &System<BoxedExtractor>,
+) -> Option<(Vec<Keypoint>, Vec<Option<MapPointId>>)> {
+    None
+}
+
+/// A segment between two image points (pixels).
+type Segment = ([f32; 2], [f32; 2]);
+
+/// Tracked flags and matches to the last keyframe: a keypoint is tracked when it observes a map
+/// point, and it is matched to the last keyframe's keypoint observing the same point.
+fn tracks_and_matches(
+    keypoints: &[Keypoint],
+    points: &[Option<MapPointId>],
+    map: &Map,
+) -> (Vec<bool>, Vec<Segment>) {
+    let tracked: Vec<bool> = points.iter().map(Option::is_some).collect();
+    let mut matches = Vec::new();
+    if let Some(kf) = map.keyframes().last() {
+        let index: HashMap<MapPointId, usize> = kf
+            .map_points()
+            .iter()
+            .enumerate()
+            .filter_map(|(j, m)| m.map(|m| (m, j)))
+            .collect();
+        for (k, m) in keypoints.iter().zip(points) {
+            if let Some(j) = m.and_then(|m| index.get(&m)) {
+                if let Some(o) = kf.features.keypoints.get(*j) {
+                    matches.push(([k.x, k.y], [o.x, o.y]));
+                }
+            }
+        }
+    }
+    (tracked, matches)
+}
+
+/// Writes `frames.csv`: one line per input frame.
+fn write_frames_csv(path: &Path, rows: &[FrameRow], timings: &[FrameTiming]) -> Result<()> {
+    let mut text = String::from(
+        "frame,timestamp,state,inliers,keyframe,extraction_ms,stereo_ms,tracking_ms,\
+         local_map_ms,local_ba_ms\n",
+    );
+    for (i, r) in rows.iter().enumerate() {
+        let t = timings.get(i).copied().unwrap_or_default();
+        text.push_str(&format!(
+            "{i},{:.6},{},{},{},{:.3},{:.3},{:.3},{:.3},{:.3}\n",
+            r.timestamp,
+            r.state,
+            r.inliers,
+            u8::from(r.keyframe),
+            t.extraction_ms,
+            t.stereo_ms,
+            t.tracking_ms,
+            t.local_map_ms,
+            t.local_ba_ms
+        ));
+    }
+    std::fs::write(path, text).with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// One input frame as the run loop saw it.
+struct FrameRow {
+    timestamp: f64,
+    state: &'static str,
+    inliers: usize,
+    keyframe: bool,
+}
+
+fn state_str(s: TrackState) -> &'static str {
+    match s {
+        TrackState::Ok => "Ok",
+        TrackState::Lost => "Lost",
+        TrackState::NotInitialized => "NotInitialized",
+    }
+}
+
+/// Writes a file atomically: a temporary beside it, renamed into place.
+pub fn write_atomic(path: &Path, text: &str) -> Result<()> {
+    let tmp = path.with_extension("partial");
+    std::fs::write(&tmp, text).with_context(|| format!("cannot write {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))
 }
 
 /// Runs `ssp run`.
@@ -364,9 +771,45 @@ pub fn run(args: RunArgs, quiet: bool) -> Result<()> {
     };
     let rig = cfg.rig(&seq)?;
     tch::manual_seed(args.seed as i64);
-    let (extractor, pyramid) = build_extractor(&args, &cfg)?;
+    let model = default_model(args.arch, args.weights.clone())?;
+    if !quiet && !args.json {
+        eprintln!(
+            "model: {}{} ({})",
+            arch_str(model.arch),
+            model
+                .weights
+                .as_ref()
+                .map(|w| format!(" {}", w.display()))
+                .unwrap_or_default(),
+            model.source
+        );
+    }
+    let target = args.viz_target();
+    let (mut extractor, pyramid) = build_extractor(&args, &model, &cfg, target.is_some())?;
+    extractor.record = target.is_some();
     let arch = extractor.name().to_string();
+    let vocab_path = args.vocab.clone().or_else(|| {
+        let p = Path::new(PROJECT_ROOT)
+            .join("vocab")
+            .join(format!("{}.bin", arch_str(model.arch)));
+        p.is_file().then_some(p)
+    });
+    let header = map_header(
+        &arch,
+        extractor.descriptor_kind(),
+        &model,
+        vocab_path.as_deref(),
+    );
+    let loaded = match &args.load_map {
+        Some(p) => {
+            let (saved, map) = map_io::load(p)?;
+            map_io::check_compatible(&saved, &header, &p.display().to_string())?;
+            Some((p.clone(), map))
+        }
+        None => None,
+    };
     let mut config = SlamConfig::new(rig, pyramid);
+    config.deterministic = args.deterministic;
     if let Some(s) = &cfg.slam {
         if let Some(v) = s.fps {
             config.fps = v;
@@ -378,13 +821,40 @@ pub fn run(args: RunArgs, quiet: bool) -> Result<()> {
             config.min_init_points = v;
         }
     }
-    let mut system = System::new(config, extractor)?;
+    let mut system = build_system(config, extractor, loaded, args.localization_only)?;
+    if let Some(p) = &vocab_path {
+        let kind = system.extractor().descriptor_kind();
+        let vocab = ssp_slam::bow::Vocabulary::load_for(p, kind, descriptor_dim(kind), None)?;
+        system.enable_back_end(std::sync::Arc::new(vocab), !args.no_loop_closing, args.seed)?;
+    } else if !quiet && !args.json {
+        eprintln!(
+            "no vocabulary for {}: no relocalisation, no loop closing",
+            arch_str(model.arch)
+        );
+    }
 
     let n = args.max_frames.unwrap_or(usize::MAX).min(seq.len());
     if n == 0 {
         bail!("{}: no frames to run", seq.dir.display());
     }
-    let bar = if quiet {
+    let gt_world = seq.ground_truth.as_deref().map(viz::relative_to_first);
+    let mut viewer: Option<Box<dyn Visualizer>> = match &target {
+        Some(t) => {
+            let name = format!(
+                "{} {}",
+                seq.dir
+                    .file_name()
+                    .map(|f| f.to_string_lossy().into_owned())
+                    .unwrap_or_default(),
+                arch
+            );
+            let mut v = viz::open(t, &name)?;
+            v.setup(&rig, gt_world.as_deref())?;
+            Some(v)
+        }
+        None => None,
+    };
+    let bar = if quiet || args.json {
         ProgressBar::hidden()
     } else {
         ProgressBar::new(n as u64)
@@ -394,28 +864,71 @@ pub fn run(args: RunArgs, quiet: bool) -> Result<()> {
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     let mut bad_input = Vec::new();
+    let mut rows = Vec::with_capacity(n);
     let t0 = Instant::now();
     for i in 0..n {
-        let left = to_gray(&seq.left_image(i)?)
-            .with_context(|| format!("frame {i}: {}", seq.left[i].display()))?;
+        let left_img = seq.left_image(i)?;
+        let left =
+            to_gray(&left_img).with_context(|| format!("frame {i}: {}", seq.left[i].display()))?;
         let right =
             to_gray(&seq.right_image(i)?).with_context(|| format!("frame {i}: right image"))?;
-        match system.track_stereo(&left, &right, seq.times[i]) {
-            Ok(r) => bar.set_message(format!(
-                "{:?} kf {} mp {}",
-                r.state,
-                system.map().num_keyframes(),
-                system.map().num_map_points()
-            )),
+        let result = match system.track_stereo(&left, &right, seq.times[i]) {
+            Ok(r) => {
+                let (kfs, mps) = system.with_map(|m| (m.num_keyframes(), m.num_map_points()));
+                bar.set_message(format!("{:?} kf {kfs} mp {mps}", r.state));
+                Some((r, kfs, mps))
+            }
             Err(SlamError::BadInput(msg)) => {
                 tracing::warn!("frame {i}: {msg}");
                 bad_input.push((i, msg));
+                None
             }
             Err(e) => return Err(e).with_context(|| format!("frame {i}")),
+        };
+        rows.push(FrameRow {
+            timestamp: seq.times[i],
+            state: result
+                .as_ref()
+                .map_or("BadInput", |(r, _, _)| state_str(r.state)),
+            inliers: result.as_ref().map_or(0, |(r, _, _)| r.inliers),
+            keyframe: result
+                .as_ref()
+                .is_some_and(|(r, _, _)| r.keyframe.is_some()),
+        });
+        if let (Some(v), Some((r, kfs, mps))) = (viewer.as_mut(), &result) {
+            let (keypoints, points) = match frame_observations(&system) {
+                Some((k, p)) => (k, Some(p)),
+                None => (system.extractor().last_left.clone(), None),
+            };
+            let (tracked, matches) = match &points {
+                Some(p) => {
+                    let (t, m) = system.with_map(|map| tracks_and_matches(&keypoints, p, map));
+                    (Some(t), m)
+                }
+                None => (None, Vec::new()),
+            };
+            v.frame(&FrameRecord {
+                index: i,
+                timestamp: seq.times[i],
+                image: &left_img,
+                keypoints: &keypoints,
+                tracked: tracked.as_deref(),
+                matches: &matches,
+                T_w_c: (r.state == TrackState::Ok).then_some(r.T_w_c),
+                gt_T_w_c: gt_world.as_ref().and_then(|g| g.get(i).copied()),
+                timing: r.timing,
+                state: state_str(r.state),
+                keyframes: *kfs,
+                map_points: *mps,
+            })?;
+            if r.keyframe.is_some() {
+                let snap = system.with_map(MapSnapshot::of);
+                v.map(i, &snap)?;
+            }
         }
         bar.inc(1);
     }
-    system.shutdown();
+    system.shutdown()?;
     bar.finish_and_clear();
     let wall_s = t0.elapsed().as_secs_f64();
 
@@ -447,6 +960,29 @@ pub fn run(args: RunArgs, quiet: bool) -> Result<()> {
     write_kitti(args.out.join("trajectory.txt"), &poses)?;
     let (kf_t, kf_p): (Vec<f64>, Vec<Se3>) = system.keyframe_trajectory().into_iter().unzip();
     write_tum(args.out.join("keyframes.txt"), &kf_t, &kf_p)?;
+    write_frames_csv(&args.out.join("frames.csv"), &rows, system.timings())?;
+
+    if let Some(v) = viewer.as_mut() {
+        let mut snap = system.with_map(MapSnapshot::of);
+        let loops: Vec<(u32, u32)> = system.back_end().map_or_else(Vec::new, |b| {
+            b.closer
+                .events()
+                .iter()
+                .map(|e| (e.current.0, e.loop_kf.0))
+                .collect()
+        });
+        snap.set_loops(&loops);
+        v.map(n - 1, &snap)?;
+        v.trajectory(n - 1, &poses)?;
+        v.finish()?;
+    }
+    if let Some(path) = &args.save_map {
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir)
+                .with_context(|| format!("cannot create {}", dir.display()))?;
+        }
+        system.with_map(|m| map_io::save(path, m, &header))?;
+    }
 
     let timings = system.timings();
     let comp = |f: fn(&FrameTiming) -> f64| ms_stats(timings.iter().map(f));
@@ -465,33 +1001,132 @@ pub fn run(args: RunArgs, quiet: bool) -> Result<()> {
     ]
     .into_iter()
     .collect();
+    let (keyframes, map_points) = system.with_map(|m| (m.num_keyframes(), m.num_map_points()));
     let stats = RunStats {
         sequence: seq.dir.display().to_string(),
         arch,
         deterministic: args.deterministic,
         seed: args.seed,
         frames: n,
-        keyframes: system.map().num_keyframes(),
+        keyframes,
         keyframes_culled: system.num_culled_keyframes(),
-        map_points: system.map().num_map_points(),
+        map_points,
         frames_lost: lost,
         frames_not_initialized: not_init,
         untracked_frames: untracked,
         bad_input,
         wall_s,
+        fps: n as f64 / wall_s.max(f64::MIN_POSITIVE),
         ms,
+        model,
+        gt_poses: seq.ground_truth_path.clone(),
+        recording: args.rerun.clone(),
+        map_saved: args.save_map.clone(),
+        map_loaded: args.load_map.clone(),
+        loop_closing: vocab_path.is_some() && !args.no_loop_closing,
+        vocabulary: vocab_path,
+        loops: system.back_end().map_or_else(Vec::new, |b| {
+            b.closer
+                .events()
+                .iter()
+                .map(|e| [e.current.0, e.loop_kf.0])
+                .collect()
+        }),
+        loop_frames: system.back_end().map_or_else(Vec::new, |b| {
+            b.closer
+                .events()
+                .iter()
+                .map(|e| [e.frames.0, e.frames.1])
+                .collect()
+        }),
+        relocalisations: system.back_end().map_or_else(Vec::new, |b| {
+            b.relocalisations().iter().map(|r| r.0).collect()
+        }),
+        recoveries: system
+            .back_end()
+            .map_or_else(Vec::new, |b| b.recoveries().to_vec()),
+        loop_closing_ms: system.back_end().map_or(0.0, |b| b.loop_closing_ms()),
     };
-    let stats_path = args.out.join("stats.json");
-    std::fs::write(&stats_path, serde_json::to_string_pretty(&stats)? + "\n")
-        .with_context(|| format!("cannot write {}", stats_path.display()))?;
-    if !quiet {
+    let text = serde_json::to_string_pretty(&stats)?;
+    write_atomic(&args.out.join("stats.json"), &(text.clone() + "\n"))?;
+    if args.json {
+        println!("{}", serde_json::to_string(&stats)?);
+    } else if !quiet {
         println!(
-            "{n} frames in {wall_s:.1} s: {} keyframes, {} map points, {lost} lost, {not_init} \
-             not initialised; outputs in {}",
+            "{n} frames in {wall_s:.1} s ({:.1} fps): {} keyframes, {} map points, {lost} lost, \
+             {not_init} not initialised; outputs in {}",
+            stats.fps,
             stats.keyframes,
             stats.map_points,
             args.out.display()
         );
+        if let Some(r) = &stats.recording {
+            println!(
+                "recording: {} (open with `rerun {}`)",
+                r.display(),
+                r.display()
+            );
+        }
+        if let Some(m) = &stats.map_saved {
+            println!("map saved to {}", m.display());
+        }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_model_falls_back_to_sp_v1_and_prefers_a_shipped_ssp() {
+        let dir = tempfile::tempdir().unwrap();
+        assert_eq!(shipped_weights(dir.path(), "ssp"), None);
+        std::fs::create_dir_all(dir.path().join("ssp-uncertainty")).unwrap();
+        std::fs::write(
+            dir.path().join("ssp-uncertainty/checkpoint.safetensors"),
+            b"x",
+        )
+        .unwrap();
+        std::fs::write(dir.path().join("ssp-uncertainty/SHIPPED"), b"x").unwrap();
+        assert_eq!(
+            shipped_weights(dir.path(), "ssp"),
+            None,
+            "checkpoints are not models"
+        );
+        std::fs::remove_file(dir.path().join("ssp-uncertainty/SHIPPED")).unwrap();
+        std::fs::write(dir.path().join("ssp-uncertainty/b.safetensors"), b"x").unwrap();
+        assert_eq!(
+            shipped_weights(dir.path(), "ssp"),
+            None,
+            "a training run in progress is not shipped"
+        );
+        std::fs::write(dir.path().join("ssp-uncertainty/SHIPPED"), b"x").unwrap();
+        assert_eq!(
+            shipped_weights(dir.path(), "ssp"),
+            Some(dir.path().join("ssp-uncertainty/b.safetensors"))
+        );
+        std::fs::create_dir_all(dir.path().join("ssp")).unwrap();
+        std::fs::write(dir.path().join("ssp/a.safetensors"), b"x").unwrap();
+        std::fs::write(dir.path().join("ssp/SHIPPED"), b"x").unwrap();
+        assert_eq!(
+            shipped_weights(dir.path(), "ssp"),
+            Some(dir.path().join("ssp/a.safetensors")),
+            "the folder named exactly after the architecture comes first"
+        );
+        assert_eq!(shipped_weights(dir.path(), "sp"), None);
+
+        let orb = default_model(Some(ArchArg::Orb), None).unwrap();
+        assert_eq!((orb.arch, orb.weights), (ArchArg::Orb, None));
+        let d = default_model(None, None).unwrap();
+        match shipped_weights(&project_path("models"), "ssp") {
+            Some(w) => assert_eq!((d.arch, d.weights), (ArchArg::Ssp, Some(w))),
+            None => {
+                assert_eq!(d.arch, ArchArg::SpV1);
+                assert!(d.weights.unwrap().ends_with("superpoint.gguf"));
+                assert!(d.source.contains("no trained ssp model"), "{}", d.source);
+            }
+        }
+        assert!(default_model(None, Some("w.safetensors".into())).is_err());
+    }
 }

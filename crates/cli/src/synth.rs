@@ -2,7 +2,9 @@
 //!
 //! Thin wrapper over [`ssp_datasets::synth::generate`]: resolves the default data folders
 //! (`../shared/data/...` relative to the project root), shows a progress bar and prints the
-//! rendering speed (stereo frames per second, including PNG writing).
+//! rendering speed (stereo frames per second, including PNG writing). `--bench` times the
+//! phases separately ([`ssp_datasets::synth::bench`]): rendering alone, PNG encoding alone
+//! and rendering + writing, each as wall-clock stereo frames/s and CPU seconds per frame.
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
@@ -77,6 +79,64 @@ pub struct SynthArgs {
     /// Frame of the preview.
     #[arg(long, default_value_t = 0)]
     preview_frame: usize,
+    /// Benchmark: time the setup, the rendering alone (nothing written), PNG encoding alone
+    /// (one thread) and then the full run (which writes the sequence to --out as usual), and
+    /// print stereo frames/s and CPU seconds per stereo frame of each, with the load average.
+    #[arg(long)]
+    bench: bool,
+}
+
+/// The 1-, 5- and 15-minute load averages (`/proc/loadavg`), or "unknown".
+fn load_average() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+        .unwrap_or_else(|_| "unknown".into())
+}
+
+/// Prints a benchmark report.
+fn print_bench(r: &synth::BenchReport, load_before: &str) {
+    println!(
+        "bench: {} stereo frames {}x{}, {} primitives, {} rayon threads; load average before: {load_before}",
+        r.render.frames, r.width, r.height, r.primitives, r.threads
+    );
+    let cpu = |p: &synth::PhaseTiming| {
+        p.cpu_per_frame()
+            .map_or("CPU time unavailable".to_string(), |c| {
+                format!(
+                    "{c:.4} CPU s per stereo frame (= {:.1} stereo frames/s on {} idle cores)",
+                    r.threads as f64 / c.max(1e-9),
+                    r.threads
+                )
+            })
+    };
+    println!(
+        "setup (textures + world): {:.2} s wall, {} CPU s",
+        r.setup.wall_s,
+        r.setup.cpu_s.map_or("?".into(), |c| format!("{c:.2}"))
+    );
+    println!(
+        "render only (left + right + ground truth): {:.2} s wall = {:.1} stereo frames/s; {}",
+        r.render.wall_s,
+        r.render.frames_per_s(),
+        cpu(&r.render)
+    );
+    println!(
+        "PNG encoding alone (4 images per frame, 1 thread, {} frames): {}",
+        r.encode.frames,
+        r.encode
+            .cpu_per_frame()
+            .map_or("CPU time unavailable".to_string(), |c| format!(
+                "{c:.4} CPU s per stereo frame ({:.4} s wall)",
+                r.encode.wall_s / r.encode.frames.max(1) as f64
+            ))
+    );
+    println!(
+        "render + write all outputs: {:.2} s wall = {:.1} stereo frames/s; {}",
+        r.render_write.wall_s,
+        r.render_write.frames_per_s(),
+        cpu(&r.render_write)
+    );
+    println!("load average after: {}", load_average());
 }
 
 /// The shared data folder: `<project root>/../shared/data`.
@@ -136,6 +196,14 @@ pub fn run(args: SynthArgs, quiet: bool) -> Result<()> {
     opt.motion_blur = args.motion_blur;
     opt.shutter = args.shutter;
     opt.aa_edges = !args.no_edge_aa;
+
+    if args.bench {
+        let load_before = load_average();
+        let report = synth::bench(&opt)
+            .with_context(|| format!("ssp synth --bench into {}", args.out.display()))?;
+        print_bench(&report, &load_before);
+        return Ok(());
+    }
 
     let bar = if quiet {
         ProgressBar::hidden()

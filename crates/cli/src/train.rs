@@ -8,7 +8,7 @@ use std::path::PathBuf;
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 use ssp_train::recipe::{Recipe, Stage};
-use ssp_train::runner::RunOptions;
+use ssp_train::runner::{RunOptions, RunSummary};
 
 /// `ssp train` subcommands.
 #[derive(Debug, Subcommand)]
@@ -96,6 +96,24 @@ fn options(args: &RunArgs, quiet: bool, needs_out: bool) -> Result<RunOptions> {
     })
 }
 
+/// One line per finished training invocation (stdout).
+fn print_summary(stage: &str, s: &RunSummary) {
+    println!(
+        "{stage}: step {} (from {}), loss {:.4}, {:.3} steps/s ({:.1} s in steps, {:.1} s waiting \
+         for data), weights {}",
+        s.step,
+        s.start_step,
+        s.last_loss,
+        s.steps_per_second,
+        s.step_seconds,
+        s.data_wait_seconds,
+        s.weights
+            .as_ref()
+            .map(|p| p.display().to_string())
+            .unwrap_or_default()
+    );
+}
+
 /// Runs a `ssp train` subcommand.
 pub fn run(cmd: TrainCommand, quiet: bool) -> Result<()> {
     match cmd {
@@ -111,16 +129,7 @@ pub fn run(cmd: TrainCommand, quiet: bool) -> Result<()> {
         TrainCommand::Magicpoint(a) => {
             let (r, h) = load(&a, Stage::Magicpoint)?;
             let s = ssp_train::magicpoint::train(&r, &h, &options(&a, quiet, true)?)?;
-            println!(
-                "magicpoint: step {} (from {}), loss {:.4}, {:.3} steps/s, weights {}",
-                s.step,
-                s.start_step,
-                s.last_loss,
-                s.steps_per_second,
-                s.weights
-                    .map(|p| p.display().to_string())
-                    .unwrap_or_default()
-            );
+            print_summary("magicpoint", &s);
         }
         TrainCommand::ExportLabels(a) => {
             let (r, _) = load(&a, Stage::ExportLabels)?;
@@ -133,16 +142,7 @@ pub fn run(cmd: TrainCommand, quiet: bool) -> Result<()> {
         TrainCommand::Joint(a) => {
             let (r, h) = load(&a, Stage::Joint)?;
             let s = ssp_train::joint::train(&r, &h, &options(&a, quiet, true)?)?;
-            println!(
-                "joint: step {} (from {}), loss {:.4}, {:.3} steps/s, weights {}",
-                s.step,
-                s.start_step,
-                s.last_loss,
-                s.steps_per_second,
-                s.weights
-                    .map(|p| p.display().to_string())
-                    .unwrap_or_default()
-            );
+            print_summary("joint", &s);
         }
     }
     Ok(())

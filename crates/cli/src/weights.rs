@@ -138,21 +138,13 @@ fn import(a: ImportArgs) -> Result<()> {
 }
 
 fn info(a: InfoArgs) -> Result<()> {
-    let is_gguf = a
-        .file
-        .extension()
-        .is_some_and(|e| e.eq_ignore_ascii_case("gguf"));
     let ctx = || format!("cannot read weights {}", a.file.display());
-    let (w, meta_map) = if is_gguf {
-        (
-            weights::import_gguf(&a.file).with_context(ctx)?,
-            Default::default(),
-        )
-    } else {
-        (
-            weights::read_safetensors(&a.file, None).with_context(ctx)?,
-            weights::read_safetensors_metadata(&a.file).with_context(ctx)?,
-        )
+    let w = weights::read_weights(&a.file, None).with_context(ctx)?;
+    let meta_map = match weights::WeightFormat::of(&a.file) {
+        weights::WeightFormat::Gguf => Default::default(),
+        weights::WeightFormat::Safetensors => {
+            weights::read_safetensors_metadata(&a.file).with_context(ctx)?
+        }
     };
     if a.json {
         let tensors: Vec<_> = w

@@ -52,6 +52,31 @@ fn keys(v: &Value) -> Vec<String> {
     k
 }
 
+/// `ssp eval compare --gt GT [--gt-times TIMES] --group G... EXTRA...` as arguments.
+fn compare_args(gt: &Path, times: Option<&Path>, groups: &[String], extra: &[&str]) -> Vec<String> {
+    let mut a: Vec<String> = vec!["eval".into(), "compare".into(), "--gt".into(), s(gt).into()];
+    if let Some(t) = times {
+        a.extend(["--gt-times".into(), s(t).into()]);
+    }
+    for g in groups {
+        a.extend(["--group".into(), g.clone()]);
+    }
+    a.extend(extra.iter().map(|x| x.to_string()));
+    a
+}
+
+/// The paper's groups of one sequence: `NAME=DATA/ssp_paper_runs/SEQ/NAME/*.txt`.
+fn paper_groups(d: &Path, seq: &str, names: &[&str]) -> Vec<String> {
+    names
+        .iter()
+        .map(|g| format!("{g}={}/ssp_paper_runs/{seq}/{g}/*.txt", d.display()))
+        .collect()
+}
+
+fn strs(v: &[String]) -> Vec<&str> {
+    v.iter().map(String::as_str).collect()
+}
+
 /// Fails with a non-zero exit, nothing on stdout, and a message containing `needle`.
 fn fails_with(args: &[&str], needle: &str) {
     let out = ssp(args);
@@ -182,29 +207,15 @@ fn compare_reproduces_paper_runs() {
             0.40567889528505463,
         ),
     ] {
-        let gt = d.join(format!("kitti/poses/{seq}.txt"));
-        let times = d.join(format!("kitti/poses/{seq}_times.txt"));
-        let g_sp = format!("sp={}/ssp_paper_runs/{seq}/sp/*.txt", d.display());
-        let g_ssp = format!("ssp={}/ssp_paper_runs/{seq}/ssp/*.txt", d.display());
-        let v = json_ok(&[
-            "eval",
-            "compare",
-            "--gt",
-            s(&gt),
-            "--gt-times",
-            s(&times),
-            "--group",
-            &g_sp,
-            "--group",
-            &g_ssp,
-            "--metric",
-            "ape",
-            "--align",
-            "sim3",
-            "--stat",
-            "mean",
-            "--json",
-        ]);
+        let args = compare_args(
+            &d.join(format!("kitti/poses/{seq}.txt")),
+            Some(&d.join(format!("kitti/poses/{seq}_times.txt"))),
+            &paper_groups(&d, seq, &["sp", "ssp"]),
+            &[
+                "--metric", "ape", "--align", "sim3", "--stat", "mean", "--json",
+            ],
+        );
+        let v = json_ok(&strs(&args));
         assert_eq!(keys(&v), ["sp", "ssp"]);
         for (name, (mean, std)) in [("sp", sp), ("ssp", ssp_)] {
             let g = &v[name];
@@ -221,43 +232,24 @@ fn compare_three_groups_and_box_plot() {
     let Some(d) = data() else { return };
     let dir = tempfile::tempdir().unwrap();
     let png = dir.path().join("box.png");
-    let groups: Vec<String> = ["orb", "sp", "ssp"]
-        .iter()
-        .map(|g| format!("{g}={}/ssp_paper_runs/00/{g}/*.txt", d.display()))
-        .collect();
-    let v = json_ok(&[
-        "eval",
-        "compare",
-        "--gt",
-        s(&d.join("kitti/poses/00.txt")),
-        "--gt-times",
-        s(&d.join("kitti/poses/00_times.txt")),
-        "--group",
-        &groups[0],
-        "--group",
-        &groups[1],
-        "--group",
-        &groups[2],
-        "--json",
-        "--plot",
-        s(&png),
-    ]);
+    let groups = paper_groups(&d, "00", &["orb", "sp", "ssp"]);
+    let (gt, times) = (
+        d.join("kitti/poses/00.txt"),
+        d.join("kitti/poses/00_times.txt"),
+    );
+    let v = json_ok(&strs(&compare_args(
+        &gt,
+        Some(&times),
+        &groups,
+        &["--json", "--plot", s(&png)],
+    )));
     // scipy.stats.kruskal(orb, sp, ssp) on the per-run means (see above): p = 0.002755339789989292.
     close(&v["orb"], "p_value", 0.002755339789989292);
     close(&v["orb"], "mean", 5.538573944555886);
     close(&v["orb"], "std", 0.54610204714606);
     assert!(std::fs::metadata(&png).unwrap().len() > 1000);
     // Plain-text table.
-    let out = ssp(&[
-        "eval",
-        "compare",
-        "--gt",
-        s(&d.join("kitti/poses/00.txt")),
-        "--gt-times",
-        s(&d.join("kitti/poses/00_times.txt")),
-        "--group",
-        &groups[0],
-    ]);
+    let out = ssp(&strs(&compare_args(&gt, Some(&times), &groups[..1], &[])));
     assert!(out.status.success());
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(text.contains("orb") && text.contains("5.538574"), "{text}");

@@ -3,7 +3,9 @@
 //! photographs) is tracked twice with ORB in `--deterministic` mode; the outputs must exist and
 //! parse (KITTI trajectory with one pose per frame, TUM keyframes, stats JSON), the two
 //! trajectories must be identical, and the SE3-aligned ATE (RMSE of the translation errors,
-//! `ssp eval ape --align se3`) must stay below a bound measured with margin.
+//! `ssp eval ape --align se3`) must stay below a bound measured with margin; a third run in the
+//! default threaded mode must track every frame with an ATE close to the deterministic one.
+//! Bad input (black, frozen, mis-sized and single frames) is checked in the other tests.
 
 use serde_json::Value;
 use std::path::Path;
@@ -15,6 +17,9 @@ const TINY_FRAMES: usize = 40;
 /// photographs) on the 31.2 m tiny path, i.e. 0.1 %; the bound leaves a 5× margin and is still
 /// below 1 % of the path length.
 const MAX_ATE_M: f64 = 0.15;
+/// Slack of the threaded-vs-deterministic ATE comparison (metres): thread timing changes the
+/// keyframes, so the threaded ATE may differ from the deterministic one by a few centimetres.
+const THREADED_ATE_SLACK_M: f64 = 0.05;
 
 fn ssp(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_ssp"))
@@ -70,6 +75,7 @@ fn run_tiny_synthetic_deterministic_twice() {
     let gt = root.join("poses/00.txt");
     let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/synthetic.toml");
     let mut trajectories = Vec::new();
+    let mut det_ate = f64::NAN;
     for run in ["a", "b"] {
         let out = tmp.path().join(run);
         ok(&[
@@ -134,6 +140,7 @@ fn run_tiny_synthetic_deterministic_twice() {
         .unwrap();
         let rmse = ape["rmse"].as_f64().unwrap();
         assert!(rmse < MAX_ATE_M, "ATE {rmse} m ≥ {MAX_ATE_M} m");
+        det_ate = rmse;
         assert_eq!(ape["n"], TINY_FRAMES);
         trajectories.push(std::fs::read(&traj).unwrap());
     }
@@ -141,6 +148,222 @@ fn run_tiny_synthetic_deterministic_twice() {
         trajectories[0] == trajectories[1],
         "--deterministic runs differ"
     );
+
+    // The default mode: local mapping in its own thread. Every frame tracked, and an ATE
+    // close to the deterministic one (thread timing changes which keyframes are made).
+    let out = tmp.path().join("threaded");
+    ok(&[
+        "-q",
+        "run",
+        s(&seq),
+        "--config",
+        s(&config),
+        "--arch",
+        "orb",
+        "--out",
+        s(&out),
+    ]);
+    let traj = out.join("trajectory.txt");
+    assert_eq!(kitti_lines(&traj).len(), TINY_FRAMES);
+    let stats: Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("stats.json")).unwrap()).unwrap();
+    assert_eq!(stats["deterministic"], false, "{stats}");
+    assert_eq!(stats["frames_lost"], 0, "{stats}");
+    assert_eq!(stats["frames_not_initialized"], 0, "{stats}");
+    let threaded = ate(&gt, &traj);
+    println!("tiny ATE: deterministic {det_ate:.4} m, threaded {threaded:.4} m");
+    assert!(
+        threaded < MAX_ATE_M && threaded < 3.0 * det_ate + THREADED_ATE_SLACK_M,
+        "threaded ATE {threaded} m vs deterministic {det_ate} m"
+    );
+}
+
+/// SE3-aligned ATE (translation RMSE) of `traj` against `gt` with `ssp eval ape`.
+fn ate(gt: &Path, traj: &Path) -> f64 {
+    let ape: Value = serde_json::from_slice(
+        &ok(&["eval", "ape", s(gt), s(traj), "--align", "se3", "--json"]).stdout,
+    )
+    .unwrap();
+    ape["rmse"].as_f64().unwrap()
+}
+
+/// Renders a `tiny` sequence (procedural textures) of `frames` frames with `extra` options;
+/// returns (root, sequence dir).
+fn synth_tiny(
+    tmp: &Path,
+    name: &str,
+    frames: usize,
+    extra: &[&str],
+) -> (std::path::PathBuf, std::path::PathBuf) {
+    let root = tmp.join(name);
+    let n = frames.to_string();
+    let mut args = vec![
+        "-q",
+        "synth",
+        "--preset",
+        "tiny",
+        "--procedural-textures",
+        "--frames",
+        &n,
+        "--out",
+        s(&root),
+        "--seq",
+        "00",
+    ];
+    args.extend_from_slice(extra);
+    ok(&args);
+    let seq = root.join("sequences/00");
+    (root, seq)
+}
+
+fn synthetic_config() -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/synthetic.toml")
+}
+
+fn read_stats(out: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(out.join("stats.json")).unwrap()).unwrap()
+}
+
+fn untracked(stats: &Value) -> Vec<u64> {
+    stats["untracked_frames"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap())
+        .collect()
+}
+
+/// Bad input (issue 7): an all-black frame and two frozen frames (the images of the previous
+/// frame: no motion) in a 20-frame sequence. They are flagged (last known pose), tracking
+/// recovers through the motion model predicted over the gap (measured: every tracked frame
+/// within 0.05 m of the ground truth), and the trajectory keeps one line per frame.
+#[test]
+fn run_survives_black_and_frozen_frames() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (root, seq) = synth_tiny(
+        tmp.path(),
+        "faults",
+        20,
+        &["--faults", "black:8,frozen:12-13"],
+    );
+    let out = tmp.path().join("out");
+    ok(&[
+        "-q",
+        "run",
+        s(&seq),
+        "--config",
+        s(&synthetic_config()),
+        "--arch",
+        "orb",
+        "--deterministic",
+        "--out",
+        s(&out),
+    ]);
+    let poses = kitti_lines(&out.join("trajectory.txt"));
+    assert_eq!(poses.len(), 20);
+    let stats = read_stats(&out);
+    assert_eq!(stats["frames"], 20, "{stats}");
+    let flagged = untracked(&stats);
+    assert!(flagged.contains(&8), "black frame 8 not flagged: {stats}");
+    // The frozen frames repeat frame 11 bit for bit: no pose information, flagged too.
+    assert!(
+        flagged.contains(&12) && flagged.contains(&13),
+        "frozen frames 12-13 not flagged: {stats}"
+    );
+    // The black frame repeats the last known pose.
+    assert_eq!(poses[8], poses[7]);
+    // Recovered after the black frame and the frozen ones.
+    for f in [9, 10, 14, 15, 19] {
+        assert!(!flagged.contains(&f), "frame {f} not tracked: {stats}");
+    }
+    // The flagged frames repeat the last pose, so they are off by the motion they missed (the
+    // ATE over all frames is 0.40 m); the tracked ones must be accurate (same origin: the
+    // synthetic ground truth starts at the identity, as the map).
+    let gt = kitti_lines(&root.join("poses/00.txt"));
+    for (f, (e, g)) in poses.iter().zip(&gt).enumerate() {
+        if flagged.contains(&(f as u64)) {
+            continue;
+        }
+        let err = ((e[3] - g[3]).powi(2) + (e[7] - g[7]).powi(2) + (e[11] - g[11]).powi(2)).sqrt();
+        assert!(err < MAX_ATE_M, "frame {f}: {err} m from the ground truth");
+    }
+}
+
+/// Bad input: a right image of another size is a clear error naming the size (the reader or
+/// the tracker refuses it), never a panic or a silently short trajectory.
+#[test]
+fn run_reports_a_right_image_of_another_size() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (_, seq) = synth_tiny(tmp.path(), "size", 4, &[]);
+    let right = seq.join("image_1/000002.png");
+    let img = image::open(&right).unwrap().to_luma8();
+    let small = image::imageops::crop_imm(&img, 0, 0, img.width() / 2, img.height()).to_image();
+    small.save(&right).unwrap();
+    let out = tmp.path().join("out");
+    let res = ssp(&[
+        "-q",
+        "run",
+        s(&seq),
+        "--config",
+        s(&synthetic_config()),
+        "--arch",
+        "orb",
+        "--deterministic",
+        "--out",
+        s(&out),
+    ]);
+    let stderr = String::from_utf8_lossy(&res.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    let size = format!("{}x{}", img.width() / 2, img.height());
+    if res.status.success() {
+        // Accepted as a bad frame: flagged, one line per frame.
+        assert_eq!(kitti_lines(&out.join("trajectory.txt")).len(), 4);
+        let stats = read_stats(&out);
+        assert!(untracked(&stats).contains(&2), "{stats}");
+        let reasons = stats["bad_input"].to_string();
+        assert!(reasons.contains(&size), "{reasons}");
+    } else {
+        assert!(
+            stderr.contains(&size) || stderr.contains("000002"),
+            "{stderr}"
+        );
+    }
+}
+
+/// Bad input: a sequence of one frame initialises the map and writes one pose.
+#[test]
+fn run_single_frame_sequence() {
+    let tmp = tempfile::tempdir().unwrap();
+    // The renderer builds its world along the path, so a 1-frame path sees an empty world:
+    // render 5 frames and keep the first one only.
+    let (root, seq) = synth_tiny(tmp.path(), "one", 5, &[]);
+    for f in 1..5 {
+        for dir in ["image_0", "image_1", "depth_0", "semantic_0"] {
+            let _ = std::fs::remove_file(seq.join(format!("{dir}/{f:06}.png")));
+        }
+    }
+    for file in [seq.join("times.txt"), root.join("poses/00.txt")] {
+        let text = std::fs::read_to_string(&file).unwrap();
+        std::fs::write(&file, format!("{}\n", text.lines().next().unwrap())).unwrap();
+    }
+    let out = tmp.path().join("out");
+    ok(&[
+        "-q",
+        "run",
+        s(&seq),
+        "--config",
+        s(&synthetic_config()),
+        "--arch",
+        "orb",
+        "--out",
+        s(&out),
+    ]);
+    let poses = kitti_lines(&out.join("trajectory.txt"));
+    assert_eq!(poses.len(), 1);
+    let stats = read_stats(&out);
+    assert_eq!(stats["frames"], 1, "{stats}");
+    assert_eq!(stats["keyframes"], 1, "{stats}");
+    assert_eq!(stats["frames_lost"], 0, "{stats}");
 }
 
 #[test]

@@ -14,7 +14,8 @@
 //!
 //! Status (what is partial): the CUDA path (`DeviceChoice::Cuda`, `Precision::F16`) is written
 //! but untested (no GPU on the development machine); there is no int8 path (bf16 on oneDNN/AMX
-//! only); `pth` reads zip-format `torch.save` files only (not the legacy pre-1.6 format); OpenCV's
+//! only: libtorch's quantised convolutions are `quantized::` operators that tch 0.26 does not
+//! bind, see [`onednn`]); `pth` reads zip-format `torch.save` files only (not the legacy pre-1.6 format); OpenCV's
 //! ORB stands in for ORB-SLAM2's own quadtree-distributed ORB extractor.
 #![allow(non_snake_case)]
 
@@ -40,7 +41,7 @@ pub use error::{FeatureError, Result};
 pub use matching::{match_descriptors, Match, MatchOptions};
 pub use postprocess::{GridSelection, PostConfig, Sampling};
 pub use types::{
-    Descriptor, DescriptorDistance, DescriptorKind, DescriptorRef, Descriptors, Extractor,
-    Features, GrayImage, Keypoint, LabelMap,
+    Descriptor, DescriptorDistance, DescriptorKind, DescriptorRef, DescriptorRows, Descriptors,
+    Extractor, Features, GrayImage, Keypoint, LabelMap,
 };
 pub use weights::{Arch, WeightMeta, WeightSet};

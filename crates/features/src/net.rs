@@ -273,10 +273,10 @@ pub fn load_into(vs: &mut nn::VarStore, w: &WeightSet) -> Result<()> {
                 });
             }
             let shape: Vec<i64> = t.shape.iter().map(|&d| d as i64).collect();
-            let src = Tensor::from_slice(&t.data)
-                .reshape(&shape)
-                .to_kind(var.kind())
-                .to_device(device);
+            let src = Tensor::f_from_slice(&t.data)?
+                .f_reshape(&shape)?
+                .f_to_kind(var.kind())?
+                .f_to_device(device)?;
             let mut var = var.shallow_clone();
             var.f_copy_(&src)?;
         }
@@ -309,9 +309,9 @@ pub fn weights_from_varstore(
             });
         };
         let flat = v
-            .to_kind(Kind::Float)
-            .to_device(tch::Device::Cpu)
-            .flatten(0, -1);
+            .f_to_kind(Kind::Float)?
+            .f_to_device(tch::Device::Cpu)?
+            .f_flatten(0, -1)?;
         let data = Vec::<f32>::try_from(&flat)?;
         tensors.push(crate::weights::NamedTensor { name, shape, data });
     }

@@ -1,14 +1,30 @@
-//! A oneDNN (MKL-DNN) inference path for the SuperPoint family on the CPU (feature `nn`).
+//! Fast CPU inference paths for the SuperPoint family (feature `nn`), both on libtorch's oneDNN.
 //!
 //! Same maths as [`crate::net`], arranged for speed:
 //! * BatchNorm folded into the preceding convolution (inference, running statistics):
 //!   `s = gamma / sqrt(var + eps)`, `W' = s W` (per output channel), `b' = s (b - mean) + beta`;
-//! * activations kept in oneDNN's blocked layout (`to_mkldnn`) between layers, and every
-//!   convolution's weights reordered once per input size to the layout oneDNN's kernel wants
-//!   (`mkldnn_reorder_conv2d_weight`), so no per-call reorders remain;
-//! * precision f32 or bf16; with bf16 on a CPU with AMX, oneDNN runs the convolutions on the
-//!   AMX tiles (`brg_conv_fwd:..._amx` in `ONEDNN_VERBOSE=1` output);
-//! * the first convolution (1 input channel, which AMX handles badly) runs dense in f32.
+//! * the detector and descriptor heads merged: their two 3x3 convolutions on the same input
+//!   become one `128 -> 512` convolution, and their 1x1 convolutions one `512 -> 321`
+//!   convolution with a block-diagonal weight (`[Wp 0; 0 Wd]`), so the heads cost two
+//!   convolutions instead of four (exactly the same sums: the off-diagonal blocks are zeros);
+//! * ReLU applied in place, under `tch::no_grad` (set by the caller).
+//!
+//! Two activation layouts ([`FastLayout`]):
+//! * [`FastLayout::ChannelsLast`] (the default): activations and weights in PyTorch's
+//!   channels-last (NHWC) memory format. tch 0.26 has no `memory_format` argument, so the
+//!   format is made by strides: `t.permute(0,2,3,1).contiguous().permute(0,3,1,2)` is an NCHW
+//!   tensor whose memory is NHWC, which libtorch recognises (`suggest_memory_format`) and hands
+//!   to oneDNN's NHWC kernels; in bf16 on a CPU with AMX these are the AMX brgemm convolutions.
+//!   This is what PyTorch does for `model.to(memory_format=torch.channels_last)`.
+//! * [`FastLayout::Blocked`]: activations in oneDNN's opaque blocked layout (`to_mkldnn`) and
+//!   every weight reordered once per input size (`mkldnn_reorder_conv2d_weight`); the first
+//!   convolution (one input channel) runs dense in f32. Kept selectable (`--backend onednn`)
+//!   for comparison; it measured slower than channels-last in bf16 (see docs/RESULTS.md).
+//!
+//! Precision f32 or bf16 (`Kind::Float` / `Kind::BFloat16`). int8 is not offered: libtorch's
+//! quantised convolutions (`quantized::conv2d` with prepacked FBGEMM/oneDNN weights) are
+//! registered as `quantized::` operators that tch 0.26 does not bind, so they are not
+//! reachable from Rust without a C++ shim.
 //!
 //! Both `sp-v1` and `sp`/`ssp` have 8 encoder convolutions with 2x2 max-pools after the 2nd, 4th
 //! and 6th, and two-convolution heads at 1/8 resolution, so one executor serves all three.
@@ -20,23 +36,43 @@ use tch::{Kind, Tensor};
 
 use crate::error::{FeatureError, Result};
 use crate::net::NetOutput;
+use crate::postprocess::DETECTOR_CHANNELS;
 use crate::weights::{Arch, NamedTensor, WeightSet};
 
 /// PyTorch's default BatchNorm epsilon.
 pub const BN_EPS: f32 = 1e-5;
 /// Encoder convolutions.
 const ENCODER_CONVS: usize = 8;
+/// Index of the first detector-head convolution in the executor's list (then `Pb`, `Da`, `Db`,
+/// and for `ssp` `Sa`, `Sb`).
+const HEAD_P: usize = ENCODER_CONVS;
+/// Index of the first descriptor-head convolution.
+const HEAD_D: usize = ENCODER_CONVS + 2;
+/// Index of the first semantic-head convolution (`ssp`).
+const HEAD_S: usize = ENCODER_CONVS + 4;
 /// Norm floor of the descriptor normalisation.
 const NORM_EPS: f64 = 1e-12;
+/// Max-pool window and stride.
+const POOL: i64 = 2;
 
-/// A convolution with BatchNorm folded in (dense f32 data).
+/// Activation layout of the fast executor.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum FastLayout {
+    /// PyTorch channels-last strides, oneDNN NHWC kernels.
+    #[default]
+    ChannelsLast,
+    /// oneDNN's blocked layout with weights reordered per input size.
+    Blocked,
+}
+
+/// A convolution with BatchNorm folded in (dense f32 data, `out x inp x k x k`).
 #[derive(Debug, Clone)]
 struct Conv {
     w: Vec<f32>,
     b: Vec<f32>,
-    out: i64,
-    inp: i64,
-    k: i64,
+    out: usize,
+    inp: usize,
+    k: usize,
 }
 
 impl Conv {
@@ -51,7 +87,24 @@ impl Conv {
         };
         let wt = get(format!("{conv}.weight"))?;
         let bt = get(format!("{conv}.bias"))?;
-        let (out, inp, k) = (wt.shape[0], wt.shape[1], wt.shape[2]);
+        let [out, inp, k, k2] = wt.shape[..] else {
+            return Err(FeatureError::ShapeMismatch {
+                path: w.meta.source.clone().into(),
+                arch: w.meta.arch.name().into(),
+                name: format!("{conv}.weight"),
+                expected: vec![0, 0, 0, 0],
+                found: wt.shape.clone(),
+            });
+        };
+        if k != k2 || bt.data.len() != out || wt.data.len() != out * inp * k * k {
+            return Err(FeatureError::ShapeMismatch {
+                path: w.meta.source.clone().into(),
+                arch: w.meta.arch.name().into(),
+                name: format!("{conv}.bias"),
+                expected: vec![out],
+                found: bt.shape.clone(),
+            });
+        }
         let mut weights = wt.data.clone();
         let mut bias = bt.data.clone();
         if let Some(bn) = bn {
@@ -59,6 +112,17 @@ impl Conv {
             let be = get(format!("{bn}.bias"))?;
             let m = get(format!("{bn}.running_mean"))?;
             let v = get(format!("{bn}.running_var"))?;
+            for t in [g, be, m, v] {
+                if t.data.len() != out {
+                    return Err(FeatureError::ShapeMismatch {
+                        path: w.meta.source.clone().into(),
+                        arch: w.meta.arch.name().into(),
+                        name: t.name.clone(),
+                        expected: vec![out],
+                        found: t.shape.clone(),
+                    });
+                }
+            }
             let per = inp * k * k;
             for o in 0..out {
                 let s = g.data[o] / (v.data[o] + BN_EPS).sqrt();
@@ -71,40 +135,120 @@ impl Conv {
         Ok(Self {
             w: weights,
             b: bias,
-            out: out as i64,
-            inp: inp as i64,
-            k: k as i64,
+            out,
+            inp,
+            k,
         })
     }
 
-    fn dense(&self) -> (Tensor, Tensor) {
-        (
-            Tensor::from_slice(&self.w).reshape([self.out, self.inp, self.k, self.k]),
-            Tensor::from_slice(&self.b),
-        )
+    /// `[a; b]`: two convolutions of the same input stacked along the output channels.
+    fn stack(a: &Self, b: &Self) -> Self {
+        Self {
+            w: [a.w.as_slice(), b.w.as_slice()].concat(),
+            b: [a.b.as_slice(), b.b.as_slice()].concat(),
+            out: a.out + b.out,
+            inp: a.inp,
+            k: a.k,
+        }
+    }
+
+    /// `[a 0; 0 b]`: two convolutions of the two halves of a stacked input, as one.
+    fn block_diagonal(a: &Self, b: &Self) -> Self {
+        let (inp, kk) = (a.inp + b.inp, a.k * a.k);
+        let mut w = vec![0.0f32; (a.out + b.out) * inp * kk];
+        for o in 0..a.out {
+            let dst = o * inp * kk;
+            w[dst..dst + a.inp * kk].copy_from_slice(&a.w[o * a.inp * kk..(o + 1) * a.inp * kk]);
+        }
+        for o in 0..b.out {
+            let dst = (a.out + o) * inp * kk + a.inp * kk;
+            w[dst..dst + b.inp * kk].copy_from_slice(&b.w[o * b.inp * kk..(o + 1) * b.inp * kk]);
+        }
+        Self {
+            w,
+            b: [a.b.as_slice(), b.b.as_slice()].concat(),
+            out: a.out + b.out,
+            inp,
+            k: a.k,
+        }
+    }
+
+    fn dims(&self) -> [i64; 4] {
+        [self.out, self.inp, self.k, self.k].map(|d| d as i64)
+    }
+
+    fn pad(&self) -> i64 {
+        (self.k / 2) as i64
+    }
+
+    fn dense(&self) -> Result<(Tensor, Tensor)> {
+        Ok((
+            Tensor::f_from_slice(&self.w)?.f_reshape(self.dims())?,
+            Tensor::f_from_slice(&self.b)?,
+        ))
     }
 }
 
-/// Weights reordered for one input size.
+/// An NCHW tensor whose memory is NHWC (PyTorch's channels-last format, made by strides).
+fn channels_last(t: &Tensor) -> Result<Tensor> {
+    Ok(t.f_permute([0, 2, 3, 1])?
+        .f_contiguous()?
+        .f_permute([0, 3, 1, 2])?)
+}
+
+/// Weights reordered for one input size (blocked layout).
 type Prepared = Vec<(Tensor, Tensor)>;
 
-/// The oneDNN executor.
+/// The fast executor.
 pub struct OneDnnNet {
+    /// Encoder convolutions, then the merged heads (`[Pa; Da]`, `[Pb 0; 0 Db]`), then, for
+    /// `ssp`, the semantic head `Sa`, `Sb`.
     convs: Vec<Conv>,
-    /// Index of the first semantic-head convolution, if any.
-    semantic: Option<usize>,
+    /// Whether the semantic head is present.
+    has_semantic: bool,
     kind: Kind,
+    layout: FastLayout,
+    /// The first convolution, dense f32 (blocked layout).
     first: (Tensor, Tensor),
+    /// Channels-last weights and biases in `kind`, one per convolution.
+    cl: Vec<(Tensor, Tensor)>,
+    /// The first convolution as a `k^2 x out` matrix and its bias, in `kind` (channels-last).
+    first_cl: (Tensor, Tensor),
+    /// Blocked-layout weights per input size.
     prepared: Mutex<HashMap<(i64, i64), Prepared>>,
 }
 
+impl std::fmt::Debug for OneDnnNet {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("OneDnnNet")
+            .field("convs", &self.convs.len())
+            .field("kind", &self.kind)
+            .field("layout", &self.layout)
+            .finish()
+    }
+}
+
+/// Position of the merged heads in [`OneDnnNet::convs`].
+const MERGED_A: usize = ENCODER_CONVS;
+/// Position of the merged 1x1 head convolution.
+const MERGED_B: usize = ENCODER_CONVS + 1;
+/// Position of the semantic head in [`OneDnnNet::convs`].
+const SEMANTIC_A: usize = ENCODER_CONVS + 2;
+
 impl OneDnnNet {
     /// Builds the executor from checked weights; `kind` is `Float` or `BFloat16`.
-    pub fn new(w: &WeightSet, kind: Kind) -> Result<Self> {
+    pub fn new(w: &WeightSet, kind: Kind, layout: FastLayout) -> Result<Self> {
         if !tch::utils::has_mkldnn() {
             return Err(FeatureError::DeviceUnavailable(
                 "oneDNN (mkldnn) CPU backend".into(),
             ));
+        }
+        if !matches!(kind, Kind::Float | Kind::BFloat16) {
+            return Err(FeatureError::InvalidConfig {
+                name: "precision",
+                value: format!("{kind:?}"),
+                reason: "the oneDNN executors run f32 or bf16".into(),
+            });
         }
         let mut convs = Vec::new();
         match w.meta.arch {
@@ -144,15 +288,49 @@ impl OneDnnNet {
                 }
             }
         }
-        let semantic = (convs.len() > ENCODER_CONVS + 4).then_some(ENCODER_CONVS + 4);
-        let first = convs[0].dense();
+        let has_semantic = convs.len() > HEAD_S;
+        let mut merged: Vec<Conv> = convs[..ENCODER_CONVS].to_vec();
+        merged.push(Conv::stack(&convs[HEAD_P], &convs[HEAD_D]));
+        merged.push(Conv::block_diagonal(&convs[HEAD_P + 1], &convs[HEAD_D + 1]));
+        if has_semantic {
+            merged.extend_from_slice(&convs[HEAD_S..HEAD_S + 2]);
+        }
+        let first = merged[0].dense()?;
+        let c1 = &merged[0];
+        let first_cl = (
+            first
+                .0
+                .f_reshape([c1.out as i64, (c1.inp * c1.k * c1.k) as i64])?
+                .f_tr()?
+                .f_contiguous()?
+                .f_to_kind(kind)?,
+            first.1.f_to_kind(kind)?,
+        );
+        let cl = match layout {
+            FastLayout::ChannelsLast => merged
+                .iter()
+                .map(|c| -> Result<(Tensor, Tensor)> {
+                    let (wt, b) = c.dense()?;
+                    Ok((channels_last(&wt.f_to_kind(kind)?)?, b.f_to_kind(kind)?))
+                })
+                .collect::<Result<Vec<_>>>()?,
+            FastLayout::Blocked => Vec::new(),
+        };
         Ok(Self {
-            convs,
-            semantic,
+            convs: merged,
+            has_semantic,
             kind,
+            layout,
             first,
+            cl,
+            first_cl,
             prepared: Mutex::new(HashMap::new()),
         })
+    }
+
+    /// The layout.
+    pub fn layout(&self) -> FastLayout {
+        self.layout
     }
 
     /// Resolution divisor of convolution `i`.
@@ -167,26 +345,105 @@ impl OneDnnNet {
     fn prepare(&self, h8: i64, w8: i64) -> Result<Prepared> {
         let mut v = Vec::with_capacity(self.convs.len());
         for (i, c) in self.convs.iter().enumerate() {
-            let (w, b) = c.dense();
+            let (w, b) = c.dense()?;
             let s = Self::scale(i);
-            let p = c.k / 2;
+            let p = c.pad();
             let w = w
-                .to_kind(self.kind)
+                .f_to_kind(self.kind)?
                 .f_to_mkldnn(self.kind)?
                 .f_mkldnn_reorder_conv2d_weight(
                     [p, p],
                     [1, 1],
                     [1, 1],
                     1,
-                    Some([1, c.inp, h8 / s, w8 / s].as_slice()),
+                    Some([1, c.inp as i64, h8 / s, w8 / s].as_slice()),
                 )?;
-            v.push((w, b.to_kind(self.kind)));
+            v.push((w, b.f_to_kind(self.kind)?));
         }
         Ok(v)
     }
 
-    /// Forward pass of a dense f32 `1 x 1 x H8 x W8` input.
+    /// Forward pass of a dense f32 `1 x 1 x H8 x W8` input; call under `tch::no_grad`.
     pub fn forward(&self, x: &Tensor, semantic: bool) -> Result<NetOutput> {
+        let (heads, sem) = match self.layout {
+            FastLayout::ChannelsLast => self.forward_cl(x, semantic)?,
+            FastLayout::Blocked => self.forward_blocked(x, semantic)?,
+        };
+        Self::split(heads, sem, x)
+    }
+
+    /// Splits the merged head output `1 x 321 x Hc x Wc` (f32) into logits and unit descriptors.
+    fn split(heads: Tensor, sem: Option<Tensor>, x: &Tensor) -> Result<NetOutput> {
+        let c = DETECTOR_CHANNELS as i64;
+        let total = heads.size().get(1).copied().unwrap_or(0);
+        let logits = heads.f_narrow(1, 0, c)?;
+        let d = heads.f_narrow(1, c, total - c)?;
+        let n = d
+            .f_square()?
+            .f_sum_dim_intlist(1, true, Kind::Float)?
+            .f_sqrt()?
+            .f_clamp_min(NORM_EPS)?;
+        let descriptors = d.f_div(&n)?;
+        let semantic = match sem {
+            Some(s) => {
+                let size = x.size();
+                Some(s.f_upsample_bilinear2d([size[2], size[3]], false, None, None)?)
+            }
+            None => None,
+        };
+        Ok(NetOutput {
+            logits,
+            descriptors,
+            semantic,
+        })
+    }
+
+    fn forward_cl(&self, x: &Tensor, semantic: bool) -> Result<(Tensor, Option<Tensor>)> {
+        let conv = |h: &Tensor, i: usize| -> Result<Tensor> {
+            let (w, b) = &self.cl[i];
+            let p = self.convs[i].pad();
+            Ok(h.f_conv2d(w, Some(b), [1, 1], [p, p], [1, 1], 1)?)
+        };
+        let size = x.size();
+        let (h8, w8) = (size[2], size[3]);
+        let c1 = &self.convs[0];
+        let (w1, b1) = &self.first_cl;
+        // conv1a as a matrix product: `im2col` lists each pixel's 3x3 neighbourhood (zero
+        // padded), `[H W x 9] x [9 x 64] + b` is the output already in NHWC order. (A direct
+        // convolution with one input channel gets an NCHW output from oneDNN, which the next
+        // convolution then reorders: measured several times slower, docs/RESULTS.md.)
+        let k = c1.k as i64;
+        let cols = x
+            .f_to_kind(self.kind)?
+            .f_im2col([k, k], [1, 1], [c1.pad(), c1.pad()], [1, 1])?
+            .f_squeeze_dim(0)?
+            .f_tr()?;
+        let mut h = b1
+            .f_addmm(&cols, w1)?
+            .f_relu_()?
+            .f_view([1, h8, w8, c1.out as i64])?
+            .f_permute([0, 3, 1, 2])?;
+        for i in 1..ENCODER_CONVS {
+            h = conv(&h, i)?;
+            if i % 2 == 1 && i < ENCODER_CONVS - 1 {
+                // max-pool and ReLU commute (ReLU is monotone): ReLU on the pooled map is a
+                // quarter of the work.
+                h = h.f_max_pool2d([POOL, POOL], [POOL, POOL], [0, 0], [1, 1], false)?;
+            }
+            h = h.f_relu_()?;
+        }
+        let a = conv(&h, MERGED_A)?.f_relu_()?;
+        let heads = conv(&a, MERGED_B)?.f_to_kind(Kind::Float)?;
+        let sem = if semantic && self.has_semantic {
+            let s = conv(&h, SEMANTIC_A)?.f_relu_()?;
+            Some(conv(&s, SEMANTIC_A + 1)?.f_to_kind(Kind::Float)?)
+        } else {
+            None
+        };
+        Ok((heads, sem))
+    }
+
+    fn forward_blocked(&self, x: &Tensor, semantic: bool) -> Result<(Tensor, Option<Tensor>)> {
         let size = x.size();
         let (h8, w8) = (size[2], size[3]);
         // The lock is held for the whole pass: the executor is used by one thread at a time.
@@ -204,7 +461,7 @@ impl OneDnnNet {
         };
         let conv = |h: &Tensor, i: usize| -> Result<Tensor> {
             let (w, b) = &prep[i];
-            let p = self.convs[i].k / 2;
+            let p = self.convs[i].pad();
             Ok(h.f_mkldnn_convolution(w, Some(b), [p, p], [1, 1], [1, 1], 1)?)
         };
         let mut h = x
@@ -216,35 +473,127 @@ impl OneDnnNet {
                 [1, 1],
                 1,
             )?
-            .relu()
-            .to_kind(self.kind)
+            .f_relu()?
+            .f_to_kind(self.kind)?
             .f_to_mkldnn(self.kind)?;
         for i in 1..ENCODER_CONVS {
             h = conv(&h, i)?.f_relu()?;
             if i % 2 == 1 && i < ENCODER_CONVS - 1 {
-                h = h.f_max_pool2d([2, 2], [2, 2], [0, 0], [1, 1], false)?;
+                h = h.f_max_pool2d([POOL, POOL], [POOL, POOL], [0, 0], [1, 1], false)?;
             }
         }
         let head = |a: usize| -> Result<Tensor> {
             let t = conv(&conv(&h, a)?.f_relu()?, a + 1)?;
             Ok(t.f_to_dense(Kind::Float, false)?)
         };
-        let logits = head(ENCODER_CONVS)?;
-        let d = head(ENCODER_CONVS + 2)?;
-        let n = d
-            .square()
-            .sum_dim_intlist(1, true, Kind::Float)
-            .sqrt()
-            .clamp_min(NORM_EPS);
-        let descriptors = d / n;
-        let semantic = match (self.semantic, semantic) {
-            (Some(a), true) => Some(head(a)?.upsample_bilinear2d([h8, w8], false, None, None)),
-            _ => None,
+        let heads = head(MERGED_A)?;
+        let sem = if semantic && self.has_semantic {
+            Some(head(SEMANTIC_A)?)
+        } else {
+            None
         };
-        Ok(NetOutput {
-            logits,
-            descriptors,
-            semantic,
-        })
+        Ok((heads, sem))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::net;
+    use crate::weights::{NamedTensor, WeightMeta};
+    use rand::{Rng, SeedableRng};
+    use tch::nn;
+
+    /// Random weights of `arch` (fixed seed) with non-trivial BatchNorm statistics.
+    fn random_weights(arch: Arch, classes: usize) -> WeightSet {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let tensors = arch
+            .parameters(classes)
+            .into_iter()
+            .map(|(name, shape)| {
+                let n: usize = shape.iter().product();
+                let fan_in: usize = shape.iter().skip(1).product::<usize>().max(1);
+                let scale = (2.0 / fan_in as f32).sqrt();
+                let data = (0..n)
+                    .map(|_| {
+                        let u: f32 = rng.random_range(-1.0..1.0);
+                        if name.ends_with("running_var") {
+                            0.5 + u.abs()
+                        } else if name.ends_with(".weight") && shape.len() == 1 {
+                            1.0 + 0.3 * u
+                        } else if shape.len() == 1 {
+                            0.1 * u
+                        } else {
+                            scale * u
+                        }
+                    })
+                    .collect();
+                NamedTensor { name, shape, data }
+            })
+            .collect();
+        let meta = WeightMeta {
+            arch,
+            num_classes: classes,
+            class_names: Vec::new(),
+            recipe_hash: None,
+            source: "<test>".into(),
+        };
+        WeightSet::checked(std::path::Path::new("<test>"), meta, tensors).unwrap()
+    }
+
+    fn max_abs(a: &Tensor, b: &Tensor) -> f64 {
+        (a.to_kind(Kind::Float) - b.to_kind(Kind::Float))
+            .abs()
+            .max()
+            .double_value(&[])
+    }
+
+    /// Both layouts (folded BatchNorm, merged heads, conv1a as im2col + matmul, ReLU after the
+    /// pools) compute what the eager tch modules compute, for every architecture.
+    #[test]
+    fn fast_executors_match_eager_modules() {
+        // A deterministic image-like input in [0, 1].
+        let x = ((Tensor::arange(40 * 56, (Kind::Float, tch::Device::Cpu)) * 0.37).sin() * 0.5
+            + 0.5)
+            .view([1, 1, 40, 56]);
+        for (arch, classes) in [(Arch::SpV1, 0), (Arch::Sp, 0), (Arch::Ssp, 4)] {
+            let w = random_weights(arch, classes);
+            let mut vs = nn::VarStore::new(tch::Device::Cpu);
+            let eager = net::build(&vs, arch, classes);
+            net::load_into(&mut vs, &w).unwrap();
+            let want = tch::no_grad(|| eager.forward(&x, false, true));
+            for layout in [FastLayout::ChannelsLast, FastLayout::Blocked] {
+                let fast = OneDnnNet::new(&w, Kind::Float, layout).unwrap();
+                let got = tch::no_grad(|| fast.forward(&x, true)).unwrap();
+                assert_eq!(got.logits.size(), want.logits.size());
+                assert_eq!(got.descriptors.size(), want.descriptors.size());
+                let dl = max_abs(&got.logits, &want.logits);
+                let dd = max_abs(&got.descriptors, &want.descriptors);
+                assert!(dl < 1e-3 && dd < 1e-4, "{arch:?} {layout:?}: {dl} {dd}");
+                match (&got.semantic, &want.semantic) {
+                    (Some(g), Some(e)) => {
+                        let ds = max_abs(g, e);
+                        assert!(ds < 1e-3, "{arch:?} {layout:?} semantic: {ds}");
+                    }
+                    (None, None) => {}
+                    _ => panic!("{arch:?} {layout:?}: semantic head presence differs"),
+                }
+            }
+            // bf16: same maths with an 8-bit mantissa.
+            let fast = OneDnnNet::new(&w, Kind::BFloat16, FastLayout::ChannelsLast).unwrap();
+            let got = tch::no_grad(|| fast.forward(&x, false)).unwrap();
+            let cos = (&got.descriptors * &want.descriptors)
+                .sum_dim_intlist(1, false, Kind::Float)
+                .min()
+                .double_value(&[]);
+            assert!(cos > 0.98, "{arch:?} bf16 worst descriptor cosine {cos}");
+            assert!(got.semantic.is_none());
+        }
+    }
+
+    #[test]
+    fn half_precision_is_refused() {
+        let w = random_weights(Arch::SpV1, 0);
+        assert!(OneDnnNet::new(&w, Kind::Half, FastLayout::ChannelsLast).is_err());
     }
 }

@@ -35,6 +35,14 @@
 //!
 //!    Both clamp sample indices to the map (PyTorch's `padding_mode="border"`).
 //!
+//! Implementation (for speed; 1000 keypoints in well under 5 ms on two cores, docs/RESULTS.md):
+//! steps 1 and 3 are fused and run per row of cells in parallel (rayon), channel-major so that
+//! every inner loop runs over the contiguous cells of one channel plane and vectorises; `exp` is
+//! a branch-free range-reduced polynomial ([`exp_nonpositive`], relative error ~1e-7) instead of
+//! the libm call; the full-resolution heatmap of step 2 is only built when step 7 needs it; the
+//! sort of step 4 is unstable with an explicit raster-order tie-break (same order as a stable
+//! sort of the raster-ordered candidates).
+//!
 //! Images of any size: the caller pads the image on the right and bottom to a multiple of 8 (see
 //! [`padded_size`]); keypoints are only taken inside the original image, in its pixel coordinates.
 
@@ -189,36 +197,131 @@ impl RawMaps {
     }
 }
 
+/// `log2(e)`.
+const LOG2_E: f32 = std::f32::consts::LOG2_E;
+/// `ln(2)` split in a high part exact in f32 and a low correction (Cody & Waite range
+/// reduction, as in Cephes' `expf`).
+const LN2_HI: f32 = 0.693_359_4;
+/// Low part of `ln(2)`.
+const LN2_LO: f32 = -2.121_944_4e-4;
+/// `1.5 * 2^23`: adding and subtracting it rounds an f32 of magnitude < 2^22 to an integer.
+const ROUND_MAGIC: f32 = 12_582_912.0;
+/// Below this `exp` leaves f32's normal range (`exp(-87) ~ 1.6e-38`); inputs are clamped to it.
+const EXP_MIN_ARG: f32 = -87.0;
+/// f32 exponent bias.
+const F32_BIAS: i32 = 127;
+/// f32 mantissa bits.
+const F32_MANTISSA_BITS: u32 = 23;
+
+/// `exp(x)` for `x <= 0` (softmax arguments `s - max`), branch-free so that the channel loops
+/// vectorise: `x = n ln2 + r` with `n = round(x / ln2)`, `|r| <= ln2 / 2`, then
+/// `exp(x) = 2^n exp(r)` with `exp(r)` by its Taylor polynomial of degree 7 (truncation error
+/// `|r|^8 / 8! < 5e-9` relative) and `2^n` written into the exponent bits. Relative error about
+/// 1e-7, as `f32::exp`; arguments below -87 give `exp(-87)` (the probability is then ~0 anyway).
+#[inline(always)]
+fn exp_nonpositive(x: f32) -> f32 {
+    let x = x.max(EXP_MIN_ARG);
+    let t = x * LOG2_E + ROUND_MAGIC;
+    let n = t - ROUND_MAGIC;
+    let r = x - n * LN2_HI - n * LN2_LO;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0
+                    + r * (1.0 / 24.0
+                        + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r * (1.0 / 5040.0)))))));
+    // `n` is an integer in [-126, 0]: its value sits in the low mantissa bits of `t`. (Wrapping
+    // integer ops: no overflow is possible, and without overflow checks the loop vectorises in
+    // debug builds too.)
+    let ni = (t.to_bits() as i32).wrapping_sub(ROUND_MAGIC.to_bits() as i32);
+    p * f32::from_bits((ni.wrapping_add(F32_BIAS) as u32) << F32_MANTISSA_BITS)
+}
+
+/// Scratch rows of [`cell_row_softmax`]: maxima, sums, dustbin exponentials.
+const SCRATCH_ROWS: usize = 3;
+
+/// `dst[j] = exp(v[j] - m[j])` (`m[j] >= v[j]`), in a plain indexed loop that vectorises.
+fn exp_of_difference(dst: &mut [f32], v: &[f32], m: &[f32]) {
+    let n = dst.len().min(v.len()).min(m.len());
+    let (dst, v, m) = (&mut dst[..n], &v[..n], &m[..n]);
+    for j in 0..n {
+        dst[j] = exp_nonpositive(v[j] - m[j]);
+    }
+}
+
+/// Steps 1 for one row of cells `i`: `probs[c * wc + j]` = softmax probability of channel
+/// `c < 64` of cell `(i, j)` (channel-major within the row, so every loop runs over the `wc`
+/// contiguous cells of one channel plane and vectorises). `scratch` holds `3 wc` floats.
+fn cell_row_softmax(
+    logits: &[f32],
+    plane: usize,
+    wc: usize,
+    i: usize,
+    probs: &mut [f32],
+    scratch: &mut [f32],
+) {
+    let base = i * wc;
+    let (m, rest) = scratch.split_at_mut(wc);
+    let (sum, dust) = rest.split_at_mut(wc);
+    m.copy_from_slice(&logits[base..base + wc]);
+    for c in 1..DETECTOR_CHANNELS {
+        let row = &logits[c * plane + base..c * plane + base + wc];
+        m.iter_mut().zip(row).for_each(|(m, &v)| *m = m.max(v));
+    }
+    sum.fill(0.0);
+    for c in 0..DETECTOR_CHANNELS {
+        let row = &logits[c * plane + base..c * plane + base + wc];
+        // The dustbin's exponentials only enter the sums.
+        let dst = if c < CELL_PIXELS {
+            &mut probs[c * wc..(c + 1) * wc]
+        } else {
+            &mut *dust
+        };
+        exp_of_difference(dst, row, m);
+        sum.iter_mut().zip(dst.iter()).for_each(|(s, &e)| *s += e);
+    }
+    sum.iter_mut().for_each(|s| *s = 1.0 / *s);
+    for c in 0..CELL_PIXELS {
+        probs[c * wc..(c + 1) * wc]
+            .iter_mut()
+            .zip(sum.iter())
+            .for_each(|(p, &inv)| *p *= inv);
+    }
+}
+
+/// Step 2 for one row of cells: writes the `8 x W8` band of the heatmap.
+fn depth_to_space(probs: &[f32], wc: usize, band: &mut [f32]) {
+    let w8 = wc * CELL;
+    for r in 0..CELL {
+        for q in 0..CELL {
+            let src = &probs[(r * CELL + q) * wc..(r * CELL + q + 1) * wc];
+            for (j, &p) in src.iter().enumerate() {
+                band[r * w8 + j * CELL + q] = p;
+            }
+        }
+    }
+}
+
 /// Steps 1-2: the `H8 x W8` probability map (row-major) from `65 x hc x wc` logits.
 pub fn heatmap(logits: &[f32], hc: usize, wc: usize) -> Vec<f32> {
     let w8 = wc * CELL;
     let plane = hc * wc;
     let mut heat = vec![0.0f32; hc * CELL * w8];
-    heat.par_chunks_mut(CELL * w8)
-        .enumerate()
-        .for_each(|(i, band)| {
-            let mut e = [0.0f32; DETECTOR_CHANNELS];
-            for j in 0..wc {
-                let cell = i * wc + j;
-                let mut m = f32::NEG_INFINITY;
-                for (c, ec) in e.iter_mut().enumerate() {
-                    *ec = logits[c * plane + cell];
-                    m = m.max(*ec);
-                }
-                let mut sum = 0.0f32;
-                for ec in e.iter_mut() {
-                    *ec = (*ec - m).exp();
-                    sum += *ec;
-                }
-                let inv = 1.0 / sum;
-                for r in 0..CELL {
-                    let row = &mut band[r * w8 + j * CELL..r * w8 + (j + 1) * CELL];
-                    for (q, v) in row.iter_mut().enumerate() {
-                        *v = e[r * CELL + q] * inv;
-                    }
-                }
-            }
-        });
+    if logits.len() < DETECTOR_CHANNELS * plane {
+        return heat;
+    }
+    heat.par_chunks_mut(CELL * w8).enumerate().for_each_init(
+        || {
+            (
+                vec![0.0f32; CELL_PIXELS * wc],
+                vec![0.0f32; SCRATCH_ROWS * wc],
+            )
+        },
+        |(probs, scratch), (i, band)| {
+            cell_row_softmax(logits, plane, wc, i, probs, scratch);
+            depth_to_space(probs, wc, band);
+        },
+    );
     heat
 }
 
@@ -230,29 +333,68 @@ struct Candidate {
     score: f32,
 }
 
-/// Steps 3-4: thresholded candidates inside `width x height` of a heatmap of row stride `w8`,
-/// then greedy NMS. Returned in decreasing score order.
-fn detect(
-    heat: &[f32],
-    w8: usize,
+/// Steps 1 and 3 fused, per row of cells in parallel: softmax, then the pixels of the original
+/// `width x height` image with `p >= threshold`, without building the heatmap.
+fn candidates(
+    logits: &[f32],
+    hc: usize,
+    wc: usize,
     width: usize,
     height: usize,
     threshold: f32,
+) -> Vec<Candidate> {
+    let plane = hc * wc;
+    let rows = height.div_ceil(CELL).min(hc);
+    let per_row: Vec<Vec<Candidate>> = (0..rows)
+        .into_par_iter()
+        .map_init(
+            || {
+                (
+                    vec![0.0f32; CELL_PIXELS * wc],
+                    vec![0.0f32; SCRATCH_ROWS * wc],
+                )
+            },
+            |(probs, scratch), i| {
+                cell_row_softmax(logits, plane, wc, i, probs, scratch);
+                let mut out = Vec::new();
+                for c in 0..CELL_PIXELS {
+                    let y = i * CELL + c / CELL;
+                    if y >= height {
+                        break;
+                    }
+                    let q = c % CELL;
+                    // Cells whose pixel column `8 j + q` lies inside the image.
+                    let cols = width.saturating_sub(q).div_ceil(CELL).min(wc);
+                    for (j, &p) in probs[c * wc..c * wc + cols].iter().enumerate() {
+                        if p >= threshold {
+                            out.push(Candidate {
+                                x: j * CELL + q,
+                                y,
+                                score: p,
+                            });
+                        }
+                    }
+                }
+                out
+            },
+        )
+        .collect();
+    per_row.concat()
+}
+
+/// Step 4: greedy NMS of candidates inside `width x height`. Returned in decreasing score
+/// order, ties in raster order.
+fn suppress(
+    mut cands: Vec<Candidate>,
+    width: usize,
+    height: usize,
     radius: usize,
 ) -> Vec<Candidate> {
-    let mut cands: Vec<Candidate> = (0..height)
-        .into_par_iter()
-        .flat_map_iter(|y| {
-            let row = &heat[y * w8..y * w8 + width];
-            row.iter()
-                .enumerate()
-                .filter(move |(_, &p)| p >= threshold)
-                .map(move |(x, &p)| Candidate { x, y, score: p })
-        })
-        .collect();
-    // Decreasing score; ties in raster order (the parallel collect keeps raster order and the
-    // sort is stable).
-    cands.sort_by(|a, b| b.score.total_cmp(&a.score));
+    cands.sort_unstable_by(|a, b| {
+        b.score
+            .total_cmp(&a.score)
+            .then((a.y, a.x).cmp(&(b.y, b.x)))
+    });
     if radius == 0 {
         return cands;
     }
@@ -425,8 +567,8 @@ pub fn postprocess(
     if width == 0 || height == 0 {
         return Ok((Vec::new(), Vec::new()));
     }
-    let heat = heatmap(&raw.logits, raw.hc, raw.wc);
-    let mut kept = detect(&heat, w8, width, height, cfg.threshold, cfg.nms_radius);
+    let cands = candidates(&raw.logits, raw.hc, raw.wc, width, height, cfg.threshold);
+    let mut kept = suppress(cands, width, height, cfg.nms_radius);
     let b = cfg.border;
     kept.retain(|c| c.x >= b && c.y >= b && c.x + b < width && c.y + b < height);
     if let Some(k) = cfg.top_k {
@@ -438,14 +580,13 @@ pub fn postprocess(
             }
         };
     }
+    // The heatmap is only built when the sub-pixel refinement needs its 5x5 windows.
+    let heat = cfg.subpixel.then(|| heatmap(&raw.logits, raw.hc, raw.wc));
     let points: Vec<(f32, f32)> = kept
         .iter()
-        .map(|c| {
-            if cfg.subpixel {
-                refine(&heat, w8, width, height, c)
-            } else {
-                (c.x as f32, c.y as f32)
-            }
+        .map(|c| match &heat {
+            Some(heat) => refine(heat, w8, width, height, c),
+            None => (c.x as f32, c.y as f32),
         })
         .collect();
     let desc = sample_descriptors(raw, &points, cfg.sampling)?;
@@ -658,6 +799,102 @@ mod tests {
         // At a cell centre (x = 8 j + 3.5) bicubic returns that cell's descriptor.
         let d = sample_descriptors(&raw, &[(19.5, 8.0)], Sampling::Bicubic).unwrap();
         assert!((ratio(&d) - 2.0).abs() < 1e-5);
+    }
+
+    #[test]
+    fn fast_exp_matches_std_exp() {
+        let mut worst = 0.0f64;
+        for k in 0..87_000 {
+            let x = -(k as f32) * 1e-3;
+            let got = f64::from(exp_nonpositive(x));
+            let want = f64::from(x).exp();
+            worst = worst.max((got - want).abs() / want);
+        }
+        assert!(worst < 3e-7, "worst relative error {worst}");
+        assert_eq!(exp_nonpositive(0.0), 1.0);
+        // Clamped below -87.
+        assert!(exp_nonpositive(-1000.0) > 0.0 && exp_nonpositive(-1000.0) < 2e-38);
+    }
+
+    /// The fused softmax + threshold + NMS gives what the textbook route gives: an f64 softmax
+    /// heatmap, every pixel above threshold sorted by score (raster order on ties), and greedy
+    /// suppression of any candidate within the square of radius r of a kept one.
+    #[test]
+    fn fused_detection_matches_the_heatmap_route() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let (hc, wc, width, height) = (6, 9, 70, 45);
+        let plane = hc * wc;
+        let mut logits: Vec<f32> = (0..DETECTOR_CHANNELS * plane)
+            .map(|_| rng.random_range(-3.0..3.0))
+            .collect();
+        for cell in 0..plane {
+            logits[CELL_PIXELS * plane + cell] += 2.0;
+        }
+        let raw = RawMaps {
+            hc,
+            wc,
+            logits: logits.clone(),
+            dim: 2,
+            descriptors: vec![1.0; 2 * plane],
+        };
+        let (threshold, radius) = (0.02f32, 3usize);
+        let cfg = PostConfig {
+            threshold,
+            nms_radius: radius,
+            border: 0,
+            ..PostConfig::default()
+        };
+        let (kps, _) = postprocess(&raw, width, height, &cfg).unwrap();
+        // Textbook route.
+        let w8 = wc * CELL;
+        let mut heat = vec![0.0f64; hc * CELL * w8];
+        for i in 0..hc {
+            for j in 0..wc {
+                let cell = i * wc + j;
+                let v: Vec<f64> = (0..DETECTOR_CHANNELS)
+                    .map(|c| f64::from(logits[c * plane + cell]))
+                    .collect();
+                let m = v.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                let z: f64 = v.iter().map(|x| (x - m).exp()).sum();
+                for c in 0..CELL_PIXELS {
+                    heat[(i * CELL + c / CELL) * w8 + j * CELL + c % CELL] = (v[c] - m).exp() / z;
+                }
+            }
+        }
+        let mut cands = Vec::new();
+        for y in 0..height {
+            for x in 0..width {
+                let p = heat[y * w8 + x];
+                if p >= f64::from(threshold) {
+                    cands.push((x, y, p));
+                }
+            }
+        }
+        cands.sort_by(|a, b| b.2.total_cmp(&a.2));
+        let mut kept: Vec<(usize, usize, f64)> = Vec::new();
+        for c in cands {
+            if kept
+                .iter()
+                .all(|k| k.0.abs_diff(c.0) > radius || k.1.abs_diff(c.1) > radius)
+            {
+                kept.push(c);
+            }
+        }
+        assert!(kept.len() > 20, "{} points: test too weak", kept.len());
+        assert_eq!(kps.len(), kept.len());
+        for (k, e) in kps.iter().zip(&kept) {
+            assert_eq!((k.x, k.y), (e.0 as f32, e.1 as f32));
+            assert!((f64::from(k.score) - e.2).abs() < 1e-6);
+        }
+        // The public heatmap agrees with the f64 one too.
+        let h = heatmap(&logits, hc, wc);
+        let worst = h
+            .iter()
+            .zip(&heat)
+            .map(|(a, b)| (f64::from(*a) - b).abs())
+            .fold(0.0, f64::max);
+        assert!(worst < 1e-6, "{worst}");
     }
 
     #[test]

@@ -7,6 +7,12 @@
 //! Precision: `f32` (default), `bf16` (weights and activations in bfloat16; on CPUs with AVX-512
 //! BF16 / AMX, oneDNN runs the convolutions on those units), `f16` (CUDA only). Outputs are
 //! converted to `f32` before post-processing.
+//!
+//! Executors ([`Backend`]): on the CPU the default is the channels-last oneDNN executor of
+//! [`crate::onednn`] (BatchNorm folded, heads merged; the fastest measured, docs/RESULTS.md);
+//! `onednn` selects the same executor with oneDNN's blocked layout, `eager` the tch `nn`
+//! modules of [`crate::net`] (the training path, and the only one on CUDA). The CUDA path
+//! (`--device cuda`, f16/bf16) is written but untested: no GPU was available during development.
 
 use std::path::Path;
 use std::time::Instant;
@@ -15,6 +21,7 @@ use tch::{nn, Device, Kind, Tensor};
 
 use crate::error::{FeatureError, Result};
 use crate::net::{self, SuperPointNet};
+use crate::onednn::{FastLayout, OneDnnNet};
 use crate::postprocess::{self, padded_size, PostConfig, RawMaps, CELL};
 use crate::types::{DescriptorKind, Descriptors, Extractor, Features, GrayImage, LabelMap};
 use crate::weights::{self, Arch, WeightMeta, WeightSet};
@@ -61,26 +68,29 @@ impl Precision {
 /// Which executor runs the network.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Backend {
-    /// oneDNN on the CPU when libtorch has it, tch eager otherwise.
+    /// On the CPU with oneDNN: the channels-last executor; otherwise tch eager.
     #[default]
     Auto,
     /// tch `nn` modules, eager (any device; the training path).
     Eager,
-    /// The oneDNN executor of [`crate::onednn`] (CPU only).
+    /// The oneDNN executor of [`crate::onednn`] with oneDNN's blocked layout (CPU only).
     OneDnn,
+    /// The oneDNN executor of [`crate::onednn`] with channels-last tensors (CPU only).
+    ChannelsLast,
 }
 
 impl Backend {
-    /// Parses `auto`, `eager`, `onednn`.
+    /// Parses `auto`, `eager`, `onednn` (alias `blocked`), `channels-last` (alias `cl`).
     pub fn parse(s: &str) -> Result<Self> {
         match s {
             "auto" => Ok(Self::Auto),
             "eager" => Ok(Self::Eager),
-            "onednn" | "mkldnn" => Ok(Self::OneDnn),
+            "onednn" | "mkldnn" | "blocked" => Ok(Self::OneDnn),
+            "channels-last" | "cl" => Ok(Self::ChannelsLast),
             other => Err(FeatureError::InvalidConfig {
                 name: "backend",
                 value: other.into(),
-                reason: "expected auto, eager or onednn".into(),
+                reason: "expected auto, eager, onednn or channels-last".into(),
             }),
         }
     }
@@ -180,7 +190,7 @@ pub struct SuperPointExtractor {
     meta: WeightMeta,
     net: Box<dyn SuperPointNet>,
     _vs: nn::VarStore,
-    fast: Option<crate::onednn::OneDnnNet>,
+    fast: Option<OneDnnNet>,
     device: Device,
     options: SuperPointOptions,
 }
@@ -195,27 +205,10 @@ impl std::fmt::Debug for SuperPointExtractor {
     }
 }
 
-/// Reads weights from `.gguf` (Magic Leap's file) or safetensors; `arch` checks/overrides the
-/// file's architecture.
+/// Reads weights from `.gguf` (Magic Leap's file) or safetensors; `arch` checks the file's
+/// architecture. Same as [`weights::read_weights`] (kept here for existing callers).
 pub fn load_weights(path: &Path, arch: Option<Arch>) -> Result<WeightSet> {
-    let is_gguf = path
-        .extension()
-        .is_some_and(|e| e.eq_ignore_ascii_case("gguf"));
-    let w = if is_gguf {
-        weights::import_gguf(path)?
-    } else {
-        weights::read_safetensors(path, arch)?
-    };
-    if let Some(a) = arch {
-        if a != w.meta.arch {
-            return Err(FeatureError::ArchMismatch {
-                path: path.to_path_buf(),
-                found: w.meta.arch.name().into(),
-                wanted: a.name().into(),
-            });
-        }
-    }
-    Ok(w)
+    weights::read_weights(path, arch)
 }
 
 impl SuperPointExtractor {
@@ -256,24 +249,28 @@ impl SuperPointExtractor {
             Precision::F16 => vs.half(),
         }
         vs.freeze();
-        let use_onednn = match options.backend {
-            Backend::Eager => false,
-            Backend::Auto => device == Device::Cpu && tch::utils::has_mkldnn(),
-            Backend::OneDnn => {
+        let layout = match options.backend {
+            Backend::Eager => None,
+            Backend::Auto => (device == Device::Cpu && tch::utils::has_mkldnn())
+                .then_some(FastLayout::ChannelsLast),
+            Backend::OneDnn | Backend::ChannelsLast => {
                 if device != Device::Cpu {
                     return Err(FeatureError::InvalidConfig {
                         name: "backend",
-                        value: "onednn".into(),
-                        reason: "the oneDNN executor runs on the CPU only".into(),
+                        value: format!("{:?}", options.backend),
+                        reason: "the oneDNN executors run on the CPU only".into(),
                     });
                 }
-                true
+                Some(if options.backend == Backend::OneDnn {
+                    FastLayout::Blocked
+                } else {
+                    FastLayout::ChannelsLast
+                })
             }
         };
-        let fast = if use_onednn {
-            Some(crate::onednn::OneDnnNet::new(w, options.precision.kind())?)
-        } else {
-            None
+        let fast = match layout {
+            Some(l) => Some(OneDnnNet::new(w, options.precision.kind(), l)?),
+            None => None,
         };
         Ok(Self {
             arch: w.meta.arch,
@@ -335,36 +332,38 @@ impl SuperPointExtractor {
         let kind = self.options.precision.kind();
         let semantic = self.options.semantic;
         let out = tch::no_grad(|| -> Result<_> {
-            let x = Tensor::from_slice(&padded).view([1, 1, h8 as i64, w8 as i64]);
+            let x = Tensor::f_from_slice(&padded)?.f_view([1, 1, h8 as i64, w8 as i64])?;
             let o = match &self.fast {
                 Some(f) => f.forward(&x, semantic)?,
                 None => {
-                    let x = x.to_device(self.device).to_kind(kind);
+                    let x = x.f_to_device(self.device)?.f_to_kind(kind)?;
                     self.net.forward(&x, false, semantic)
                 }
             };
             let logits = o
                 .logits
-                .to_kind(Kind::Float)
-                .to_device(Device::Cpu)
-                .contiguous()
-                .flatten(0, -1);
+                .f_to_kind(Kind::Float)?
+                .f_to_device(Device::Cpu)?
+                .f_contiguous()?
+                .f_flatten(0, -1)?;
+            // `B x 256 x Hc x Wc` -> cell-major `Hc x Wc x 256` (a no-op copy for the
+            // channels-last executor, whose memory is already in this order).
             let desc = o
                 .descriptors
-                .permute([0, 2, 3, 1])
-                .to_kind(Kind::Float)
-                .to_device(Device::Cpu)
-                .contiguous()
-                .flatten(0, -1);
+                .f_permute([0, 2, 3, 1])?
+                .f_to_kind(Kind::Float)?
+                .f_to_device(Device::Cpu)?
+                .f_contiguous()?
+                .f_flatten(0, -1)?;
             let labels = match o.semantic {
                 Some(s) => {
                     let lab = s
-                        .argmax(1, false)
-                        .narrow(1, 0, h as i64)
-                        .narrow(2, 0, w as i64)
-                        .to_device(Device::Cpu)
-                        .contiguous()
-                        .flatten(0, -1);
+                        .f_argmax(1, false)?
+                        .f_narrow(1, 0, h as i64)?
+                        .f_narrow(2, 0, w as i64)?
+                        .f_to_device(Device::Cpu)?
+                        .f_contiguous()?
+                        .f_flatten(0, -1)?;
                     Some(Vec::<i64>::try_from(&lab)?)
                 }
                 None => None,

@@ -179,12 +179,20 @@ pub enum Descriptors {
 }
 
 impl Descriptors {
+    /// The borrowed view of the rows.
+    pub fn rows(&self) -> DescriptorRows<'_> {
+        match self {
+            Self::Float { dim, data } => DescriptorRows::Float { dim: *dim, data },
+            Self::Binary { bytes, data } => DescriptorRows::Binary {
+                bytes: *bytes,
+                data,
+            },
+        }
+    }
+
     /// Number of descriptors.
     pub fn len(&self) -> usize {
-        match self {
-            Self::Float { dim, data } => data.len().checked_div(*dim).unwrap_or(0),
-            Self::Binary { bytes, data } => data.len().checked_div(*bytes).unwrap_or(0),
-        }
+        self.rows().len()
     }
 
     /// True when there are no descriptors.
@@ -194,18 +202,17 @@ impl Descriptors {
 
     /// Their kind.
     pub fn kind(&self) -> DescriptorKind {
-        match self {
-            Self::Float { .. } => DescriptorKind::Float,
-            Self::Binary { .. } => DescriptorKind::Binary,
-        }
+        self.rows().kind()
+    }
+
+    /// True for bit strings.
+    pub fn is_binary(&self) -> bool {
+        self.kind() == DescriptorKind::Binary
     }
 
     /// Length of one descriptor in its unit (floats or bytes).
     pub fn dim(&self) -> usize {
-        match self {
-            Self::Float { dim, .. } => *dim,
-            Self::Binary { bytes, .. } => *bytes,
-        }
+        self.rows().dim()
     }
 
     /// Descriptor `i`, `None` if out of range.
@@ -237,6 +244,104 @@ impl Descriptors {
             },
         }
     }
+}
+
+/// A borrowed set of descriptors, one row each: the one view that matching, the bag of words
+/// (slam) and the HPatches metrics (eval) read descriptors through. Rows are row-major; a
+/// trailing partial row (a length that is not a multiple of the row length) is not counted —
+/// [`DescriptorRows::float`] and [`DescriptorRows::binary`] refuse such buffers.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum DescriptorRows<'a> {
+    /// `n x dim` floats, row-major (compared by L2).
+    Float {
+        /// Floats per descriptor.
+        dim: usize,
+        /// The values.
+        data: &'a [f32],
+    },
+    /// `n x bytes` bit strings, row-major (compared by Hamming distance; ORB: 32 bytes).
+    Binary {
+        /// Bytes per descriptor.
+        bytes: usize,
+        /// The values.
+        data: &'a [u8],
+    },
+}
+
+impl<'a> DescriptorRows<'a> {
+    /// Float rows; `dim > 0` and `data.len()` a multiple of `dim`.
+    pub fn float(dim: usize, data: &'a [f32]) -> Result<Self> {
+        check_rows(dim, data.len())?;
+        Ok(Self::Float { dim, data })
+    }
+
+    /// Binary rows; `bytes > 0` and `data.len()` a multiple of `bytes`.
+    pub fn binary(bytes: usize, data: &'a [u8]) -> Result<Self> {
+        check_rows(bytes, data.len())?;
+        Ok(Self::Binary { bytes, data })
+    }
+
+    /// Number of (complete) rows.
+    pub fn len(&self) -> usize {
+        match self {
+            Self::Float { dim, data } => data.len().checked_div(*dim).unwrap_or(0),
+            Self::Binary { bytes, data } => data.len().checked_div(*bytes).unwrap_or(0),
+        }
+    }
+
+    /// True when there are no rows.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Their kind.
+    pub fn kind(&self) -> DescriptorKind {
+        match self {
+            Self::Float { .. } => DescriptorKind::Float,
+            Self::Binary { .. } => DescriptorKind::Binary,
+        }
+    }
+
+    /// True for bit strings.
+    pub fn is_binary(&self) -> bool {
+        self.kind() == DescriptorKind::Binary
+    }
+
+    /// Row length in its unit (floats or bytes).
+    pub fn dim(&self) -> usize {
+        match self {
+            Self::Float { dim, .. } => *dim,
+            Self::Binary { bytes, .. } => *bytes,
+        }
+    }
+
+    /// Row `i`, `None` if out of range.
+    pub fn row(&self, i: usize) -> Option<DescriptorRef<'a>> {
+        if i >= self.len() {
+            return None;
+        }
+        match *self {
+            Self::Float { dim, data } => data.get(i * dim..(i + 1) * dim).map(DescriptorRef::Float),
+            Self::Binary { bytes, data } => data
+                .get(i * bytes..(i + 1) * bytes)
+                .map(DescriptorRef::Binary),
+        }
+    }
+}
+
+impl<'a> From<&'a Descriptors> for DescriptorRows<'a> {
+    fn from(d: &'a Descriptors) -> Self {
+        d.rows()
+    }
+}
+
+fn check_rows(dim: usize, len: usize) -> Result<()> {
+    if dim == 0 || !len.is_multiple_of(dim) {
+        return Err(FeatureError::DescriptorMismatch(format!(
+            "descriptor rows: {len} values is not a multiple of the row length {dim}"
+        )));
+    }
+    Ok(())
 }
 
 /// A borrowed descriptor.
@@ -388,6 +493,32 @@ mod tests {
         let d = Descriptor::Binary(vec![0b0001, 0x0F]);
         assert_eq!(c.distance_to(&d), Some(6.0));
         assert_eq!(a.distance_to(&c), None);
+    }
+
+    #[test]
+    fn descriptor_rows_view() {
+        let d = Descriptors::Float {
+            dim: 3,
+            data: vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0],
+        };
+        let r = d.rows();
+        assert_eq!((r.len(), r.dim(), r.kind()), (2, 3, DescriptorKind::Float));
+        assert!(!r.is_binary() && !d.is_binary());
+        assert_eq!(r.row(1), Some(DescriptorRef::Float(&[4.0, 5.0, 6.0])));
+        assert_eq!(r.row(2), None);
+        assert_eq!(DescriptorRows::from(&d), r);
+        let b = DescriptorRows::binary(2, &[1, 2, 3, 4, 5, 6]).unwrap();
+        assert_eq!((b.len(), b.is_binary()), (3, true));
+        assert_eq!(b.row(2), Some(DescriptorRef::Binary(&[5, 6])));
+        let e = DescriptorRows::float(4, &[0.0; 7]).unwrap_err().to_string();
+        assert!(e.contains('7') && e.contains('4'), "{e}");
+        assert!(DescriptorRows::binary(0, &[]).is_err());
+        // A trailing partial row is not counted (Descriptors built by hand).
+        let partial = Descriptors::Binary {
+            bytes: 4,
+            data: vec![0; 9],
+        };
+        assert_eq!(partial.len(), 2);
     }
 
     #[test]

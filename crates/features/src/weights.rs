@@ -464,6 +464,52 @@ pub fn import_gguf(path: &Path) -> Result<WeightSet> {
     WeightSet::checked(path, meta, tensors)
 }
 
+/// True when `path` names a GGUF file (extension `.gguf`, any case); everything else is read
+/// as safetensors.
+pub fn is_gguf(path: &Path) -> bool {
+    path.extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("gguf"))
+}
+
+/// The format of a weights file, from its name (see [`is_gguf`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum WeightFormat {
+    /// Magic Leap's GGUF file (sp-v1 only).
+    Gguf,
+    /// The project's safetensors with metadata.
+    Safetensors,
+}
+
+impl WeightFormat {
+    /// The format of `path`.
+    pub fn of(path: &Path) -> Self {
+        if is_gguf(path) {
+            Self::Gguf
+        } else {
+            Self::Safetensors
+        }
+    }
+}
+
+/// Reads weights from `.gguf` (Magic Leap's file) or safetensors, by file name; `arch`, when
+/// given, must be the file's architecture (a clear error names both otherwise).
+pub fn read_weights(path: &Path, arch: Option<Arch>) -> Result<WeightSet> {
+    let w = match WeightFormat::of(path) {
+        WeightFormat::Gguf => import_gguf(path)?,
+        WeightFormat::Safetensors => read_safetensors(path, arch)?,
+    };
+    if let Some(a) = arch {
+        if a != w.meta.arch {
+            return Err(FeatureError::ArchMismatch {
+                path: path.to_path_buf(),
+                found: w.meta.arch.name().into(),
+                wanted: a.name().into(),
+            });
+        }
+    }
+    Ok(w)
+}
+
 /// Maps a PyTorch state-dict name of a SuperPoint model to this crate's names: Magic Leap's
 /// `SuperPointNet` names are kept as they are; pytorch-superpoint's U-Net style names
 /// (`inc.conv.conv.{0,1,3,4}`, `down{1,2,3}.mpconv.1.conv.{0,1,3,4}`) map to

@@ -150,6 +150,31 @@ fn eager_tch_path_reproduces_the_reference_too() {
 }
 
 #[test]
+fn channels_last_f32_reproduces_the_reference() {
+    let Some((frac, corr, cos, _)) = run(Sampling::Bilinear, Precision::F32, Backend::ChannelsLast)
+    else {
+        return;
+    };
+    assert!(
+        frac >= 0.95 && corr >= 0.99 && cos >= 0.99,
+        "{frac} {corr} {cos}"
+    );
+}
+
+#[test]
+fn channels_last_bf16_stays_close_to_the_reference() {
+    let Some((frac, corr, cos, _)) =
+        run(Sampling::Bilinear, Precision::Bf16, Backend::ChannelsLast)
+    else {
+        return;
+    };
+    // bf16 has an 8-bit mantissa: a few points move or swap, descriptors stay very close.
+    assert!(frac >= 0.93, "{frac}");
+    assert!(corr >= 0.99, "{corr}");
+    assert!(cos >= 0.99, "{cos}");
+}
+
+#[test]
 fn bf16_path_stays_close_to_the_reference() {
     let Some((frac, corr, cos, _)) = run(Sampling::Bilinear, Precision::Bf16, Backend::OneDnn)
     else {

@@ -41,6 +41,9 @@ pub enum SlamError {
         /// What is wrong, with the offending value.
         reason: String,
     },
+    /// The local mapping thread failed, panicked or stopped (threaded mode).
+    #[error("local mapping: {0}")]
+    LocalMapping(String),
     /// A configuration value is out of its valid range.
     #[error("configuration: {field} = {value}: {reason}")]
     Config {

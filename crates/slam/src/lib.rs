@@ -18,12 +18,23 @@
 //!   reference-keyframe matching that stands in for bag-of-words.
 //! - [`triangulation`]: new map points between covisible keyframes for stereo keypoints.
 //! - [`system`]: `System::new(config, extractor)`, `track_stereo`, `shutdown`, trajectory
-//!   accessors, per-component timings. **Partial**: local mapping runs inline (the deterministic
-//!   order) — there is no separate thread yet; no fusion of duplicates, no
-//!   triangulation of mono keypoints, no relocalisation (a lost frame is retried against the
-//!   reference keyframe), no loop closing (another issue).
+//!   accessors, per-component timings; map access through `System::with_map`.
+//! - [`fusion`]: ORB-SLAM2 `SearchInNeighbors` / `Fuse` of duplicate map points.
+//! - [`local_mapping`]: ORB-SLAM2 local mapping, in its own thread by default or inline with
+//!   `SlamConfig::deterministic`; local BA copied out of the map lock. **Partial**: no
+//!   triangulation of keypoints without a stereo match (epipolar search).
+//! - [`map_io`]: versioned, checksummed binary map files (save/load, compatibility check of
+//!   extractor, descriptor and vocabulary).
 //! - [`bow`]: bag of words (vocabulary tree, TF-IDF, L1 score, direct/inverted index, binary
-//!   file format, `SearchByBoW`) — complete and tested; not yet wired into tracking/loop closing.
+//!   file format, `SearchByBoW`) — complete and tested.
+//! - [`loop_closing`]: place recognition (keyframe database, accumulated group scores), loop
+//!   detection with temporal consistency, Horn + RANSAC verification, loop fusion, essential
+//!   graph, global BA; [`loop_closing::BackEnd`] is what [`System::enable_back_end`] turns on.
+//!   **Partial**: runs in the tracker's thread (not its own), global BA inline, stereo only.
+//! - [`relocalisation`]: BoW + EPnP RANSAC + pose optimisation, and the recovery from the
+//!   motion-model prediction after an outage.
+//! - [`optim::pose_graph`]: Sim(3)/SE(3) pose graph (LM, faer dense Cholesky) and ORB-SLAM2's
+//!   essential graph with map correction.
 //!
 //! Frames follow the convention `T_c_w` = world → camera (what the optimisers estimate) and
 //! `T_w_c` = its inverse (the camera pose written to trajectory files).
@@ -33,9 +44,14 @@ pub mod bow;
 pub mod descriptor;
 pub mod error;
 pub mod frame;
+pub mod fusion;
+pub mod local_mapping;
+pub mod loop_closing;
 pub mod map;
+pub mod map_io;
 pub mod matcher;
 pub mod optim;
+pub mod relocalisation;
 pub mod system;
 pub mod triangulation;
 

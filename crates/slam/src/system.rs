@@ -1,5 +1,5 @@
-//! The SLAM system: stereo tracking and (inline) local mapping, after ORB-SLAM2's `Tracking`
-//! and `LocalMapping`.
+//! The SLAM system: stereo tracking and local mapping (threaded or inline), after ORB-SLAM2's
+//! `Tracking` and `LocalMapping`.
 //!
 //! Per frame: extract features in both images, match them along the rows ([`crate::frame`]),
 //! then
@@ -18,40 +18,62 @@
 //!    and untracked close points > 70; insert when
 //!    `(frames since last KF ≥ max_frames ∨ frames since last KF ≥ min_frames ∨ inliers <
 //!    0.25 n_ref ∨ need close) ∧ (inliers < 0.75 n_ref ∨ need close) ∧ inliers > 15`
-//!    (local mapping is always idle in the inline mode, so the second clause of c1 holds);
+//!    (local mapping is always idle in the inline mode, so the second clause of c1 holds;
+//!    in the threaded mode it is the mapper's idle flag, see 6);
 //! 5. **new keyframe**: its matched points gain an observation; its close stereo keypoints
 //!    (depth < 35 b) without a point become new map points, sorted by depth, at least 100;
-//! 6. **local mapping** (inline, deterministic order): covisibility update, culling of recent
-//!    map points (found/visible < 0.25, or fewer than 2 observing keyframes two keyframes after
-//!    creation), new points between the keyframe and its 10 best covisibles
-//!    ([`crate::triangulation`]), local bundle adjustment over the keyframe and its covisibles with the other
-//!    observers fixed (5 robust iterations, outliers removed, 10 more without the kernel, as
-//!    ORB-SLAM2), then removal of the observations that are still outliers, and keyframe culling
-//!    (90 % of the close points seen by ≥ 3 other keyframes at the same or a finer octave); the
-//!    pose of a culled keyframe is kept relative to its parent so the trajectory stays complete.
+//! 6. **local mapping** ([`crate::local_mapping`]): covisibility update, culling of recent
+//!    map points, new points between the keyframe and its 10 best covisibles, fusion of
+//!    duplicate points with its neighbours ([`crate::fusion`]), local bundle adjustment,
+//!    keyframe culling. By default it runs in **its own thread** as in ORB-SLAM2:
+//!    the tracker sends each new keyframe over a channel, the keyframe decision reads the
+//!    mapper's "accept keyframes" flag (`c1b` = frames since last KF ≥ 0 ∧ mapper idle; a
+//!    keyframe made while the mapper is busy raises its abort-BA flag and is queued only while
+//!    fewer than 3 wait), and [`System::shutdown`] drains the queue and joins the thread. With
+//!    [`SlamConfig::deterministic`] the same steps run inline after the keyframe is created,
+//!    which makes a run bitwise reproducible (all containers iterate in id order and the
+//!    optimisers reduce in a fixed order). A failed or panicked mapping thread is reported as
+//!    [`SlamError::LocalMapping`] by the next call, never as a panic.
+//!
+//! Each frame, tracked or not, takes one trajectory entry: a frame that cannot be tracked (or
+//! is unusable: wrong image size, failed extraction) repeats the last known pose with state
+//! `Lost` (or `NotInitialized` before the map exists), which callers flag in their statistics.
+//! A frame bit-identical to the last tracked one (same keypoints and descriptors: a frozen
+//! camera, since real sensor noise never repeats) is flagged `Lost` as well. The velocity is
+//! kept over lost frames: the next frame is predicted with `V^k`, k = frames since the last
+//! tracked one (at most 3), and the velocity after a gap is `exp(log(Δ)/k)`.
+//!
+//! **Back end** ([`System::enable_back_end`], off by default): with a vocabulary, a lost frame
+//! is first recovered from the motion-model prediction over the outage, then by bag-of-words
+//! relocalisation ([`crate::relocalisation`]), then by the reference keyframe as before; new
+//! keyframes go to loop closing ([`crate::loop_closing`]) once local mapping has finished them
+//! (at once in the deterministic mode, when the mapping thread is idle otherwise, in the
+//! tracker's thread).
 //!
 //! **Partial (not yet implemented)**: triangulation of keypoints *without* a stereo match
-//! (epipolar search), fusion of duplicate points, relocalisation (a lost frame is retried against
-//! the reference keyframe), and the threaded local-mapping mode: local mapping always runs
-//! inline after the keyframe is created, which is ORB-SLAM2's `--deterministic` order.
-//! All containers iterate in id order and the optimisers reduce in a fixed order, so a run is
-//! bitwise reproducible.
+//! (epipolar search); loop closing in a thread of its own; monocular mode.
 
 use crate::descriptor::DescriptorKind;
 use crate::frame::{stereo_match, Frame, StereoOptions};
-use crate::map::{FrameFeatures, KeyFrameId, Map, MapPointId, ScalePyramid};
+use crate::local_mapping::{
+    ms_since, orthonormal, process_keyframe, run_mapper, MapState, MapperMessage, MappingParams,
+    MappingTiming, NewKeyFrame, Shared,
+};
+use crate::map::{FrameFeatures, KeyFrameId, Map};
+use crate::map::{MapPointId, ScalePyramid};
 use crate::matcher::{
     project_in_frustum, search_by_descriptor, search_by_projection_last, search_local_points,
     MatchThresholds, Projection,
 };
-use crate::optim::{
-    bundle_adjust, optimize_pose, BaObservation, BaOptions, BaProblem, Measurement,
-    PoseObservation, PoseOptOptions,
-};
+use crate::optim::{optimize_pose, Measurement, PoseObservation, PoseOptOptions};
 use crate::{Result, SlamError};
 use ssp_features::{Extractor, Features, GrayImage};
 use ssp_geometry::{Se3, StereoRig, Vec2, Vec3};
 use std::collections::{BTreeMap, BTreeSet};
+use std::sync::atomic::Ordering;
+use std::sync::mpsc::{self, Receiver, Sender};
+use std::sync::Arc;
+use std::thread::JoinHandle;
 use std::time::Instant;
 
 /// Minimum matches of the motion-model search before optimising (ORB-SLAM2: 20).
@@ -80,22 +102,15 @@ const REF_RATIO: f64 = 0.75;
 const WEAK_RATIO: f64 = 0.25;
 /// See [`CLOSE_TRACKED_MAX`].
 const MIN_KF_INLIERS: usize = 15;
+/// Keyframes that may wait for a busy mapper before the tracker stops inserting (ORB-SLAM2
+/// `NeedNewKeyFrame`, stereo: `KeyframesInQueue() < 3`).
+const MAX_QUEUED_KEYFRAMES: usize = 3;
+/// Most frames since the last tracked one over which the constant-velocity model predicts
+/// (after an unusable, black or frozen frame); beyond, the reference keyframe is used. Our
+/// choice: 3 frames = 0.3 s at KITTI's 10 Hz (ORB-SLAM2 drops the velocity when lost).
+const MAX_MOTION_GAP: usize = 3;
 /// Minimum new close points per keyframe (ORB-SLAM2 `CreateNewKeyFrame`: 100).
 const MIN_NEW_CLOSE_POINTS: usize = 100;
-/// Recent map point culling (ORB-SLAM2 `MapPointCulling`): minimum found ratio.
-const MIN_FOUND_RATIO: f64 = 0.25;
-/// Keyframes after creation when a point must be seen by at least 2 keyframes.
-const CULL_AFTER_KFS: u32 = 2;
-/// Keyframes after creation when a point leaves the recent list.
-const RECENT_KFS: u32 = 3;
-/// Keyframe culling (ORB-SLAM2): other observers needed for a point to be redundant.
-const REDUNDANT_OBSERVERS: usize = 3;
-/// Keyframe culling: fraction of redundant close points that makes a keyframe redundant.
-const REDUNDANT_RATIO: f64 = 0.9;
-/// Local BA: robust iterations, then iterations without outliers (ORB-SLAM2: 5 + 10).
-const LBA_ROBUST_ITERATIONS: usize = 5;
-/// See [`LBA_ROBUST_ITERATIONS`].
-const LBA_REFINE_ITERATIONS: usize = 10;
 
 /// Configuration of the system.
 #[derive(Debug, Clone, PartialEq)]
@@ -112,10 +127,14 @@ pub struct SlamConfig {
     pub min_init_points: usize,
     /// Descriptor thresholds; `None` = [`MatchThresholds::for_kind`] of the extractor's kind.
     pub thresholds: Option<MatchThresholds>,
+    /// Run local mapping inline after each keyframe (bitwise reproducible) instead of in its
+    /// own thread (ORB-SLAM2's concurrent design, the default).
+    pub deterministic: bool,
 }
 
 impl SlamConfig {
-    /// Defaults for a rig and pyramid (KITTI: 10 fps, ThDepth 35, 500 initial points).
+    /// Defaults for a rig and pyramid (KITTI: 10 fps, ThDepth 35, 500 initial points,
+    /// threaded local mapping).
     pub fn new(rig: StereoRig, pyramid: ScalePyramid) -> Self {
         Self {
             rig,
@@ -124,6 +143,7 @@ impl SlamConfig {
             th_depth_baselines: 35.0,
             min_init_points: 500,
             thresholds: None,
+            deterministic: false,
         }
     }
 
@@ -153,9 +173,10 @@ pub struct FrameTiming {
     pub stereo_ms: f64,
     /// Tracking (motion model / reference keyframe / local map, pose optimisation).
     pub tracking_ms: f64,
-    /// Local mapping without the bundle adjustment.
+    /// Local mapping without the bundle adjustment (for a keyframe; in the threaded mode it is
+    /// filled in when the mapper has processed the keyframe).
     pub local_map_ms: f64,
-    /// Local bundle adjustment.
+    /// Local bundle adjustment (same remark).
     pub local_ba_ms: f64,
 }
 
@@ -195,11 +216,23 @@ pub struct TrajectoryPose {
     pub state: TrackState,
 }
 
+/// The local mapping thread and its channels.
+struct Mapper {
+    inbox: Sender<MapperMessage>,
+    timings: Receiver<(usize, MappingTiming)>,
+    handle: Option<JoinHandle<Result<()>>>,
+}
+
 /// The SLAM system.
 pub struct System<E> {
     config: SlamConfig,
     extractor: E,
-    map: Map,
+    params: MappingParams,
+    shared: Arc<Shared>,
+    /// `None` in the deterministic (inline) mode.
+    mapper: Option<Mapper>,
+    /// The error that ended the mapping thread, returned by every later call.
+    mapper_error: Option<SlamError>,
     thresholds: MatchThresholds,
     state: TrackState,
     last_frame: Option<Frame>,
@@ -209,12 +242,8 @@ pub struct System<E> {
     n_frames: usize,
     trajectory: Vec<TrajectoryEntry>,
     timings: Vec<FrameTiming>,
-    /// Recently created map points and the keyframe count at their creation.
-    recent_points: Vec<(MapPointId, u32)>,
-    n_keyframes_created: u32,
-    /// Culled keyframes: their spanning-tree parent and pose relative to it (`T_c_parent`),
-    /// so that trajectory entries referring to them stay valid (ORB-SLAM2's `mTcp`).
-    culled: BTreeMap<KeyFrameId, (KeyFrameId, Se3)>,
+    /// Place recognition, loop closing, relocalisation ([`System::enable_back_end`]).
+    back_end: Option<crate::loop_closing::BackEnd>,
 }
 
 /// Placeholder extractor for callers that extract features themselves and feed
@@ -256,10 +285,24 @@ impl<E> System<E> {
         let thresholds = config
             .thresholds
             .unwrap_or_else(|| MatchThresholds::for_kind(kind));
+        let params = MappingParams {
+            rig: config.rig,
+            thresholds,
+            th_depth: config.th_depth(),
+        };
+        let shared = Arc::new(Shared::new(Map::new(config.pyramid.clone())));
+        let mapper = if config.deterministic {
+            None
+        } else {
+            Some(spawn_mapper(Arc::clone(&shared), params)?)
+        };
         Ok(Self {
-            map: Map::new(config.pyramid.clone()),
             config,
             extractor,
+            params,
+            shared,
+            mapper,
+            mapper_error: None,
             thresholds,
             state: TrackState::NotInitialized,
             last_frame: None,
@@ -269,11 +312,24 @@ impl<E> System<E> {
             n_frames: 0,
             trajectory: Vec::new(),
             timings: Vec::new(),
-            recent_points: Vec::new(),
-            n_keyframes_created: 0,
-            culled: BTreeMap::new(),
+            back_end: None,
         })
     }
+}
+
+/// Starts the local mapping thread.
+fn spawn_mapper(shared: Arc<Shared>, params: MappingParams) -> Result<Mapper> {
+    let (inbox, rx) = mpsc::channel();
+    let (timings_tx, timings) = mpsc::channel();
+    let handle = std::thread::Builder::new()
+        .name("ssp-local-mapping".into())
+        .spawn(move || run_mapper(shared, params, rx, timings_tx))
+        .map_err(|e| SlamError::LocalMapping(format!("cannot start the thread: {e}")))?;
+    Ok(Mapper {
+        inbox,
+        timings,
+        handle: Some(handle),
+    })
 }
 
 impl<E: Extractor> System<E> {
@@ -292,10 +348,10 @@ impl<E: Extractor> System<E> {
         );
         for (name, img) in [("left", left), ("right", right)] {
             if img.width() != w || img.height() != h {
-                self.record_unusable_frame(timestamp);
+                self.record_unusable_frame(timestamp)?;
                 return Err(SlamError::BadInput(format!(
                     "frame {} ({timestamp} s): {name} image is {}x{}, the camera is {w}x{h}",
-                    self.n_frames,
+                    self.n_frames - 1,
                     img.width(),
                     img.height()
                 )));
@@ -310,7 +366,7 @@ impl<E: Extractor> System<E> {
             Ok(f) => f,
             Err(e) => {
                 let n = self.n_frames;
-                self.record_unusable_frame(timestamp);
+                self.record_unusable_frame(timestamp)?;
                 return Err(SlamError::BadInput(format!(
                     "frame {n} ({timestamp} s): feature extraction: {e}"
                 )));
@@ -343,6 +399,7 @@ impl<E> System<E> {
         images: Option<(&GrayImage, &GrayImage)>,
         timestamp: f64,
     ) -> Result<TrackResult> {
+        self.check_mapper()?;
         let index = self.n_frames;
         let mut timing = FrameTiming::default();
         let t0 = Instant::now();
@@ -361,70 +418,123 @@ impl<E> System<E> {
         let stereo = match stereo {
             Ok(s) => s,
             Err(e) => {
-                self.record_unusable_frame(timestamp);
+                self.record_unusable_frame(timestamp)?;
                 return Err(e);
             }
         };
-        self.n_frames += 1;
         let features = FrameFeatures {
             keypoints: left.keypoints,
             descriptors: left.descriptors,
             stereo,
         };
-        let mut frame = Frame::new(index, timestamp, left.width, left.height, features)?;
+        let mut frame = match Frame::new(index, timestamp, left.width, left.height, features) {
+            Ok(f) => f,
+            Err(e) => {
+                self.record_unusable_frame(timestamp)?;
+                return Err(e);
+            }
+        };
+        self.n_frames += 1;
         timing.stereo_ms = ms_since(t0);
 
+        let shared = Arc::clone(&self.shared);
         let t1 = Instant::now();
         let mut inliers = 0;
         let mut keyframe = None;
-        if self.state == TrackState::NotInitialized {
-            if let Some(kf) = self.initialize(&mut frame)? {
-                keyframe = Some(kf);
-                self.state = TrackState::Ok;
-                inliers = frame.map_points.iter().flatten().count();
-            }
-            timing.tracking_ms = ms_since(t1);
-        } else {
-            let tracked = self.track(&mut frame)?;
-            let local = if tracked {
-                self.track_local_map(&mut frame)?
-            } else {
-                None
-            };
-            timing.tracking_ms = ms_since(t1);
-            match local {
-                Some(n) => {
-                    inliers = n;
+        {
+            let mut st = shared.lock()?;
+            // The mapper may have culled the reference keyframe: use its live ancestor.
+            self.reference_kf = self.reference_kf.and_then(|r| st.live_keyframe(r));
+            if self.state == TrackState::NotInitialized {
+                if let Some(kf) = self.initialize(&mut st, &mut frame)? {
+                    keyframe = Some(NewKeyFrame {
+                        kf,
+                        seq: st.n_keyframes_created,
+                        frame: index,
+                    });
                     self.state = TrackState::Ok;
-                    if let (Some(last), Some(T)) = (&self.last_frame, frame.T_c_w) {
-                        self.velocity = last.T_c_w.map(|Tl| orthonormal(T.compose(&Tl.inverse())));
-                    }
-                    if self.need_new_keyframe(&frame, n)? {
-                        let kf = self.create_keyframe(&mut frame)?;
-                        keyframe = Some(kf);
-                        self.local_mapping(kf, &mut timing)?;
-                    }
-                    // Outliers do not carry over to the next frame.
-                    for (m, o) in frame.map_points.iter_mut().zip(&frame.outliers) {
-                        if *o {
-                            *m = None;
+                    inliers = frame.map_points.iter().flatten().count();
+                }
+                timing.tracking_ms = ms_since(t1);
+            } else {
+                // A bit-identical repeat of the last tracked image carries no pose information
+                // (a real camera's noise never repeats): flag it lost, keep the motion model.
+                let frozen = is_repeat(&frame, self.last_frame.as_ref());
+                let tracked = !frozen
+                    && match (self.state, self.back_end.as_mut()) {
+                        (TrackState::Lost, Some(b)) => {
+                            let r = self.reference_kf;
+                            b.recover(&mut frame, &st.map, r, &self.config.rig, &self.thresholds)?
+                                || self.track(&st, &mut frame)?
+                        }
+                        _ => self.track(&st, &mut frame)?,
+                    };
+                let local = if tracked {
+                    self.track_local_map(&mut st, &mut frame)?
+                } else {
+                    None
+                };
+                timing.tracking_ms = ms_since(t1);
+                match local {
+                    Some(n) => {
+                        inliers = n;
+                        self.state = TrackState::Ok;
+                        if let Some(b) = self.back_end.as_mut() {
+                            b.on_tracked();
+                        }
+                        if let (Some(last), Some(T)) = (&self.last_frame, frame.T_c_w) {
+                            // Per-frame velocity, also across untracked frames in between.
+                            let gap = index.saturating_sub(last.index);
+                            self.velocity = last.T_c_w.map(|Tl| {
+                                orthonormal(velocity_root(T.compose(&Tl.inverse()), gap))
+                            });
+                        }
+                        if self.need_new_keyframe(&st, &frame, n)? {
+                            let kf = self.create_keyframe(&mut st, &mut frame)?;
+                            keyframe = Some(NewKeyFrame {
+                                kf,
+                                seq: st.n_keyframes_created,
+                                frame: index,
+                            });
+                        }
+                        // Outliers do not carry over to the next frame.
+                        for (m, o) in frame.map_points.iter_mut().zip(&frame.outliers) {
+                            if *o {
+                                *m = None;
+                            }
                         }
                     }
-                }
-                None => {
-                    self.state = TrackState::Lost;
-                    self.velocity = None;
+                    None => {
+                        if let Some(b) = self.back_end.as_mut() {
+                            let last = self.last_frame.as_ref();
+                            b.on_lost(
+                                last.and_then(|l| l.T_c_w),
+                                self.velocity,
+                                last.map_or(index, |l| l.index),
+                            );
+                        }
+                        // The velocity is kept: the next frame predicts over the gap.
+                        self.state = TrackState::Lost;
+                    }
                 }
             }
         }
-        // Trajectory entry.
+        if let Some(new) = keyframe {
+            self.hand_to_local_mapping(new, &mut timing)?;
+            if let Some(b) = self.back_end.as_mut() {
+                b.push_keyframe(new.kf);
+            }
+        }
+        self.run_back_end(&mut frame)?;
+        // Trajectory entry (after inline local mapping, so relative to the adjusted keyframe).
         let T_c_w = match (self.state, frame.T_c_w) {
             (TrackState::Ok, Some(T)) => Some(T),
             _ => None,
         };
+        let st = shared.lock()?;
         let entry = match (T_c_w, self.reference_kf) {
             (Some(T), Some(r)) => {
-                let T_w_ref = self.map.keyframe(r)?.T_w_c();
+                let T_w_ref = st.keyframe_T_w_c(r)?;
                 TrajectoryEntry {
                     timestamp,
                     reference: Some(r),
@@ -432,42 +542,89 @@ impl<E> System<E> {
                     state: TrackState::Ok,
                 }
             }
-            _ => {
-                // Repeat the last known pose (flagged).
-                let mut e = self.trajectory.last().copied().unwrap_or(TrajectoryEntry {
-                    timestamp,
-                    reference: None,
-                    T_c_ref: Se3::identity(),
-                    state: self.state,
-                });
-                e.timestamp = timestamp;
-                e.state = self.state;
-                e
-            }
+            _ => self.repeated_entry(timestamp),
         };
+        let T_w_c = pose_of(&st, &entry)?;
+        drop(st);
         self.trajectory.push(entry);
         self.timings.push(timing);
         if self.state == TrackState::Ok {
             self.last_frame = Some(frame);
         }
-        let T_w_c = self.pose_of(&entry)?;
         Ok(TrackResult {
             state: self.state,
             T_w_c,
             inliers,
-            keyframe,
+            keyframe: keyframe.map(|k| k.kf),
             timing,
         })
     }
 
-    /// Records a frame that could not be processed (bad input): it takes a trajectory entry
-    /// with the last known pose, and tracking is lost if it was running.
-    fn record_unusable_frame(&mut self, timestamp: f64) {
-        self.n_frames += 1;
-        if self.state == TrackState::Ok {
-            self.state = TrackState::Lost;
-            self.velocity = None;
+    /// Runs local mapping on a new keyframe inline (deterministic mode) or sends it to the
+    /// mapping thread.
+    fn hand_to_local_mapping(&mut self, new: NewKeyFrame, timing: &mut FrameTiming) -> Result<()> {
+        match &self.mapper {
+            None => {
+                let t = process_keyframe(&self.shared, &self.params, new)?;
+                timing.local_map_ms = t.local_map_ms;
+                timing.local_ba_ms = t.local_ba_ms;
+                Ok(())
+            }
+            Some(m) => {
+                // Busy from now on, so the next frame does not count the mapper idle before
+                // the thread has even received this keyframe.
+                self.shared
+                    .flags
+                    .accept_keyframes
+                    .store(false, Ordering::SeqCst);
+                self.shared.flags.queued.fetch_add(1, Ordering::SeqCst);
+                if m.inbox.send(MapperMessage::KeyFrame(new)).is_err() {
+                    self.shared.flags.queued.fetch_sub(1, Ordering::SeqCst);
+                    // The thread is gone: collect its error.
+                    self.check_mapper()?;
+                    return Err(self.mapper_gone());
+                }
+                Ok(())
+            }
         }
+    }
+
+    fn mapper_gone(&mut self) -> SlamError {
+        let e = SlamError::LocalMapping("the local mapping thread has stopped".into());
+        self.mapper_error.get_or_insert(e).clone()
+    }
+
+    /// Collects the timings the mapper has sent, and returns its error if it has stopped.
+    fn check_mapper(&mut self) -> Result<()> {
+        if let Some(e) = &self.mapper_error {
+            return Err(e.clone());
+        }
+        let Some(m) = &mut self.mapper else {
+            return Ok(());
+        };
+        while let Ok((frame, t)) = m.timings.try_recv() {
+            if let Some(slot) = self.timings.get_mut(frame) {
+                slot.local_map_ms = t.local_map_ms;
+                slot.local_ba_ms = t.local_ba_ms;
+            }
+        }
+        if m.handle.as_ref().is_some_and(JoinHandle::is_finished) {
+            let result = m.handle.take().map(JoinHandle::join);
+            let e = match result {
+                Some(Ok(Err(e))) => SlamError::LocalMapping(e.to_string()),
+                Some(Err(_)) => SlamError::LocalMapping("the local mapping thread panicked".into()),
+                Some(Ok(Ok(()))) | None => {
+                    SlamError::LocalMapping("the local mapping thread has stopped".into())
+                }
+            };
+            self.mapper_error = Some(e.clone());
+            return Err(e);
+        }
+        Ok(())
+    }
+
+    /// The entry of a frame without a pose of its own: the last known pose, flagged.
+    fn repeated_entry(&self, timestamp: f64) -> TrajectoryEntry {
         let mut e = self.trajectory.last().copied().unwrap_or(TrajectoryEntry {
             timestamp,
             reference: None,
@@ -476,16 +633,55 @@ impl<E> System<E> {
         });
         e.timestamp = timestamp;
         e.state = self.state;
-        self.trajectory.push(e);
-        self.timings.push(FrameTiming::default());
+        e
     }
 
-    /// Finishes the run (local mapping is inline, so there is nothing left to join).
-    pub fn shutdown(&mut self) {}
+    /// Records a frame that could not be processed (bad input): it takes a trajectory entry
+    /// with the last known pose, and tracking is lost if it was running.
+    fn record_unusable_frame(&mut self, timestamp: f64) -> Result<()> {
+        self.n_frames += 1;
+        if self.state == TrackState::Ok {
+            self.state = TrackState::Lost;
+        }
+        let e = self.repeated_entry(timestamp);
+        self.trajectory.push(e);
+        self.timings.push(FrameTiming::default());
+        Ok(())
+    }
 
-    /// The map.
-    pub fn map(&self) -> &Map {
-        &self.map
+    /// Finishes the run: in the threaded mode, lets local mapping process every queued
+    /// keyframe and joins its thread. Returns the thread's error if it failed. Later calls to
+    /// the trajectory accessors see the final map; tracking after `shutdown` runs inline.
+    pub fn shutdown(&mut self) -> Result<()> {
+        if let Some(e) = &self.mapper_error {
+            return Err(e.clone());
+        }
+        let Some(mut m) = self.mapper.take() else {
+            return Ok(());
+        };
+        // A send error means the thread is already gone; join tells why.
+        let _ = m.inbox.send(MapperMessage::Stop);
+        let result = m.handle.take().map(JoinHandle::join);
+        while let Ok((frame, t)) = m.timings.try_recv() {
+            if let Some(slot) = self.timings.get_mut(frame) {
+                slot.local_map_ms = t.local_map_ms;
+                slot.local_ba_ms = t.local_ba_ms;
+            }
+        }
+        let e = match result {
+            Some(Ok(Ok(()))) | None => return Ok(()),
+            Some(Ok(Err(e))) => SlamError::LocalMapping(e.to_string()),
+            Some(Err(_)) => SlamError::LocalMapping("the local mapping thread panicked".into()),
+        };
+        self.mapper_error = Some(e.clone());
+        Err(e)
+    }
+
+    /// Runs `f` on the map, holding its lock (the threaded mapper waits meanwhile). This is
+    /// the only access to the map: it is behind a lock shared with the local mapping thread.
+    /// Do not call `with_map` again inside `f` (the lock is not re-entrant).
+    pub fn with_map<R>(&self, f: impl FnOnce(&Map) -> R) -> R {
+        f(&self.shared.lock_for_reading().map)
     }
 
     /// Current tracking state.
@@ -493,12 +689,18 @@ impl<E> System<E> {
         self.state
     }
 
-    /// Number of keyframes removed by keyframe culling.
-    pub fn num_culled_keyframes(&self) -> usize {
-        self.culled.len()
+    /// Whether local mapping runs inline (deterministic mode).
+    pub fn is_deterministic(&self) -> bool {
+        self.config.deterministic
     }
 
-    /// Per-frame component timings.
+    /// Number of keyframes removed by keyframe culling.
+    pub fn num_culled_keyframes(&self) -> usize {
+        self.shared.lock_for_reading().culled.len()
+    }
+
+    /// Per-frame component timings (in the threaded mode, a keyframe's local-mapping times
+    /// appear once the mapper has processed it; all of them after [`System::shutdown`]).
     pub fn timings(&self) -> &[FrameTiming] {
         &self.timings
     }
@@ -506,12 +708,13 @@ impl<E> System<E> {
     /// One pose per input frame (camera → world of the left camera), with the latest keyframe
     /// poses applied.
     pub fn trajectory(&self) -> Result<Vec<TrajectoryPose>> {
+        let st = self.shared.lock_for_reading();
         self.trajectory
             .iter()
             .map(|e| {
                 Ok(TrajectoryPose {
                     timestamp: e.timestamp,
-                    T_w_c: self.pose_of(e)?,
+                    T_w_c: pose_of(&st, e)?,
                     state: e.state,
                 })
             })
@@ -520,42 +723,16 @@ impl<E> System<E> {
 
     /// Keyframe poses (timestamp, camera → world) in id order.
     pub fn keyframe_trajectory(&self) -> Vec<(f64, Se3)> {
-        self.map
-            .keyframes()
-            .map(|k| (k.timestamp, k.T_w_c()))
-            .collect()
+        self.with_map(|m| m.keyframes().map(|k| (k.timestamp, k.T_w_c())).collect())
     }
 
-    fn pose_of(&self, e: &TrajectoryEntry) -> Result<Se3> {
-        match e.reference {
-            Some(r) => Ok(self.keyframe_T_w_c(r)?.compose(&e.T_c_ref.inverse())),
-            None => Ok(Se3::identity()),
-        }
-    }
-
-    /// Camera → world pose of a keyframe, live or culled (through its parent chain).
-    fn keyframe_T_w_c(&self, kf: KeyFrameId) -> Result<Se3> {
-        let mut k = kf;
-        let mut T_kf_k = Se3::identity();
-        // Each step moves to the parent; the chain ends at a live keyframe.
-        for _ in 0..=self.culled.len() {
-            if let Ok(live) = self.map.keyframe(k) {
-                return Ok(live.T_w_c().compose(&T_kf_k.inverse()));
-            }
-            let (parent, T_k_parent) = self.culled.get(&k).ok_or(SlamError::UnknownKeyFrame(k))?;
-            T_kf_k = T_kf_k.compose(T_k_parent);
-            k = *parent;
-        }
-        Err(SlamError::UnknownKeyFrame(kf))
-    }
-
-    fn initialize(&mut self, frame: &mut Frame) -> Result<Option<KeyFrameId>> {
+    fn initialize(&mut self, st: &mut MapState, frame: &mut Frame) -> Result<Option<KeyFrameId>> {
         let n_stereo = frame.features.stereo.iter().flatten().count();
         if n_stereo < self.config.min_init_points {
             return Ok(None);
         }
         frame.T_c_w = Some(Se3::identity());
-        let kf = self.map.add_keyframe(
+        let kf = st.map.add_keyframe(
             frame.index,
             frame.timestamp,
             Se3::identity(),
@@ -563,26 +740,28 @@ impl<E> System<E> {
         )?;
         for i in 0..frame.len() {
             if let Some(p_w) = frame.unproject_stereo(&self.config.rig, i) {
-                let mp = self.map.add_map_point(p_w, kf, i)?;
+                let mp = st.map.add_map_point(p_w, kf, i)?;
                 frame.map_points[i] = Some(mp);
             }
         }
         self.reference_kf = Some(kf);
         self.last_kf_frame = frame.index;
-        self.n_keyframes_created = 1;
+        st.n_keyframes_created = 1;
         Ok(Some(kf))
     }
 
     /// Steps 2: motion model, else reference keyframe. Returns whether the frame is tracked.
-    fn track(&mut self, frame: &mut Frame) -> Result<bool> {
+    fn track(&mut self, st: &MapState, frame: &mut Frame) -> Result<bool> {
         if let (Some(v), Some(last)) = (self.velocity, self.last_frame.as_ref()) {
-            if let Some(Tl) = last.T_c_w {
-                frame.T_c_w = Some(orthonormal(v.compose(&Tl)));
+            // Constant velocity over the frames since the last tracked one (a few at most).
+            let gap = frame.index.saturating_sub(last.index);
+            if let (Some(Tl), true) = (last.T_c_w, (1..=MAX_MOTION_GAP).contains(&gap)) {
+                frame.T_c_w = Some(orthonormal(velocity_power(v, gap).compose(&Tl)));
                 let rig = self.config.rig;
                 let mut n = search_by_projection_last(
                     frame,
                     last,
-                    &self.map,
+                    &st.map,
                     &rig,
                     MOTION_WINDOW,
                     &self.thresholds,
@@ -592,28 +771,29 @@ impl<E> System<E> {
                     n = search_by_projection_last(
                         frame,
                         last,
-                        &self.map,
+                        &st.map,
                         &rig,
                         2.0 * MOTION_WINDOW,
                         &self.thresholds,
                     );
                 }
-                if n >= MIN_MOTION_MATCHES && self.optimize_frame(frame, true)? >= MIN_POSE_INLIERS
+                if n >= MIN_MOTION_MATCHES
+                    && self.optimize_frame(&st.map, frame, true)? >= MIN_POSE_INLIERS
                 {
                     return Ok(true);
                 }
             }
         }
-        self.track_reference_keyframe(frame)
+        self.track_reference_keyframe(st, frame)
     }
 
-    fn track_reference_keyframe(&mut self, frame: &mut Frame) -> Result<bool> {
+    fn track_reference_keyframe(&mut self, st: &MapState, frame: &mut Frame) -> Result<bool> {
         let Some(r) = self.reference_kf else {
             return Ok(false);
         };
         frame.map_points.iter_mut().for_each(|m| *m = None);
-        let kf = self.map.keyframe(r)?;
-        let n = search_by_descriptor(frame, kf, &self.map, &self.thresholds);
+        let kf = st.map.keyframe(r)?;
+        let n = search_by_descriptor(frame, kf, &st.map, &self.thresholds);
         if n < MIN_REFERENCE_MATCHES {
             return Ok(false);
         }
@@ -623,18 +803,18 @@ impl<E> System<E> {
                 .and_then(|l| l.T_c_w)
                 .unwrap_or(kf.T_c_w),
         );
-        Ok(self.optimize_frame(frame, true)? >= MIN_POSE_INLIERS)
+        Ok(self.optimize_frame(&st.map, frame, true)? >= MIN_POSE_INLIERS)
     }
 
     /// Pose-only optimisation of `frame` against its matched points; with `discard` the
     /// outliers lose their match. Returns the inlier count.
-    fn optimize_frame(&self, frame: &mut Frame, discard: bool) -> Result<usize> {
+    fn optimize_frame(&self, map: &Map, frame: &mut Frame, discard: bool) -> Result<usize> {
         let Some(T) = frame.T_c_w else { return Ok(0) };
         let mut idx = Vec::new();
         let mut obs = Vec::new();
         for (i, m) in frame.map_points.iter().enumerate() {
             let Some(m) = m else { continue };
-            let Ok(mp) = self.map.map_point(*m) else {
+            let Ok(mp) = map.map_point(*m) else {
                 continue;
             };
             let k = &frame.features.keypoints[i];
@@ -647,7 +827,7 @@ impl<E> System<E> {
             obs.push(PoseObservation {
                 p_w: mp.p_w,
                 measurement,
-                information: self.map.pyramid.inv_sigma2(u32::from(k.octave)),
+                information: map.pyramid.inv_sigma2(u32::from(k.octave)),
             });
         }
         let res = optimize_pose(&self.config.rig, &T, &obs, &PoseOptOptions::default());
@@ -666,14 +846,15 @@ impl<E> System<E> {
     }
 
     /// Step 3; returns the inlier count on success.
-    fn track_local_map(&mut self, frame: &mut Frame) -> Result<Option<usize>> {
+    fn track_local_map(&mut self, st: &mut MapState, frame: &mut Frame) -> Result<Option<usize>> {
         let Some(T) = frame.T_c_w else {
             return Ok(None);
         };
+        let map = &mut st.map;
         // Local keyframes: observers of the frame's points, weighted by shared points.
         let mut counts: BTreeMap<KeyFrameId, usize> = BTreeMap::new();
         for m in frame.map_points.iter().flatten() {
-            if let Ok(mp) = self.map.map_point(*m) {
+            if let Ok(mp) = map.map_point(*m) {
                 for &k in mp.observations().keys() {
                     *counts.entry(k).or_insert(0) += 1;
                 }
@@ -688,7 +869,7 @@ impl<E> System<E> {
             if local.len() >= MAX_LOCAL_KEYFRAMES {
                 break;
             }
-            let kf = self.map.keyframe(k)?;
+            let kf = map.keyframe(k)?;
             local.extend(kf.best_covisibles(LOCAL_COVISIBLES));
             local.extend(kf.children().iter().copied());
             local.extend(kf.parent());
@@ -699,45 +880,39 @@ impl<E> System<E> {
         // Local points not yet matched, with their projections.
         let matched: BTreeSet<MapPointId> = frame.map_points.iter().flatten().copied().collect();
         for m in &matched {
-            if let Ok(p) = self.map.map_point_mut(*m) {
+            if let Ok(p) = map.map_point_mut(*m) {
                 p.visible += 1;
             }
         }
         let mut seen: BTreeSet<MapPointId> = BTreeSet::new();
         let mut candidates: Vec<(MapPointId, Projection)> = Vec::new();
         for &k in &local {
-            let Ok(kf) = self.map.keyframe(k) else {
+            let Ok(kf) = map.keyframe(k) else {
                 continue;
             };
             for m in kf.map_points().iter().flatten() {
                 if matched.contains(m) || !seen.insert(*m) {
                     continue;
                 }
-                let Ok(mp) = self.map.map_point(*m) else {
+                let Ok(mp) = map.map_point(*m) else {
                     continue;
                 };
-                if let Some(p) = project_in_frustum(&self.map, mp, &T, &self.config.rig) {
+                if let Some(p) = project_in_frustum(map, mp, &T, &self.config.rig) {
                     candidates.push((*m, p));
                 }
             }
         }
         for (m, _) in &candidates {
-            if let Ok(p) = self.map.map_point_mut(*m) {
+            if let Ok(p) = map.map_point_mut(*m) {
                 p.visible += 1;
             }
         }
-        search_local_points(
-            frame,
-            &self.map,
-            &candidates,
-            LOCAL_MAP_WINDOW,
-            &self.thresholds,
-        );
-        let _ = self.optimize_frame(frame, false)?;
+        search_local_points(frame, map, &candidates, LOCAL_MAP_WINDOW, &self.thresholds);
+        let _ = self.optimize_frame(map, frame, false)?;
         let mut inliers = 0;
         for (m, &o) in frame.map_points.iter().zip(&frame.outliers) {
             if let (Some(m), false) = (m, o) {
-                if let Ok(p) = self.map.map_point_mut(*m) {
+                if let Ok(p) = map.map_point_mut(*m) {
                     p.found += 1;
                     if p.num_observations() > 0 {
                         inliers += 1;
@@ -748,11 +923,11 @@ impl<E> System<E> {
         Ok((inliers >= MIN_LOCAL_MAP_INLIERS).then_some(inliers))
     }
 
-    fn need_new_keyframe(&self, frame: &Frame, inliers: usize) -> Result<bool> {
-        let n_kfs = self.map.num_keyframes();
+    fn need_new_keyframe(&self, st: &MapState, frame: &Frame, inliers: usize) -> Result<bool> {
+        let n_kfs = st.map.num_keyframes();
         let min_obs = if n_kfs <= 2 { 2 } else { 3 };
         let n_ref = match self.reference_kf {
-            Some(r) => self.map.keyframe(r)?.tracked_points(&self.map, min_obs),
+            Some(r) => st.map.keyframe(r)?.tracked_points(&st.map, min_obs),
             None => 0,
         };
         let th_depth = self.config.th_depth();
@@ -770,32 +945,44 @@ impl<E> System<E> {
         let since = frame.index.saturating_sub(self.last_kf_frame);
         let max_frames = self.config.fps as usize;
         let inl = inliers as f64;
-        // ORB-SLAM2: mMinFrames = 0, and local mapping (inline) is always idle.
+        let flags = &self.shared.flags;
+        // Inline local mapping is always idle.
+        let idle = self.mapper.is_none() || flags.accept_keyframes.load(Ordering::SeqCst);
+        // ORB-SLAM2: mMinFrames = 0, so c1b is "local mapping idle".
         let c1a = since >= max_frames;
-        let c1b = true;
+        let c1b = idle;
         let c1c = inl < WEAK_RATIO * n_ref as f64 || need_close;
         let c2 = (inl < REF_RATIO * n_ref as f64 || need_close) && inliers > MIN_KF_INLIERS;
-        Ok((c1a || c1b || c1c) && c2)
+        if !((c1a || c1b || c1c) && c2) {
+            return Ok(false);
+        }
+        if idle {
+            return Ok(true);
+        }
+        // Busy mapper: interrupt its BA; stereo keeps inserting while the queue is short.
+        flags.abort_ba.store(true, Ordering::SeqCst);
+        Ok(flags.queued.load(Ordering::SeqCst) < MAX_QUEUED_KEYFRAMES)
     }
 
-    fn create_keyframe(&mut self, frame: &mut Frame) -> Result<KeyFrameId> {
+    fn create_keyframe(&mut self, st: &mut MapState, frame: &mut Frame) -> Result<KeyFrameId> {
         let T = frame
             .T_c_w
             .ok_or_else(|| SlamError::InvalidProblem("keyframe from an untracked frame".into()))?;
-        let kf = self
+        let kf = st
             .map
             .add_keyframe(frame.index, frame.timestamp, T, frame.features.clone())?;
-        self.n_keyframes_created += 1;
+        st.n_keyframes_created += 1;
+        let seq = st.n_keyframes_created;
         // Observations of the tracked points.
         for i in 0..frame.len() {
             if frame.outliers[i] {
                 continue;
             }
             if let Some(m) = frame.map_points[i] {
-                if self.map.contains_point(m) {
-                    self.map.add_observation(kf, i, m)?;
-                    self.map.update_normal_and_depth(m)?;
-                    self.map.compute_descriptor(m)?;
+                if st.map.contains_point(m) {
+                    st.map.add_observation(kf, i, m)?;
+                    st.map.update_normal_and_depth(m)?;
+                    st.map.compute_descriptor(m)?;
                 }
             }
         }
@@ -813,13 +1000,13 @@ impl<E> System<E> {
         for (depth, i) in by_depth {
             let has_point = frame.map_points[i]
                 .filter(|_| !frame.outliers[i])
-                .is_some_and(|m| self.map.contains_point(m));
+                .is_some_and(|m| st.map.contains_point(m));
             if !has_point {
                 if let Some(p_w) = frame.unproject_stereo(&self.config.rig, i) {
-                    let m = self.map.add_map_point(p_w, kf, i)?;
+                    let m = st.map.add_map_point(p_w, kf, i)?;
                     frame.map_points[i] = Some(m);
                     frame.outliers[i] = false;
-                    self.recent_points.push((m, self.n_keyframes_created));
+                    st.recent_points.push((m, seq));
                 }
             }
             n_points += 1;
@@ -831,246 +1018,106 @@ impl<E> System<E> {
         self.last_kf_frame = frame.index;
         Ok(kf)
     }
+}
 
-    fn local_mapping(&mut self, kf: KeyFrameId, timing: &mut FrameTiming) -> Result<()> {
-        let t0 = Instant::now();
-        self.map.update_connections(kf)?;
-        self.cull_recent_points()?;
-        self.create_new_map_points(kf)?;
-        timing.local_map_ms = ms_since(t0);
-        let t1 = Instant::now();
-        if self.map.num_keyframes() > 2 {
-            self.local_bundle_adjustment(kf)?;
-        }
-        timing.local_ba_ms = ms_since(t1);
-        let t2 = Instant::now();
-        self.cull_keyframes(kf)?;
-        timing.local_map_ms += ms_since(t2);
-        Ok(())
-    }
-
-    /// New map points between the new keyframe and its best covisibles (see
-    /// [`crate::triangulation`]).
-    fn create_new_map_points(&mut self, kf: KeyFrameId) -> Result<()> {
-        let created = crate::triangulation::create_new_map_points(
-            &mut self.map,
-            kf,
-            &self.config.rig,
-            &self.thresholds,
-        )?;
-        let now = self.n_keyframes_created;
-        self.recent_points
-            .extend(created.into_iter().map(|m| (m, now)));
-        Ok(())
-    }
-
-    /// ORB-SLAM2 `KeyFrameCulling` (stereo): a covisible keyframe of `kf` (never keyframe 0 or
-    /// `kf` itself) is erased when more than 90 % of its close map points (depth < 35 b) are
-    /// seen by at least 3 other keyframes at the same or a finer octave (≤ its octave + 1).
-    fn cull_keyframes(&mut self, kf: KeyFrameId) -> Result<()> {
-        let th_depth = self.config.th_depth();
-        let candidates: Vec<KeyFrameId> = self
-            .map
-            .keyframe(kf)?
-            .covisibles()
-            .iter()
-            .map(|&(k, _)| k)
-            .filter(|&k| k.0 != 0 && k != kf)
-            .collect();
-        for k in candidates {
-            let Ok(key) = self.map.keyframe(k) else {
-                continue;
-            };
-            let (mut n_points, mut redundant) = (0usize, 0usize);
-            for (i, m) in key.map_points().iter().enumerate() {
-                let Some(m) = m else { continue };
-                if !key.features.stereo[i].is_some_and(|s| s.depth > 0.0 && s.depth < th_depth) {
-                    continue;
-                }
-                let Ok(mp) = self.map.map_point(*m) else {
-                    continue;
-                };
-                n_points += 1;
-                if mp.num_observations() <= REDUNDANT_OBSERVERS {
-                    continue;
-                }
-                let level = key.features.keypoints[i].octave;
-                let mut observers = 0;
-                for (&o, &j) in mp.observations() {
-                    if o == k {
-                        continue;
-                    }
-                    let okf = self.map.keyframe(o)?;
-                    if okf.features.keypoints[j].octave <= level.saturating_add(1) {
-                        observers += 1;
-                        if observers >= REDUNDANT_OBSERVERS {
-                            break;
-                        }
-                    }
-                }
-                if observers >= REDUNDANT_OBSERVERS {
-                    redundant += 1;
-                }
-            }
-            if n_points > 0 && redundant as f64 > REDUNDANT_RATIO * n_points as f64 {
-                let key = self.map.keyframe(k)?;
-                if let Some(parent) = key.parent() {
-                    let T_c_parent = key.T_c_w.compose(&self.map.keyframe(parent)?.T_w_c());
-                    self.culled.insert(k, (parent, T_c_parent));
-                    if self.reference_kf == Some(k) {
-                        self.reference_kf = Some(kf);
-                    }
-                    self.map.erase_keyframe(k)?;
-                }
+impl<E> Drop for System<E> {
+    /// Stops the mapping thread (without waiting for an error report: use
+    /// [`System::shutdown`] for that).
+    fn drop(&mut self) {
+        if let Some(mut m) = self.mapper.take() {
+            let _ = m.inbox.send(MapperMessage::Stop);
+            if let Some(h) = m.handle.take() {
+                let _ = h.join();
             }
         }
-        Ok(())
-    }
-
-    fn cull_recent_points(&mut self) -> Result<()> {
-        let now = self.n_keyframes_created;
-        let mut keep = Vec::with_capacity(self.recent_points.len());
-        for &(m, created) in &self.recent_points {
-            let Ok(p) = self.map.map_point(m) else {
-                continue;
-            };
-            let age = now.saturating_sub(created);
-            if p.found_ratio() < MIN_FOUND_RATIO
-                || (age >= CULL_AFTER_KFS && p.num_observations() < 2)
-            {
-                self.map.erase_map_point(m)?;
-            } else if age < RECENT_KFS {
-                keep.push((m, created));
-            }
-        }
-        self.recent_points = keep;
-        Ok(())
-    }
-
-    fn local_bundle_adjustment(&mut self, kf: KeyFrameId) -> Result<()> {
-        let mut local: Vec<KeyFrameId> = vec![kf];
-        local.extend(self.map.keyframe(kf)?.covisibles().iter().map(|&(k, _)| k));
-        local.sort();
-        let local_set: BTreeSet<KeyFrameId> = local.iter().copied().collect();
-        let mut points: BTreeSet<MapPointId> = BTreeSet::new();
-        for &k in &local {
-            points.extend(self.map.keyframe(k)?.map_points().iter().flatten().copied());
-        }
-        let mut fixed: BTreeSet<KeyFrameId> = BTreeSet::new();
-        for m in &points {
-            for &k in self.map.map_point(*m)?.observations().keys() {
-                if !local_set.contains(&k) {
-                    fixed.insert(k);
-                }
-            }
-        }
-        let mut pose_ids: Vec<KeyFrameId> = local.clone();
-        pose_ids.extend(fixed.iter().copied());
-        let pose_index: BTreeMap<KeyFrameId, usize> =
-            pose_ids.iter().enumerate().map(|(i, &k)| (k, i)).collect();
-        let mut pose_fixed: Vec<bool> = pose_ids
-            .iter()
-            .map(|k| fixed.contains(k) || k.0 == 0)
-            .collect();
-        if !pose_fixed.iter().any(|&f| f) {
-            // Gauge: hold the oldest local keyframe.
-            pose_fixed[0] = true;
-        }
-        let mut problem = BaProblem {
-            rig: self.config.rig,
-            poses: Vec::with_capacity(pose_ids.len()),
-            pose_fixed,
-            points: Vec::with_capacity(points.len()),
-            observations: Vec::new(),
-        };
-        for k in &pose_ids {
-            problem.poses.push(self.map.keyframe(*k)?.T_c_w);
-        }
-        let point_ids: Vec<MapPointId> = points.iter().copied().collect();
-        let mut obs_keys: Vec<(KeyFrameId, MapPointId)> = Vec::new();
-        for (j, m) in point_ids.iter().enumerate() {
-            let mp = self.map.map_point(*m)?;
-            problem.points.push(mp.p_w);
-            for (&k, &i) in mp.observations() {
-                let Some(&pi) = pose_index.get(&k) else {
-                    continue;
-                };
-                let kfr = self.map.keyframe(k)?;
-                let kp = &kfr.features.keypoints[i];
-                let uv = Vec2::new(f64::from(kp.x), f64::from(kp.y));
-                let measurement = match kfr.features.stereo[i] {
-                    Some(s) => Measurement::Stereo(Vec3::new(uv.x, uv.y, s.u_right)),
-                    None => Measurement::Mono(uv),
-                };
-                problem.observations.push(BaObservation::new(
-                    pi,
-                    j,
-                    measurement,
-                    self.map.pyramid.inv_sigma2(u32::from(kp.octave)),
-                ));
-                obs_keys.push((k, *m));
-            }
-        }
-        bundle_adjust(
-            &mut problem,
-            &BaOptions {
-                max_iterations: LBA_ROBUST_ITERATIONS,
-                ..BaOptions::default()
-            },
-        )?;
-        let is_outlier = |problem: &BaProblem, k: usize| {
-            let o = &problem.observations[k];
-            problem
-                .chi2(k)
-                .is_none_or(|c| c > o.measurement.chi2_threshold())
-        };
-        for k in 0..problem.observations.len() {
-            if is_outlier(&problem, k) {
-                problem.observations[k].active = false;
-            }
-            problem.observations[k].robust = false;
-        }
-        bundle_adjust(
-            &mut problem,
-            &BaOptions {
-                max_iterations: LBA_REFINE_ITERATIONS,
-                ..BaOptions::default()
-            },
-        )?;
-        for (i, k) in pose_ids.iter().enumerate() {
-            if !problem.pose_fixed[i] {
-                self.map.keyframe_mut(*k)?.T_c_w = orthonormal(problem.poses[i]);
-            }
-        }
-        for (j, m) in point_ids.iter().enumerate() {
-            if let Ok(p) = self.map.map_point_mut(*m) {
-                p.p_w = problem.points[j];
-            }
-        }
-        for (k, &(kf, m)) in obs_keys.iter().enumerate() {
-            if is_outlier(&problem, k) && self.map.contains_point(m) {
-                self.map.erase_observation(kf, m)?;
-            }
-        }
-        for m in &point_ids {
-            if self.map.contains_point(*m) {
-                self.map.update_normal_and_depth(*m)?;
-            }
-        }
-        Ok(())
     }
 }
 
-/// Re-orthonormalises the rotation: products of poses (the motion model `V · T`) accumulate
-/// rounding that the velocity would otherwise amplify frame after frame.
-fn orthonormal(T: Se3) -> Se3 {
-    Se3::new(
-        ssp_geometry::so3::orthonormalize(&T.rotation),
-        T.translation,
-    )
+/// `V^k` for a per-frame velocity `V` (`k` ≥ 1 compositions).
+fn velocity_power(V: Se3, k: usize) -> Se3 {
+    (1..k).fold(V, |acc, _| V.compose(&acc))
 }
 
-/// Milliseconds since `t`.
-fn ms_since(t: Instant) -> f64 {
-    t.elapsed().as_secs_f64() * 1e3
+/// The per-frame velocity `exp(log(Δ) / k)` of a motion `Δ` over `k` frames (`Δ` for k ≤ 1).
+fn velocity_root(delta: Se3, k: usize) -> Se3 {
+    if k <= 1 {
+        return delta;
+    }
+    Se3::exp(&(delta.log() / k as f64))
+}
+
+/// Whether `frame` repeats the last tracked frame bit for bit (same keypoints and
+/// descriptors, at least one keypoint).
+fn is_repeat(frame: &Frame, last: Option<&Frame>) -> bool {
+    last.is_some_and(|l| {
+        !frame.features.keypoints.is_empty()
+            && l.features.keypoints == frame.features.keypoints
+            && l.features.descriptors == frame.features.descriptors
+    })
+}
+
+/// Pose of a trajectory entry from its reference keyframe (live or culled).
+fn pose_of(st: &MapState, e: &TrajectoryEntry) -> Result<Se3> {
+    match e.reference {
+        Some(r) => Ok(st.keyframe_T_w_c(r)?.compose(&e.T_c_ref.inverse())),
+        None => Ok(Se3::identity()),
+    }
+}
+
+impl<E> System<E> {
+    /// Turns on place recognition with `vocabulary` (relocalisation when tracking is lost) and,
+    /// with `loop_closing`, loop detection and correction (see [`crate::loop_closing`]). The
+    /// vocabulary must be for the extractor's descriptors.
+    pub fn enable_back_end(
+        &mut self,
+        vocabulary: Arc<crate::bow::Vocabulary>,
+        loop_closing: bool,
+        seed: u64,
+    ) -> Result<()> {
+        let options = crate::loop_closing::LoopClosingOptions {
+            seed,
+            ..Default::default()
+        };
+        self.back_end = Some(crate::loop_closing::BackEnd::new(
+            vocabulary,
+            self.thresholds,
+            options,
+            loop_closing,
+        ));
+        Ok(())
+    }
+
+    /// The back end, if enabled: loops closed, relocalisations.
+    pub fn back_end(&self) -> Option<&crate::loop_closing::BackEnd> {
+        self.back_end.as_ref()
+    }
+
+    /// Loop closing on the keyframes local mapping has finished: at once in the deterministic
+    /// mode, when the mapping thread is idle otherwise. A corrected map moves the current
+    /// frame's pose with its reference keyframe.
+    fn run_back_end(&mut self, frame: &mut Frame) -> Result<()> {
+        let Some(b) = self.back_end.as_mut() else {
+            return Ok(());
+        };
+        let idle = self.mapper.is_none() || self.shared.flags.queued.load(Ordering::SeqCst) == 0;
+        if !idle {
+            return Ok(());
+        }
+        let mut st = self.shared.lock()?;
+        let before = match (frame.T_c_w, self.reference_kf) {
+            (Some(T), Some(r)) => st
+                .keyframe_T_w_c(r)
+                .ok()
+                .map(|T_w_r| (r, T.compose(&T_w_r))),
+            _ => None,
+        };
+        let events = b.run_pending(&mut st.map, &self.config.rig)?;
+        if !events.is_empty() {
+            if let Some((r, T_c_r)) = before {
+                let T_w_r = st.keyframe_T_w_c(r)?;
+                frame.T_c_w = Some(orthonormal(T_c_r.compose(&T_w_r.inverse())));
+            }
+        }
+        Ok(())
+    }
 }

@@ -148,14 +148,26 @@ fn render(world: &World, t: usize, rng: &mut ChaCha8Rng) -> (Features, Features)
 fn config() -> SlamConfig {
     let mut c = SlamConfig::new(kitti_rig(), ScalePyramid::new(1.0, 1).unwrap());
     c.min_init_points = 300;
+    c.deterministic = true;
     c
 }
 
-/// Runs `n` frames; returns the estimated and true camera → world poses.
+/// Runs `n` frames (inline local mapping); returns the estimated and true camera → world poses.
 fn run(n: usize, seed: u64) -> (Vec<Se3>, Vec<Se3>, Vec<TrackState>, usize) {
+    run_mode(n, seed, true)
+}
+
+/// Runs `n` frames with local mapping inline (`deterministic`) or in its thread.
+fn run_mode(
+    n: usize,
+    seed: u64,
+    deterministic: bool,
+) -> (Vec<Se3>, Vec<Se3>, Vec<TrackState>, usize) {
     let w = world(seed);
     let mut rng = ChaCha8Rng::seed_from_u64(seed + 1);
-    let mut sys = System::without_extractor(config(), DescriptorKind::Float).unwrap();
+    let mut c = config();
+    c.deterministic = deterministic;
+    let mut sys = System::without_extractor(c, DescriptorKind::Float).unwrap();
     for t in 0..n {
         let (l, r) = render(&w, t, &mut rng);
         let nk = l.keypoints.len();
@@ -174,11 +186,12 @@ fn run(n: usize, seed: u64) -> (Vec<Se3>, Vec<Se3>, Vec<TrackState>, usize) {
                 res.state,
                 res.inliers,
                 res.keyframe,
-                sys.map().num_map_points(),
-                sys.map().num_keyframes()
+                sys.with_map(|m| m.num_map_points()),
+                sys.with_map(|m| m.num_keyframes())
             );
         }
     }
+    sys.shutdown().unwrap();
     let traj = sys.trajectory().unwrap();
     let median = |f: &dyn Fn(&ssp_slam::FrameTiming) -> f64, kf_only: bool| {
         let mut v: Vec<f64> = sys
@@ -206,7 +219,7 @@ fn run(n: usize, seed: u64) -> (Vec<Se3>, Vec<Se3>, Vec<TrackState>, usize) {
         traj.iter().map(|p| p.T_w_c).collect(),
         gt,
         traj.iter().map(|p| p.state).collect(),
-        sys.map().num_keyframes(),
+        sys.with_map(|m| m.num_keyframes()),
     )
 }
 
@@ -230,6 +243,41 @@ fn tracks_a_synthetic_stereo_sequence() {
         errs.iter().cloned().fold(0.0, f64::max));
     assert!(rmse < 0.01 * path, "RMSE {rmse} m over a {path} m path");
     assert!(n_kf >= 3 && n_kf < n, "{n_kf} keyframes");
+}
+
+/// RMSE of the translations (same origin, no alignment) and the path length.
+fn rmse_and_path(est: &[Se3], gt: &[Se3]) -> (f64, f64) {
+    let sse: f64 = est
+        .iter()
+        .zip(gt)
+        .map(|(a, b)| (a.translation - b.translation).norm_squared())
+        .sum();
+    let path: f64 = gt
+        .windows(2)
+        .map(|w| (w[1].translation - w[0].translation).norm())
+        .sum();
+    ((sse / est.len() as f64).sqrt(), path)
+}
+
+#[test]
+fn threaded_local_mapping_tracks_like_the_inline_order() {
+    let n = 40;
+    let (inline, gt, _, _) = run_mode(n, 3, true);
+    let (threaded, _, states, n_kf) = run_mode(n, 3, false);
+    assert_eq!(threaded.len(), n);
+    assert!(states.iter().all(|&s| s == TrackState::Ok), "{states:?}");
+    let (rmse_inline, path) = rmse_and_path(&inline, &gt);
+    let (rmse_threaded, _) = rmse_and_path(&threaded, &gt);
+    println!("inline RMSE {rmse_inline:.4} m, threaded {rmse_threaded:.4} m, path {path:.1} m, {n_kf} keyframes");
+    assert!(
+        rmse_threaded < 0.01 * path,
+        "threaded RMSE {rmse_threaded} m over {path} m"
+    );
+    assert!(
+        rmse_threaded < 3.0 * rmse_inline + 0.02,
+        "threaded {rmse_threaded} m vs inline {rmse_inline} m"
+    );
+    assert!(n_kf >= 2, "{n_kf} keyframes");
 }
 
 #[test]
@@ -320,12 +368,18 @@ fn lost_and_static_frames_do_not_panic() {
     let mut sys = System::without_extractor(config(), DescriptorKind::Float).unwrap();
     let (l0, r0) = render(&w, 0, &mut rng);
     for t in 0..3 {
-        // The same frame three times: no motion.
+        // The same frame three times (a frozen camera): the repeats carry no pose information,
+        // so they are flagged lost with the last known pose.
         let r = sys
             .track_stereo_features(l0.clone(), r0.clone(), None, t as f64)
             .unwrap();
-        assert_eq!(r.state, TrackState::Ok);
-        assert!(r.T_w_c.translation.norm() < 0.05, "{:?}", r.T_w_c);
+        let expected = if t == 0 {
+            TrackState::Ok
+        } else {
+            TrackState::Lost
+        };
+        assert_eq!(r.state, expected, "frame {t}");
+        assert!(r.T_w_c.translation.norm() < 1e-9, "{:?}", r.T_w_c);
     }
     // A frame without features: lost, last pose repeated.
     let empty = Features {
@@ -350,4 +404,65 @@ fn lost_and_static_frames_do_not_panic() {
     assert_eq!(traj.len(), 5);
     assert_eq!(traj[3].state, TrackState::Lost);
     assert_eq!(traj[3].T_w_c, traj[2].T_w_c);
+    let gt = gt_pose(0).inverse().compose(&gt_pose(1));
+    let err = (traj[4].T_w_c.translation - gt.translation).norm();
+    assert!(err < 0.05, "recovered pose off by {err} m");
+}
+
+/// A run interrupted by an empty frame and two frozen ones recovers with the motion model
+/// predicted over the gap, and stays accurate.
+#[test]
+fn recovers_after_black_and_frozen_frames() {
+    let n = 24;
+    let w = world(11);
+    let mut rng = ChaCha8Rng::seed_from_u64(12);
+    let mut sys = System::without_extractor(config(), DescriptorKind::Float).unwrap();
+    let mut previous = None;
+    for t in 0..n {
+        let (l, r) = render(&w, t, &mut rng);
+        let (l, r) = match t {
+            8 => (
+                Features {
+                    keypoints: vec![],
+                    descriptors: Descriptors::Float {
+                        dim: DIM,
+                        data: vec![],
+                    },
+                    ..l
+                },
+                Features {
+                    keypoints: vec![],
+                    descriptors: Descriptors::Float {
+                        dim: DIM,
+                        data: vec![],
+                    },
+                    ..r
+                },
+            ),
+            14 | 15 => previous.clone().unwrap(),
+            _ => (l, r),
+        };
+        if t != 8 {
+            previous = Some((l.clone(), r.clone()));
+        }
+        sys.track_stereo_features(l, r, None, t as f64 * 0.1)
+            .unwrap();
+    }
+    let traj = sys.trajectory().unwrap();
+    assert_eq!(traj.len(), n);
+    for (t, p) in traj.iter().enumerate() {
+        let expected = if [8, 14, 15].contains(&t) {
+            TrackState::Lost
+        } else {
+            TrackState::Ok
+        };
+        assert_eq!(p.state, expected, "frame {t}");
+    }
+    let gt: Vec<Se3> = (0..n)
+        .map(|t| gt_pose(0).inverse().compose(&gt_pose(t)))
+        .collect();
+    for t in [9, 16, n - 1] {
+        let err = (traj[t].T_w_c.translation - gt[t].translation).norm();
+        assert!(err < 0.1, "frame {t}: {err} m");
+    }
 }

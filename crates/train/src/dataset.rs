@@ -48,6 +48,18 @@ pub fn list_images(dir: &Path) -> Result<Vec<PathBuf>> {
     Ok(v)
 }
 
+/// Every `stride`-th file of [`list_images`] (indices 0, s, 2s, … of the sorted listing).
+pub fn list_images_strided(dir: &Path, stride: usize) -> Result<Vec<PathBuf>> {
+    if stride == 0 {
+        return Err(TrainError::InvalidConfig {
+            name: "stride",
+            value: "0".into(),
+            reason: "must be at least 1".into(),
+        });
+    }
+    Ok(list_images(dir)?.into_iter().step_by(stride).collect())
+}
+
 /// Bilinear resize of a `sw x sh` image to `dw x dh` (pixel-centre aligned).
 pub fn resize(src: &[f32], sw: usize, sh: usize, dw: usize, dh: usize) -> Vec<f32> {
     if sw == dw && sh == dh {
@@ -165,7 +177,20 @@ pub fn load_folder(
     w: usize,
     h: usize,
 ) -> Result<(Vec<Item>, usize)> {
-    let files = list_images(images)?;
+    load_folder_strided(images, keypoints, semantic, w, h, 1)
+}
+
+/// [`load_folder`] on every `stride`-th image of the sorted listing (indices 0, s, 2s, …; a
+/// stride of 0 is an error).
+pub fn load_folder_strided(
+    images: &Path,
+    keypoints: Option<&Path>,
+    semantic: Option<&Path>,
+    w: usize,
+    h: usize,
+    stride: usize,
+) -> Result<(Vec<Item>, usize)> {
+    let files = list_images_strided(images, stride)?;
     let mut items = Vec::new();
     let mut skipped = 0;
     for f in files {

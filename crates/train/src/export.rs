@@ -9,6 +9,8 @@
 //! pixels of the export size), atomically. Images whose output exists are skipped (resumable).
 //! Warps are parallel (rayon); the network runs `chunk` warps per forward pass. The random
 //! homographies of image `i` come from stream `(seed, i)`, so a resumed export is identical.
+//! `stride` labels every `stride`-th image of the sorted listing only (`i` stays the index in
+//! the full listing, so a label does not depend on the stride).
 
 use rayon::prelude::*;
 use ssp_features::postprocess::{heatmap, CELL};
@@ -162,15 +164,28 @@ pub fn export(recipe: &Recipe, opts: &RunOptions) -> Result<ExportSummary> {
     let meta = weights::read_safetensors(&p.weights, None)?.meta;
     let mut model = Model::new(meta.arch, meta.num_classes, device);
     model.init_from(&p.weights)?;
-    let files = list_images(&p.images)?;
+    if p.stride == 0 {
+        return Err(TrainError::InvalidConfig {
+            name: "export.stride",
+            value: "0".into(),
+            reason: "must be at least 1".into(),
+        });
+    }
+    // Index in the full listing (the homography stream), so labels do not depend on the stride.
+    let files: Vec<(usize, std::path::PathBuf)> = list_images(&p.images)?
+        .into_iter()
+        .enumerate()
+        .step_by(p.stride)
+        .collect();
     let pb = progress(files.len() as u64, 0, opts.quiet);
     let mut s = ExportSummary {
         labelled: 0,
         existing: 0,
         skipped: 0,
     };
-    for (i, f) in files.iter().enumerate() {
-        pb.set_position(i as u64);
+    for (k, (i, f)) in files.iter().enumerate() {
+        pb.set_position(k as u64);
+        let i = *i;
         let stem = f
             .file_stem()
             .and_then(|x| x.to_str())

@@ -8,12 +8,13 @@
 //! forward pass. Each pair is drawn from its own stream `(seed, step, index)` like the shapes.
 //! `H_2_1 = H_out_in` maps image-1 pixels to image-2 pixels.
 //!
-//! **Partial:** joint training logs every loss and the task weights (CSV + PNG plots) but has no
-//! in-loop evaluation hook yet (the issue asks for HPatches-style metrics on a held-out synthetic
-//! set every K steps; evaluate the written weights with `ssp hpatches` instead). No shipped
-//! `sp` / `ssp` weights have been trained yet (see docs/RESULTS.md, "Training").
+//! Loop: [`crate::runner::run_loop`] (batches prefetched on a second thread). Every
+//! `eval_every` steps, when the recipe names `joint.eval_images`, the HPatches-style held-out
+//! evaluation of [`crate::evalhook`] (repeatability, homography estimation at ε = 3, NN mAP,
+//! keypoint count) is logged next to every loss and the task weights (CSV, PNG plot per column,
+//! refreshed at every checkpoint).
 
-use std::time::Instant;
+use std::path::{Path, PathBuf};
 
 use rand::Rng;
 use rayon::prelude::*;
@@ -25,8 +26,9 @@ use crate::balance::{
     central_direction, is_shared, uncertainty_total, BalanceKind, TaskLosses, Tensioner, ETA_INIT,
     TENSIONER_ALPHA, TENSIONER_HISTORY,
 };
-use crate::dataset::{load_folder, Item};
+use crate::dataset::{load_folder_strided, Item};
 use crate::error::{Result, TrainError};
+use crate::evalhook::HeldOut;
 use crate::log::{plot_log, CsvLog};
 use crate::losses::{descriptor_loss, detector_loss, semantic_loss};
 use crate::optim::Adam;
@@ -34,8 +36,8 @@ use crate::raster::Canvas;
 use crate::recipe::{JointParams, Recipe};
 use crate::rng::{sample_stream, stream_rng};
 use crate::runner::{
-    progress, restore_checkpoint, save_checkpoint, setup, Model, RunOptions, RunSummary,
-    CHECKPOINT_FILE, LOG_FILE,
+    maybe_resume, run_loop, save_checkpoint, setup, BatchSource, LoopPlan, Model, RunOptions,
+    RunSummary, StepScalars, Trainer, CHECKPOINT_FILE, LOG_FILE,
 };
 use crate::warp::{invert, sample_homography, warp_image, warp_keypoints, warp_labels};
 
@@ -53,10 +55,16 @@ pub const CAMVID_CLASSES: [&str; 11] = [
     "Pedestrian",
     "Bicyclist",
 ];
-/// Log columns.
-const COLUMNS: [&str; 12] = [
+/// Log columns of the training step (then [`EVAL_COLUMNS`], then `seconds`).
+const TRAIN_COLUMNS: [&str; 11] = [
     "step", "lr", "loss", "det", "desc", "desc_pos", "desc_neg", "sem", "w_det", "w_desc", "w_sem",
-    "seconds",
+];
+/// Log columns of the in-loop evaluation ([`crate::evalhook`]).
+const EVAL_COLUMNS: [&str; 4] = crate::evalhook::COLUMNS;
+/// Plotted log columns (one PNG each).
+const PLOTTED: [&str; 12] = [
+    "loss", "det", "desc", "sem", "w_det", "w_desc", "w_sem", "lr", "eval_rep", "eval_h3",
+    "eval_mAP", "eval_kps",
 ];
 
 /// One training batch of pairs.
@@ -362,6 +370,89 @@ impl Joint<'_> {
     }
 }
 
+/// Pair batches of a run.
+struct PairSource<'a> {
+    items: &'a [Item],
+    j: &'a JointParams,
+    seed: u64,
+    batch: usize,
+    device: Device,
+}
+
+impl BatchSource for PairSource<'_> {
+    type Batch = PairBatch;
+    fn batch(&self, step: u64) -> Result<PairBatch> {
+        pair_batch(self.items, self.j, self.seed, step, self.batch, self.device)
+    }
+}
+
+/// Everything [`Trainer::checkpoint`] and [`Trainer::evaluate`] need besides the state.
+struct RunCtx<'a> {
+    hash: &'a str,
+    seed: u64,
+    ckpt: PathBuf,
+    weights: PathBuf,
+    names: Vec<String>,
+    out: &'a Path,
+    log_path: PathBuf,
+    extra: Vec<(String, Tensor)>,
+    held_out: Option<HeldOut>,
+    n: i64,
+}
+
+/// [`Joint`] with its run context.
+struct JointRun<'a> {
+    st: Joint<'a>,
+    ctx: RunCtx<'a>,
+}
+
+impl Trainer for JointRun<'_> {
+    type Batch = PairBatch;
+
+    fn train_step(&mut self, b: PairBatch, lr: f64) -> Result<StepScalars> {
+        let l = self.st.step(&b, self.ctx.n, lr)?;
+        Ok(StepScalars {
+            loss: l.loss,
+            columns: vec![l.det, l.desc, l.pos, l.neg, l.sem, l.w[0], l.w[1], l.w[2]],
+        })
+    }
+
+    fn eval_width(&self) -> usize {
+        EVAL_COLUMNS.len()
+    }
+
+    fn evaluate(&mut self, _step: u64) -> Result<Vec<f64>> {
+        match &self.ctx.held_out {
+            Some(h) => Ok(h.evaluate(&self.st.model, self.ctx.seed)?.columns()),
+            None => Ok(vec![f64::NAN; EVAL_COLUMNS.len()]),
+        }
+    }
+
+    fn checkpoint(&mut self, step: u64) -> Result<()> {
+        let c = &self.ctx;
+        let state =
+            serde_json::to_value(&self.st.tensioner).map_err(|e| TrainError::Checkpoint {
+                path: c.ckpt.clone(),
+                reason: format!("tensioner state: {e}"),
+            })?;
+        save_checkpoint(
+            &c.ckpt,
+            &self.st.model,
+            &self.st.adam,
+            &c.extra,
+            step,
+            c.seed,
+            c.hash,
+            state,
+        )?;
+        self.st
+            .model
+            .save_weights(&c.weights, c.hash, c.names.clone())?;
+        plot_log(&c.log_path, c.out, &PLOTTED)?;
+        Ok(())
+    }
+}
+
 /// Trains `sp` / `ssp` per `recipe` into `opts.out`.
 pub fn train(recipe: &Recipe, hash: &str, opts: &RunOptions) -> Result<RunSummary> {
     let run = &recipe.run;
@@ -381,14 +472,26 @@ pub fn train(recipe: &Recipe, hash: &str, opts: &RunOptions) -> Result<RunSummar
     std::fs::create_dir_all(&opts.out).map_err(crate::error::io_err(&opts.out))?;
     let arch = Arch::parse(&j.arch)?;
     let ssp = arch == Arch::Ssp;
-    let (items, skipped) = load_folder(
+    let (items, skipped) = load_folder_strided(
         &j.images,
         Some(&j.keypoints),
         if ssp { j.semantic.as_deref() } else { None },
         j.width,
         j.height,
+        j.image_stride,
     )?;
     tracing::info!("{} training images ({skipped} skipped)", items.len());
+    let held_out = match &j.eval_images {
+        Some(dir) => Some(HeldOut::build(
+            dir,
+            j.width,
+            j.height,
+            j.eval_pairs,
+            &j.homography,
+            run.seed,
+        )?),
+        None => None,
+    };
     let mut model = Model::new(arch, j.num_classes, device);
     if let Some(init) = &j.init {
         let n = model.init_from(init)?;
@@ -427,80 +530,63 @@ pub fn train(recipe: &Recipe, hash: &str, opts: &RunOptions) -> Result<RunSummar
     let ckpt = opts.out.join(CHECKPOINT_FILE);
     let total = opts.steps.unwrap_or(run.steps);
     let mut start = 0;
-    if opts.resume && ckpt.exists() {
-        let s = restore_checkpoint(&ckpt, &st.model, &mut st.adam, &extra)?;
+    if let Some(s) = maybe_resume(opts.resume, &ckpt, hash, &st.model, &mut st.adam, &extra)? {
         if let Ok(t) = serde_json::from_value::<Tensioner>(s.extra.clone()) {
             st.tensioner = t;
         }
         start = s.step;
     }
-    let mut log = CsvLog::open(
-        &opts.out.join(LOG_FILE),
-        &COLUMNS,
-        opts.resume.then_some(start),
-    )?;
+    let columns: Vec<&str> = TRAIN_COLUMNS
+        .iter()
+        .chain(EVAL_COLUMNS.iter())
+        .chain(std::iter::once(&"seconds"))
+        .copied()
+        .collect();
+    let log_path = opts.out.join(LOG_FILE);
+    let mut log = CsvLog::open(&log_path, &columns, opts.resume.then_some(start))?;
     let weights = opts.out.join(format!("{}.safetensors", arch.name()));
     let names: Vec<String> = if ssp && j.num_classes == CAMVID_CLASSES.len() {
         CAMVID_CLASSES.iter().map(|s| s.to_string()).collect()
     } else {
         Vec::new()
     };
-    let pb = progress(total, start, opts.quiet);
-    let t0 = Instant::now();
-    let mut step = start;
-    let mut last = f64::NAN;
-    let n = run.batch_size as i64;
-    while step < total {
-        let lr = recipe.optim.lr(step, total);
-        let b = pair_batch(&items, j, run.seed, step, run.batch_size, device)?;
-        let l = st.step(&b, n, lr)?;
-        last = l.loss;
-        step += 1;
-        pb.set_position(step);
-        pb.set_message(format!("loss {last:.4}"));
-        if step % run.log_every == 0 || step == total {
-            log.row(&[
-                step as f64,
-                lr,
-                l.loss,
-                l.det,
-                l.desc,
-                l.pos,
-                l.neg,
-                l.sem,
-                l.w[0],
-                l.w[1],
-                l.w[2],
-                t0.elapsed().as_secs_f64(),
-            ])?;
-        }
-        if step % run.checkpoint_every == 0 || step == total {
-            let state = serde_json::to_value(&st.tensioner).unwrap_or(serde_json::Value::Null);
-            save_checkpoint(
-                &ckpt, &st.model, &st.adam, &extra, step, run.seed, hash, state,
-            )?;
-            st.model.save_weights(&weights, hash, names.clone())?;
-        }
-    }
-    pb.finish();
-    let secs = t0.elapsed().as_secs_f64();
-    st.model.save_weights(&weights, hash, names)?;
-    plot_log(
-        log.path(),
-        &opts.out,
-        &[
-            "loss", "det", "desc", "sem", "w_det", "w_desc", "w_sem", "lr",
-        ],
-    )?;
-    Ok(RunSummary {
-        step,
-        start_step: start,
-        last_loss: last,
-        steps_per_second: if secs > 0.0 {
-            (step - start) as f64 / secs
-        } else {
-            0.0
+    let source = PairSource {
+        items: &items,
+        j,
+        seed: run.seed,
+        batch: run.batch_size,
+        device,
+    };
+    let mut jr = JointRun {
+        st,
+        ctx: RunCtx {
+            hash,
+            seed: run.seed,
+            ckpt,
+            weights: weights.clone(),
+            names,
+            out: &opts.out,
+            log_path,
+            extra,
+            held_out,
+            n: run.batch_size as i64,
         },
-        weights: Some(weights),
-    })
+    };
+    let plan = LoopPlan {
+        start,
+        total,
+        log_every: run.log_every,
+        eval_every: run.eval_every,
+        checkpoint_every: run.checkpoint_every,
+        schedule: &recipe.optim,
+        quiet: opts.quiet,
+    };
+    let stats = run_loop(&plan, &source, &mut jr, &mut log)?;
+    if stats.step == start {
+        let c = &jr.ctx;
+        jr.st
+            .model
+            .save_weights(&c.weights, c.hash, c.names.clone())?;
+    }
+    Ok(RunSummary::from_loop(&stats, start, Some(weights)))
 }

@@ -5,7 +5,8 @@
 //! [`warp`]), losses ([`losses`]), multi-task balancing ([`balance`], with the min-norm solver
 //! [`minnorm`]), an Adam optimiser whose state can be checkpointed ([`optim`]), atomic
 //! checkpoints ([`checkpoint`]), recipes ([`recipe`]), training logs and plots ([`log`]), and the
-//! training loops ([`magicpoint`], [`export`], [`joint`]).
+//! training loops ([`magicpoint`], [`export`], [`joint`], sharing [`runner::run_loop`]) with the
+//! in-loop HPatches-style evaluation of joint training ([`evalhook`]).
 //!
 //! The networks are those of `ssp-features` (`net::build`); shared-encoder parameters are the
 //! variables whose name starts with `enc` (see [`balance::is_shared`]). BatchNorm train/eval
@@ -13,8 +14,8 @@
 //!
 //! Status: every stage runs end to end (`ssp train shapes-preview | magicpoint | export-labels |
 //! joint`) and is tested at small size; the central-tensioner's divergence test is an
-//! interpretation (see [`balance`]); joint training has no in-loop evaluation hook yet; no
-//! shipped `sp` / `ssp` models yet (only a short MagicPoint run, see docs/RESULTS.md).
+//! interpretation (see [`balance`]); the shipped models are short CPU runs far from the papers'
+//! budgets (see docs/RESULTS.md, "Training", and `models/*/README.md`).
 #![allow(non_snake_case)]
 
 pub mod augment;
@@ -23,6 +24,7 @@ pub mod checkpoint;
 pub mod data;
 pub mod dataset;
 pub mod error;
+pub mod evalhook;
 pub mod export;
 pub mod joint;
 pub mod log;

@@ -11,7 +11,11 @@
 //!   `δ = d_hwᵀ d'_h'w'` the hinge terms are `ℓ⁺ = max(0, m_p − δ)` and `ℓ⁻ = max(0, δ − m_n)`
 //!   (m_p = 1, m_n = 0.2), each normalised by its own count over valid pairs:
 //!   `L_d = λ_d Σ s v ℓ⁺ / Σ s v + Σ (1−s) v ℓ⁻ / Σ (1−s) v`, `v = v¹_hw v²_h'w'`
-//!   (λ_d = 250 as SuperPoint; configurable, see [`DescriptorParams`]).
+//!   (configurable, see [`DescriptorParams`]; default λ_d = 1). SuperPoint's λ_d = 250 belongs to
+//!   its single normalisation over all `(Hc Wc)²` pairs, where only ≈ 1/(Hc Wc) of them are
+//!   positive; with the two terms normalised separately as here, 250 weights the positives 250x
+//!   and collapsed the descriptors in our first CamVid run (positive term → 0, negative term →
+//!   0.8, NN mAP → 0.01), so the recipes use λ_d = 1.
 //! * **Semantic**: pixel-wise cross-entropy with an ignore index (11 = CamVid void) and optional
 //!   class weights `w_c`: `L_s = Σ w_{y} ce / Σ w_{y}` over non-ignored pixels (PyTorch's
 //!   weighted mean); an image with no labelled pixel contributes 0.
@@ -29,6 +33,9 @@ const FAR: f64 = 1e9;
 /// `Ignore_index` that never matches a class id (PyTorch's default).
 const NO_IGNORE: i64 = -100;
 
+/// Default weight of the positive hinge term (see the module doc for why not SuperPoint's 250).
+pub const LAMBDA_D_DEFAULT: f64 = 1.0;
+
 /// Descriptor loss parameters.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -45,11 +52,11 @@ pub struct DescriptorParams {
 
 impl Default for DescriptorParams {
     fn default() -> Self {
-        // SuperPoint §3.4 / Eq. 5: m_p = 1, m_n = 0.2, λ_d = 250; radius = one cell (8 px).
+        // SuperPoint §3.4 / Eq. 5: m_p = 1, m_n = 0.2; radius = one cell (8 px); λ_d see above.
         Self {
             pos_margin: 1.0,
             neg_margin: 0.2,
-            lambda_d: 250.0,
+            lambda_d: LAMBDA_D_DEFAULT,
             radius: 8.0,
         }
     }
@@ -266,7 +273,11 @@ mod tests {
 
     #[test]
     fn descriptor_hinge_terms_and_their_normalisation() {
-        let p = DescriptorParams::default();
+        // SuperPoint's λ_d, to see it multiply the positive term only.
+        let p = DescriptorParams {
+            lambda_d: 250.0,
+            ..DescriptorParams::default()
+        };
         let ones = Tensor::ones([1, 1, 2], (Kind::Float, Device::Cpu));
         let id = Tensor::eye(3, (Kind::Float, Device::Cpu)).unsqueeze(0);
         let d1 = unit(&[[1.0, 0.0], [0.0, 1.0]]);

@@ -1,7 +1,7 @@
 //! MagicPoint: the `sp` encoder + detector head trained on Synthetic Shapes with the detector
 //! loss (SuperPoint §4; the descriptor head is built but gets no gradient and is not trained).
 //!
-//! Loop: for step t, batch = f(seed, t) ([`crate::data::shapes_batch`]); forward in training mode
+//! Loop ([`crate::runner::run_loop`]): for step t, batch = f(seed, t) ([`crate::data::shapes_batch`], prefetched); forward in training mode
 //! (BatchNorm uses batch statistics and updates its running statistics); `L_p`
 //! ([`crate::losses::detector_loss`]); Adam step with the scheduled rate. Every `log_every` steps a
 //! CSV row, every `checkpoint_every` steps an atomic checkpoint, every `eval_every` steps (and at
@@ -9,21 +9,21 @@
 //! arg-max class (a cell predicted as a keypoint position is correct when it equals the label) on
 //! `eval_batches` batches of a separate seed, in evaluation mode.
 
-use std::time::Instant;
+use std::path::{Path, PathBuf};
 
 use ssp_features::weights::Arch;
-use tch::{Kind, Tensor};
+use tch::{Device, Kind, Tensor};
 
 use crate::augment::DUSTBIN;
-use crate::data::{shapes_batch, ShapesParams};
+use crate::data::{shapes_batch, DetectorBatch, ShapesParams};
 use crate::error::Result;
 use crate::log::{plot_log, CsvLog};
 use crate::losses::detector_loss;
 use crate::optim::Adam;
 use crate::recipe::Recipe;
 use crate::runner::{
-    progress, restore_checkpoint, save_checkpoint, setup, Model, RunOptions, RunSummary,
-    CHECKPOINT_FILE, LOG_FILE,
+    maybe_resume, run_loop, save_checkpoint, setup, BatchSource, LoopPlan, Model, RunOptions,
+    RunSummary, StepScalars, Trainer, CHECKPOINT_FILE, LOG_FILE,
 };
 
 /// Salt of the held-out evaluation seed.
@@ -79,6 +79,82 @@ pub fn evaluate(
     ))
 }
 
+/// Synthetic Shapes batches of a run.
+struct ShapesSource<'a> {
+    shapes: &'a ShapesParams,
+    seed: u64,
+    batch: usize,
+    device: Device,
+}
+
+impl BatchSource for ShapesSource<'_> {
+    type Batch = DetectorBatch;
+    fn batch(&self, step: u64) -> Result<DetectorBatch> {
+        shapes_batch(self.shapes, self.seed, step, self.batch, self.device)
+    }
+}
+
+/// The MagicPoint trainer's state.
+struct MagicPoint<'a> {
+    recipe: &'a Recipe,
+    hash: &'a str,
+    model: Model,
+    adam: Adam,
+    out: &'a Path,
+    log_path: PathBuf,
+}
+
+impl Trainer for MagicPoint<'_> {
+    type Batch = DetectorBatch;
+
+    fn train_step(&mut self, batch: DetectorBatch, lr: f64) -> Result<StepScalars> {
+        let o = self.model.net.forward(&batch.images, true, false);
+        let loss = detector_loss(&o.logits, &batch.labels, &batch.valid)?;
+        self.adam.zero_grad();
+        loss.f_backward()?;
+        self.adam.step(lr)?;
+        Ok(StepScalars {
+            loss: loss.double_value(&[]),
+            columns: Vec::new(),
+        })
+    }
+
+    fn eval_width(&self) -> usize {
+        3
+    }
+
+    fn evaluate(&mut self, _step: u64) -> Result<Vec<f64>> {
+        let run = &self.recipe.run;
+        let (l, p, r) = evaluate(
+            &self.model,
+            &self.recipe.shapes,
+            run.seed,
+            run.eval_batches,
+            run.batch_size,
+        )?;
+        Ok(vec![l, p, r])
+    }
+
+    fn checkpoint(&mut self, step: u64) -> Result<()> {
+        let run = &self.recipe.run;
+        save_checkpoint(
+            &self.out.join(CHECKPOINT_FILE),
+            &self.model,
+            &self.adam,
+            &[],
+            step,
+            run.seed,
+            self.hash,
+            serde_json::Value::Null,
+        )?;
+        // Usable weights and plots at every checkpoint, so a partial run ships something.
+        self.model
+            .save_weights(&self.out.join(WEIGHTS_FILE), self.hash, Vec::new())?;
+        plot_log(&self.log_path, self.out, &PLOTTED)?;
+        Ok(())
+    }
+}
+
 /// Trains a MagicPoint per `recipe` (with its hash) into `opts.out`.
 pub fn train(recipe: &Recipe, hash: &str, opts: &RunOptions) -> Result<RunSummary> {
     let run = &recipe.run;
@@ -92,93 +168,38 @@ pub fn train(recipe: &Recipe, hash: &str, opts: &RunOptions) -> Result<RunSummar
     let model = Model::new(Arch::Sp, 0, device);
     let mut adam = Adam::new(model.trainable());
     let ckpt = opts.out.join(CHECKPOINT_FILE);
-    let mut start = 0;
-    if opts.resume && ckpt.exists() {
-        let st = restore_checkpoint(&ckpt, &model, &mut adam, &[])?;
-        if st.recipe_hash != hash {
-            tracing::warn!(
-                "{}: checkpoint was made with recipe {} (now {hash})",
-                ckpt.display(),
-                st.recipe_hash
-            );
-        }
-        start = st.step;
-        tracing::info!("resumed {} at step {start}", ckpt.display());
-    }
-    let mut log = CsvLog::open(
-        &opts.out.join(LOG_FILE),
-        &COLUMNS,
-        opts.resume.then_some(start),
-    )?;
-    let pb = progress(total, start, opts.quiet);
-    let t0 = Instant::now();
-    let mut last = f64::NAN;
-    let mut step = start;
-    while step < total {
-        let lr = recipe.optim.lr(step, total);
-        let batch = shapes_batch(&recipe.shapes, run.seed, step, run.batch_size, device)?;
-        let o = model.net.forward(&batch.images, true, false);
-        let loss = detector_loss(&o.logits, &batch.labels, &batch.valid)?;
-        adam.zero_grad();
-        loss.f_backward()?;
-        adam.step(lr)?;
-        last = loss.double_value(&[]);
-        step += 1;
-        pb.set_position(step);
-        pb.set_message(format!("loss {last:.4}"));
-        let do_eval = step == total || (run.eval_every > 0 && step % run.eval_every == 0);
-        let (el, ep, er) = if do_eval {
-            evaluate(
-                &model,
-                &recipe.shapes,
-                run.seed,
-                run.eval_batches,
-                run.batch_size,
-            )?
-        } else {
-            (f64::NAN, f64::NAN, f64::NAN)
-        };
-        if step % run.log_every == 0 || do_eval {
-            log.row(&[
-                step as f64,
-                lr,
-                last,
-                el,
-                ep,
-                er,
-                t0.elapsed().as_secs_f64(),
-            ])?;
-        }
-        if step % run.checkpoint_every == 0 || step == total {
-            save_checkpoint(
-                &ckpt,
-                &model,
-                &adam,
-                &[],
-                step,
-                run.seed,
-                hash,
-                serde_json::Value::Null,
-            )?;
-            // Usable weights and plots at every checkpoint, so a partial run ships something.
-            model.save_weights(&opts.out.join(WEIGHTS_FILE), hash, Vec::new())?;
-            plot_log(log.path(), &opts.out, &PLOTTED)?;
-        }
-    }
-    pb.finish();
-    let secs = t0.elapsed().as_secs_f64();
+    let start =
+        maybe_resume(opts.resume, &ckpt, hash, &model, &mut adam, &[])?.map_or(0, |s| s.step);
+    let log_path = opts.out.join(LOG_FILE);
+    let mut log = CsvLog::open(&log_path, &COLUMNS, opts.resume.then_some(start))?;
+    let source = ShapesSource {
+        shapes: &recipe.shapes,
+        seed: run.seed,
+        batch: run.batch_size,
+        device,
+    };
+    let mut mp = MagicPoint {
+        recipe,
+        hash,
+        model,
+        adam,
+        out: &opts.out,
+        log_path,
+    };
+    let plan = LoopPlan {
+        start,
+        total,
+        log_every: run.log_every,
+        eval_every: run.eval_every,
+        checkpoint_every: run.checkpoint_every,
+        schedule: &recipe.optim,
+        quiet: opts.quiet,
+    };
+    let stats = run_loop(&plan, &source, &mut mp, &mut log)?;
     let weights = opts.out.join(WEIGHTS_FILE);
-    model.save_weights(&weights, hash, Vec::new())?;
-    plot_log(log.path(), &opts.out, &PLOTTED)?;
-    Ok(RunSummary {
-        step,
-        start_step: start,
-        last_loss: last,
-        steps_per_second: if secs > 0.0 {
-            (step - start) as f64 / secs
-        } else {
-            0.0
-        },
-        weights: Some(weights),
-    })
+    if stats.step == start {
+        // Nothing to do (already at `total`): still write the weights of the checkpoint.
+        mp.model.save_weights(&weights, hash, Vec::new())?;
+    }
+    Ok(RunSummary::from_loop(&stats, start, Some(weights)))
 }

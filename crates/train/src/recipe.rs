@@ -121,6 +121,21 @@ pub struct JointParams {
     /// Descriptor loss.
     #[serde(default)]
     pub descriptor: DescriptorParams,
+    /// Folder of photos for the in-loop held-out evaluation ([`crate::evalhook`], every
+    /// `run.eval_every` steps); none: no in-loop evaluation.
+    #[serde(default)]
+    pub eval_images: Option<PathBuf>,
+    /// Pairs of the held-out evaluation set.
+    #[serde(default = "default_eval_pairs")]
+    pub eval_pairs: usize,
+    /// Train on every `image_stride`-th image of the sorted listing only (1: all).
+    #[serde(default = "default_stride")]
+    pub image_stride: usize,
+}
+
+/// Held-out pairs of the in-loop evaluation (one per photo of `photos/skimage`).
+fn default_eval_pairs() -> usize {
+    16
 }
 
 /// Label export settings.
@@ -157,6 +172,13 @@ pub struct ExportParams {
     /// Homographies.
     #[serde(default)]
     pub homography: HomographyParams,
+    /// Label every `stride`-th image of the sorted listing only (1: all).
+    #[serde(default = "default_stride")]
+    pub stride: usize,
+}
+
+fn default_stride() -> usize {
+    1
 }
 
 fn one() -> f64 {

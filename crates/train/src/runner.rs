@@ -1,7 +1,19 @@
 //! Shared machinery of the training loops: device and threads, the network (from
-//! `ssp-features`), trainable parameters, checkpoint save/restore, final weights, progress bar.
+//! `ssp-features`), trainable parameters, checkpoint save/restore, final weights, progress bar,
+//! and the step loop itself ([`run_loop`]).
+//!
+//! The loop, for `t = start .. total`: batch `t` (a pure function of `(seed, t)`, built by a
+//! [`BatchSource`] on a prefetch thread one step ahead, so that data generation overlaps the
+//! network's forward/backward), `lr = schedule(t, total)`, one optimisation step
+//! ([`Trainer::train_step`]); then, with `t' = t + 1`: the held-out evaluation when
+//! `eval_every | t'` or `t' = total`, a CSV row `step, lr, loss, <train columns>, <eval
+//! columns>, seconds` when `log_every | t'` or the evaluation ran, and an atomic checkpoint when
+//! `checkpoint_every | t'` or `t' = total`. Because batch `t` depends only on `(seed, t)`, the
+//! prefetching changes no number: a resumed or prefetched run draws the same batches.
 
 use std::path::{Path, PathBuf};
+use std::sync::mpsc;
+use std::time::Instant;
 
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use ssp_features::net::{self, SuperPointNet};
@@ -11,7 +23,8 @@ use tch::{nn, Device, Tensor};
 
 use crate::checkpoint::{self, CheckpointState, CHECKPOINT_FORMAT};
 use crate::error::{io_err, Result, TrainError};
-use crate::optim::Adam;
+use crate::log::CsvLog;
+use crate::optim::{Adam, Schedule};
 
 /// File name of the run checkpoint inside the output folder.
 pub const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
@@ -46,8 +59,53 @@ pub struct RunSummary {
     pub last_loss: f64,
     /// Training steps per second of this invocation.
     pub steps_per_second: f64,
+    /// Seconds this invocation waited for batches (data generation not hidden by the prefetch).
+    pub data_wait_seconds: f64,
+    /// Seconds in optimisation steps (forward, backward, optimiser).
+    pub step_seconds: f64,
     /// The weights written.
     pub weights: Option<PathBuf>,
+}
+
+impl RunSummary {
+    /// Summary of a loop that started at `start_step`.
+    pub fn from_loop(stats: &LoopStats, start_step: u64, weights: Option<PathBuf>) -> Self {
+        Self {
+            step: stats.step,
+            start_step,
+            last_loss: stats.last_loss,
+            steps_per_second: stats.steps_per_second(start_step),
+            data_wait_seconds: stats.data_wait_seconds,
+            step_seconds: stats.step_seconds,
+            weights,
+        }
+    }
+}
+
+/// Restores `path` into the model, Adam and `extra` when `resume` and the file exists (a
+/// warning when it was made with another recipe); returns the checkpoint state, `None` for a
+/// fresh start.
+pub fn maybe_resume(
+    resume: bool,
+    path: &Path,
+    hash: &str,
+    model: &Model,
+    adam: &mut Adam,
+    extra: &[(String, Tensor)],
+) -> Result<Option<CheckpointState>> {
+    if !(resume && path.exists()) {
+        return Ok(None);
+    }
+    let st = restore_checkpoint(path, model, adam, extra)?;
+    if st.recipe_hash != hash {
+        tracing::warn!(
+            "{}: checkpoint was made with recipe {} (now {hash})",
+            path.display(),
+            st.recipe_hash
+        );
+    }
+    tracing::info!("resumed {} at step {}", path.display(), st.step);
+    Ok(Some(st))
 }
 
 /// Resolves the device and sets the thread count.
@@ -240,4 +298,175 @@ pub fn progress(total: u64, start: u64, quiet: bool) -> ProgressBar {
     pb.set_position(start);
     pb.reset_eta();
     pb
+}
+
+/// Builds the batch of a step (on the prefetch thread).
+pub trait BatchSource: Sync {
+    /// One training batch.
+    type Batch: Send;
+    /// Batch of step `step` (deterministic in `(seed, step)`).
+    fn batch(&self, step: u64) -> Result<Self::Batch>;
+}
+
+/// Scalars of one optimisation step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepScalars {
+    /// Total (balanced) training loss.
+    pub loss: f64,
+    /// The stage's further log columns, in order.
+    pub columns: Vec<f64>,
+}
+
+/// One training stage driven by [`run_loop`].
+pub trait Trainer {
+    /// The batch type of its [`BatchSource`].
+    type Batch;
+    /// One optimisation step on `batch` at learning rate `lr`.
+    fn train_step(&mut self, batch: Self::Batch, lr: f64) -> Result<StepScalars>;
+    /// Number of evaluation columns of the log.
+    fn eval_width(&self) -> usize;
+    /// Held-out evaluation after step `step` (`eval_width` values).
+    fn evaluate(&mut self, step: u64) -> Result<Vec<f64>>;
+    /// Atomic checkpoint (and weights, plots) after step `step`.
+    fn checkpoint(&mut self, step: u64) -> Result<()>;
+}
+
+/// Schedule of a [`run_loop`].
+#[derive(Debug, Clone, Copy)]
+pub struct LoopPlan<'a> {
+    /// First step (0 or the checkpoint's).
+    pub start: u64,
+    /// Total steps.
+    pub total: u64,
+    /// CSV row every N steps.
+    pub log_every: u64,
+    /// Evaluation every N steps (0: only at the end).
+    pub eval_every: u64,
+    /// Checkpoint every K steps.
+    pub checkpoint_every: u64,
+    /// Learning-rate schedule.
+    pub schedule: &'a Schedule,
+    /// No progress bar.
+    pub quiet: bool,
+}
+
+/// What a [`run_loop`] measured.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LoopStats {
+    /// Step reached.
+    pub step: u64,
+    /// Last training loss.
+    pub last_loss: f64,
+    /// Wall time of the loop.
+    pub seconds: f64,
+    /// Wall time the trainer waited for batches (data generation not hidden by the prefetch).
+    pub data_wait_seconds: f64,
+    /// Wall time of the optimisation steps.
+    pub step_seconds: f64,
+    /// Wall time of the evaluations.
+    pub eval_seconds: f64,
+}
+
+impl LoopStats {
+    /// Training steps per second of the loop.
+    pub fn steps_per_second(&self, start: u64) -> f64 {
+        if self.seconds > 0.0 {
+            (self.step - start) as f64 / self.seconds
+        } else {
+            0.0
+        }
+    }
+}
+
+/// Every multiple of `every` (0: never).
+fn due(step: u64, every: u64) -> bool {
+    every > 0 && step.is_multiple_of(every)
+}
+
+/// Runs the step loop of `plan` (see the module doc), logging into `log`.
+pub fn run_loop<S, T>(
+    plan: &LoopPlan<'_>,
+    source: &S,
+    trainer: &mut T,
+    log: &mut CsvLog,
+) -> Result<LoopStats>
+where
+    S: BatchSource,
+    T: Trainer<Batch = S::Batch>,
+{
+    let pb = progress(plan.total, plan.start, plan.quiet);
+    let t0 = Instant::now();
+    let mut stats = LoopStats {
+        step: plan.start,
+        last_loss: f64::NAN,
+        seconds: 0.0,
+        data_wait_seconds: 0.0,
+        step_seconds: 0.0,
+        eval_seconds: 0.0,
+    };
+    let (start, total) = (plan.start, plan.total);
+    std::thread::scope(|scope| -> Result<()> {
+        // Capacity 1: at most one batch waits while the trainer works on the current one.
+        let (tx, rx) = mpsc::sync_channel::<Result<S::Batch>>(1);
+        scope.spawn(move || {
+            for t in start..total {
+                let b = source.batch(t);
+                let failed = b.is_err();
+                if tx.send(b).is_err() || failed {
+                    break;
+                }
+            }
+        });
+        for t in start..total {
+            let w = Instant::now();
+            let batch = rx.recv().map_err(|_| TrainError::InvalidConfig {
+                name: "prefetch",
+                value: format!("step {t}"),
+                reason: "the batch thread stopped".into(),
+            })??;
+            stats.data_wait_seconds += w.elapsed().as_secs_f64();
+            let lr = plan.schedule.lr(t, total);
+            let s0 = Instant::now();
+            let sc = trainer.train_step(batch, lr)?;
+            stats.step_seconds += s0.elapsed().as_secs_f64();
+            let step = t + 1;
+            stats.step = step;
+            stats.last_loss = sc.loss;
+            pb.set_position(step);
+            pb.set_message(format!("loss {:.4}", sc.loss));
+            let do_eval = step == total || due(step, plan.eval_every);
+            let ev = if do_eval {
+                let e0 = Instant::now();
+                let v = trainer.evaluate(step)?;
+                stats.eval_seconds += e0.elapsed().as_secs_f64();
+                v
+            } else {
+                vec![f64::NAN; trainer.eval_width()]
+            };
+            if due(step, plan.log_every) || do_eval {
+                let mut row = vec![step as f64, lr, sc.loss];
+                row.extend_from_slice(&sc.columns);
+                row.extend_from_slice(&ev);
+                row.push(t0.elapsed().as_secs_f64());
+                log.row(&row)?;
+            }
+            if due(step, plan.checkpoint_every) || step == total {
+                trainer.checkpoint(step)?;
+            }
+        }
+        // Dropping the receiver ends the prefetch thread at its next send.
+        drop(rx);
+        Ok(())
+    })?;
+    pb.finish();
+    stats.seconds = t0.elapsed().as_secs_f64();
+    tracing::info!(
+        "{} steps in {:.1} s: {:.1} s waiting for data, {:.1} s in steps, {:.1} s evaluating",
+        stats.step - start,
+        stats.seconds,
+        stats.data_wait_seconds,
+        stats.step_seconds,
+        stats.eval_seconds
+    );
+    Ok(stats)
 }

@@ -248,11 +248,18 @@ pub fn invert(h: &Mat3) -> Result<Mat3> {
         .ok_or_else(|| TrainError::Geometry("singular homography".into()))
 }
 
-/// Bilinear sample of a row-major `w x h` image at `(x, y)`; `None` outside `[0, w−1]×[0, h−1]`.
+/// Tolerance (px) of the image bounds in [`bilinear`]: a warp that is the identity up to
+/// rounding (e.g. `x · (1 + 1e-16)` on the last column) must not invalidate the border pixels.
+const EDGE_EPS_PX: f64 = 1e-6;
+
+/// Bilinear sample of a row-major `w x h` image at `(x, y)`; `None` outside `[0, w−1]×[0, h−1]`
+/// (widened by [`EDGE_EPS_PX`], then clamped).
 pub fn bilinear(img: &[f32], w: usize, h: usize, x: f64, y: f64) -> Option<f32> {
-    if !(x >= 0.0 && y >= 0.0 && x <= (w - 1) as f64 && y <= (h - 1) as f64) {
+    let (xm, ym) = ((w - 1) as f64, (h - 1) as f64);
+    if !(x >= -EDGE_EPS_PX && y >= -EDGE_EPS_PX && x <= xm + EDGE_EPS_PX && y <= ym + EDGE_EPS_PX) {
         return None;
     }
+    let (x, y) = (x.clamp(0.0, xm), y.clamp(0.0, ym));
     let x0 = (x.floor() as usize).min(w - 1);
     let y0 = (y.floor() as usize).min(h - 1);
     let x1 = (x0 + 1).min(w - 1);
@@ -339,6 +346,16 @@ mod tests {
         };
         let h = sample_homography(&mut stream_rng(0, 0), &p, 160, 120).unwrap();
         assert!((h / h[(2, 2)] - Mat3::identity()).abs().max() < 1e-9);
+        // Warping by it keeps every pixel, the last row and column included.
+        let img: Vec<f32> = (0..160 * 120).map(|i| (i % 97) as f32).collect();
+        let (out, valid) = warp_image(&img, 160, 120, &h);
+        assert!(valid.iter().all(|&m| m == 1));
+        let err = out
+            .iter()
+            .zip(&img)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f32::max);
+        assert!(err < 1e-3, "{err}");
     }
 
     #[test]

@@ -121,6 +121,73 @@ fn joint_ssp_runs_with_each_balancing_and_resumes() {
 }
 
 #[test]
+fn held_out_evaluation_is_perfect_on_identical_pairs_and_logged_by_joint_training() {
+    tch::manual_seed(0);
+    tch::set_num_threads(1);
+    let dir = tempfile::tempdir().unwrap();
+    let (img, kp, sem) = write_pair_dataset(dir.path());
+    // Identity warps: image 2 = image 1, so the same keypoints and descriptors come out of both
+    // images; every metric must then be exactly 1 (an untrained net still fires: its softmax is
+    // near 1/65 ≈ 0.0154 everywhere, above the 0.015 threshold).
+    let identity = ssp_train::warp::HomographyParams {
+        perspective: false,
+        scaling: false,
+        rotation: false,
+        translation: false,
+        patch_ratio: 1.0,
+        ..Default::default()
+    };
+    let held = ssp_train::evalhook::HeldOut::build(&img, 64, 48, 3, &identity, 0).unwrap();
+    assert_eq!(held.len(), 3);
+    let model = Model::new(Arch::Sp, 0, Device::Cpu);
+    let m = held.evaluate(&model, 0).unwrap();
+    assert!(m.keypoints >= 4.0, "{m:?}");
+    assert_eq!(
+        (m.repeatability, m.homography_3, m.nn_map),
+        (1.0, 1.0, 1.0),
+        "{m:?}"
+    );
+    // Real warps: the figures are fractions, and a random net is far from perfect.
+    let warped =
+        ssp_train::evalhook::HeldOut::build(&img, 64, 48, 3, &Default::default(), 0).unwrap();
+    let r = warped.evaluate(&model, 0).unwrap();
+    for v in [r.repeatability, r.homography_3, r.nn_map] {
+        assert!((0.0..=1.0).contains(&v), "{r:?}");
+    }
+    // Joint training logs the four evaluation columns at the evaluation steps only.
+    let text = format!(
+        "stage = \"joint\"\n[run]\nseed = 1\nsteps = 4\nbatch_size = 2\ncheckpoint_every = 2\nlog_every = 1\n\
+         eval_every = 2\nthreads = 1\n[joint]\narch = \"sp\"\nbalance = \"uniform\"\nimages = {:?}\nkeypoints = {:?}\n\
+         height = 48\nwidth = 64\neval_images = {:?}\neval_pairs = 2\n[joint.descriptor]\nlambda_d = 1.0\n",
+        img, kp, img
+    );
+    let _ = sem;
+    let recipe = ssp_train::recipe::Recipe::parse(&text, Path::new("t.toml")).unwrap();
+    let out = dir.path().join("eval-run");
+    let opts = ssp_train::runner::RunOptions {
+        out: out.clone(),
+        quiet: true,
+        ..Default::default()
+    };
+    ssp_train::joint::train(&recipe, "h", &opts).unwrap();
+    let (cols, rows) = ssp_train::log::read_csv(&out.join("log.csv")).unwrap();
+    let c = cols.iter().position(|n| n == "eval_rep").unwrap();
+    assert_eq!(
+        cols[c..c + 4],
+        ["eval_rep", "eval_h3", "eval_mAP", "eval_kps"]
+    );
+    assert_eq!(rows.len(), 4);
+    assert!(
+        rows[0][c].is_nan() && rows[2][c].is_nan(),
+        "evaluation at steps 2 and 4 only"
+    );
+    for r in [&rows[1], &rows[3]] {
+        assert!((0.0..=1.0).contains(&r[c]) && r[c + 3] > 0.0, "{r:?}");
+    }
+    assert!(out.join("eval_h3.png").exists() && out.join("w_desc.png").exists());
+}
+
+#[test]
 fn sigkill_during_checkpoint_loses_at_most_k_steps_and_never_corrupts() {
     let exe = env!("CARGO_BIN_EXE_ssp-train-probe");
     let dir = tempfile::tempdir().unwrap();

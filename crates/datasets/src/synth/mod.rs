@@ -39,9 +39,9 @@
 //! Ground truth (poses, semantic, depth) always describes the true pose of the frame.
 //!
 //! Limitations (left for later): no cast shadows, no moving objects, a single ground plane
-//! (KITTI paths with hills are fitted by one plane; the residual is in `world.json`), and the
-//! speed: ≈ 0.3 CPU s per stereo frame at 1241x376, i.e. 6-7 stereo frames/s on two idle cores
-//! instead of the 10 asked for (see [`render`] and docs/RESULTS.md). The ORB acceptance test
+//! (KITTI paths with hills are fitted by one plane; the residual is in `world.json`). Speed:
+//! [`bench`] (`ssp synth --bench`) times rendering alone, PNG encoding alone and the full run;
+//! figures, CPU s per frame and the machine load are in docs/RESULTS.md. The ORB acceptance test
 //! (≥ 500 keypoints, matches consistent with the ground-truth essential matrix) is
 //! `crates/cli/tests/synth_features.rs`.
 
@@ -56,6 +56,7 @@ mod tests;
 pub use path::{Preset, CAMERA_HEIGHT_M};
 pub use world::{Class, CLASS_COLOURS};
 
+use crate::kitti::PARTIAL_SUFFIX;
 use crate::{DatasetError, Result};
 use image::codecs::png::{CompressionType, FilterType, PngEncoder};
 use image::ImageEncoder;
@@ -94,8 +95,11 @@ const MAX_IMAGE_SIDE: u32 = 8192;
 const EXPOSURE_REVERSION: f64 = 0.95;
 /// Largest log-gain of the exposure walk.
 const MAX_LOG_GAIN: f64 = 0.5;
-/// Suffix of the folder a run renders into.
-pub const PARTIAL_SUFFIX: &str = ".partial";
+/// Linux clock ticks per second of `/proc/self/stat` times (`USER_HZ`, fixed at 100 on
+/// every Linux architecture we build for).
+const CLOCK_TICKS_PER_S: f64 = 100.0;
+/// PNG row filter (see [`encode_png`]).
+const PNG_FILTER: FilterType = FilterType::Adaptive;
 /// Version tag in world.json.
 pub const WORLD_FORMAT: &str = "ssp-synth world v1";
 
@@ -261,8 +265,10 @@ pub struct SynthSummary {
     pub height: u32,
     /// Number of object primitives in the world.
     pub primitives: usize,
-    /// Wall time of the rendering and writing (seconds).
+    /// Wall time of the rendering and writing (seconds; setup excluded).
     pub seconds: f64,
+    /// CPU seconds of the process over the same interval (all threads), if measurable.
+    pub cpu_seconds: Option<f64>,
 }
 
 /// What the images of one frame show.
@@ -327,7 +333,29 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> DatasetError + '_ {
     move |e| DatasetError::io(path, e)
 }
 
-/// Writes a grey 8- or 16-bit PNG.
+/// PNG bytes of a grey 8/16-bit or RGB image (`path` only names the image in errors).
+///
+/// Adaptive per-row filters with fdeflate's fast compression: encoding the four images of a
+/// stereo frame takes 3-7 ms on one core (`ssp synth --bench`, docs/RESULTS.md), a few per cent
+/// of the rendering, so no cheaper filter is needed. Deterministic: same pixels, same bytes.
+fn encode_png(
+    path: &Path,
+    w: u32,
+    h: u32,
+    data: &[u8],
+    colour: image::ExtendedColorType,
+) -> Result<Vec<u8>> {
+    let mut buf = Vec::with_capacity(data.len() / 2);
+    PngEncoder::new_with_quality(&mut buf, CompressionType::Fast, PNG_FILTER)
+        .write_image(data, w, h, colour)
+        .map_err(|e| DatasetError::Image {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+    Ok(buf)
+}
+
+/// Writes a grey 8- or 16-bit or an RGB PNG.
 fn write_png(
     path: &Path,
     w: u32,
@@ -335,13 +363,7 @@ fn write_png(
     data: &[u8],
     colour: image::ExtendedColorType,
 ) -> Result<()> {
-    let mut buf = Vec::with_capacity(data.len() / 2);
-    PngEncoder::new_with_quality(&mut buf, CompressionType::Fast, FilterType::Adaptive)
-        .write_image(data, w, h, colour)
-        .map_err(|e| DatasetError::Image {
-            path: path.to_path_buf(),
-            message: e.to_string(),
-        })?;
+    let buf = encode_png(path, w, h, data, colour)?;
     std::fs::write(path, buf).map_err(io_err(path))
 }
 
@@ -355,10 +377,9 @@ pub fn write_grey_png(path: &Path, w: u32, h: u32, grey: &[u8]) -> Result<()> {
     write_png(path, w, h, grey, image::ExtendedColorType::L8)
 }
 
-fn write_depth_png(path: &Path, w: u32, h: u32, depth: &[u16]) -> Result<()> {
-    // The encoder wants native-endian bytes for 16-bit samples.
-    let bytes: Vec<u8> = depth.iter().flat_map(|v| v.to_ne_bytes()).collect();
-    write_png(path, w, h, &bytes, image::ExtendedColorType::L16)
+/// The encoder wants native-endian bytes for 16-bit samples.
+fn depth_bytes(depth: &[u16]) -> Vec<u8> {
+    depth.iter().flat_map(|v| v.to_ne_bytes()).collect()
 }
 
 /// Checks the output root and returns (sequence dir, partial dir, poses file).
@@ -404,12 +425,41 @@ fn prepare_output(root: &Path, seq: u32) -> Result<(PathBuf, PathBuf, PathBuf)> 
     Ok((seq_dir, partial, poses))
 }
 
-/// Generates a sequence. `progress(done, total)` is called after each frame and may return
-/// `false` to interrupt (the partial output is then left unfinished, never complete).
-pub fn generate(
-    opt: &SynthOptions,
-    progress: &(dyn Fn(usize, usize) -> bool + Sync),
-) -> Result<SynthSummary> {
+/// A validated sequence plan: camera path, fault spec, exposure gains and rig (no output, no
+/// world yet).
+struct Plan {
+    /// Left-camera poses `T_c0_ck` of every path frame (rounded as written).
+    poses_w_c: Vec<Se3>,
+    /// Where the path came from (for world.json).
+    source_name: PathBuf,
+    /// Source pose index of every path frame.
+    source_indices: Vec<usize>,
+    /// Path frames that are written (dropped ones removed).
+    written: Vec<usize>,
+    /// What the images of every path frame show.
+    spec: Vec<ImageSpec>,
+    /// Exposure gain of every path frame.
+    gains: Vec<f32>,
+    /// The stereo rig.
+    rig: StereoRig,
+}
+
+/// The world of a sequence and its textures.
+struct Scene {
+    tex: TextureSet,
+    world: world::World,
+}
+
+/// The images of one written frame.
+struct FrameImages {
+    left: Vec<u8>,
+    right: Vec<u8>,
+    /// Ground truth (semantic, depth) of the true pose.
+    gt: render::View,
+}
+
+/// Checks the options and builds the camera path, faults, exposure walk and rig.
+fn plan(opt: &SynthOptions) -> Result<Plan> {
     let here = Path::new("synth options");
     if opt.seq > 99 {
         return Err(DatasetError::invalid(
@@ -511,26 +561,6 @@ pub fn generate(
         spec
     };
     let rig = stereo_rig(scale, opt.width, opt.height)?;
-    let cam = rig.left;
-
-    // Output folders (checked before the expensive part).
-    let (seq_dir, partial, poses_file) = prepare_output(&opt.out_root, opt.seq)?;
-
-    // World.
-    let tex = match &opt.textures {
-        TextureSource::Photos(dir) => TextureSet::from_photos(dir, opt.seed)?,
-        TextureSource::Procedural => TextureSet::procedural(opt.seed),
-    };
-    let world = build_world(&poses_w_c, opt.seed, &tex)?;
-    let tracer = Tracer {
-        world: &world,
-        tex: &tex,
-    };
-    let T_g_w = world.T_g_w;
-    let T_cl_cr = Se3::new(
-        ssp_geometry::Mat3::identity(),
-        Vec3::new(rig.baseline, 0.0, 0.0),
-    );
 
     // Exposure gains: a mean-reverting random walk of the log gain.
     let mut rng = ChaCha8Rng::seed_from_u64(opt.seed ^ 0xE4905E);
@@ -543,106 +573,195 @@ pub fn generate(
             log_gain.exp() as f32
         })
         .collect();
+    Ok(Plan {
+        poses_w_c,
+        source_name,
+        source_indices,
+        written,
+        spec,
+        gains,
+        rig,
+    })
+}
 
-    for sub in ["image_0", "image_1", "semantic_0", "depth_0"] {
+/// Loads the textures and builds the world along the plan's path.
+fn build_scene(opt: &SynthOptions, plan: &Plan) -> Result<Scene> {
+    let tex = match &opt.textures {
+        TextureSource::Photos(dir) => TextureSet::from_photos(dir, opt.seed)?,
+        TextureSource::Procedural => TextureSet::procedural(opt.seed),
+    };
+    let world = build_world(&plan.poses_w_c, opt.seed, &tex)?;
+    Ok(Scene { tex, world })
+}
+
+/// Poses in G of the motion-blur samples of path frame `k` (left or right camera); the centre
+/// sample is the frame's pose.
+fn blur_poses(opt: &SynthOptions, plan: &Plan, scene: &Scene, k: usize, right: bool) -> Vec<Se3> {
+    let poses_w_c = &plan.poses_w_c;
+    let n = poses_w_c.len();
+    let T_cl_cr = Se3::new(
+        ssp_geometry::Mat3::identity(),
+        Vec3::new(plan.rig.baseline, 0.0, 0.0),
+    );
+    let m = opt.motion_blur;
+    let mid = m / 2;
+    (0..m)
+        .map(|i| {
+            let s = if m == 1 {
+                0.0
+            } else {
+                (i as f64 - mid as f64) / (m - 1) as f64 * opt.shutter
+            };
+            let T = if s > 0.0 && k + 1 < n {
+                render::interpolate(&poses_w_c[k], &poses_w_c[k + 1], s)
+            } else if s < 0.0 && k > 0 {
+                render::interpolate(&poses_w_c[k], &poses_w_c[k - 1], -s)
+            } else {
+                poses_w_c[k]
+            };
+            let T = if right { T.compose(&T_cl_cr) } else { T };
+            scene.world.T_g_w.compose(&T)
+        })
+        .collect()
+}
+
+/// Renders path frame `k`: images per the fault spec, ground truth of the true pose.
+fn render_frame(opt: &SynthOptions, plan: &Plan, scene: &Scene, k: usize) -> FrameImages {
+    let tracer = Tracer {
+        world: &scene.world,
+        tex: &scene.tex,
+    };
+    let cam = &plan.rig.left;
+    let view_opts = |cam_id: u64, k_img: usize, gt: bool| ViewOptions {
+        noise_sigma: opt.noise_sigma,
+        gain: plan.gains[k_img],
+        noise_seed: render_noise_seed(opt.seed, k_img, cam_id),
+        ground_truth: gt,
+        aa_edges: opt.aa_edges,
+    };
+    let view = |k_img: usize, right: bool, gt: bool| {
+        let poses = blur_poses(opt, plan, scene, k_img, right);
+        render_view(&tracer, cam, &poses, &view_opts(right as u64, k_img, gt))
+    };
+    match plan.spec[k] {
+        ImageSpec::Render(k_img) => {
+            let ((l, r), gt) = rayon::join(
+                || {
+                    rayon::join(
+                        || view(k_img, false, k_img == k),
+                        || view(k_img, true, false),
+                    )
+                },
+                || (k_img != k).then(|| view(k, false, true)),
+            );
+            let gt = gt.unwrap_or_else(|| l.clone());
+            FrameImages {
+                left: l.grey,
+                right: r.grey,
+                gt,
+            }
+        }
+        ImageSpec::Black => {
+            let black = vec![0u8; cam.width as usize * cam.height as usize];
+            FrameImages {
+                left: black.clone(),
+                right: black,
+                gt: view(k, false, true),
+            }
+        }
+    }
+}
+
+/// Sub-folders of the four images of a frame, in [`encode_frame`]'s order.
+const IMAGE_DIRS: [&str; 4] = ["image_0", "image_1", "semantic_0", "depth_0"];
+
+/// PNG bytes of the four images of a frame ([`IMAGE_DIRS`] order); `dir/SUB/file` names them
+/// in errors.
+fn encode_frame(f: &FrameImages, w: u32, h: u32, dir: &Path, file: &str) -> Result<[Vec<u8>; 4]> {
+    let name = |sub: &str| dir.join(sub).join(file);
+    Ok([
+        encode_png(
+            &name("image_0"),
+            w,
+            h,
+            &f.left,
+            image::ExtendedColorType::L8,
+        )?,
+        encode_png(
+            &name("image_1"),
+            w,
+            h,
+            &f.right,
+            image::ExtendedColorType::L8,
+        )?,
+        encode_png(
+            &name("semantic_0"),
+            w,
+            h,
+            &f.gt.semantic,
+            image::ExtendedColorType::L8,
+        )?,
+        encode_png(
+            &name("depth_0"),
+            w,
+            h,
+            &depth_bytes(&f.gt.depth_mm),
+            image::ExtendedColorType::L16,
+        )?,
+    ])
+}
+
+/// CPU seconds used so far by this process, all threads (Linux `/proc/self/stat` fields 14-15,
+/// `utime + stime`, in clock ticks of [`CLOCK_TICKS_PER_S`]); `None` where unavailable.
+pub fn process_cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // The command name (field 2) is in parentheses and may hold spaces: count after it.
+    let rest = stat.rsplit_once(')')?.1;
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    // Fields after the name start at field 3 (state), so utime (14) is index 11.
+    let utime: f64 = fields.get(11)?.parse().ok()?;
+    let stime: f64 = fields.get(12)?.parse().ok()?;
+    Some((utime + stime) / CLOCK_TICKS_PER_S)
+}
+
+/// Generates a sequence. `progress(done, total)` is called after each frame and may return
+/// `false` to interrupt (the partial output is then left unfinished, never complete).
+pub fn generate(
+    opt: &SynthOptions,
+    progress: &(dyn Fn(usize, usize) -> bool + Sync),
+) -> Result<SynthSummary> {
+    let plan = plan(opt)?;
+    let (w, h) = (plan.rig.left.width, plan.rig.left.height);
+
+    // Output folders (checked before the expensive part).
+    let (seq_dir, partial, poses_file) = prepare_output(&opt.out_root, opt.seq)?;
+    let scene = build_scene(opt, &plan)?;
+
+    for sub in IMAGE_DIRS {
         let d = partial.join(sub);
         std::fs::create_dir_all(&d).map_err(io_err(&d))?;
     }
     let poses_dir = opt.out_root.join("poses");
     std::fs::create_dir_all(&poses_dir).map_err(io_err(&poses_dir))?;
 
-    // Blur poses of path frame k in G: centre sample is the frame's pose.
-    let blur_poses = |k: usize, right: bool| -> Vec<Se3> {
-        let m = opt.motion_blur;
-        let mid = m / 2;
-        (0..m)
-            .map(|i| {
-                let s = if m == 1 {
-                    0.0
-                } else {
-                    (i as f64 - mid as f64) / (m - 1) as f64 * opt.shutter
-                };
-                let T = if s > 0.0 && k + 1 < n {
-                    render::interpolate(&poses_w_c[k], &poses_w_c[k + 1], s)
-                } else if s < 0.0 && k > 0 {
-                    render::interpolate(&poses_w_c[k], &poses_w_c[k - 1], -s)
-                } else {
-                    poses_w_c[k]
-                };
-                let T = if right { T.compose(&T_cl_cr) } else { T };
-                T_g_w.compose(&T)
-            })
-            .collect()
-    };
-
     let started = std::time::Instant::now();
+    let cpu_started = process_cpu_seconds();
     let done = AtomicUsize::new(0);
     let cancelled = AtomicBool::new(false);
-    let (w, h) = (cam.width, cam.height);
+    let written = &plan.written;
+    // Frames are rendered and encoded in parallel (rayon): one frame's PNG encoding overlaps
+    // the rendering of others.
     let render_frame = |(j, &k): (usize, &usize)| -> Result<()> {
         if cancelled.load(Ordering::Relaxed) {
             return Ok(());
         }
+        let images = render_frame(opt, &plan, &scene, k);
         let name = format!("{j:06}.png");
-        let view_opts = |cam_id: u64, k_img: usize, gt: bool| ViewOptions {
-            noise_sigma: opt.noise_sigma,
-            gain: gains[k_img],
-            noise_seed: render_noise_seed(opt.seed, k_img, cam_id),
-            ground_truth: gt,
-            aa_edges: opt.aa_edges,
-        };
-        // Ground truth of the true pose, images per the fault spec.
-        let (gt_view, left, right) = match spec[k] {
-            ImageSpec::Render(k_img) => {
-                let ((l, r), gt) = rayon::join(
-                    || {
-                        rayon::join(
-                            || {
-                                render_view(
-                                    &tracer,
-                                    &cam,
-                                    &blur_poses(k_img, false),
-                                    &view_opts(0, k_img, k_img == k),
-                                )
-                            },
-                            || {
-                                render_view(
-                                    &tracer,
-                                    &cam,
-                                    &blur_poses(k_img, true),
-                                    &view_opts(1, k_img, false),
-                                )
-                            },
-                        )
-                    },
-                    || {
-                        (k_img != k).then(|| {
-                            render_view(
-                                &tracer,
-                                &cam,
-                                &blur_poses(k, false),
-                                &view_opts(0, k, true),
-                            )
-                        })
-                    },
-                );
-                let gt = gt.unwrap_or_else(|| l.clone());
-                (gt, l.grey, r.grey)
-            }
-            ImageSpec::Black => {
-                let gt = render_view(&tracer, &cam, &blur_poses(k, false), &view_opts(0, k, true));
-                let black = vec![0u8; (w * h) as usize];
-                (gt, black.clone(), black)
-            }
-        };
-        let p = partial.join("image_0").join(&name);
-        write_grey_png(&p, w, h, &left)?;
-        let p = partial.join("image_1").join(&name);
-        write_grey_png(&p, w, h, &right)?;
-        let p = partial.join("semantic_0").join(&name);
-        write_grey_png(&p, w, h, &gt_view.semantic)?;
-        let p = partial.join("depth_0").join(&name);
-        write_depth_png(&p, w, h, &gt_view.depth_mm)?;
+        let pngs = encode_frame(&images, w, h, &partial, &name)?;
+        for (sub, bytes) in IMAGE_DIRS.iter().zip(pngs) {
+            let p = partial.join(sub).join(&name);
+            std::fs::write(&p, bytes).map_err(io_err(&p))?;
+        }
         let d = done.fetch_add(1, Ordering::Relaxed) + 1;
         if !progress(d, written.len()) {
             cancelled.store(true, Ordering::Relaxed);
@@ -659,7 +778,7 @@ pub fn generate(
 
     // Text files.
     let calib = partial.join("calib.txt");
-    std::fs::write(&calib, calib_text(&rig)).map_err(io_err(&calib))?;
+    std::fs::write(&calib, calib_text(&plan.rig)).map_err(io_err(&calib))?;
     let times: String = written
         .iter()
         .map(|&k| format!("{}\n", path::format_e(k as f64 / FRAME_RATE_HZ, 6)))
@@ -668,20 +787,20 @@ pub fn generate(
     std::fs::write(&times_file, times).map_err(io_err(&times_file))?;
     let poses_text: String = written
         .iter()
-        .map(|&k| format!("{}\n", path::format_pose_line(&poses_w_c[k])))
+        .map(|&k| format!("{}\n", path::format_pose_line(&plan.poses_w_c[k])))
         .collect();
     let poses_tmp = poses_dir.join(format!("{:02}.txt{PARTIAL_SUFFIX}", opt.seq));
     std::fs::write(&poses_tmp, poses_text).map_err(io_err(&poses_tmp))?;
 
     let world_json = world_json(
         opt,
-        &source_name,
-        &source_indices,
-        &written,
-        &gains,
-        &rig,
-        &world,
-        &tex,
+        &plan.source_name,
+        &plan.source_indices,
+        written,
+        &plan.gains,
+        &plan.rig,
+        &scene.world,
+        &scene.tex,
     );
     let world_file = partial.join("world.json");
     let text = serde_json::to_string_pretty(&world_json).map_err(|e| {
@@ -691,14 +810,134 @@ pub fn generate(
     // Commit: poses first, then the folder (see the module doc).
     std::fs::rename(&poses_tmp, &poses_file).map_err(io_err(&poses_file))?;
     std::fs::rename(&partial, &seq_dir).map_err(io_err(&seq_dir))?;
+    let seconds = started.elapsed().as_secs_f64();
+    let cpu_seconds = cpu_started.and_then(|c0| Some(process_cpu_seconds()? - c0));
     Ok(SynthSummary {
         sequence_dir: seq_dir,
         poses_file,
         frames_written: written.len(),
         width: w,
         height: h,
-        primitives: world.prims.len(),
-        seconds: started.elapsed().as_secs_f64(),
+        primitives: scene.world.prims.len(),
+        seconds,
+        cpu_seconds,
+    })
+}
+
+/// Wall-clock and CPU time of one benchmark phase.
+#[derive(Debug, Clone, Copy)]
+pub struct PhaseTiming {
+    /// Stereo frames processed.
+    pub frames: usize,
+    /// Wall-clock seconds.
+    pub wall_s: f64,
+    /// CPU seconds of the process over the phase (all threads), if measurable.
+    pub cpu_s: Option<f64>,
+}
+
+impl PhaseTiming {
+    fn measure(frames: usize, f: impl FnOnce() -> Result<()>) -> Result<Self> {
+        let (t0, c0) = (std::time::Instant::now(), process_cpu_seconds());
+        f()?;
+        let wall_s = t0.elapsed().as_secs_f64();
+        let cpu_s = c0.and_then(|c0| Some(process_cpu_seconds()? - c0));
+        Ok(Self {
+            frames,
+            wall_s,
+            cpu_s,
+        })
+    }
+
+    /// Stereo frames per wall-clock second.
+    pub fn frames_per_s(&self) -> f64 {
+        self.frames as f64 / self.wall_s.max(1e-9)
+    }
+
+    /// CPU seconds per stereo frame.
+    pub fn cpu_per_frame(&self) -> Option<f64> {
+        self.cpu_s.map(|c| c / self.frames.max(1) as f64)
+    }
+}
+
+/// What [`bench`] measured.
+#[derive(Debug, Clone)]
+pub struct BenchReport {
+    /// Image size.
+    pub width: u32,
+    /// Image height.
+    pub height: u32,
+    /// Object primitives of the world.
+    pub primitives: usize,
+    /// Rayon threads.
+    pub threads: usize,
+    /// Loading the textures and building the world.
+    pub setup: PhaseTiming,
+    /// Rendering every frame (left, right, ground truth), nothing encoded or written.
+    pub render: PhaseTiming,
+    /// PNG encoding of all four images of `encode.frames` rendered frames, on one thread, in
+    /// memory.
+    pub encode: PhaseTiming,
+    /// The whole of [`generate`] after its setup: rendering, encoding and writing all outputs.
+    pub render_write: PhaseTiming,
+}
+
+/// Frames whose PNG encoding [`bench`] times on its own.
+const BENCH_ENCODE_FRAMES: usize = 10;
+
+/// Benchmarks a sequence: setup, rendering alone, PNG encoding alone (one thread) and the
+/// full [`generate`] into `opt.out_root` (which must not hold the sequence yet).
+pub fn bench(opt: &SynthOptions) -> Result<BenchReport> {
+    let plan = plan(opt)?;
+    // Fail on the output folder before spending time.
+    prepare_output(&opt.out_root, opt.seq)?;
+    let mut scene = None;
+    let setup = PhaseTiming::measure(0, || {
+        scene = Some(build_scene(opt, &plan)?);
+        Ok(())
+    })?;
+    let scene = scene.ok_or_else(|| DatasetError::invalid(&opt.out_root, "no scene built"))?;
+    let (w, h) = (plan.rig.left.width, plan.rig.left.height);
+    let n = plan.written.len();
+    let kept = std::sync::Mutex::new(Vec::new());
+    let render = PhaseTiming::measure(n, || {
+        plan.written.par_iter().enumerate().for_each(|(j, &k)| {
+            let f = render_frame(opt, &plan, &scene, k);
+            // Keep a few frames for the encoding benchmark.
+            if j < BENCH_ENCODE_FRAMES {
+                if let Ok(mut v) = kept.lock() {
+                    v.push((j, f));
+                }
+            }
+        });
+        Ok(())
+    })?;
+    let mut kept = kept
+        .into_inner()
+        .map_err(|_| DatasetError::invalid(&opt.out_root, "a render thread panicked"))?;
+    kept.sort_by_key(|(j, _)| *j);
+    let here = opt.out_root.join("<bench>");
+    let encode = PhaseTiming::measure(kept.len(), || {
+        for (j, f) in &kept {
+            encode_frame(f, w, h, &here, &format!("{j:06}.png"))?;
+        }
+        Ok(())
+    })?;
+    drop(kept);
+    let s = generate(opt, &|_, _| true)?;
+    let render_write = PhaseTiming {
+        frames: s.frames_written,
+        wall_s: s.seconds,
+        cpu_s: s.cpu_seconds,
+    };
+    Ok(BenchReport {
+        width: w,
+        height: h,
+        primitives: scene.world.prims.len(),
+        threads: rayon::current_num_threads(),
+        setup,
+        render,
+        encode,
+        render_write,
     })
 }
 

@@ -144,20 +144,11 @@ pub fn parse_pose_line(path: &Path, line_no: usize, line: &str) -> Result<Se3> {
     Ok(Se3::new(rotation, Vec3::new(v[3], v[7], v[11])))
 }
 
-/// Reads a whole KITTI poses file.
+/// Reads a whole KITTI poses file with the project's one reader,
+/// [`crate::trajectory::read_kitti_poses`] (errors name the file, line and value); kept under
+/// this name and `&Path` signature for the renderer's callers.
 pub fn read_kitti_poses(path: &Path) -> Result<Vec<Se3>> {
-    let text = std::fs::read_to_string(path).map_err(|e| DatasetError::io(path, e))?;
-    let mut poses = Vec::new();
-    for (i, line) in text.lines().enumerate() {
-        if line.trim().is_empty() {
-            continue;
-        }
-        poses.push(parse_pose_line(path, i + 1, line)?);
-    }
-    if poses.is_empty() {
-        return Err(DatasetError::invalid(path, "the poses file holds no pose"));
-    }
-    Ok(poses)
+    crate::trajectory::read_kitti_poses(path)
 }
 
 /// Formats a number like C's `printf("%.*e")`: mantissa with `digits` decimals, exponent with a
@@ -391,7 +382,7 @@ mod tests {
         std::fs::write(&p, "1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 nan 0 1 0 0 0 0 1 0\n").unwrap();
         let err = read_kitti_poses(&p).unwrap_err().to_string();
         assert!(err.contains("bad.txt:2"), "{err}");
-        assert!(err.contains("not finite"), "{err}");
+        assert!(err.contains("non-finite"), "{err}");
         std::fs::write(&p, "1 0 0 0 0 1 0 0 0 0 1\n").unwrap();
         let err = read_kitti_poses(&p).unwrap_err().to_string();
         assert!(err.contains(":1") && err.contains("found 11"), "{err}");

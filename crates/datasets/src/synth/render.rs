@@ -5,12 +5,17 @@
 //! `d = R_g_c · ((u − cx)/fx, (v − cy)/fy, 1)`. Because `d` has unit z in the camera frame, the
 //! ray parameter `t` of a hit *is* its depth `z_c`, which the depth maps store.
 //!
-//! **Acceleration.** The ground `y = 0` is intersected analytically (`t = −o_y/d_y`). Objects are
-//! found by walking the ray's (x, z) projection through a uniform 2-D grid of primitives
-//! (Amanatides & Woo 1987, "A fast voxel traversal algorithm") and stopping at the first cell
-//! whose exit lies beyond the closest hit; the walk is also cut where the ray rises above the
-//! tallest object. Boxes are intersected with the slab test in their local frame, spheres by the
-//! quadratic formula.
+//! **Acceleration.** The ground `y = 0` is intersected analytically (`t = −o_y/d_y`). Objects
+//! are binned per view into 8x8-pixel screen tiles ([`ViewBins`]): each primitive's bounding
+//! box is projected (its 8 corners; a primitive reaching closer than 5 cm goes to every tile),
+//! and the tiles its image rectangle overlaps list it, nearest corner depth `z_lo` first. A ray
+//! tests only its tile's list, skips entries whose rectangle misses its image point, and stops
+//! at the first entry with `z_lo ≥` the best hit so far (a hit's depth is at least `z_lo`).
+//! Since every primary ray of a view starts at the camera centre `o`, the view-constant parts
+//! of the ray–primitive tests are precomputed per view: a box's slab bounds minus the local
+//! origin (slab test in the box's local frame, Kay & Kajiya 1986), a sphere's `o − c` and
+//! `‖o − c‖² − r²`. The result is the closest hit over all primitives, exactly as a brute-force
+//! loop would find it.
 //!
 //! **Shading.** Lambertian: `L = ρ · (A + S·max(0, n·l))` with albedo `ρ` from the material,
 //! ambient `A`, sun strength `S` and sun direction `l`. The sensor value is
@@ -25,13 +30,13 @@
 //! Motion blur averages renders from poses interpolated on SE(3) over the shutter interval
 //! (`T(s) = T_a · exp(s · log(T_a⁻¹ T_b))`).
 //!
-//! **Speed (partial).** About 0.27-0.31 CPU seconds per stereo frame at 1241x376 (≈ 250 ns
-//! per ray, scalar f64; see docs/RESULTS.md): 6-7 stereo frames/s on two idle cores, short of
-//! the 10 the issue asks for. Left to try: column-coherent traversal (for a level camera all
-//! rays of an image column share their (x, z) direction, so the grid walk and the horizontal
-//! slabs could be done once per column), SIMD ray packets, and f32 textures in u8/u16. A
-//! 4x4-cell block skip for rays passing above low objects was tried and gave no measurable
-//! gain under the machine's load, so it is not in.
+//! **Speed (target not yet demonstrated).** See docs/RESULTS.md ("Synthetic sequences") and
+//! `ssp synth --bench`: PNG encoding is 2-3 % of the time; in a perf profile of rendering,
+//! texture sampling takes ≈ 30 % and the rest of shading plus the ray–primitive tests most of
+//! the remainder. The ≥ 10 stereo frames/s wall-clock target was not measured on an idle
+//! machine (the CPU time per frame measured under load projects to about 8-12 frames/s on
+//! two idle cores). Not tried yet: SIMD ray packets, f32 ray arithmetic, sharing shading
+//! between the stereo views.
 
 use super::texture::fast_floor;
 use super::world::{Class, MatKind, Material, Shape, TextureSet, World};
@@ -54,8 +59,14 @@ const T_EPS: f64 = 1e-6;
 const MIN_COS: f64 = 0.05;
 /// Radiance step (about 5 grey levels) above which a primitive boundary is anti-aliased.
 const EDGE_CONTRAST: f32 = 0.02;
-/// Entries of the per-ray mailbox of tested primitives.
-const MAILBOX: usize = 8;
+/// Side of the square screen tiles primitives are binned to (pixels).
+const TILE_PX: usize = 8;
+/// A primitive with a bounding-box corner closer than this (camera z, metres) is binned to every
+/// tile: its projected corners no longer bound its image.
+const Z_NEAR_M: f64 = 0.05;
+/// Margin around a projected bounding box (pixels): a pixel's rays start within ½ px of its
+/// centre (edge sub-samples within 0.375 px), plus slack for rounding.
+const BIN_MARGIN_PX: f64 = 1.0;
 /// Identifier of the ground in the primitive-id buffer.
 const ID_GROUND: u32 = u32::MAX - 1;
 /// Identifier of the sky.
@@ -204,54 +215,17 @@ impl Tracer<'_> {
         }
     }
 
-    /// Closest object hit along `o + t d` for `t ∈ (T_EPS, t_max)`: (t, primitive, normal in G).
-    fn intersect(&self, o: &Vec3, d: &Vec3, t_max: f64) -> Option<(f64, u32, Vec3)> {
-        let g = &self.world.prim_grid;
-        if g.nx == 0 {
-            return None;
-        }
-        let mut t_max = t_max;
-        // Cut where the ray rises above the tallest object.
-        if d.y > 0.0 {
-            t_max = t_max.min((self.world.max_height - o.y) / d.y);
-        }
-        let (gx0, gz0) = (g.origin[0], g.origin[1]);
-        let (gx1, gz1) = (gx0 + g.nx as f64 * g.cell, gz0 + g.nz as f64 * g.cell);
-        // Clip the (x, z) ray to the grid.
-        let mut t0 = 0.0f64;
-        let mut t1 = t_max;
-        for (oc, dc, lo, hi) in [(o.x, d.x, gx0, gx1), (o.z, d.z, gz0, gz1)] {
-            if dc.abs() < 1e-15 {
-                if oc < lo || oc > hi {
-                    return None;
-                }
-            } else {
-                let (a, b) = ((lo - oc) / dc, (hi - oc) / dc);
-                t0 = t0.max(a.min(b));
-                t1 = t1.min(a.max(b));
-            }
-        }
-        if t0 > t1 {
-            return None;
-        }
-        let px = o.x + d.x * t0;
-        let pz = o.z + d.z * t0;
-        let mut i = (fast_floor((px - gx0) / g.cell) as i64).clamp(0, g.nx as i64 - 1);
-        let mut j = (fast_floor((pz - gz0) / g.cell) as i64).clamp(0, g.nz as i64 - 1);
-        let (step_i, dt_i, mut next_i) = if d.x > 0.0 {
-            (1, g.cell / d.x, (gx0 + (i + 1) as f64 * g.cell - o.x) / d.x)
-        } else if d.x < 0.0 {
-            (-1, -g.cell / d.x, (gx0 + i as f64 * g.cell - o.x) / d.x)
-        } else {
-            (0, f64::INFINITY, f64::INFINITY)
-        };
-        let (step_j, dt_j, mut next_j) = if d.z > 0.0 {
-            (1, g.cell / d.z, (gz0 + (j + 1) as f64 * g.cell - o.z) / d.z)
-        } else if d.z < 0.0 {
-            (-1, -g.cell / d.z, (gz0 + j as f64 * g.cell - o.z) / d.z)
-        } else {
-            (0, f64::INFINITY, f64::INFINITY)
-        };
+    /// Closest object hit along `o + t d` (`o` the view's centre, which the candidates' geometry
+    /// holds) for `t ∈ (T_EPS, t_max)` among the candidates of the ray's screen tile (nearest
+    /// depth bound first): (t, primitive, normal in G).
+    #[inline]
+    fn intersect(
+        &self,
+        d: &Vec3,
+        t_max: f64,
+        candidates: &[Candidate],
+        uv: [f32; 2],
+    ) -> Option<(f64, u32, Vec3)> {
         let mut best: Option<(f64, u32, Vec3)> = None;
         let mut best_t = t_max;
         let mut cache = RayCache {
@@ -260,66 +234,38 @@ impl Tracer<'_> {
             inv: [0.0; 2],
             inv_y: if d.y.abs() < 1e-15 { 0.0 } else { 1.0 / d.y },
         };
-        let mut enter = t0;
-        let mut mailbox = [u32::MAX; MAILBOX];
-        let mut mail_next = 0usize;
-        loop {
-            let exit = next_i.min(next_j);
-            // Skip the cell when the ray passes above everything in it.
-            let cell = j as usize * g.nx + i as usize;
-            let y_low = (o.y + d.y * enter).min(o.y + d.y * exit.min(t1));
-            if y_low <= self.world.cell_top[cell] {
-                for &k in g.cell_items(i as usize, j as usize) {
-                    // Mailbox: a primitive spanning several cells is tested once per ray.
-                    if mailbox.contains(&k) {
-                        continue;
-                    }
-                    mailbox[mail_next % MAILBOX] = k;
-                    mail_next += 1;
-                    if let Some((t, n)) = self.hit_prim(k, o, d, best_t, &mut cache) {
-                        best_t = t;
-                        best = Some((t, k, n));
-                    }
-                }
-            }
-            enter = exit;
-            if best_t <= exit || exit > t1 {
+        for c in candidates {
+            // `t` is the hit's camera depth, bounded below by the primitive's nearest corner:
+            // nothing further down the list can beat the best hit.
+            if c.z_lo >= best_t {
                 break;
             }
-            if next_i < next_j {
-                i += step_i;
-                next_i += dt_i;
-                if i < 0 || i >= g.nx as i64 {
-                    break;
-                }
-            } else {
-                j += step_j;
-                next_j += dt_j;
-                if j < 0 || j >= g.nz as i64 {
-                    break;
-                }
+            let r = &c.rect;
+            if uv[0] < r[0] || uv[0] > r[2] || uv[1] < r[1] || uv[1] > r[3] {
+                continue;
+            }
+            if let Some((t, n)) = Self::hit_candidate(c, d, best_t, &mut cache) {
+                best_t = t;
+                best = Some((t, c.prim, n));
             }
         }
         best
     }
 
-    /// Ray–primitive test: (t, outward normal in G) with `T_EPS < t < t_max`.
+    /// Ray–primitive test against a candidate's view-constant geometry (the ray starts at the
+    /// view's centre): (t, outward normal in G) with `T_EPS < t < t_max`.
     #[inline]
-    fn hit_prim(
-        &self,
-        k: u32,
-        o: &Vec3,
+    fn hit_candidate(
+        c: &Candidate,
         d: &Vec3,
         t_max: f64,
         cache: &mut RayCache,
     ) -> Option<(f64, Vec3)> {
-        match self.world.prims[k as usize].shape {
-            Shape::Box {
-                centre,
+        match c.geom {
+            CandGeom::Box {
                 axis,
-                half,
-                y0,
-                y1,
+                slab_lo,
+                slab_hi,
             } => {
                 // Objects along one straight street share their axis: reuse the local ray.
                 if axis != cache.axis {
@@ -332,36 +278,29 @@ impl Tracer<'_> {
                         .ld
                         .map(|v| if v.abs() < 1e-15 { 0.0 } else { 1.0 / v });
                 }
-                let (rx, rz) = (o.x - centre[0], o.z - centre[1]);
                 // Local axes: a = (ax, az), b = (−az, ax). The vertical slab first: it rejects
                 // most rays that pass above low objects.
-                let lo = [
-                    o.y,
-                    rx * axis[0] + rz * axis[1],
-                    -rx * axis[1] + rz * axis[0],
-                ];
                 let ld = [d.y, cache.ld[0], cache.ld[1]];
                 let invs = [cache.inv_y, cache.inv[0], cache.inv[1]];
-                let lo_b = [y0, -half[0], -half[1]];
-                let hi_b = [y1, half[0], half[1]];
                 let mut t_near = f64::NEG_INFINITY;
                 let mut t_far = f64::INFINITY;
                 let mut near_axis = 0usize;
-                for c in 0..3 {
-                    if ld[c].abs() < 1e-15 {
-                        if lo[c] < lo_b[c] || lo[c] > hi_b[c] {
+                for k in 0..3 {
+                    if ld[k].abs() < 1e-15 {
+                        // Parallel to the slab: inside it or never.
+                        if slab_lo[k] > 0.0 || slab_hi[k] < 0.0 {
                             return None;
                         }
                         continue;
                     }
-                    let inv = invs[c];
-                    let (mut ta, mut tb) = ((lo_b[c] - lo[c]) * inv, (hi_b[c] - lo[c]) * inv);
+                    let inv = invs[k];
+                    let (mut ta, mut tb) = (slab_lo[k] * inv, slab_hi[k] * inv);
                     if ta > tb {
                         std::mem::swap(&mut ta, &mut tb);
                     }
                     if ta > t_near {
                         t_near = ta;
-                        near_axis = c;
+                        near_axis = k;
                     }
                     t_far = t_far.min(tb);
                     if t_near > t_far || t_far < T_EPS || t_near >= t_max {
@@ -379,12 +318,11 @@ impl Tracer<'_> {
                 };
                 Some((t_near, n))
             }
-            Shape::Sphere { centre, radius } => {
-                let oc = Vec3::new(o.x - centre[0], o.y - centre[1], o.z - centre[2]);
+            CandGeom::Sphere { oc, c: cc, radius } => {
+                let oc = Vec3::new(oc[0], oc[1], oc[2]);
                 let a = d.norm_squared();
                 let b = oc.dot(d);
-                let c = oc.norm_squared() - radius * radius;
-                let disc = b * b - a * c;
+                let disc = b * b - a * cc;
                 if disc < 0.0 {
                     return None;
                 }
@@ -398,10 +336,19 @@ impl Tracer<'_> {
         }
     }
 
-    /// Traces one ray; `pixel_angle` is the angle of one pixel (1/fx).
-    pub fn trace(&self, o: &Vec3, d: &Vec3, pixel_angle: f64) -> Sample {
+    /// Traces one ray; `pixel_angle` is the angle of one pixel (1/fx); `candidates` are the
+    /// primitives binned to the ray's screen tile ([`ViewBins::at`]) and `uv` the ray's image
+    /// point (pixels).
+    pub fn trace(
+        &self,
+        o: &Vec3,
+        d: &Vec3,
+        pixel_angle: f64,
+        candidates: &[Candidate],
+        uv: [f32; 2],
+    ) -> Sample {
         let t_ground = if d.y < 0.0 { -o.y / d.y } else { f64::INFINITY };
-        let hit = self.intersect(o, d, t_ground.min(FAR_M));
+        let hit = self.intersect(d, t_ground.min(FAR_M), candidates, uv);
         let d_norm = d.norm();
         let sun = &self.world.sun_g;
         if let Some((t, k, n)) = hit {
@@ -544,6 +491,218 @@ impl Tracer<'_> {
     }
 }
 
+/// The primitives that may be hit by the rays of each screen tile of one view, nearest first.
+///
+/// Every primitive's world bounding box (a box's 8 corners, a sphere's enclosing cube) is
+/// transformed into the camera (`p_c = R_g_cᵀ (p_g − t_g_c)`). As all corners lie in front of
+/// the camera, the projected corners' rectangle contains the primitive's image (perspective
+/// projection keeps convex hulls), and the nearest corner depth `z_lo` bounds the depth of any
+/// hit from below. The primitive is appended to the tiles its rectangle (grown by
+/// [`BIN_MARGIN_PX`]) overlaps, in increasing `z_lo`; a primitive reaching closer than
+/// [`Z_NEAR_M`] goes to every tile, one wholly behind the camera or beyond [`FAR_M`] to none.
+/// The result equals testing every primitive (no hit is missed); building the bins (a few
+/// hundred primitives × 8 corners) costs ≈ 1 % of a view (perf profile of this session).
+#[derive(Debug, Clone)]
+pub struct ViewBins {
+    tiles_x: usize,
+    starts: Vec<u32>,
+    items: Vec<Candidate>,
+}
+
+/// View-constant geometry of a candidate for rays from the view's centre `o`.
+#[derive(Debug, Clone, Copy)]
+enum CandGeom {
+    /// A box in its local frame (`y`, along `a = axis`, along `b = (−az, ax)`): the slab bounds
+    /// minus the local ray origin, `lo_b − o_l` and `hi_b − o_l`, so that the slab entry and
+    /// exit parameters are `(lo_b − o_l) / d_l` and `(hi_b − o_l) / d_l`.
+    Box {
+        axis: [f64; 2],
+        slab_lo: [f64; 3],
+        slab_hi: [f64; 3],
+    },
+    /// A sphere: `oc = o − centre`, `c = ‖oc‖² − r²` of the quadratic `a t² + 2 b t + c = 0`.
+    Sphere { oc: [f64; 3], c: f64, radius: f64 },
+}
+
+/// A primitive binned to a tile.
+#[derive(Debug, Clone, Copy)]
+pub struct Candidate {
+    /// Ray–primitive geometry for this view.
+    geom: CandGeom,
+    /// Lower bound of the camera depth of any hit (nearest bounding-box corner).
+    z_lo: f64,
+    /// Image rectangle `[u0, v0, u1, v1]` (pixels, grown by [`BIN_MARGIN_PX`]) outside which
+    /// no ray hits the primitive.
+    rect: [f32; 4],
+    /// Primitive index.
+    prim: u32,
+}
+
+impl ViewBins {
+    /// Bins the primitives of `world` for camera `cam` at pose `T_g_c`.
+    pub fn build(world: &World, cam: &PinholeCamera, T_g_c: &Se3) -> Self {
+        let (w, h) = (cam.width as usize, cam.height as usize);
+        let tiles_x = w.div_ceil(TILE_PX).max(1);
+        let tiles_y = h.div_ceil(TILE_PX).max(1);
+        let R_c_g = T_g_c.rotation.transpose();
+        let t_g_c = T_g_c.translation;
+        // (candidate, tile rectangle [x0, y0, x1, y1] inclusive)
+        let mut spans: Vec<(Candidate, [usize; 4])> = Vec::with_capacity(world.prims.len());
+        for (k, prim) in world.prims.iter().enumerate() {
+            let corners = bounding_corners(&prim.shape);
+            let mut z_lo = f64::INFINITY;
+            let mut z_hi = f64::NEG_INFINITY;
+            let mut uv_lo = [f64::INFINITY; 2];
+            let mut uv_hi = [f64::NEG_INFINITY; 2];
+            for p_g in &corners {
+                let p_c = R_c_g * (p_g - t_g_c);
+                z_lo = z_lo.min(p_c.z);
+                z_hi = z_hi.max(p_c.z);
+                if p_c.z > 0.0 {
+                    let u = cam.fx * p_c.x / p_c.z + cam.cx;
+                    let v = cam.fy * p_c.y / p_c.z + cam.cy;
+                    uv_lo = [uv_lo[0].min(u), uv_lo[1].min(v)];
+                    uv_hi = [uv_hi[0].max(u), uv_hi[1].max(v)];
+                }
+            }
+            if z_hi <= T_EPS || z_lo >= FAR_M {
+                continue;
+            }
+            let (tiles, rect) = if z_lo < Z_NEAR_M {
+                let all = f32::INFINITY;
+                ([0, 0, tiles_x - 1, tiles_y - 1], [-all, -all, all, all])
+            } else {
+                let x0 = uv_lo[0] - BIN_MARGIN_PX;
+                let y0 = uv_lo[1] - BIN_MARGIN_PX;
+                let x1 = uv_hi[0] + BIN_MARGIN_PX;
+                let y1 = uv_hi[1] + BIN_MARGIN_PX;
+                if x1 < 0.0 || y1 < 0.0 || x0 > (w - 1) as f64 || y0 > (h - 1) as f64 {
+                    continue;
+                }
+                let px = |x: f64, n: usize| (x.max(0.0) as usize).min(n - 1) / TILE_PX;
+                (
+                    [px(x0, w), px(y0, h), px(x1, w), px(y1, h)],
+                    [x0 as f32, y0 as f32, x1 as f32, y1 as f32],
+                )
+            };
+            let c = Candidate {
+                geom: candidate_geometry(&prim.shape, &t_g_c),
+                z_lo,
+                rect,
+                prim: k as u32,
+            };
+            spans.push((c, tiles));
+        }
+        spans.sort_by(|a, b| a.0.z_lo.total_cmp(&b.0.z_lo).then(a.0.prim.cmp(&b.0.prim)));
+        let mut counts = vec![0u32; tiles_x * tiles_y + 1];
+        for (_, r) in &spans {
+            for ty in r[1]..=r[3] {
+                for tx in r[0]..=r[2] {
+                    counts[ty * tiles_x + tx + 1] += 1;
+                }
+            }
+        }
+        for i in 1..counts.len() {
+            counts[i] += counts[i - 1];
+        }
+        let starts = counts;
+        let mut fill = starts.clone();
+        let mut items = Vec::new();
+        if let Some(first) = spans.first() {
+            items.resize(starts[starts.len() - 1] as usize, first.0);
+        }
+        for &(cand, r) in &spans {
+            for ty in r[1]..=r[3] {
+                for tx in r[0]..=r[2] {
+                    let c = ty * tiles_x + tx;
+                    items[fill[c] as usize] = cand;
+                    fill[c] += 1;
+                }
+            }
+        }
+        Self {
+            tiles_x,
+            starts,
+            items,
+        }
+    }
+
+    /// Candidates of pixel `(x, y)` (nearest depth bound first).
+    #[inline]
+    pub fn at(&self, x: usize, y: usize) -> &[Candidate] {
+        let c = (y / TILE_PX) * self.tiles_x + x / TILE_PX;
+        &self.items[self.starts[c] as usize..self.starts[c + 1] as usize]
+    }
+}
+
+/// The view-constant part of the ray–primitive tests for rays from `o`.
+fn candidate_geometry(shape: &Shape, o: &Vec3) -> CandGeom {
+    match *shape {
+        Shape::Box {
+            centre,
+            axis,
+            half,
+            y0,
+            y1,
+        } => {
+            let (rx, rz) = (o.x - centre[0], o.z - centre[1]);
+            let lo = [
+                o.y,
+                rx * axis[0] + rz * axis[1],
+                -rx * axis[1] + rz * axis[0],
+            ];
+            let lo_b = [y0, -half[0], -half[1]];
+            let hi_b = [y1, half[0], half[1]];
+            CandGeom::Box {
+                axis,
+                slab_lo: [0, 1, 2].map(|k| lo_b[k] - lo[k]),
+                slab_hi: [0, 1, 2].map(|k| hi_b[k] - lo[k]),
+            }
+        }
+        Shape::Sphere { centre, radius } => {
+            let oc = Vec3::new(o.x - centre[0], o.y - centre[1], o.z - centre[2]);
+            CandGeom::Sphere {
+                oc: [oc.x, oc.y, oc.z],
+                c: oc.norm_squared() - radius * radius,
+                radius,
+            }
+        }
+    }
+}
+
+/// The 8 corners of a primitive's bounding box in G.
+fn bounding_corners(shape: &Shape) -> [Vec3; 8] {
+    let mut out = [Vec3::zeros(); 8];
+    match *shape {
+        Shape::Box {
+            centre,
+            axis,
+            half,
+            y0,
+            y1,
+        } => {
+            for (i, c) in out.iter_mut().enumerate() {
+                let sa = if i & 1 == 0 { -half[0] } else { half[0] };
+                let sb = if i & 2 == 0 { -half[1] } else { half[1] };
+                let y = if i & 4 == 0 { y0 } else { y1 };
+                // Local axes a = (ax, az), b = (−az, ax).
+                *c = Vec3::new(
+                    centre[0] + sa * axis[0] - sb * axis[1],
+                    y,
+                    centre[1] + sa * axis[1] + sb * axis[0],
+                );
+            }
+        }
+        Shape::Sphere { centre, radius } => {
+            for (i, c) in out.iter_mut().enumerate() {
+                let s = |bit: usize| if i & bit == 0 { -radius } else { radius };
+                *c = Vec3::new(centre[0] + s(1), centre[1] + s(2), centre[2] + s(4));
+            }
+        }
+    }
+    out
+}
+
 /// One rendered view.
 #[derive(Debug, Clone, Default)]
 pub struct View {
@@ -620,16 +779,23 @@ pub fn render_view(
         Vec::new()
     };
     let blur = poses_g_c.len() as f32;
+    let bins: Vec<ViewBins> = poses_g_c
+        .iter()
+        .map(|T| ViewBins::build(tracer.world, cam, T))
+        .collect();
     let row_pass = |y: usize, rad: &mut [f32], id: &mut [u32], sem: &mut [u8], dep: &mut [u16]| {
         for x in 0..w {
             let (u, v) = (x as f64, y as f64);
             let (o, d) = ray(&poses_g_c[mid], u, v);
-            let s = tracer.trace(&o, &d, pixel_angle);
+            let uv = [x as f32, y as f32];
+            let s = tracer.trace(&o, &d, pixel_angle, bins[mid].at(x, y), uv);
             let mut acc = s.radiance;
             for (k, T) in poses_g_c.iter().enumerate() {
                 if k != mid {
                     let (o, d) = ray(T, u, v);
-                    acc += tracer.trace(&o, &d, pixel_angle).radiance;
+                    acc += tracer
+                        .trace(&o, &d, pixel_angle, bins[k].at(x, y), uv)
+                        .radiance;
                 }
             }
             rad[x] = acc / blur;
@@ -677,9 +843,11 @@ pub fn render_view(
             if edge {
                 let mut acc = 0.0f32;
                 for (dx, dy) in RGSS {
-                    for T in poses_g_c {
-                        let (o, d) = ray(T, x as f64 + dx, y as f64 + dy);
-                        acc += tracer.trace(&o, &d, pixel_angle).radiance;
+                    for (T, b) in poses_g_c.iter().zip(&bins) {
+                        let (u, v) = (x as f64 + dx, y as f64 + dy);
+                        let (o, d) = ray(T, u, v);
+                        let uv = [u as f32, v as f32];
+                        acc += tracer.trace(&o, &d, pixel_angle, b.at(x, y), uv).radiance;
                     }
                 }
                 r = acc / (RGSS.len() as f32 * blur);

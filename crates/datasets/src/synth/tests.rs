@@ -330,7 +330,7 @@ fn bad_options_get_clear_errors() {
     );
     let e = generate(&opt, &always).unwrap_err().to_string();
     assert!(
-        e.contains("nan_poses.txt:3") && e.contains("not finite"),
+        e.contains("nan_poses.txt:3") && e.contains("non-finite value 'NaN'"),
         "{e}"
     );
     // More frames than the file holds.
@@ -530,9 +530,10 @@ fn preview_for_eyes() {
     }
 }
 
-/// Speed of the whole pipeline (render + PNG writing) at KITTI resolution:
+/// Speed at KITTI resolution, phase by phase ([`bench`]; the same as `ssp synth --bench`):
 /// `cargo test --release -p ssp-datasets --lib synth::tests::bench_synth -- --ignored --nocapture`
-/// (`SSP_BENCH_PRESET`, default loop; `SSP_BENCH_FRAMES`, default 100). Figures go to
+/// (`SSP_BENCH_PRESET`, default loop; `SSP_BENCH_FRAMES`, default 100; `SSP_BENCH_PROCEDURAL`
+/// and `SSP_BENCH_NOAA` switch to procedural textures and off edge anti-aliasing). Figures go to
 /// docs/RESULTS.md, not into assertions.
 #[test]
 #[ignore]
@@ -551,42 +552,35 @@ fn bench_synth() {
     );
     opt.kitti00_poses = shared().join("kitti/poses/00.txt");
     opt.frames = Some(frames);
-    // CPU time of this process (Linux /proc/self/stat: utime + stime in clock ticks, 100 Hz),
-    // so the figure can be separated from other jobs sharing the two cores.
-    let cpu_s = || -> f64 {
-        let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
-        let fields: Vec<&str> = stat
-            .rsplit(')')
-            .next()
-            .unwrap_or("")
-            .split_whitespace()
-            .collect();
-        let tick = |i: usize| {
-            fields
-                .get(i)
-                .and_then(|v| v.parse::<f64>().ok())
-                .unwrap_or(0.0)
-        };
-        (tick(11) + tick(12)) / 100.0
-    };
+    // Knobs for finding where the time goes (not used for the RESULTS figures).
+    if std::env::var("SSP_BENCH_PROCEDURAL").is_ok() {
+        opt.textures = TextureSource::Procedural;
+    }
+    if std::env::var("SSP_BENCH_NOAA").is_ok() {
+        opt.aa_edges = false;
+    }
     let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
-    let (t0, c0) = (std::time::Instant::now(), cpu_s());
-    let s = generate(&opt, &always).unwrap();
-    let (total, cpu) = (t0.elapsed().as_secs_f64(), cpu_s() - c0);
-    let threads = rayon::current_num_threads();
+    let r = bench(&opt).unwrap();
+    let cpu = |p: &PhaseTiming| p.cpu_per_frame().unwrap_or(f64::NAN);
     eprintln!(
-        "bench_synth: preset {preset}, {} stereo frames {}x{}, {} primitives, {threads} threads: \
-         render+write {:.2} s wall = {:.1} stereo frames/s; {:.3} CPU s per stereo frame \
-         (setup included) = {:.1} stereo frames/s on {threads} idle cores; load average before: {}",
-        s.frames_written,
-        s.width,
-        s.height,
-        s.primitives,
-        s.seconds,
-        s.frames_written as f64 / s.seconds,
-        cpu / s.frames_written as f64,
-        threads as f64 * s.frames_written as f64 / cpu,
+        "bench_synth: preset {preset}, {} stereo frames {}x{}, {} primitives, {} threads, load \
+         before {}: setup {:.2} s; render only {:.2} stereo frames/s wall, {:.4} CPU s/frame; \
+         PNG encoding {:.4} CPU s/frame (1 thread); render+write {:.2} stereo frames/s wall, \
+         {:.4} CPU s/frame; load after {}",
+        r.render.frames,
+        r.width,
+        r.height,
+        r.primitives,
+        r.threads,
         load.trim(),
+        r.setup.wall_s,
+        r.render.frames_per_s(),
+        cpu(&r.render),
+        cpu(&r.encode),
+        r.render_write.frames_per_s(),
+        cpu(&r.render_write),
+        std::fs::read_to_string("/proc/loadavg")
+            .unwrap_or_default()
+            .trim(),
     );
-    let _ = total;
 }

@@ -29,12 +29,84 @@ const NOISE_SIDE: usize = 256;
 /// Image file extensions loaded from the photo folder.
 const PHOTO_EXTENSIONS: [&str; 4] = ["png", "jpg", "jpeg", "ppm"];
 
+/// Fraction of a level-of-detail step, at each end, sampled from one level only (0 would be
+/// plain trilinear filtering). The blend between levels `⌊λ⌋` and `⌊λ⌋ + 1` then ramps over
+/// the middle `1 − 2·BAND` of the step, which saves the second bilinear lookup for 40 % of the
+/// samples; the ramp stays continuous, so no mip seam appears (the "brilinear" shortcut of GPU
+/// drivers).
+const BRILINEAR_BAND: f64 = 0.2;
+
+/// `2^−k`, the level-k scale of level-0 texel coordinates (more levels than any texture has:
+/// sides are at most 2^13).
+const MIP_SCALE: [f64; 16] = {
+    let mut t = [1.0f64; 16];
+    let mut k = 1;
+    while k < 16 {
+        t[k] = t[k - 1] * 0.5;
+        k += 1;
+    }
+    t
+};
+
 /// One mip level.
 #[derive(Debug, Clone)]
 struct Level {
     width: usize,
     height: usize,
     data: Vec<f32>,
+}
+
+/// Largest 16-bit texel value (texel value 1.0).
+const TEXEL_MAX: f32 = 65535.0;
+
+/// One mip level as stored for sampling: 16-bit texels (value `q / 65535`), half the memory
+/// traffic of f32 at a quantisation step (1.5e-5) far below one grey level.
+#[derive(Debug, Clone)]
+struct Level16 {
+    width: usize,
+    height: usize,
+    data: Vec<u16>,
+}
+
+impl Level16 {
+    fn quantise(l: &Level) -> Self {
+        Self {
+            width: l.width,
+            height: l.height,
+            data: l
+                .data
+                .iter()
+                .map(|&v| (v.clamp(0.0, 1.0) * TEXEL_MAX + 0.5) as u16)
+                .collect(),
+        }
+    }
+
+    /// Texel `i` (row-major) as a value in [0, 1].
+    #[inline]
+    fn texel(&self, i: usize) -> f32 {
+        self.data[i] as f32 * (1.0 / TEXEL_MAX)
+    }
+
+    #[inline]
+    fn bilinear(&self, x: f64, y: f64) -> f32 {
+        let xf = x - 0.5;
+        let yf = y - 0.5;
+        let x0 = fast_floor(xf);
+        let y0 = fast_floor(yf);
+        let ax = (xf - x0) as f32;
+        let ay = (yf - y0) as f32;
+        let (xi, yi) = (x0 as i64, y0 as i64);
+        let (c0, c1) = (mirror(xi, self.width), mirror(xi + 1, self.width));
+        let r0 = mirror(yi, self.height) * self.width;
+        let r1 = mirror(yi + 1, self.height) * self.width;
+        let a = self.texel(r0 + c0);
+        let b = self.texel(r0 + c1);
+        let c = self.texel(r1 + c0);
+        let d = self.texel(r1 + c1);
+        let top = a + (b - a) * ax;
+        let bottom = c + (d - c) * ax;
+        top + (bottom - top) * ay
+    }
 }
 
 /// `⌊x⌋` without a libm call (the x86-64 baseline has no `roundsd`); valid for |x| < 2⁶³.
@@ -59,27 +131,6 @@ fn fast_log2(x: f64) -> f64 {
 }
 
 impl Level {
-    #[inline]
-    fn bilinear(&self, x: f64, y: f64) -> f32 {
-        let xf = x - 0.5;
-        let yf = y - 0.5;
-        let x0 = fast_floor(xf);
-        let y0 = fast_floor(yf);
-        let ax = (xf - x0) as f32;
-        let ay = (yf - y0) as f32;
-        let (xi, yi) = (x0 as i64, y0 as i64);
-        let (c0, c1) = (mirror(xi, self.width), mirror(xi + 1, self.width));
-        let r0 = mirror(yi, self.height) * self.width;
-        let r1 = mirror(yi + 1, self.height) * self.width;
-        let a = self.data[r0 + c0];
-        let b = self.data[r0 + c1];
-        let c = self.data[r1 + c0];
-        let d = self.data[r1 + c1];
-        let top = a + (b - a) * ax;
-        let bottom = c + (d - c) * ax;
-        top + (bottom - top) * ay
-    }
-
     fn downsample(&self) -> Option<Level> {
         if self.width < 2 || self.height < 2 {
             return None;
@@ -119,16 +170,19 @@ fn mirror(i: i64, n: usize) -> usize {
 /// A mip-mapped grey texture.
 #[derive(Debug, Clone)]
 pub struct Texture {
-    levels: Vec<Level>,
+    levels: Vec<Level16>,
     /// Where it came from (file name or "noise:…").
     pub name: String,
 }
 
 impl Texture {
     fn from_level(base: Level, name: String) -> Self {
-        let mut levels = vec![base];
-        while let Some(next) = levels.last().and_then(Level::downsample) {
-            levels.push(next);
+        // The pyramid is averaged in f32, then each level quantised.
+        let mut levels = vec![Level16::quantise(&base)];
+        let mut current = base;
+        while let Some(next) = current.downsample() {
+            levels.push(Level16::quantise(&next));
+            current = next;
         }
         Self { levels, name }
     }
@@ -144,14 +198,19 @@ impl Texture {
         let lod = fast_log2(footprint.max(1.0));
         let top = (self.levels.len() - 1) as f64;
         if lod >= top {
-            return self.levels[self.levels.len() - 1].data[0];
+            return self.levels[self.levels.len() - 1].texel(0);
         }
-        let l0 = lod.floor();
-        let frac = (lod - l0) as f32;
-        let k = l0 as usize;
-        let scale0 = 1.0 / (1u64 << k) as f64;
+        // lod ≥ 0 here, so truncation is the floor.
+        let k = lod as usize;
+        // "Brilinear" blend: a single level near integer levels of detail, a linear blend
+        // between them in the middle (see the module doc).
+        let frac = (((lod - k as f64) - BRILINEAR_BAND) / (1.0 - 2.0 * BRILINEAR_BAND)) as f32;
+        let scale0 = MIP_SCALE[k];
+        if frac >= 1.0 {
+            return self.levels[k + 1].bilinear(x * scale0 * 0.5, y * scale0 * 0.5);
+        }
         let a = self.levels[k].bilinear(x * scale0, y * scale0);
-        if frac < 1e-3 {
+        if frac <= 0.0 {
             return a;
         }
         let b = self.levels[k + 1].bilinear(x * scale0 * 0.5, y * scale0 * 0.5);
@@ -328,12 +387,14 @@ mod tests {
     fn mip_levels_keep_the_mean_and_blur() {
         let t = Texture::noise(7, 8, 4, "t");
         assert_eq!(t.width(), NOISE_SIDE);
-        let mean0: f32 = t.levels[0].data.iter().sum::<f32>() / t.levels[0].data.len() as f32;
-        let last = t.levels.last().unwrap().data[0];
+        let l0 = &t.levels[0];
+        let mean0: f32 =
+            (0..l0.data.len()).map(|i| l0.texel(i)).sum::<f32>() / l0.data.len() as f32;
+        let last = t.levels.last().unwrap().texel(0);
         assert!((mean0 - last).abs() < 0.01, "{mean0} vs {last}");
         // A large footprint returns (nearly) the mean; footprint 1 returns the texel itself.
         assert!((t.sample(10.0, 20.0, 1e6) - last).abs() < 1e-6);
-        let texel = t.levels[0].data[20 * NOISE_SIDE + 10];
+        let texel = t.levels[0].texel(20 * NOISE_SIDE + 10);
         assert!((t.sample(10.5, 20.5, 1.0) - texel).abs() < 1e-6);
     }
 
@@ -351,8 +412,8 @@ mod tests {
         assert!(photos.len() >= 20);
         let brick = photos.iter().find(|p| p.ends_with("brick.png")).unwrap();
         let t = Texture::from_photo(brick).unwrap();
-        let d = &t.levels[0].data;
-        let mean: f32 = d.iter().sum::<f32>() / d.len() as f32;
+        let l0 = &t.levels[0];
+        let mean: f32 = (0..l0.data.len()).map(|i| l0.texel(i)).sum::<f32>() / l0.data.len() as f32;
         assert!((mean - PHOTO_MEAN).abs() < 0.02, "{mean}");
         assert!(list_photos(Path::new("/nonexistent/photos")).is_err());
     }

@@ -203,6 +203,7 @@ pub struct Prim {
 
 impl Prim {
     /// The (x, z) bounding rectangle `[min_x, min_z, max_x, max_z]` and the top height.
+    #[cfg(test)]
     fn bounds(&self) -> ([f64; 4], f64) {
         match self.shape {
             Shape::Box {
@@ -513,12 +514,6 @@ pub struct World {
     pub segments: Vec<Segment>,
     /// Object primitives.
     pub prims: Vec<Prim>,
-    /// Top of the tallest object (metres).
-    pub max_height: f64,
-    /// Grid over the primitives (exact footprints).
-    pub prim_grid: Grid2,
-    /// Top of the tallest primitive of each grid cell (row-major, like the grid).
-    pub cell_top: Vec<f64>,
     /// Grid over the segments, grown by the road query distance.
     pub road_grid: Grid2,
     /// Number of objects per class name (for world.json).
@@ -1361,19 +1356,6 @@ pub fn build_world(poses_w_c: &[Se3], seed: u64, tex: &TextureSet) -> Result<Wor
         }
     }
 
-    let bounds: Vec<[f64; 4]> = prims.iter().map(|p| p.bounds().0).collect();
-    let max_height = prims.iter().map(|p| p.bounds().1).fold(0.0, f64::max);
-    let prim_grid = Grid2::build(&bounds, GRID_CELL_M, 0.0);
-    let mut cell_top = vec![f64::NEG_INFINITY; prim_grid.nx * prim_grid.nz];
-    for j in 0..prim_grid.nz {
-        for i in 0..prim_grid.nx {
-            for &k in prim_grid.cell_items(i, j) {
-                let top = prims[k as usize].bounds().1;
-                let c = &mut cell_top[j * prim_grid.nx + i];
-                *c = c.max(top);
-            }
-        }
-    }
     let sun_az: f64 = rng.random_range(0.0..std::f64::consts::TAU);
     let el = SUN_ELEVATION_DEG.to_radians();
     let sun_g = Vec3::new(el.cos() * sun_az.cos(), el.sin(), el.cos() * sun_az.sin());
@@ -1383,9 +1365,6 @@ pub fn build_world(poses_w_c: &[Se3], seed: u64, tex: &TextureSet) -> Result<Wor
         sun_g,
         segments,
         prims,
-        max_height,
-        prim_grid,
-        cell_top,
         road_grid,
         object_counts: counts,
     })

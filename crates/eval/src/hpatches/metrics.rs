@@ -46,52 +46,11 @@ pub const CORNER_THRESHOLDS: [f64; 6] = [1.0, 3.0, 5.0, 10.0, 20.0, 50.0];
 /// A keypoint `(x, y, score)` in pixels of its (preprocessed) image.
 pub type Point = [f64; 3];
 
-/// Descriptors of one image, one row per keypoint.
-#[derive(Debug, Clone, PartialEq)]
-pub enum DescriptorRows {
-    /// `N x dim` floats, row-major (L2).
-    Float {
-        /// Row length.
-        dim: usize,
-        /// Values.
-        data: Vec<f32>,
-    },
-    /// `N x bytes` bit strings, row-major (Hamming).
-    Binary {
-        /// Row length in bytes.
-        bytes: usize,
-        /// Values.
-        data: Vec<u8>,
-    },
-}
-
-impl DescriptorRows {
-    /// Number of rows.
-    pub fn len(&self) -> usize {
-        match self {
-            Self::Float { dim, data } => data.len().checked_div(*dim).unwrap_or(0),
-            Self::Binary { bytes, data } => data.len().checked_div(*bytes).unwrap_or(0),
-        }
-    }
-
-    /// True when there is no row.
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
-
-    /// Row length in its unit.
-    pub fn dim(&self) -> usize {
-        match self {
-            Self::Float { dim, .. } => *dim,
-            Self::Binary { bytes, .. } => *bytes,
-        }
-    }
-
-    /// True for binary rows.
-    pub fn is_binary(&self) -> bool {
-        matches!(self, Self::Binary { .. })
-    }
-}
+/// Descriptors of one image, one row per keypoint: the features crate's owned
+/// [`ssp_features::Descriptors`] (`Float { dim, data }` / `Binary { bytes, data }`), under the
+/// name the HPatches code has always used. The metrics read them through the borrowed view
+/// [`ssp_features::DescriptorRows`].
+pub use ssp_features::Descriptors as DescriptorRows;
 
 fn xy(p: &Point) -> Vec2 {
     Vec2::new(p[0], p[1])
@@ -278,12 +237,14 @@ pub fn average_precision(labels: &[bool], scores: &[f64]) -> Option<f64> {
 /// floats, `2 sqrt(hamming / bits)` for bit strings.
 fn unit_distance_matrix(d1: &DescriptorRows, d2: &DescriptorRows) -> Option<Vec<f64>> {
     use rayon::prelude::*;
+    use ssp_features::DescriptorRows as Rows;
+    let (d1, d2) = (d1.rows(), d2.rows());
     let (n1, n2) = (d1.len(), d2.len());
     let mut out = vec![0.0f64; n1 * n2];
     if n1 == 0 || n2 == 0 {
         return match (d1, d2) {
-            (DescriptorRows::Float { dim: a, .. }, DescriptorRows::Float { dim: b, .. })
-            | (DescriptorRows::Binary { bytes: a, .. }, DescriptorRows::Binary { bytes: b, .. })
+            (Rows::Float { dim: a, .. }, Rows::Float { dim: b, .. })
+            | (Rows::Binary { bytes: a, .. }, Rows::Binary { bytes: b, .. })
                 if a == b =>
             {
                 Some(out)
@@ -292,9 +253,7 @@ fn unit_distance_matrix(d1: &DescriptorRows, d2: &DescriptorRows) -> Option<Vec<
         };
     }
     match (d1, d2) {
-        (DescriptorRows::Float { dim: a, data: x }, DescriptorRows::Float { dim: b, data: y })
-            if a == b =>
-        {
+        (Rows::Float { dim: a, data: x }, Rows::Float { dim: b, data: y }) if a == b => {
             // Unit rows in f32 (the reference's float32 arithmetic), dot products per row.
             let unit = |data: &[f32], dim: usize| -> Vec<f32> {
                 let mut u = data[..data.len() / dim * dim].to_vec();
@@ -306,26 +265,23 @@ fn unit_distance_matrix(d1: &DescriptorRows, d2: &DescriptorRows) -> Option<Vec<
                 }
                 u
             };
-            let (ux, uy) = (unit(x, *a), unit(y, *b));
+            let (ux, uy) = (unit(x, a), unit(y, b));
             out.par_chunks_mut(n2)
-                .zip(ux.par_chunks_exact(*a))
+                .zip(ux.par_chunks_exact(a))
                 .for_each(|(row, ri)| {
-                    for (o, rj) in row.iter_mut().zip(uy.chunks_exact(*b)) {
+                    for (o, rj) in row.iter_mut().zip(uy.chunks_exact(b)) {
                         let dot: f32 = ri.iter().zip(rj).map(|(u, v)| u * v).sum();
                         *o = (2.0 - 2.0 * f64::from(dot).clamp(-1.0, 1.0)).sqrt();
                     }
                 });
             Some(out)
         }
-        (
-            DescriptorRows::Binary { bytes: a, data: x },
-            DescriptorRows::Binary { bytes: b, data: y },
-        ) if a == b => {
+        (Rows::Binary { bytes: a, data: x }, Rows::Binary { bytes: b, data: y }) if a == b => {
             // Rows packed into 64-bit words (zero padded) for the popcount.
             let words = a.div_ceil(8);
             let pack = |data: &[u8]| -> Vec<u64> {
                 let mut w = vec![0u64; data.len() / a * words];
-                for (r, row) in data.chunks_exact(*a).enumerate() {
+                for (r, row) in data.chunks_exact(a).enumerate() {
                     for (k, byte) in row.iter().enumerate() {
                         w[r * words + k / 8] |= u64::from(*byte) << (8 * (k % 8));
                     }
@@ -333,7 +289,7 @@ fn unit_distance_matrix(d1: &DescriptorRows, d2: &DescriptorRows) -> Option<Vec<
                 w
             };
             let (px, py) = (pack(x), pack(y));
-            let bits = (*a * 8) as f64;
+            let bits = (a * 8) as f64;
             out.par_chunks_mut(n2)
                 .zip(px.par_chunks_exact(words))
                 .for_each(|(row, ri)| {

@@ -25,6 +25,7 @@ use faer::{Mat, Side};
 use nalgebra::{Matrix3, Matrix6, Matrix6x3, Vector3, Vector6};
 use rayon::prelude::*;
 use ssp_geometry::{Se3, StereoRig, Vec3};
+use std::sync::atomic::{AtomicBool, Ordering};
 
 /// Cost charged to an observation whose point falls behind its camera during a trial step
 /// (the squared error of a 1000-pixel residual), so that such steps are rejected.
@@ -274,6 +275,17 @@ impl BaProblem {
 
 /// Runs Levenberg–Marquardt on `problem`, updating it in place.
 pub fn bundle_adjust(problem: &mut BaProblem, options: &BaOptions) -> Result<BaReport> {
+    bundle_adjust_abortable(problem, options, &AtomicBool::new(false))
+}
+
+/// [`bundle_adjust`] that stops before the next linearisation once `abort` is set (ORB-SLAM2's
+/// `mbAbortBA`, raised by tracking when a new keyframe waits for local mapping). The problem
+/// then holds the last accepted iterate, which is as valid as a shorter run.
+pub fn bundle_adjust_abortable(
+    problem: &mut BaProblem,
+    options: &BaOptions,
+    abort: &AtomicBool,
+) -> Result<BaReport> {
     problem.validate()?;
     let n_points = problem.points.len();
     // Free cameras get consecutive block indices.
@@ -300,6 +312,9 @@ pub fn bundle_adjust(problem: &mut BaProblem, options: &BaOptions) -> Result<BaR
     let mut lambda = f64::NAN;
     let mut nu = 2.0;
     for _ in 0..options.max_iterations {
+        if abort.load(Ordering::Relaxed) {
+            break;
+        }
         report.iterations += 1;
         let normal = build_normal(problem, &cam_block, n_cams, &index);
         if lambda.is_nan() {

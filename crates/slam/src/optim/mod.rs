@@ -16,10 +16,13 @@
 
 pub mod ba;
 pub mod pose;
+pub mod pose_graph;
 pub mod robust;
 pub mod synthetic;
 
-pub use ba::{bundle_adjust, BaObservation, BaOptions, BaProblem, BaReport};
+pub use ba::{
+    bundle_adjust, bundle_adjust_abortable, BaObservation, BaOptions, BaProblem, BaReport,
+};
 pub use pose::{optimize_pose, PoseObservation, PoseOptOptions, PoseOptResult};
 pub use robust::Huber;
 

@@ -1,0 +1,418 @@
+//! End-to-end tests of the user's workflow (issue 10) on `tiny` synthetic stereo sequences
+//! rendered with procedural textures: `ssp run` with ORB and with the default learned model,
+//! evaluation, map saving (and the clear errors of loading a foreign or corrupt map), and
+//! `ssp experiment` whose table must equal `ssp eval compare` on the same runs.
+
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+/// Frames of the sequences rendered here (short: the learned model runs on the CPU).
+const FRAMES: usize = 16;
+/// ATE bound (SE3-aligned RMSE, metres) on the 16-frame tiny path (≈ 12 m): 1 % of the path.
+/// Measured: see docs/RESULTS.md (issue 10 section).
+const MAX_ATE_M: f64 = 0.12;
+
+fn ssp(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_ssp"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn ok(args: &[&str]) -> Output {
+    let out = ssp(args);
+    assert!(
+        out.status.success(),
+        "{args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+fn fails_with(args: &[&str], needles: &[&str]) {
+    let out = ssp(args);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{args:?} should fail");
+    for n in needles {
+        assert!(err.contains(n), "{args:?}: '{n}' not in: {err}");
+    }
+    assert!(!err.contains("panicked"), "{err}");
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+fn json(out: &Output) -> Value {
+    serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stdout)))
+}
+
+fn config() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/synthetic.toml")
+}
+
+/// Magic Leap's weights in the shared data (the default model while no ssp model is shipped).
+fn shared_weights() -> Option<PathBuf> {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../../shared/data/weights/superpoint_v1/superpoint.gguf");
+    if p.is_file() {
+        Some(p)
+    } else {
+        eprintln!(
+            "skipping the learned-model part: {} is missing",
+            p.display()
+        );
+        None
+    }
+}
+
+/// `configs/synthetic.toml` with another `[slam]` / `[orb]` value, written to `dir/name`.
+fn config_with(dir: &Path, name: &str, from: &str, to: &str) -> PathBuf {
+    let text = std::fs::read_to_string(config()).unwrap();
+    assert!(text.contains(from), "{from}");
+    let p = dir.join(name);
+    std::fs::write(&p, text.replace(from, to)).unwrap();
+    p
+}
+
+/// Renders `tiny` (procedural textures) as ROOT/sequences/SEQ: `frames` frames from pose
+/// `start` of the preset's path.
+fn render(root: &Path, seq: &str, seed: u64, start: usize, frames: usize) -> (PathBuf, PathBuf) {
+    ok(&[
+        "-q",
+        "synth",
+        "--preset",
+        "tiny",
+        "--procedural-textures",
+        "--start",
+        &start.to_string(),
+        "--frames",
+        &frames.to_string(),
+        "--seed",
+        &seed.to_string(),
+        "--out",
+        s(root),
+        "--seq",
+        seq,
+    ]);
+    (
+        root.join("sequences").join(seq),
+        root.join("poses").join(format!("{seq}.txt")),
+    )
+}
+
+fn kitti_lines(path: &Path) -> usize {
+    let text = std::fs::read_to_string(path).unwrap();
+    for l in text.lines() {
+        let v: Vec<f64> = l.split_whitespace().map(|x| x.parse().unwrap()).collect();
+        assert_eq!(v.len(), 12, "{}: {l}", path.display());
+    }
+    text.lines().count()
+}
+
+#[test]
+fn run_evaluate_save_map_with_orb_and_the_default_model() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (seq, gt) = render(&tmp.path().join("synth"), "00", 0, 0, FRAMES);
+    // SuperPoint keeps ~300 keypoints above its threshold at 620×188 against ORB's 2000, fewer
+    // than ORB-SLAM2's 500 stereo points to initialise: the learned model runs with 100.
+    let learned_config = config_with(
+        tmp.path(),
+        "learned.toml",
+        "min_init_points = 500",
+        "min_init_points = 100",
+    );
+    let mut archs = vec![Some("orb")];
+    if shared_weights().is_some() {
+        archs.push(None); // the default model
+    }
+    let mut maps = Vec::new();
+    for arch in archs {
+        let name = arch.unwrap_or("default");
+        let out = tmp.path().join(name);
+        let map = out.join("map.sspmap");
+        let cfg = if arch.is_some() {
+            config()
+        } else {
+            learned_config.clone()
+        };
+        let mut args = vec![
+            "run",
+            s(&seq),
+            "--config",
+            s(&cfg),
+            "--deterministic",
+            "--out",
+            s(&out),
+            "--save-map",
+            s(&map),
+            "--json",
+        ];
+        if let Some(a) = arch {
+            args.extend(["--arch", a]);
+        }
+        let stats = json(&ok(&args));
+        // The printed JSON is stats.json.
+        let file: Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("stats.json")).unwrap())
+                .unwrap();
+        assert_eq!(stats, file);
+        assert_eq!(stats["frames"], FRAMES);
+        assert_eq!(stats["frames_lost"], 0, "{name}: {stats}");
+        assert!(stats["keyframes"].as_u64().unwrap() >= 2, "{stats}");
+        match arch {
+            Some(a) => assert_eq!(stats["model"]["arch"], a),
+            None => {
+                let m = stats["model"]["arch"].as_str().unwrap();
+                assert!(m == "sp-v1" || m == "ssp", "{stats}");
+                assert!(stats["model"]["source"]
+                    .as_str()
+                    .unwrap()
+                    .starts_with("default"));
+            }
+        }
+        assert_eq!(kitti_lines(&out.join("trajectory.txt")), FRAMES);
+        let csv = std::fs::read_to_string(out.join("frames.csv")).unwrap();
+        assert_eq!(csv.lines().count(), FRAMES + 1);
+        assert!(csv.lines().nth(1).unwrap().contains(",Ok,"), "{csv}");
+        let kf = std::fs::read_to_string(out.join("keyframes.txt")).unwrap();
+        let n_kf = kf
+            .lines()
+            .filter(|l| !l.starts_with('#'))
+            .inspect(|l| assert_eq!(l.split_whitespace().count(), 8, "{l}"))
+            .count();
+        assert_eq!(stats["keyframes"].as_u64().unwrap() as usize, n_kf);
+
+        let ape = json(&ok(&[
+            "eval",
+            "ape",
+            s(&gt),
+            s(&out.join("trajectory.txt")),
+            "--align",
+            "se3",
+            "--json",
+        ]));
+        let rmse = ape["rmse"].as_f64().unwrap();
+        assert!(rmse < MAX_ATE_M, "{name}: ATE {rmse} m ≥ {MAX_ATE_M} m");
+        let rpe = json(&ok(&[
+            "eval",
+            "rpe",
+            s(&gt),
+            s(&out.join("trajectory.txt")),
+            "--json",
+        ]));
+        assert_eq!(rpe["n"], FRAMES - 1);
+
+        let bytes = std::fs::read(&map).unwrap();
+        assert_eq!(&bytes[..8], b"SSPMAP\0\0");
+        maps.push((name.to_string(), map, stats));
+    }
+
+    // The map made with ORB cannot be loaded by a run with another extractor.
+    let (_, orb_map, _) = &maps[0];
+    if maps.len() > 1 {
+        fails_with(
+            &[
+                "run",
+                s(&seq),
+                "--load-map",
+                s(orb_map),
+                "--out",
+                s(&tmp.path().join("x")),
+            ],
+            &["map.sspmap", "made with extractor", "this run uses"],
+        );
+    }
+    // A truncated map is a clear error naming the file.
+    let bad = tmp.path().join("orb.sspmap");
+    let bytes = std::fs::read(orb_map).unwrap();
+    std::fs::write(&bad, &bytes[..bytes.len() / 3]).unwrap();
+    fails_with(
+        &[
+            "run",
+            s(&seq),
+            "--arch",
+            "orb",
+            "--load-map",
+            s(&bad),
+            "--out",
+            s(&tmp.path().join("y")),
+        ],
+        &["orb.sspmap", "checksum mismatch"],
+    );
+    // Reloading the map with the same extractor and continuing on the same sequence.
+    let again = tmp.path().join("again");
+    let out = ssp(&[
+        "run",
+        s(&seq),
+        "--config",
+        s(&config()),
+        "--arch",
+        "orb",
+        "--deterministic",
+        "--load-map",
+        s(orb_map),
+        "--out",
+        s(&again),
+        "--json",
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    if out.status.success() {
+        let stats = json(&out);
+        assert_eq!(stats["map_loaded"], s(orb_map));
+        assert_eq!(kitti_lines(&again.join("trajectory.txt")), FRAMES);
+        // The loaded map's keyframes are kept (continue-mapping mode).
+        assert!(stats["keyframes"].as_u64() >= maps[0].2["keyframes"].as_u64());
+    } else {
+        // Partial (see run.rs): the map is validated, then tracking from it is refused.
+        assert!(err.contains("the map is valid"), "{err}");
+    }
+}
+
+#[test]
+fn experiment_table_equals_eval_compare() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("synth");
+    // From pose 8 of the tiny path: straight, then the turn (a straight path is degenerate for
+    // the Sim3 alignment).
+    let seqs = [render(&root, "00", 0, 8, 14), render(&root, "01", 1, 8, 14)];
+    // The two extractors: ORB-SLAM2's 2000 ORB features and ORB with 1000 (fast on the CPU;
+    // the learned models are exercised by the test above).
+    let orb_1000 = config_with(
+        tmp.path(),
+        "orb1000.toml",
+        "n_features = 2000",
+        "n_features = 1000",
+    );
+    let recipe = tmp.path().join("recipe.toml");
+    std::fs::write(
+        &recipe,
+        format!(
+            "name = \"tiny2x2\"\nruns = 3\njobs = 2\nseed = 10\nconfig = \"{}\"\nalign = \"sim3\"\n\
+             [[sequence]]\nname = \"00\"\npath = \"synth/sequences/00\"\n\
+             [[sequence]]\nname = \"01\"\npath = \"synth/sequences/01\"\ngt = \"synth/poses/01.txt\"\n\
+             [[extractor]]\nname = \"orb\"\narch = \"orb\"\n\
+             [[extractor]]\nname = \"orb-1000\"\narch = \"orb\"\nconfig = \"{}\"\n",
+            s(&config()),
+            s(&orb_1000)
+        ),
+    )
+    .unwrap();
+    let table = json(&ok(&["-q", "experiment", s(&recipe), "--json"]));
+    let dir = tmp.path().join("recipe");
+    for f in [
+        "table2.md",
+        "table2.csv",
+        "table2.json",
+        "plots/00_ape.png",
+        "plots/01_rpe.png",
+    ] {
+        assert!(dir.join(f).is_file(), "{f} missing");
+    }
+    let on_disk: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("table2.json")).unwrap()).unwrap();
+    assert_eq!(on_disk, table);
+    for (i, (_, gt)) in seqs.iter().enumerate() {
+        let name = format!("{i:02}");
+        for metric in ["ape", "rpe"] {
+            let groups: Vec<String> = ["orb", "orb-1000"]
+                .iter()
+                .map(|e| format!("{e}={}/runs/{name}/{e}/*/trajectory.txt", dir.display()))
+                .collect();
+            let c = json(&ok(&[
+                "eval",
+                "compare",
+                "--gt",
+                s(gt),
+                "--group",
+                &groups[0],
+                "--group",
+                &groups[1],
+                "--metric",
+                metric,
+                "--align",
+                "sim3",
+                "--stat",
+                "mean",
+                "--json",
+            ]));
+            let t = &table["sequences"][&name][metric];
+            for e in ["orb", "orb-1000"] {
+                assert_eq!(t[e]["runs"].as_array().unwrap().len(), 3);
+                for key in ["runs", "mean", "std", "p_value"] {
+                    assert_eq!(t[e][key], c[e][key], "{name} {metric} {e} {key}");
+                }
+            }
+            assert!(t["orb"]["p_value"].as_f64().is_some(), "{t}");
+        }
+    }
+    // Each run has its own folder and seed.
+    let stats: Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.join("runs/01/orb-1000/2/stats.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(stats["seed"], 12);
+    assert_eq!(stats["deterministic"], false);
+
+    // Resumable: a second call keeps the finished runs (their files are untouched).
+    let traj = dir.join("runs/00/orb/0/trajectory.txt");
+    let before = std::fs::metadata(&traj).unwrap().modified().unwrap();
+    let again = json(&ok(&["-q", "experiment", s(&recipe), "--json"]));
+    assert_eq!(again, table);
+    assert_eq!(
+        std::fs::metadata(&traj).unwrap().modified().unwrap(),
+        before
+    );
+    // `collect` builds the same table from the folder.
+    assert_eq!(
+        json(&ok(&["-q", "experiment", "collect", s(&dir), "--json"])),
+        table
+    );
+
+    // Slurm: same layout, one command line per run.
+    let slurm_out = tmp.path().join("slurm-exp");
+    ok(&[
+        "-q",
+        "experiment",
+        s(&recipe),
+        "--emit",
+        "slurm",
+        "--out",
+        s(&slurm_out),
+    ]);
+    let jobs = std::fs::read_to_string(slurm_out.join("slurm/jobs.txt")).unwrap();
+    assert_eq!(jobs.lines().count(), 2 * 2 * 3);
+    assert!(jobs.contains(&format!(
+        "--out {}",
+        s(&slurm_out.join("runs/01/orb-1000/2"))
+    )));
+    let array = std::fs::read_to_string(slurm_out.join("slurm/array.sbatch")).unwrap();
+    assert!(array.contains("#SBATCH --array=0-11%2"), "{array}");
+    assert!(slurm_out.join("slurm/submit.sh").is_file());
+    fails_with(
+        &["experiment", "collect", s(&slurm_out)],
+        &["12 runs are not finished"],
+    );
+}
+
+#[cfg(not(feature = "rerun"))]
+#[test]
+fn recording_without_the_feature_is_a_clear_error() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (seq, _) = render(&tmp.path().join("synth"), "00", 0, 0, 2);
+    fails_with(
+        &[
+            "run",
+            s(&seq),
+            "--arch",
+            "orb",
+            "--rerun",
+            s(&tmp.path().join("r.rrd")),
+            "--out",
+            s(&tmp.path().join("o")),
+        ],
+        &["without the `rerun` feature", "--features rerun"],
+    );
+}

@@ -1,0 +1,1067 @@
+//! Place recognition and loop closing (ORB-SLAM2's `KeyFrameDatabase` and `LoopClosing`).
+//!
+//! **Place recognition** ([`PlaceRecognition`]): every keyframe gets its TF-IDF bag of words
+//! and direct index (depth [`DIRECT_INDEX_DEPTH`]) from the vocabulary. A query scores the
+//! database entries sharing ≥ 80 % of the best shared-word count (L1 score, see
+//! [`crate::bow`]); as ORB-SLAM2's `DetectLoopCandidates`, each candidate's score is
+//! accumulated over its 10 best covisible keyframes that were also scored, the best keyframe of
+//! each group represents it, and groups whose accumulated score is > 0.75 of the best are kept.
+//!
+//! **Loop detection** ([`LoopClosing::process_keyframe`], ORB-SLAM2 `DetectLoop`): no loop
+//! within [`LoopClosingOptions::min_keyframes_between`] keyframes of the last one; the minimum
+//! score `s_min` is the lowest score between the keyframe and its covisible keyframes; candidates
+//! score ≥ `s_min` and are not connected to the keyframe. **Temporal consistency**: a candidate's
+//! group (it and its connected keyframes) is consistent with a group of the previous keyframe if
+//! they share a keyframe; a candidate whose chain of consistent groups reaches
+//! [`LoopClosingOptions::consistency`] (3) keyframes is accepted for geometric verification.
+//!
+//! **Geometric verification** (`ComputeSim3`): map point matches through the direct index
+//! (ratio 0.75, strict descriptor threshold), ≥ 20; Horn's closed form inside RANSAC
+//! ([`ssp_geometry::horn::sim3_ransac`]; SE(3) for stereo, Sim(3) for monocular), ≥ 20 inliers;
+//! a refinement that re-estimates the transform from all the matches found by projecting the
+//! candidate's points with it (standing in for ORB-SLAM2's `SearchBySim3` + `OptimizeSim3`:
+//! Horn on 3-D points instead of a reprojection optimisation); then the map points of the
+//! candidate and its covisibles are projected with `S_cw = S_cm S_mw` (window 10 px × scale) and
+//! the loop is accepted with ≥ [`LoopClosingOptions::min_loop_matches`] (40) matched points.
+//!
+//! **Correction** (`CorrectLoop`): the current keyframe's neighbourhood is moved by
+//! `S_iw,corr = (T_iw T_wc) S_cw` and their map points with them, `p ← S_iw,corr⁻¹ T_iw p`;
+//! loop fusion replaces the current-side duplicates of loop points (and fuses the loop points
+//! projected into every neighbour, window 4); the new covisibility links become loop
+//! connections of the essential graph ([`crate::optim::pose_graph`]); finally a global bundle
+//! adjustment (all keyframes and points, the first keyframe fixed, 10 robust LM iterations).
+//!
+//! **Partial**: the global BA runs inline right after the pose graph (ORB-SLAM2 runs it in a
+//! background thread and merges it through the spanning tree); loop closing itself runs inline
+//! after local mapping, in the deterministic order, in both modes of [`crate::System`]. Sim(3)
+//! (monocular) loops are implemented here but untested end to end (there is no monocular mode).
+//! **Known problem**: on the rendered 600-frame `loop` sequence the loop is found and the
+//! revisited part is corrected to 0.3 m, but the middle of the loop is bent (ATE 8.65 m against
+//! 5.08 m without loop closing, docs/RESULTS.md); the cause is not found yet.
+
+use crate::bow::matching::BOW_MATCH_RATIO;
+use crate::bow::{search_by_bow, BowDatabase, BowVector, DescriptorRows, FeatureVector};
+use crate::bow::{QueryOptions, Vocabulary};
+use crate::descriptor::Descriptors;
+use crate::frame::Grid;
+use crate::map::{KeyFrameId, Map, MapPointId};
+use crate::matcher::{project_in_frustum, MatchThresholds};
+use crate::optim::pose_graph::{
+    optimize_essential_graph, se3_of, sim3_of, EssentialGraphInput, EssentialGraphReport,
+};
+use crate::optim::{bundle_adjust, BaObservation, BaOptions, BaProblem, Measurement};
+use crate::{Result, SlamError};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use ssp_geometry::horn::{sim3_ransac, Sim3Problem, Sim3RansacParams};
+use ssp_geometry::{Se3, Sim3, StereoRig, Vec2, Vec3};
+use std::collections::{BTreeMap, BTreeSet};
+use std::sync::Arc;
+
+/// Depth of the direct index from the root (ORB-SLAM2: 4 levels up from the leaves of its
+/// L = 6 tree, i.e. depth 2).
+pub const DIRECT_INDEX_DEPTH: u32 = 2;
+/// Covisible keyframes over which a candidate's score is accumulated (ORB-SLAM2: 10).
+const ACCUMULATION_NEIGHBOURS: usize = 10;
+/// Groups kept: accumulated score above this fraction of the best (ORB-SLAM2: 0.75).
+const ACCUMULATED_RATIO: f64 = 0.75;
+/// Search radius factor of the loop fusion (ORB-SLAM2 `SearchAndFuse`: 4).
+const FUSE_WINDOW: f64 = 4.0;
+/// Iterations of the guided refinement RANSAC.
+const REFINE_ITERATIONS: usize = 50;
+
+/// Bags of words of the keyframes and the inverted-index database.
+#[derive(Debug, Clone)]
+pub struct PlaceRecognition {
+    vocabulary: Arc<Vocabulary>,
+    database: BowDatabase,
+    bows: BTreeMap<KeyFrameId, (BowVector, FeatureVector)>,
+}
+
+impl PlaceRecognition {
+    /// Empty, around a vocabulary.
+    pub fn new(vocabulary: Arc<Vocabulary>) -> Self {
+        Self {
+            vocabulary,
+            database: BowDatabase::new(),
+            bows: BTreeMap::new(),
+        }
+    }
+
+    /// The vocabulary.
+    pub fn vocabulary(&self) -> &Vocabulary {
+        &self.vocabulary
+    }
+
+    /// Bag of words and direct index of a descriptor set.
+    pub fn transform(&self, descriptors: &Descriptors) -> Result<(BowVector, FeatureVector)> {
+        let rows = DescriptorRows::from_descriptors(descriptors)?;
+        self.vocabulary.transform(&rows, DIRECT_INDEX_DEPTH)
+    }
+
+    /// Computes (once) the bag of words of keyframe `kf`.
+    pub fn compute(&mut self, map: &Map, kf: KeyFrameId) -> Result<()> {
+        if !self.bows.contains_key(&kf) {
+            let bv = self.transform(&map.keyframe(kf)?.features.descriptors)?;
+            self.bows.insert(kf, bv);
+        }
+        Ok(())
+    }
+
+    /// Adds keyframe `kf` to the database (computing its bag of words if needed).
+    pub fn insert(&mut self, map: &Map, kf: KeyFrameId) -> Result<()> {
+        self.compute(map, kf)?;
+        if let Some((bow, _)) = self.bows.get(&kf) {
+            self.database.add(u64::from(kf.0), bow.clone());
+        }
+        Ok(())
+    }
+
+    /// Bag of words and direct index of a keyframe, if computed.
+    pub fn get(&self, kf: KeyFrameId) -> Option<&(BowVector, FeatureVector)> {
+        self.bows.get(&kf)
+    }
+
+    /// Number of keyframes in the database.
+    pub fn len(&self) -> usize {
+        self.database.len()
+    }
+
+    /// Whether the database is empty.
+    pub fn is_empty(&self) -> bool {
+        self.database.is_empty()
+    }
+
+    /// Candidates for `bow` among the live keyframes not in `exclude`, scoring ≥ `min_score`,
+    /// grouped by covisibility with accumulated scores (see the module doc); best first.
+    pub fn candidates(
+        &self,
+        map: &Map,
+        bow: &BowVector,
+        exclude: &BTreeSet<KeyFrameId>,
+        min_score: f64,
+    ) -> Vec<KeyFrameId> {
+        let skip = |id: u64| {
+            let k = KeyFrameId(id as u32);
+            exclude.contains(&k) || map.keyframe(k).is_err()
+        };
+        let results = self.database.query(bow, &QueryOptions::default(), &skip);
+        let scored: BTreeMap<KeyFrameId, f64> = results
+            .iter()
+            .map(|r| (KeyFrameId(r.id as u32), r.score))
+            .collect();
+        let mut groups: Vec<(f64, KeyFrameId)> = Vec::new();
+        for r in results.iter().filter(|r| r.score >= min_score) {
+            let k = KeyFrameId(r.id as u32);
+            let Ok(kf) = map.keyframe(k) else { continue };
+            let mut acc = r.score;
+            let mut best = (r.score, k);
+            for n in kf.best_covisibles(ACCUMULATION_NEIGHBOURS) {
+                if let Some(&s) = scored.get(&n) {
+                    acc += s;
+                    if s > best.0 {
+                        best = (s, n);
+                    }
+                }
+            }
+            groups.push((acc, best.1));
+        }
+        let best_acc = groups.iter().map(|g| g.0).fold(0.0, f64::max);
+        groups.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+        let mut out = Vec::new();
+        for (acc, k) in groups {
+            if acc > ACCUMULATED_RATIO * best_acc && !out.contains(&k) {
+                out.push(k);
+            }
+        }
+        out
+    }
+}
+
+/// Parameters of loop closing (defaults: ORB-SLAM2).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LoopClosingOptions {
+    /// No loop is searched for until this many keyframes after the last loop (10).
+    pub min_keyframes_between: u32,
+    /// Consistent keyframes needed (3).
+    pub consistency: usize,
+    /// Bag-of-words matches needed before RANSAC (20).
+    pub min_bow_matches: usize,
+    /// RANSAC inliers needed (20).
+    pub min_sim3_inliers: usize,
+    /// Matched points needed after the projection search (40).
+    pub min_loop_matches: usize,
+    /// Projection window of the loop-point search (10).
+    pub projection_window: f64,
+    /// Stereo: SE(3) instead of Sim(3).
+    pub fix_scale: bool,
+    /// Global BA iterations after the loop (10); 0 disables it.
+    pub global_ba_iterations: usize,
+    /// Seed of the RANSAC generator.
+    pub seed: u64,
+}
+
+impl Default for LoopClosingOptions {
+    fn default() -> Self {
+        Self {
+            min_keyframes_between: 10,
+            consistency: 3,
+            min_bow_matches: 20,
+            min_sim3_inliers: 20,
+            min_loop_matches: 40,
+            projection_window: 10.0,
+            fix_scale: true,
+            global_ba_iterations: 10,
+            seed: 0,
+        }
+    }
+}
+
+/// A closed loop.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LoopEvent {
+    /// The keyframe that closed the loop.
+    pub current: KeyFrameId,
+    /// The keyframe it was matched with.
+    pub loop_kf: KeyFrameId,
+    /// Input frame indices of the two keyframes.
+    pub frames: (usize, usize),
+    /// RANSAC inliers.
+    pub inliers: usize,
+    /// Matched loop points after the projection search.
+    pub matches: usize,
+    /// The correction `S_cw` of the current keyframe.
+    pub S_cw: Sim3,
+    /// The camera centre moved by this much (metres).
+    pub correction_m: f64,
+    /// The essential-graph optimisation.
+    pub essential: EssentialGraphReport,
+}
+
+/// A verified loop before correction.
+struct LoopMatch {
+    loop_kf: KeyFrameId,
+    S_cw: Sim3,
+    inliers: usize,
+    /// Per keypoint of the current keyframe: the loop map point matched to it.
+    matched: Vec<Option<MapPointId>>,
+}
+
+/// Loop detection, verification and correction.
+#[derive(Debug, Clone)]
+pub struct LoopClosing {
+    /// Bags of words and the keyframe database (shared with relocalisation).
+    pub places: PlaceRecognition,
+    options: LoopClosingOptions,
+    thresholds: MatchThresholds,
+    rng: ChaCha8Rng,
+    consistent_groups: Vec<(BTreeSet<KeyFrameId>, usize)>,
+    last_loop_kf: u32,
+    loop_edges: Vec<(KeyFrameId, KeyFrameId)>,
+    events: Vec<LoopEvent>,
+    enabled: bool,
+}
+
+impl LoopClosing {
+    /// A loop closer; with `enabled = false` keyframes are only added to the database (for
+    /// relocalisation).
+    pub fn new(
+        vocabulary: Arc<Vocabulary>,
+        thresholds: MatchThresholds,
+        options: LoopClosingOptions,
+        enabled: bool,
+    ) -> Self {
+        Self {
+            places: PlaceRecognition::new(vocabulary),
+            rng: ChaCha8Rng::seed_from_u64(options.seed),
+            options,
+            thresholds,
+            consistent_groups: Vec::new(),
+            last_loop_kf: 0,
+            loop_edges: Vec::new(),
+            events: Vec::new(),
+            enabled,
+        }
+    }
+
+    /// The loops closed so far.
+    pub fn events(&self) -> &[LoopEvent] {
+        &self.events
+    }
+
+    /// Whether loop closing is on.
+    pub fn enabled(&self) -> bool {
+        self.enabled
+    }
+
+    /// Runs detection (and, on success, verification and correction) for a new keyframe that
+    /// local mapping has finished; the keyframe then joins the database.
+    pub fn process_keyframe(
+        &mut self,
+        map: &mut Map,
+        rig: &StereoRig,
+        kf: KeyFrameId,
+    ) -> Result<Option<LoopEvent>> {
+        if map.keyframe(kf).is_err() {
+            return Ok(None); // culled by local mapping
+        }
+        self.places.compute(map, kf)?;
+        let candidates = if self.enabled {
+            self.detect(map, kf)?
+        } else {
+            Vec::new()
+        };
+        self.places.insert(map, kf)?;
+        if candidates.is_empty() {
+            return Ok(None);
+        }
+        let Some(found) = self.verify(map, rig, kf, &candidates)? else {
+            return Ok(None);
+        };
+        let event = self.correct(map, rig, kf, found)?;
+        self.events.push(event.clone());
+        Ok(Some(event))
+    }
+
+    /// `DetectLoop`: consistent candidates.
+    fn detect(&mut self, map: &Map, kf: KeyFrameId) -> Result<Vec<KeyFrameId>> {
+        if kf.0 < self.last_loop_kf + self.options.min_keyframes_between {
+            return Ok(Vec::new());
+        }
+        let key = map.keyframe(kf)?;
+        let Some((bow, _)) = self.places.get(kf) else {
+            return Ok(Vec::new());
+        };
+        let mut min_score = 1.0_f64;
+        for &(c, _) in key.covisibles() {
+            if let Some((b, _)) = self.places.get(c) {
+                min_score = min_score.min(bow.l1_score(b));
+            }
+        }
+        let mut exclude: BTreeSet<KeyFrameId> = key.covisibles().iter().map(|&(c, _)| c).collect();
+        exclude.insert(kf);
+        let candidates = self.places.candidates(map, bow, &exclude, min_score);
+        if candidates.is_empty() {
+            self.consistent_groups.clear();
+            return Ok(Vec::new());
+        }
+        let mut current: Vec<(BTreeSet<KeyFrameId>, usize)> = Vec::new();
+        let mut used = vec![false; self.consistent_groups.len()];
+        let mut enough = Vec::new();
+        for c in candidates {
+            let mut group: BTreeSet<KeyFrameId> = map
+                .keyframe(c)?
+                .covisibles()
+                .iter()
+                .map(|&(k, _)| k)
+                .collect();
+            group.insert(c);
+            let mut consistent_for_some = false;
+            let mut enough_consistent = false;
+            for (g, (prev, n)) in self.consistent_groups.iter().enumerate() {
+                if prev.intersection(&group).next().is_none() {
+                    continue;
+                }
+                consistent_for_some = true;
+                let count = n + 1;
+                if !used[g] {
+                    current.push((group.clone(), count));
+                    used[g] = true;
+                }
+                if count >= self.options.consistency && !enough_consistent {
+                    enough.push(c);
+                    enough_consistent = true;
+                }
+            }
+            if !consistent_for_some {
+                current.push((group, 0));
+            }
+        }
+        self.consistent_groups = current;
+        Ok(enough)
+    }
+
+    /// `ComputeSim3`: the first candidate that passes geometric verification.
+    fn verify(
+        &mut self,
+        map: &Map,
+        rig: &StereoRig,
+        kf: KeyFrameId,
+        candidates: &[KeyFrameId],
+    ) -> Result<Option<LoopMatch>> {
+        let cur = map.keyframe(kf)?;
+        let Some(fv_cur) = self.places.get(kf).map(|(_, f)| f.clone()) else {
+            return Ok(None);
+        };
+        let rows_cur = DescriptorRows::from_descriptors(&cur.features.descriptors)?;
+        for &c in candidates {
+            let cand = map.keyframe(c)?;
+            let Some(fv_c) = self.places.get(c).map(|(_, f)| f.clone()) else {
+                continue;
+            };
+            let rows_c = DescriptorRows::from_descriptors(&cand.features.descriptors)?;
+            let raw = search_by_bow(
+                &fv_cur,
+                &rows_cur,
+                &fv_c,
+                &rows_c,
+                self.thresholds.low,
+                BOW_MATCH_RATIO,
+            )?;
+            // Pairs (keypoint in current, current point, candidate point).
+            let pairs: Vec<(usize, MapPointId, MapPointId)> = raw
+                .iter()
+                .filter_map(|m| {
+                    let a = cur.map_points().get(m.a).copied().flatten()?;
+                    let b = cand.map_points().get(m.b).copied().flatten()?;
+                    (map.contains_point(a) && map.contains_point(b)).then_some((m.a, a, b))
+                })
+                .collect();
+            if pairs.len() < self.options.min_bow_matches {
+                continue;
+            }
+            let Some((S_c1_c2, inliers)) = self.ransac(map, rig, kf, c, &pairs, None)? else {
+                continue;
+            };
+            let S_c2_w = sim3_of(&cand.T_c_w);
+            let mut S_cw = S_c1_c2.compose(&S_c2_w);
+            // Loop points: the candidate's and its covisibles' map points.
+            let loop_points = self.loop_points(map, c)?;
+            let mut matched = vec![None; cur.features.len()];
+            let mut n_inliers = inliers.len();
+            for &(i, _, b) in &inliers {
+                matched[i] = Some(b);
+            }
+            self.search_by_projection(map, rig, kf, &S_cw, &loop_points, &mut matched)?;
+            // Refinement: re-estimate from every matched pair with a current-side point.
+            let refined: Vec<(usize, MapPointId, MapPointId)> = matched
+                .iter()
+                .enumerate()
+                .filter_map(|(i, m)| {
+                    let b = (*m)?;
+                    let a = cur.map_points()[i]?;
+                    map.contains_point(a).then_some((i, a, b))
+                })
+                .collect();
+            if refined.len() >= self.options.min_sim3_inliers {
+                if let Some((S, inl)) =
+                    self.ransac(map, rig, kf, c, &refined, Some(REFINE_ITERATIONS))?
+                {
+                    if inl.len() >= n_inliers {
+                        S_cw = S.compose(&S_c2_w);
+                        n_inliers = inl.len();
+                        matched = vec![None; cur.features.len()];
+                        for &(i, _, b) in &inl {
+                            matched[i] = Some(b);
+                        }
+                        self.search_by_projection(map, rig, kf, &S_cw, &loop_points, &mut matched)?;
+                    }
+                }
+            }
+            let n = matched.iter().flatten().count();
+            tracing::debug!(
+                "loop candidate {c:?} for {kf:?}: {} bow, {n_inliers} inliers, {n} matches",
+                pairs.len()
+            );
+            if n >= self.options.min_loop_matches {
+                return Ok(Some(LoopMatch {
+                    loop_kf: c,
+                    S_cw,
+                    inliers: n_inliers,
+                    matched,
+                }));
+            }
+        }
+        Ok(None)
+    }
+
+    /// Horn + RANSAC between keyframes 1 (`kf`) and 2 (`c`) on the point pairs; returns
+    /// `S_c1_c2` and the inlier pairs.
+    #[allow(clippy::type_complexity)]
+    fn ransac(
+        &mut self,
+        map: &Map,
+        rig: &StereoRig,
+        kf: KeyFrameId,
+        c: KeyFrameId,
+        pairs: &[(usize, MapPointId, MapPointId)],
+        max_iterations: Option<usize>,
+    ) -> Result<Option<(Sim3, Vec<(usize, MapPointId, MapPointId)>)>> {
+        let k1 = map.keyframe(kf)?;
+        let k2 = map.keyframe(c)?;
+        let mut kept = Vec::with_capacity(pairs.len());
+        let (mut p1, mut p2, mut uv1, mut uv2, mut s1, mut s2) =
+            (vec![], vec![], vec![], vec![], vec![], vec![]);
+        for &(i, a, b) in pairs {
+            let pa = k1.T_c_w.transform_point(&map.map_point(a)?.p_w);
+            let pb_point = map.map_point(b)?;
+            let pb = k2.T_c_w.transform_point(&pb_point.p_w);
+            let kp1 = &k1.features.keypoints[i];
+            // Pixel of b in keyframe 2: its keypoint if observed there, else its projection.
+            let (q2, oct2) = match pb_point.observations().get(&c) {
+                Some(&j) => {
+                    let kp = &k2.features.keypoints[j];
+                    (Vec2::new(f64::from(kp.x), f64::from(kp.y)), kp.octave)
+                }
+                None => match rig.left.project(&pb) {
+                    Some(q) => (q, 0),
+                    None => continue,
+                },
+            };
+            p1.push(pa);
+            p2.push(pb);
+            uv1.push(Vec2::new(f64::from(kp1.x), f64::from(kp1.y)));
+            uv2.push(q2);
+            s1.push(1.0 / map.pyramid.inv_sigma2(u32::from(kp1.octave)));
+            s2.push(1.0 / map.pyramid.inv_sigma2(u32::from(oct2)));
+            kept.push((i, a, b));
+        }
+        let problem = Sim3Problem {
+            camera1: &rig.left,
+            camera2: &rig.left,
+            p_c1: &p1,
+            p_c2: &p2,
+            uv1: &uv1,
+            uv2: &uv2,
+            sigma2_1: &s1,
+            sigma2_2: &s2,
+        };
+        let mut params = Sim3RansacParams {
+            min_inliers: self.options.min_sim3_inliers,
+            fix_scale: self.options.fix_scale,
+            ..Sim3RansacParams::default()
+        };
+        if let Some(m) = max_iterations {
+            params.max_iterations = m;
+        }
+        let Ok(res) = sim3_ransac(&problem, &params, &mut self.rng) else {
+            return Ok(None);
+        };
+        if res.n_inliers < self.options.min_sim3_inliers {
+            return Ok(None);
+        }
+        let inl = kept
+            .iter()
+            .zip(&res.inliers)
+            .filter(|(_, &f)| f)
+            .map(|(p, _)| *p)
+            .collect();
+        Ok(Some((res.S_c1_c2, inl)))
+    }
+
+    /// Map points of `c` and its covisible keyframes (id order, unique).
+    fn loop_points(&self, map: &Map, c: KeyFrameId) -> Result<Vec<MapPointId>> {
+        let mut kfs: Vec<KeyFrameId> = map
+            .keyframe(c)?
+            .covisibles()
+            .iter()
+            .map(|&(k, _)| k)
+            .collect();
+        kfs.push(c);
+        let mut pts = BTreeSet::new();
+        for k in kfs {
+            if let Ok(kf) = map.keyframe(k) {
+                pts.extend(
+                    kf.map_points()
+                        .iter()
+                        .flatten()
+                        .filter(|m| map.contains_point(**m)),
+                );
+            }
+        }
+        Ok(pts.into_iter().collect())
+    }
+
+    /// Projects `points` into keyframe `kf` with `S_cw` and matches the free keypoints
+    /// (ORB-SLAM2's `SearchByProjection(KF, Scw, ...)`); returns the new matches.
+    fn search_by_projection(
+        &self,
+        map: &Map,
+        rig: &StereoRig,
+        kf: KeyFrameId,
+        S_cw: &Sim3,
+        points: &[MapPointId],
+        matched: &mut [Option<MapPointId>],
+    ) -> Result<usize> {
+        let key = map.keyframe(kf)?;
+        let T = se3_of(S_cw);
+        let grid = Grid::new(
+            &key.features.keypoints,
+            rig.left.width as usize,
+            rig.left.height as usize,
+        );
+        let already: BTreeSet<MapPointId> = matched.iter().flatten().copied().collect();
+        let mut n = 0;
+        for &m in points {
+            if already.contains(&m) {
+                continue;
+            }
+            let Ok(mp) = map.map_point(m) else { continue };
+            let Some(proj) = project_in_frustum(map, mp, &T, rig) else {
+                continue;
+            };
+            let radius = self.options.projection_window * map.pyramid.scale(proj.level);
+            let cands = key.features.keypoints.as_slice();
+            let idx = grid.features_in_area(
+                cands,
+                proj.uv.x,
+                proj.uv.y,
+                radius,
+                proj.level.saturating_sub(1),
+                proj.level,
+            );
+            let d_mp = mp.descriptor.as_ref();
+            let mut best = (usize::MAX, f32::INFINITY);
+            for i in idx {
+                if matched[i].is_some() {
+                    continue;
+                }
+                let Some(d) = key.features.descriptors.row(i) else {
+                    continue;
+                };
+                let dist = d_mp.distance(&d).unwrap_or(f32::INFINITY);
+                if dist < best.1 {
+                    best = (i, dist);
+                }
+            }
+            if best.0 != usize::MAX && best.1 <= self.thresholds.low {
+                matched[best.0] = Some(m);
+                n += 1;
+            }
+        }
+        Ok(n)
+    }
+
+    /// `CorrectLoop`.
+    fn correct(
+        &mut self,
+        map: &mut Map,
+        rig: &StereoRig,
+        kf: KeyFrameId,
+        found: LoopMatch,
+    ) -> Result<LoopEvent> {
+        map.update_connections(kf)?;
+        let key = map.keyframe(kf)?;
+        let T_wc = key.T_w_c();
+        let centre_before = key.camera_center();
+        let frames = (key.frame_index, map.keyframe(found.loop_kf)?.frame_index);
+        let mut connected: Vec<KeyFrameId> = key.covisibles().iter().map(|&(k, _)| k).collect();
+        connected.push(kf);
+        connected.sort();
+        let mut previous: BTreeMap<KeyFrameId, BTreeSet<KeyFrameId>> = BTreeMap::new();
+        let mut input = EssentialGraphInput {
+            loop_kf: Some(found.loop_kf),
+            fix_scale: self.options.fix_scale,
+            ..EssentialGraphInput::default()
+        };
+        for &k in &connected {
+            let kk = map.keyframe(k)?;
+            previous.insert(k, kk.covisibles().iter().map(|&(c, _)| c).collect());
+            let S_iw = sim3_of(&kk.T_c_w);
+            let corr = if k == kf {
+                found.S_cw
+            } else {
+                sim3_of(&kk.T_c_w.compose(&T_wc)).compose(&found.S_cw)
+            };
+            input.non_corrected.insert(k, S_iw);
+            input.corrected.insert(k, corr);
+        }
+        // Move the neighbourhood's points and poses.
+        for &k in &connected {
+            let S_old = input.non_corrected[&k];
+            let S_new_inv = input.corrected[&k].inverse();
+            let pts: Vec<MapPointId> = map
+                .keyframe(k)?
+                .map_points()
+                .iter()
+                .flatten()
+                .copied()
+                .collect();
+            for m in pts {
+                if input.corrected_points.contains_key(&m) || !map.contains_point(m) {
+                    continue;
+                }
+                let p = map.map_point_mut(m)?;
+                p.p_w = S_new_inv.transform_point(&S_old.transform_point(&p.p_w));
+                input.corrected_points.insert(m, k);
+            }
+            map.keyframe_mut(k)?.T_c_w = se3_of(&input.corrected[&k]);
+        }
+        for &m in input.corrected_points.keys() {
+            if map.contains_point(m) {
+                map.update_normal_and_depth(m)?;
+            }
+        }
+        // Loop fusion: the current keyframe's matches.
+        for (i, m) in found.matched.iter().enumerate() {
+            let Some(m) = *m else { continue };
+            if !map.contains_point(m) {
+                continue;
+            }
+            match map.keyframe(kf)?.map_points()[i] {
+                Some(cur) if cur == m => {}
+                Some(cur) if map.contains_point(cur) => map.replace_map_point(cur, m)?,
+                _ => {
+                    if !map.map_point(m)?.observations().contains_key(&kf) {
+                        map.add_observation(kf, i, m)?;
+                        map.compute_descriptor(m)?;
+                        map.update_normal_and_depth(m)?;
+                    }
+                }
+            }
+        }
+        // Fuse the loop points into every neighbour.
+        let loop_points = self.loop_points(map, found.loop_kf)?;
+        for &k in &connected {
+            if map.keyframe(k).is_ok() {
+                self.fuse(map, rig, k, &loop_points)?;
+            }
+        }
+        // New links.
+        for &k in &connected {
+            if map.keyframe(k).is_err() {
+                continue;
+            }
+            map.update_connections(k)?;
+            let now: BTreeSet<KeyFrameId> = map
+                .keyframe(k)?
+                .covisibles()
+                .iter()
+                .map(|&(c, _)| c)
+                .collect();
+            let prev = previous.get(&k).cloned().unwrap_or_default();
+            let new: BTreeSet<KeyFrameId> = now
+                .into_iter()
+                .filter(|c| !prev.contains(c) && !connected.contains(c))
+                .collect();
+            if !new.is_empty() {
+                input.loop_connections.insert(k, new);
+            }
+        }
+        self.loop_edges.push((kf, found.loop_kf));
+        input.loop_edges = self.loop_edges.clone();
+        let essential = optimize_essential_graph(map, &input)?;
+        if self.options.global_ba_iterations > 0 {
+            global_bundle_adjustment(map, rig, self.options.global_ba_iterations)?;
+        }
+        self.last_loop_kf = kf.0;
+        self.consistent_groups.clear();
+        let centre_after = map.keyframe(kf)?.camera_center();
+        tracing::info!(
+            "loop closed: {kf:?} (frame {}) ↔ {:?} (frame {}), {} inliers, {} matches, moved {:.2} m",
+            frames.0,
+            found.loop_kf,
+            frames.1,
+            found.inliers,
+            found.matched.iter().flatten().count(),
+            (centre_after - centre_before).norm()
+        );
+        Ok(LoopEvent {
+            current: kf,
+            loop_kf: found.loop_kf,
+            frames,
+            inliers: found.inliers,
+            matches: found.matched.iter().flatten().count(),
+            S_cw: found.S_cw,
+            correction_m: (centre_after - centre_before).norm(),
+            essential,
+        })
+    }
+
+    /// Projects `points` into keyframe `k` and fuses: a keypoint that already has a point gets
+    /// it replaced by the loop point, a free keypoint gains an observation.
+    fn fuse(
+        &self,
+        map: &mut Map,
+        rig: &StereoRig,
+        k: KeyFrameId,
+        points: &[MapPointId],
+    ) -> Result<usize> {
+        let mut actions: Vec<(usize, MapPointId)> = Vec::new();
+        {
+            let key = map.keyframe(k)?;
+            let grid = Grid::new(
+                &key.features.keypoints,
+                rig.left.width as usize,
+                rig.left.height as usize,
+            );
+            let mut taken = BTreeSet::new();
+            for &m in points {
+                let Ok(mp) = map.map_point(m) else { continue };
+                if mp.observations().contains_key(&k) {
+                    continue;
+                }
+                let Some(proj) = project_in_frustum(map, mp, &key.T_c_w, rig) else {
+                    continue;
+                };
+                let radius = FUSE_WINDOW * map.pyramid.scale(proj.level);
+                let idx = grid.features_in_area(
+                    &key.features.keypoints,
+                    proj.uv.x,
+                    proj.uv.y,
+                    radius,
+                    proj.level.saturating_sub(1),
+                    proj.level,
+                );
+                let d_mp = mp.descriptor.as_ref();
+                let mut best = (usize::MAX, f32::INFINITY);
+                for i in idx {
+                    if taken.contains(&i) {
+                        continue;
+                    }
+                    let Some(d) = key.features.descriptors.row(i) else {
+                        continue;
+                    };
+                    let dist = d_mp.distance(&d).unwrap_or(f32::INFINITY);
+                    if dist < best.1 {
+                        best = (i, dist);
+                    }
+                }
+                if best.0 != usize::MAX && best.1 <= self.thresholds.low {
+                    taken.insert(best.0);
+                    actions.push((best.0, m));
+                }
+            }
+        }
+        let mut n = 0;
+        for (i, m) in actions {
+            if !map.contains_point(m) || map.map_point(m)?.observations().contains_key(&k) {
+                continue;
+            }
+            match map.keyframe(k)?.map_points()[i] {
+                Some(cur) if cur == m => {}
+                Some(cur) if map.contains_point(cur) => {
+                    map.replace_map_point(cur, m)?;
+                    n += 1;
+                }
+                _ => {
+                    map.add_observation(k, i, m)?;
+                    map.compute_descriptor(m)?;
+                    map.update_normal_and_depth(m)?;
+                    n += 1;
+                }
+            }
+        }
+        Ok(n)
+    }
+}
+
+/// Global bundle adjustment: every live keyframe and map point, the first keyframe fixed,
+/// `iterations` robust LM iterations (ORB-SLAM2 `GlobalBundleAdjustemnt`: 10).
+pub fn global_bundle_adjustment(map: &mut Map, rig: &StereoRig, iterations: usize) -> Result<()> {
+    let kf_ids: Vec<KeyFrameId> = map.keyframes().map(|k| k.id).collect();
+    if kf_ids.len() < 2 {
+        return Ok(());
+    }
+    let index: BTreeMap<KeyFrameId, usize> =
+        kf_ids.iter().enumerate().map(|(i, &k)| (k, i)).collect();
+    let mut problem = BaProblem {
+        rig: *rig,
+        poses: Vec::with_capacity(kf_ids.len()),
+        pose_fixed: (0..kf_ids.len()).map(|i| i == 0).collect(),
+        points: Vec::new(),
+        observations: Vec::new(),
+    };
+    for &k in &kf_ids {
+        problem.poses.push(map.keyframe(k)?.T_c_w);
+    }
+    let mut point_ids = Vec::new();
+    for mp in map.map_points() {
+        let j = problem.points.len();
+        let mut n = 0;
+        for (&k, &i) in mp.observations() {
+            let Some(&pi) = index.get(&k) else { continue };
+            let kf = map.keyframe(k)?;
+            let Some(kp) = kf.features.keypoints.get(i) else {
+                continue;
+            };
+            let uv = Vec2::new(f64::from(kp.x), f64::from(kp.y));
+            let measurement = match kf.features.stereo.get(i).copied().flatten() {
+                Some(s) => Measurement::Stereo(Vec3::new(uv.x, uv.y, s.u_right)),
+                None => Measurement::Mono(uv),
+            };
+            problem.observations.push(BaObservation::new(
+                pi,
+                j,
+                measurement,
+                map.pyramid.inv_sigma2(u32::from(kp.octave)),
+            ));
+            n += 1;
+        }
+        if n == 0 {
+            continue;
+        }
+        problem.points.push(mp.p_w);
+        point_ids.push(mp.id);
+    }
+    if problem.observations.is_empty() {
+        return Ok(());
+    }
+    bundle_adjust(
+        &mut problem,
+        &BaOptions {
+            max_iterations: iterations,
+            ..BaOptions::default()
+        },
+    )?;
+    for (i, &k) in kf_ids.iter().enumerate() {
+        let T: Se3 = problem.poses[i];
+        if !T.translation.iter().all(|v| v.is_finite()) {
+            return Err(SlamError::InvalidProblem(format!(
+                "global BA: keyframe {k:?} pose is not finite"
+            )));
+        }
+        map.keyframe_mut(k)?.T_c_w = Se3::new(
+            ssp_geometry::so3::orthonormalize(&T.rotation),
+            T.translation,
+        );
+    }
+    for (j, &m) in point_ids.iter().enumerate() {
+        map.map_point_mut(m)?.p_w = problem.points[j];
+        map.update_normal_and_depth(m)?;
+    }
+    Ok(())
+}
+
+/// Where tracking stood when it was lost: the last tracked pose, the velocity then, and the
+/// frame index (for [`crate::relocalisation::track_from_prediction`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct LostState {
+    T_c_w_last: Se3,
+    velocity: Se3,
+    last_index: usize,
+}
+
+/// Longest outage (frames) bridged by the motion-model prediction.
+pub const MAX_PREDICTION_GAP: usize = 30;
+
+/// The back end the [`crate::System`] drives: place recognition, loop closing and recovery of
+/// lost tracking. Loop closing runs in the tracker's thread, on keyframes local mapping has
+/// finished: at once in the deterministic mode, when the mapping thread is idle otherwise.
+#[derive(Debug, Clone)]
+pub struct BackEnd {
+    /// Loop detection and correction (its database serves relocalisation too).
+    pub closer: LoopClosing,
+    pending: Vec<KeyFrameId>,
+    rng: ChaCha8Rng,
+    lost: Option<LostState>,
+    relocalisations: Vec<(usize, KeyFrameId)>,
+    recoveries: Vec<usize>,
+    loop_ms: f64,
+}
+
+impl BackEnd {
+    /// A back end around a vocabulary; `loop_closing = false` keeps place recognition for
+    /// relocalisation only.
+    pub fn new(
+        vocabulary: Arc<Vocabulary>,
+        thresholds: MatchThresholds,
+        options: LoopClosingOptions,
+        loop_closing: bool,
+    ) -> Self {
+        Self {
+            closer: LoopClosing::new(vocabulary, thresholds, options, loop_closing),
+            pending: Vec::new(),
+            rng: ChaCha8Rng::seed_from_u64(options.seed ^ 0x5eed),
+            lost: None,
+            relocalisations: Vec::new(),
+            recoveries: Vec::new(),
+            loop_ms: 0.0,
+        }
+    }
+
+    /// Queues a new keyframe for place recognition / loop closing.
+    pub fn push_keyframe(&mut self, kf: KeyFrameId) {
+        self.pending.push(kf);
+    }
+
+    /// Runs loop closing on the queued keyframes; returns the loops closed.
+    pub fn run_pending(&mut self, map: &mut Map, rig: &StereoRig) -> Result<Vec<LoopEvent>> {
+        let t = std::time::Instant::now();
+        let mut out = Vec::new();
+        for kf in std::mem::take(&mut self.pending) {
+            if let Some(e) = self.closer.process_keyframe(map, rig, kf)? {
+                out.push(e);
+            }
+        }
+        self.loop_ms += t.elapsed().as_secs_f64() * 1e3;
+        Ok(out)
+    }
+
+    /// Records that tracking was lost after the frame tracked at `T_c_w_last` (index
+    /// `last_index`) moving with `velocity` (kept from the first lost frame of an outage).
+    pub fn on_lost(&mut self, T_c_w_last: Option<Se3>, velocity: Option<Se3>, last_index: usize) {
+        if self.lost.is_none() {
+            if let (Some(T), Some(v)) = (T_c_w_last, velocity) {
+                self.lost = Some(LostState {
+                    T_c_w_last: T,
+                    velocity: v,
+                    last_index,
+                });
+            }
+        }
+    }
+
+    /// Tries to recover a lost frame: first from the motion-model prediction over the outage,
+    /// then by bag-of-words relocalisation. On success the frame has its pose and matches.
+    pub fn recover(
+        &mut self,
+        frame: &mut crate::frame::Frame,
+        map: &Map,
+        reference: Option<KeyFrameId>,
+        rig: &StereoRig,
+        thresholds: &MatchThresholds,
+    ) -> Result<bool> {
+        if let (Some(lost), Some(r)) = (self.lost, reference) {
+            let gap = frame.index.saturating_sub(lost.last_index);
+            if gap > 0 && gap <= MAX_PREDICTION_GAP && map.keyframe(r).is_ok() {
+                let mut T = lost.T_c_w_last;
+                for _ in 0..gap {
+                    T = lost.velocity.compose(&T);
+                }
+                if crate::relocalisation::track_from_prediction(frame, map, r, &T, rig, thresholds)?
+                    .is_some()
+                {
+                    self.recoveries.push(frame.index);
+                    self.lost = None;
+                    return Ok(true);
+                }
+            }
+        }
+        let r = crate::relocalisation::relocalise(
+            frame,
+            map,
+            &self.closer.places,
+            rig,
+            thresholds,
+            &crate::relocalisation::RelocOptions::default(),
+            &mut self.rng,
+        )?;
+        if let Some(r) = r {
+            self.relocalisations.push((frame.index, r.keyframe));
+            self.lost = None;
+            return Ok(true);
+        }
+        Ok(false)
+    }
+
+    /// Tracking is running again (by any means).
+    pub fn on_tracked(&mut self) {
+        self.lost = None;
+    }
+
+    /// Frames relocalised by bag of words, with the keyframe found.
+    pub fn relocalisations(&self) -> &[(usize, KeyFrameId)] {
+        &self.relocalisations
+    }
+
+    /// Frames recovered from the motion-model prediction after an outage.
+    pub fn recoveries(&self) -> &[usize] {
+        &self.recoveries
+    }
+
+    /// Milliseconds spent in loop closing so far.
+    pub fn loop_closing_ms(&self) -> f64 {
+        self.loop_ms
+    }
+}

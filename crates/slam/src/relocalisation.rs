@@ -1,0 +1,295 @@
+//! Relocalisation of a frame when tracking is lost (ORB-SLAM2 `Tracking::Relocalization`), and
+//! the recovery from a prediction after a short outage.
+//!
+//! **Relocalisation** ([`relocalise`]): the frame's bag of words queries the keyframe database
+//! ([`crate::loop_closing::PlaceRecognition::candidates`], no exclusion, no minimum score, as
+//! `DetectRelocalizationCandidates`); for each candidate keyframe the frame's keypoints are
+//! matched to the candidate's map points through the direct index (ratio 0.75, strict
+//! threshold), ≥ [`RelocOptions::min_bow_matches`] (15); EPnP inside RANSAC
+//! ([`ssp_geometry::pnp::pnp_ransac`], χ² 5.991, ≥ 10 inliers) gives a pose, refined by the
+//! pose-only optimisation ([`crate::optim::optimize_pose`]: Huber, 4 rounds with outlier
+//! re-classification). With fewer than [`RelocOptions::min_inliers`] (50) inliers the
+//! candidate's remaining map points are searched by projection (window 10) and the pose is
+//! optimised again; the frame is relocalised with ≥ 50 inliers. The caller then tracks the
+//! local map as for a normal frame.
+//!
+//! **Recovery from a prediction** ([`track_from_prediction`]): after an outage of a few frames
+//! (black or unusable images) the constant-velocity model extrapolated over the missing frames,
+//! `T_c_w ≈ Vⁿ⁺¹ T_c_w,last`, predicts the pose; the map points of the reference keyframe and its
+//! covisible keyframes are projected with it and matched in a wide window
+//! ([`PREDICTION_WINDOW`]), then the pose is optimised (≥ [`MIN_PREDICTION_INLIERS`] inliers).
+//! This is ORB-SLAM3's "recently lost" idea with the motion model in place of the IMU: it helps
+//! when the camera kept moving steadily while blind, where the keyframes seen before the
+//! outage no longer look like the new view (bag-of-words relocalisation then fails).
+
+use crate::bow::matching::BOW_MATCH_RATIO;
+use crate::bow::{search_by_bow, DescriptorRows};
+use crate::frame::Frame;
+use crate::loop_closing::PlaceRecognition;
+use crate::map::{KeyFrameId, Map, MapPointId};
+use crate::matcher::{project_in_frustum, search_local_points, MatchThresholds, Projection};
+use crate::optim::{optimize_pose, Measurement, PoseObservation, PoseOptOptions};
+use crate::Result;
+use rand::Rng;
+use ssp_geometry::pnp::{pnp_ransac, PnpRansacParams};
+use ssp_geometry::{Se3, StereoRig, Vec2, Vec3};
+use std::collections::BTreeSet;
+
+/// Projection window factor of the prediction search (ORB-SLAM2 uses 7 px for the motion model;
+/// an extrapolation over several frames needs more).
+pub const PREDICTION_WINDOW: f64 = 4.0;
+/// Inliers needed to accept a predicted pose (ORB-SLAM2's local-map threshold: 30).
+pub const MIN_PREDICTION_INLIERS: usize = 30;
+/// Covisible keyframes of the reference whose points are projected.
+const PREDICTION_COVISIBLES: usize = 20;
+
+/// Parameters of [`relocalise`] (defaults: ORB-SLAM2).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RelocOptions {
+    /// Bag-of-words matches needed before PnP (15).
+    pub min_bow_matches: usize,
+    /// Inliers after PnP + pose optimisation needed to try the projection search (10).
+    pub min_pnp_inliers: usize,
+    /// Inliers needed for success (50).
+    pub min_inliers: usize,
+    /// Projection window of the extra search (10).
+    pub projection_window: f64,
+}
+
+impl Default for RelocOptions {
+    fn default() -> Self {
+        Self {
+            min_bow_matches: 15,
+            min_pnp_inliers: 10,
+            min_inliers: 50,
+            projection_window: 10.0,
+        }
+    }
+}
+
+/// A successful relocalisation.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Relocalised {
+    /// The keyframe it was relocalised against.
+    pub keyframe: KeyFrameId,
+    /// Inliers of the final pose optimisation.
+    pub inliers: usize,
+}
+
+/// Pose-only optimisation of the frame against its matches; outliers lose their match.
+/// Returns the inlier count.
+pub fn optimize_frame_pose(frame: &mut Frame, map: &Map, rig: &StereoRig) -> usize {
+    let Some(T) = frame.T_c_w else { return 0 };
+    let mut idx = Vec::new();
+    let mut obs = Vec::new();
+    for (i, m) in frame.map_points.iter().enumerate() {
+        let Some(m) = m else { continue };
+        let Ok(mp) = map.map_point(*m) else { continue };
+        let k = &frame.features.keypoints[i];
+        let uv = Vec2::new(f64::from(k.x), f64::from(k.y));
+        let measurement = match frame.features.stereo[i] {
+            Some(s) => Measurement::Stereo(Vec3::new(uv.x, uv.y, s.u_right)),
+            None => Measurement::Mono(uv),
+        };
+        idx.push(i);
+        obs.push(PoseObservation {
+            p_w: mp.p_w,
+            measurement,
+            information: map.pyramid.inv_sigma2(u32::from(k.octave)),
+        });
+    }
+    let res = optimize_pose(rig, &T, &obs, &PoseOptOptions::default());
+    frame.T_c_w = Some(Se3::new(
+        ssp_geometry::so3::orthonormalize(&res.T_c_w.rotation),
+        res.T_c_w.translation,
+    ));
+    frame.outliers.iter_mut().for_each(|o| *o = false);
+    for (&i, &inl) in idx.iter().zip(&res.inliers) {
+        if !inl {
+            frame.map_points[i] = None;
+        }
+    }
+    res.num_inliers
+}
+
+/// Projects the map points of `kf` not yet matched into the frame (window `th` × scale) and
+/// matches the free keypoints (ORB-SLAM2's `SearchByProjection(F, KF, found, th, ORBdist)`).
+fn search_keyframe_points(
+    frame: &mut Frame,
+    map: &Map,
+    kf: KeyFrameId,
+    rig: &StereoRig,
+    th: f64,
+    max_distance: f32,
+) -> Result<usize> {
+    let Some(T) = frame.T_c_w else { return Ok(0) };
+    let key = map.keyframe(kf)?;
+    let found: BTreeSet<MapPointId> = frame.map_points.iter().flatten().copied().collect();
+    let mut n = 0;
+    for m in key.map_points().iter().flatten() {
+        if found.contains(m) {
+            continue;
+        }
+        let Ok(mp) = map.map_point(*m) else { continue };
+        let Some(proj) = project_in_frustum(map, mp, &T, rig) else {
+            continue;
+        };
+        let radius = th * map.pyramid.scale(proj.level);
+        let idx = frame.grid.features_in_area(
+            &frame.features.keypoints,
+            proj.uv.x,
+            proj.uv.y,
+            radius,
+            proj.level.saturating_sub(1),
+            proj.level + 1,
+        );
+        let d_mp = mp.descriptor.as_ref();
+        let mut best = (usize::MAX, f32::INFINITY);
+        for i in idx {
+            if frame.map_points[i].is_some() {
+                continue;
+            }
+            let Some(d) = frame.features.descriptors.row(i) else {
+                continue;
+            };
+            let dist = d_mp.distance(&d).unwrap_or(f32::INFINITY);
+            if dist < best.1 {
+                best = (i, dist);
+            }
+        }
+        if best.0 != usize::MAX && best.1 <= max_distance {
+            frame.map_points[best.0] = Some(*m);
+            n += 1;
+        }
+    }
+    Ok(n)
+}
+
+/// Relocalises `frame` against the keyframe database (see the module doc). On success the
+/// frame holds its pose and inlier matches.
+#[allow(clippy::too_many_arguments)]
+pub fn relocalise<R: Rng>(
+    frame: &mut Frame,
+    map: &Map,
+    places: &PlaceRecognition,
+    rig: &StereoRig,
+    thresholds: &MatchThresholds,
+    options: &RelocOptions,
+    rng: &mut R,
+) -> Result<Option<Relocalised>> {
+    if frame.is_empty() || places.is_empty() {
+        return Ok(None);
+    }
+    let (bow, fv) = places.transform(&frame.features.descriptors)?;
+    let candidates = places.candidates(map, &bow, &BTreeSet::new(), 0.0);
+    let descriptors = frame.features.descriptors.clone();
+    let rows = DescriptorRows::from_descriptors(&descriptors)?;
+    for c in candidates {
+        let Some((_, fv_c)) = places.get(c) else {
+            continue;
+        };
+        let key = map.keyframe(c)?;
+        let rows_c = DescriptorRows::from_descriptors(&key.features.descriptors)?;
+        let raw = search_by_bow(&fv, &rows, fv_c, &rows_c, thresholds.low, BOW_MATCH_RATIO)?;
+        let matches: Vec<(usize, MapPointId)> = raw
+            .iter()
+            .filter_map(|m| {
+                let p = key.map_points().get(m.b).copied().flatten()?;
+                map.contains_point(p).then_some((m.a, p))
+            })
+            .collect();
+        if matches.len() < options.min_bow_matches {
+            continue;
+        }
+        let mut p_w = Vec::with_capacity(matches.len());
+        let mut uv = Vec::with_capacity(matches.len());
+        let mut sigma2 = Vec::with_capacity(matches.len());
+        for &(i, m) in &matches {
+            let k = &frame.features.keypoints[i];
+            p_w.push(map.map_point(m)?.p_w);
+            uv.push(Vec2::new(f64::from(k.x), f64::from(k.y)));
+            sigma2.push(1.0 / map.pyramid.inv_sigma2(u32::from(k.octave)));
+        }
+        let Ok(pnp) = pnp_ransac(
+            &rig.left,
+            &p_w,
+            &uv,
+            &sigma2,
+            &PnpRansacParams::default(),
+            rng,
+        ) else {
+            continue;
+        };
+        frame.map_points.iter_mut().for_each(|m| *m = None);
+        for (&(i, m), &inl) in matches.iter().zip(&pnp.inliers) {
+            if inl {
+                frame.map_points[i] = Some(m);
+            }
+        }
+        frame.T_c_w = Some(pnp.T_c_w);
+        let mut n = optimize_frame_pose(frame, map, rig);
+        if n < options.min_pnp_inliers {
+            continue;
+        }
+        if n < options.min_inliers {
+            search_keyframe_points(
+                frame,
+                map,
+                c,
+                rig,
+                options.projection_window,
+                thresholds.high,
+            )?;
+            n = optimize_frame_pose(frame, map, rig);
+        }
+        if n >= options.min_inliers {
+            return Ok(Some(Relocalised {
+                keyframe: c,
+                inliers: n,
+            }));
+        }
+    }
+    frame.map_points.iter_mut().for_each(|m| *m = None);
+    frame.T_c_w = None;
+    Ok(None)
+}
+
+/// Tracks `frame` from a predicted pose against the points of `reference` and its covisible
+/// keyframes (see the module doc); returns the inlier count on success, leaving the frame
+/// untouched (no pose, no matches) on failure.
+pub fn track_from_prediction(
+    frame: &mut Frame,
+    map: &Map,
+    reference: KeyFrameId,
+    T_c_w_pred: &Se3,
+    rig: &StereoRig,
+    thresholds: &MatchThresholds,
+) -> Result<Option<usize>> {
+    let key = map.keyframe(reference)?;
+    let mut kfs = key.best_covisibles(PREDICTION_COVISIBLES);
+    kfs.push(reference);
+    let mut seen = BTreeSet::new();
+    let mut points: Vec<(MapPointId, Projection)> = Vec::new();
+    for k in kfs {
+        let Ok(kf) = map.keyframe(k) else { continue };
+        for m in kf.map_points().iter().flatten() {
+            if !seen.insert(*m) {
+                continue;
+            }
+            let Ok(mp) = map.map_point(*m) else { continue };
+            if let Some(p) = project_in_frustum(map, mp, T_c_w_pred, rig) {
+                points.push((*m, p));
+            }
+        }
+    }
+    frame.map_points.iter_mut().for_each(|m| *m = None);
+    frame.T_c_w = Some(*T_c_w_pred);
+    search_local_points(frame, map, &points, PREDICTION_WINDOW, thresholds);
+    let n = optimize_frame_pose(frame, map, rig);
+    if n >= MIN_PREDICTION_INLIERS {
+        return Ok(Some(n));
+    }
+    frame.map_points.iter_mut().for_each(|m| *m = None);
+    frame.T_c_w = None;
+    Ok(None)
+}

@@ -1,0 +1,237 @@
+//! Stereo matching ([`ssp_slam::frame::stereo_match`]) on real rectified pairs:
+//!
+//! - KITTI odometry 06, frame 12 (`../shared/data/kitti/frames/kitti06-12.png` + `-R.png`),
+//!   KITTI 04-12 calibration (fx 707.0912, cx 601.8873, cy 183.1104, baseline 0.5372 m, as
+//!   `configs/KITTI04-12.toml`), with ORB (ORB-SLAM2 KITTI settings: 2000 features, 1.2, 8
+//!   levels) and with sp-v1 (Magic Leap weights, top-2000, one level). Depth `z = fx·b/d`. A
+//!   street scene seen from a car: hundreds of matches, a median depth of tens of metres
+//!   (8–45 m: trees, cars and facades down the road), a good share inside ORB-SLAM2's close
+//!   range (< 40 b), and, where the extractor finds points on the ground (rows ≥ 50 px below
+//!   cy), depths that agree with the road plane 1.65 m below the camera, `z = fx·h/(v − cy)`.
+//! - The slambook2 KITTI-like pair (`../shared/data/stereo/slambook2_kitti_like`): our
+//!   sub-pixel disparities at ORB keypoints against its 8-bit dense disparity map.
+//!
+//! Counts and medians are printed (`--nocapture`) and reported in docs/RESULTS.md.
+//! Skips with a message when the shared data folder is missing.
+
+use ssp_features::baselines::OrbExtractor;
+use ssp_features::superpoint::{SuperPointExtractor, SuperPointOptions};
+use ssp_features::{Arch, Extractor, GrayImage, PostConfig};
+use ssp_geometry::{PinholeCamera, StereoRig};
+use ssp_slam::frame::{stereo_match, StereoOptions};
+use ssp_slam::matcher::MatchThresholds;
+use ssp_slam::ScalePyramid;
+use std::path::PathBuf;
+
+/// KITTI 04-12 left camera (ORB-SLAM2 `KITTI04-12.yaml`).
+const FX: f64 = 707.0912;
+const CX: f64 = 601.8873;
+const CY: f64 = 183.1104;
+/// KITTI 04-12 baseline (m): bf / fx = 379.8145 / 707.0912.
+const BASELINE: f64 = 0.5372;
+/// ORB-SLAM2's KITTI extractor settings.
+const N_FEATURES: i32 = 2000;
+const ORB_SCALE: f32 = 1.2;
+const ORB_LEVELS: i32 = 8;
+/// KITTI camera height above the road (m; Geiger et al. 2013, the car's sensor setup).
+const CAMERA_HEIGHT: f64 = 1.65;
+/// Ground rows: at least this many pixels below the principal point (≈ 20 m and closer) ...
+const GROUND_ROWS_BELOW_CY: f64 = 50.0;
+/// ... and between these columns (excludes the box on the right of frame 12 and the image
+/// borders; the pole and tree trunks are thin and outvoted by the median).
+const GROUND_X_MIN: f64 = 60.0;
+/// See [`GROUND_X_MIN`].
+const GROUND_X_MAX: f64 = 1100.0;
+/// A street scene with buildings and trees down the road: hundreds of matches, median depth
+/// in this range (metres). Measured: ORB 1390 matches, 22.0 m; sp-v1 567, 31.2 m.
+const MEDIAN_DEPTH_RANGE_M: (f64, f64) = (8.0, 45.0);
+/// See [`MEDIAN_DEPTH_RANGE_M`].
+const MIN_MATCHES: usize = 300;
+/// Ground points needed for the plane check.
+const MIN_GROUND_POINTS: usize = 20;
+/// Median stereo depth / flat-plane depth of the ground points. The flat, zero-pitch plane is
+/// crude (KITTI's camera pitch and the road slope shift the horizon by a few pixels, the
+/// pavement is a kerb higher): measured 0.85 with sp-v1; a wrong baseline or focal length
+/// (factor 2) would fall far outside.
+const GROUND_RATIO_RANGE: (f64, f64) = (0.7, 1.3);
+/// Close-point threshold in baselines (ORB-SLAM2 KITTI04-12 `ThDepth`: 40).
+const TH_DEPTH_BASELINES: f64 = 40.0;
+
+fn shared() -> Option<PathBuf> {
+    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data");
+    if p.is_dir() {
+        Some(p)
+    } else {
+        eprintln!("skipped: {} is missing", p.display());
+        None
+    }
+}
+
+fn rig(width: usize, height: usize, fx: f64, cx: f64, cy: f64, b: f64) -> StereoRig {
+    let cam = PinholeCamera::new(fx, fx, cx, cy, width as u32, height as u32).unwrap();
+    StereoRig::new(cam, b).unwrap()
+}
+
+/// Stereo matches of one pair: (left x, disparity, depth) per matched keypoint.
+fn matches(
+    ex: &mut dyn Extractor,
+    left: &GrayImage,
+    right: &GrayImage,
+    rig: &StereoRig,
+    pyramid: &ScalePyramid,
+) -> Vec<(f64, f64, f64, f64)> {
+    let fl = ex.extract(left).unwrap();
+    let fr = ex.extract(right).unwrap();
+    let th = MatchThresholds::for_kind(ex.descriptor_kind());
+    let st = stereo_match(
+        &fl.keypoints,
+        &fl.descriptors,
+        &fr.keypoints,
+        &fr.descriptors,
+        Some((left, right)),
+        rig,
+        pyramid,
+        &StereoOptions {
+            max_descriptor_distance: th.stereo(),
+        },
+    )
+    .unwrap();
+    fl.keypoints
+        .iter()
+        .zip(&st)
+        .filter_map(|(k, s)| {
+            s.map(|s| {
+                let x = f64::from(k.x);
+                (x, f64::from(k.y), x - s.u_right, s.depth)
+            })
+        })
+        .collect()
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// Checks the KITTI 06 pair for one extractor; returns (count, median depth).
+fn check_kitti(name: &str, ex: &mut dyn Extractor, pyramid: &ScalePyramid) -> (usize, f64) {
+    let dir = shared().unwrap().join("kitti/frames");
+    let left = GrayImage::load(&dir.join("kitti06-12.png")).unwrap();
+    let right = GrayImage::load(&dir.join("kitti06-12-R.png")).unwrap();
+    let rig = rig(left.width(), left.height(), FX, CX, CY, BASELINE);
+    let m = matches(ex, &left, &right, &rig, pyramid);
+    let depths: Vec<f64> = m.iter().map(|t| t.3).collect();
+    let n = depths.len();
+    let med = median(depths.clone());
+    let th_depth = TH_DEPTH_BASELINES * BASELINE;
+    let close = depths.iter().filter(|&&z| z < th_depth).count();
+    // Metric check on the ground: below the horizon the scene is road, pavement and grass, a
+    // plane `CAMERA_HEIGHT` below the camera, whose depth at row v is fx·h / (v − cy).
+    let ground: Vec<f64> = m
+        .iter()
+        .filter(|t| t.1 > CY + GROUND_ROWS_BELOW_CY && t.0 > GROUND_X_MIN && t.0 < GROUND_X_MAX)
+        .map(|t| t.3 / (FX * CAMERA_HEIGHT / (t.1 - CY)))
+        .collect();
+    let ground_ratio = if ground.is_empty() {
+        f64::NAN
+    } else {
+        median(ground.clone())
+    };
+    println!(
+        "KITTI 06 frame 12, {name}: {n} stereo matches, median depth {med:.2} m, {close} closer \
+         than {th_depth:.1} m; ground rows: {} points, median depth / plane depth {ground_ratio:.3}",
+        ground.len()
+    );
+    assert!(depths.iter().all(|z| z.is_finite() && *z > 0.0));
+    assert!(n >= MIN_MATCHES, "{name}: only {n} stereo matches");
+    assert!(
+        (MEDIAN_DEPTH_RANGE_M.0..MEDIAN_DEPTH_RANGE_M.1).contains(&med),
+        "{name}: median depth {med} m"
+    );
+    assert!(
+        close as f64 > 0.3 * n as f64,
+        "{name}: {close} of {n} close"
+    );
+    // OpenCV ORB (no ORB-SLAM2 grid) puts its 2000 corners on trees and facades, none on the
+    // low-contrast ground: the plane check applies when the extractor sees the ground.
+    if ground.len() >= MIN_GROUND_POINTS {
+        assert!(
+            (GROUND_RATIO_RANGE.0..GROUND_RATIO_RANGE.1).contains(&ground_ratio),
+            "{name}: ground depth ratio {ground_ratio}"
+        );
+    }
+    (n, med)
+}
+
+#[test]
+fn kitti06_stereo_depths_orb() {
+    if shared().is_none() {
+        return;
+    }
+    let mut orb = OrbExtractor::new(N_FEATURES, ORB_SCALE, ORB_LEVELS).unwrap();
+    let pyramid = ScalePyramid::new(f64::from(ORB_SCALE), ORB_LEVELS as u32).unwrap();
+    check_kitti("orb", &mut orb, &pyramid);
+}
+
+#[test]
+fn kitti06_stereo_depths_sp_v1() {
+    let Some(data) = shared() else { return };
+    let weights = data.join("weights/superpoint_v1/superpoint.gguf");
+    let options = SuperPointOptions {
+        post: PostConfig {
+            top_k: Some(N_FEATURES as usize),
+            ..PostConfig::default()
+        },
+        ..SuperPointOptions::default()
+    };
+    let mut sp = SuperPointExtractor::from_file(&weights, Some(Arch::SpV1), options).unwrap();
+    let pyramid = ScalePyramid::new(1.0, 1).unwrap();
+    check_kitti("sp-v1", &mut sp, &pyramid);
+}
+
+/// Our disparities at ORB keypoints against the pair's dense 8-bit disparity map (0 = none).
+#[test]
+fn slambook2_disparities_agree_with_the_dense_map() {
+    let Some(data) = shared() else { return };
+    let dir = data.join("stereo/slambook2_kitti_like");
+    let left = GrayImage::load(&dir.join("left.png")).unwrap();
+    let right = GrayImage::load(&dir.join("right.png")).unwrap();
+    // Grey values in [0, 1] (8-bit / 255): the map's disparity in pixels is 255 × that.
+    let disp = GrayImage::load(&dir.join("disparity.png")).unwrap();
+    // slambook2's KITTI-like camera (ch5 stereoVision: fx 718.856, cx 607.1928, cy 185.2157,
+    // b 0.573 m); only the disparities are compared, so the values matter little.
+    let rig = rig(
+        left.width(),
+        left.height(),
+        718.856,
+        607.1928,
+        185.2157,
+        0.573,
+    );
+    let mut orb = OrbExtractor::new(N_FEATURES, ORB_SCALE, ORB_LEVELS).unwrap();
+    let pyramid = ScalePyramid::new(f64::from(ORB_SCALE), ORB_LEVELS as u32).unwrap();
+    let m = matches(&mut orb, &left, &right, &rig, &pyramid);
+    let mut diffs = Vec::new();
+    for &(x, y, d, _) in &m {
+        let (xi, yi) = (x.round() as usize, y.round() as usize);
+        let Some(g) = disp.get(xi, yi) else { continue };
+        let g = (f64::from(g) * 255.0).round();
+        if g > 0.0 {
+            diffs.push((d - g).abs());
+        }
+    }
+    let n = diffs.len();
+    let med = median(diffs.clone());
+    let within = diffs.iter().filter(|&&e| e <= 2.0).count();
+    println!(
+        "slambook2 pair: {} stereo matches, {n} with a dense disparity, median |Δd| {med:.2} px, \
+         {within} within 2 px",
+        m.len()
+    );
+    assert!(n >= 200, "{n} comparable matches");
+    assert!(med < 1.5, "median disparity difference {med} px");
+    assert!(
+        within as f64 > 0.7 * n as f64,
+        "{within} of {n} within 2 px"
+    );
+}

@@ -1,0 +1,195 @@
+//! Recovery after a 15-frame blackout, through [`ssp_slam::System`] with the back end on.
+//!
+//! Fixture (feature level, not an extractor): 8000 seeded 3-D points along a 400 m street, each
+//! with a unique random 32-D unit descriptor (plus per-observation noise), projected into the
+//! KITTI rig along a straight drive at 1 m per frame with ±0.3 px noise. Frames 25–39 carry no
+//! keypoints at all (what a black image gives). The system, fed these features, must be
+//! tracking again within 5 frames after the blackout (frame 44 at the latest), and the pose
+//! after recovery must be right (error below 0.3 m). The same run without the back end is
+//! printed for comparison (its reference-keyframe fallback starts from the pose of frame 24).
+#![allow(non_snake_case)]
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use ssp_features::{Descriptors, Features, Keypoint};
+use ssp_geometry::{Se3, Vec3};
+use ssp_slam::bow::{DescriptorRows, Vocabulary, VocabularyParams};
+use ssp_slam::optim::synthetic::kitti_rig;
+use ssp_slam::{DescriptorKind, ScalePyramid, SlamConfig, System, TrackState};
+use std::sync::Arc;
+
+const DIM: usize = 32;
+const N_POINTS: usize = 8000;
+const N_FRAMES: usize = 60;
+const BLACK_FROM: usize = 25;
+const BLACK_TO: usize = 39;
+const MAX_FRAMES_TO_RECOVER: usize = 5;
+
+struct World {
+    points: Vec<Vec3>,
+    descriptors: Vec<[f32; DIM]>,
+}
+
+fn unit(rng: &mut ChaCha8Rng) -> [f32; DIM] {
+    let mut d = [0f32; DIM];
+    d.iter_mut().for_each(|v| *v = rng.random_range(-1.0..1.0));
+    let n = d.iter().map(|v| v * v).sum::<f32>().sqrt();
+    d.iter_mut().for_each(|v| *v /= n);
+    d
+}
+
+fn world() -> World {
+    let mut rng = ChaCha8Rng::seed_from_u64(21);
+    let points = (0..N_POINTS)
+        .map(|_| {
+            let side = if rng.random_bool(0.5) { -1.0 } else { 1.0 };
+            Vec3::new(
+                side * rng.random_range(4.0..12.0),
+                rng.random_range(-4.0..1.5),
+                rng.random_range(-5.0..400.0),
+            )
+        })
+        .collect();
+    let descriptors = (0..N_POINTS).map(|_| unit(&mut rng)).collect();
+    World {
+        points,
+        descriptors,
+    }
+}
+
+fn gt_pose(t: usize) -> Se3 {
+    Se3::new(nalgebra::Matrix3::identity(), Vec3::new(0.0, 0.0, t as f64))
+}
+
+fn features(w: &World, t: usize, rng: &mut ChaCha8Rng) -> (Features, Features) {
+    let rig = kitti_rig();
+    let (width, height) = (rig.left.width as usize, rig.left.height as usize);
+    let mut lk = Vec::new();
+    let mut ld = Vec::new();
+    let mut rk = Vec::new();
+    let mut rd = Vec::new();
+    if !(BLACK_FROM..=BLACK_TO).contains(&t) {
+        let T_c_w = gt_pose(t).inverse();
+        for (p, d) in w.points.iter().zip(&w.descriptors) {
+            let p_c = T_c_w.transform_point(p);
+            if !(1.0..60.0).contains(&p_c.z) {
+                continue;
+            }
+            let Some(s) = rig.project_stereo(&p_c) else {
+                continue;
+            };
+            if !(s.x > 2.0 && s.x < width as f64 - 2.0 && s.y > 2.0 && s.y < height as f64 - 2.0)
+                || s.z < 2.0
+            {
+                continue;
+            }
+            let ny = rng.random_range(-0.3..0.3);
+            for (kps, ds, u) in [(&mut lk, &mut ld, s.x), (&mut rk, &mut rd, s.z)] {
+                kps.push(Keypoint {
+                    x: (u + rng.random_range(-0.3..0.3)) as f32,
+                    y: (s.y + ny) as f32,
+                    score: 1.0,
+                    octave: 0,
+                    class: None,
+                });
+                ds.extend(d.iter().map(|v| v + rng.random_range(-0.03..0.03)));
+            }
+        }
+    }
+    let f = |keypoints, data| Features {
+        width,
+        height,
+        keypoints,
+        descriptors: Descriptors::Float { dim: DIM, data },
+        labels: None,
+    };
+    (f(lk, ld), f(rk, rd))
+}
+
+/// A vocabulary trained on a different drive of the same kind of street (another seed).
+fn vocabulary() -> Vocabulary {
+    let mut rng = ChaCha8Rng::seed_from_u64(99);
+    let sets: Vec<Vec<f32>> = (0..20)
+        .map(|_| (0..400).flat_map(|_| unit(&mut rng)).collect())
+        .collect();
+    let rows: Vec<DescriptorRows> = sets
+        .iter()
+        .map(|s| DescriptorRows::float(DIM, s).unwrap())
+        .collect();
+    Vocabulary::build(
+        &rows,
+        "fixture",
+        &VocabularyParams {
+            k: 6,
+            levels: 3,
+            ..Default::default()
+        },
+        &|_, _| {},
+    )
+    .unwrap()
+}
+
+fn run(back_end: bool) -> (Vec<TrackState>, Vec<Se3>, Vec<usize>, Vec<usize>) {
+    let w = world();
+    let mut rng = ChaCha8Rng::seed_from_u64(22);
+    let mut c = SlamConfig::new(kitti_rig(), ScalePyramid::new(1.0, 1).unwrap());
+    c.min_init_points = 300;
+    c.deterministic = true;
+    let mut sys = System::without_extractor(c, DescriptorKind::Float).unwrap();
+    if back_end {
+        sys.enable_back_end(Arc::new(vocabulary()), true, 0)
+            .unwrap();
+    }
+    let mut states = Vec::new();
+    let mut poses = Vec::new();
+    for t in 0..N_FRAMES {
+        let (l, r) = features(&w, t, &mut rng);
+        let res = sys
+            .track_stereo_features(l, r, None, t as f64 * 0.1)
+            .unwrap();
+        states.push(res.state);
+        poses.push(res.T_w_c);
+    }
+    sys.shutdown().unwrap();
+    let (reloc, rec) = match sys.back_end() {
+        Some(b) => (
+            b.relocalisations().iter().map(|r| r.0).collect(),
+            b.recoveries().to_vec(),
+        ),
+        None => (Vec::new(), Vec::new()),
+    };
+    (states, poses, reloc, rec)
+}
+
+#[test]
+fn tracking_resumes_within_five_frames_after_a_blackout() {
+    let (states, poses, reloc, rec) = run(true);
+    assert!(states[..BLACK_FROM].iter().all(|s| *s == TrackState::Ok));
+    assert!(states[BLACK_FROM..=BLACK_TO]
+        .iter()
+        .all(|s| *s == TrackState::Lost));
+    let first_ok = (BLACK_TO + 1..N_FRAMES)
+        .find(|&t| states[t] == TrackState::Ok)
+        .expect("never tracked again");
+    assert!(
+        first_ok <= BLACK_TO + MAX_FRAMES_TO_RECOVER,
+        "tracked again at frame {first_ok} (relocalisations {reloc:?}, predictions {rec:?})"
+    );
+    assert!(states[first_ok..].iter().all(|s| *s == TrackState::Ok));
+    for (t, pose) in poses.iter().enumerate().skip(first_ok) {
+        let err = (pose.translation - gt_pose(t).translation).norm();
+        assert!(err < 0.3, "frame {t}: {err} m");
+    }
+    assert!(!reloc.is_empty() || !rec.is_empty());
+    eprintln!("recovered at frame {first_ok}: relocalisations {reloc:?}, predictions {rec:?}");
+    // The baseline without the back end does not recover.
+    let (states, ..) = run(false);
+    eprintln!(
+        "without the back end: {} of the {} frames after the blackout tracked",
+        states[BLACK_TO + 1..]
+            .iter()
+            .filter(|s| **s == TrackState::Ok)
+            .count(),
+        N_FRAMES - BLACK_TO - 1
+    );
+}

@@ -1,0 +1,16 @@
+#!/usr/bin/env bash
+# Continues (or starts) the shipped `ssp-uncertainty` joint run (configs/train/joint-ssp-uncertainty-cpu.toml) at the
+# lowest priority; run from the project root after the label export (models/labels/run.sh):
+#   bash models/ssp-uncertainty/run.sh [SSP_BINARY] [THREADS]
+# Use a copy of the binary (cp target/debug/ssp /tmp/ssp-train) so rebuilds don't disturb it.
+# Progress: models/ssp-uncertainty/log.csv (CSV, plots *.png), models/ssp-uncertainty/train.log (stdout/stderr).
+# Stop it with SIGTERM: the checkpoint (every 25 steps) is written atomically, a resume loses
+# at most the steps since the last one.
+set -euo pipefail
+SSP="${1:-target/debug/ssp}"
+THREADS="${2:-2}"
+source ~/.cache/ssp-slam/env.sh
+# glibc: no mmap for the large activations and no trimming (see docs/RESULTS.md, Training).
+export RAYON_NUM_THREADS="$THREADS" OMP_NUM_THREADS="$THREADS" MALLOC_MMAP_MAX_=0 MALLOC_TRIM_THRESHOLD_=68719476736
+exec nice -n 19 "$SSP" -q train joint --recipe configs/train/joint-ssp-uncertainty-cpu.toml \
+  --out models/ssp-uncertainty --resume --threads "$THREADS" >>models/ssp-uncertainty/train.log 2>&1

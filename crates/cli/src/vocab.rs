@@ -194,10 +194,7 @@ fn build(a: BuildArgs, quiet: bool) -> Result<()> {
     }
     pb.finish_and_clear();
     let extract_s = t0.elapsed().as_secs_f64();
-    let rows: Vec<DescriptorRows> = all
-        .iter()
-        .map(DescriptorRows::from_descriptors)
-        .collect::<std::result::Result<_, _>>()?;
+    let rows: Vec<DescriptorRows> = all.iter().map(|d| d.rows()).collect();
     let n_desc: usize = rows.iter().map(|r| r.len()).sum();
     let params = VocabularyParams {
         k: a.k,
@@ -287,7 +284,7 @@ pub fn image_bows(
         .iter()
         .map(|p| {
             let d = image_descriptors(extractor, p, max_features)?;
-            let rows = DescriptorRows::from_descriptors(&d)?;
+            let rows = d.rows();
             Ok(voc.transform(&rows, SCORE_DI_DEPTH)?.0)
         })
         .collect()

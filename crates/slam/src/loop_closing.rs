@@ -40,7 +40,7 @@
 //! 5.08 m without loop closing, docs/RESULTS.md); the cause is not found yet.
 
 use crate::bow::matching::BOW_MATCH_RATIO;
-use crate::bow::{search_by_bow, BowDatabase, BowVector, DescriptorRows, FeatureVector};
+use crate::bow::{search_by_bow, BowDatabase, BowVector, FeatureVector};
 use crate::bow::{QueryOptions, Vocabulary};
 use crate::descriptor::Descriptors;
 use crate::frame::Grid;
@@ -95,7 +95,7 @@ impl PlaceRecognition {
 
     /// Bag of words and direct index of a descriptor set.
     pub fn transform(&self, descriptors: &Descriptors) -> Result<(BowVector, FeatureVector)> {
-        let rows = DescriptorRows::from_descriptors(descriptors)?;
+        let rows = descriptors.rows();
         self.vocabulary.transform(&rows, DIRECT_INDEX_DEPTH)
     }
 
@@ -393,13 +393,13 @@ impl LoopClosing {
         let Some(fv_cur) = self.places.get(kf).map(|(_, f)| f.clone()) else {
             return Ok(None);
         };
-        let rows_cur = DescriptorRows::from_descriptors(&cur.features.descriptors)?;
+        let rows_cur = cur.features.descriptors.rows();
         for &c in candidates {
             let cand = map.keyframe(c)?;
             let Some(fv_c) = self.places.get(c).map(|(_, f)| f.clone()) else {
                 continue;
             };
-            let rows_c = DescriptorRows::from_descriptors(&cand.features.descriptors)?;
+            let rows_c = cand.features.descriptors.rows();
             let raw = search_by_bow(
                 &fv_cur,
                 &rows_cur,

@@ -23,7 +23,7 @@
 //! outage no longer look like the new view (bag-of-words relocalisation then fails).
 
 use crate::bow::matching::BOW_MATCH_RATIO;
-use crate::bow::{search_by_bow, DescriptorRows};
+use crate::bow::search_by_bow;
 use crate::frame::Frame;
 use crate::loop_closing::PlaceRecognition;
 use crate::map::{KeyFrameId, Map, MapPointId};
@@ -183,13 +183,13 @@ pub fn relocalise<R: Rng>(
     let (bow, fv) = places.transform(&frame.features.descriptors)?;
     let candidates = places.candidates(map, &bow, &BTreeSet::new(), 0.0);
     let descriptors = frame.features.descriptors.clone();
-    let rows = DescriptorRows::from_descriptors(&descriptors)?;
+    let rows = descriptors.rows();
     for c in candidates {
         let Some((_, fv_c)) = places.get(c) else {
             continue;
         };
         let key = map.keyframe(c)?;
-        let rows_c = DescriptorRows::from_descriptors(&key.features.descriptors)?;
+        let rows_c = key.features.descriptors.rows();
         let raw = search_by_bow(&fv, &rows, fv_c, &rows_c, thresholds.low, BOW_MATCH_RATIO)?;
         let matches: Vec<(usize, MapPointId)> = raw
             .iter()

@@ -17,8 +17,8 @@
 //! - [`io`]: the compact versioned binary file format (magic, version, descriptor kind,
 //!   extractor name, FNV-1a checksum).
 //!
-//! Descriptors come in as plain row-major slices ([`DescriptorRows`]); a conversion from the
-//! features crate's [`Descriptors`](crate::Descriptors) is provided. No tch, no OpenCV.
+//! Descriptors come in as plain row-major slices ([`DescriptorRows`], the features crate's
+//! view; `Descriptors::rows()` borrows one). No tch, no OpenCV.
 
 pub mod database;
 pub mod io;
@@ -29,7 +29,6 @@ pub use database::{BowDatabase, QueryOptions, QueryResult};
 pub use matching::{search_by_bow, BowMatch};
 pub use vocabulary::{Vocabulary, VocabularyParams};
 
-use crate::{DescriptorKind, Descriptors, Result, SlamError};
 use std::collections::BTreeMap;
 
 /// Index of a word (a leaf of the vocabulary tree), dense from 0.
@@ -37,84 +36,9 @@ pub type WordId = u32;
 /// Index of a node of the vocabulary tree (0 is the root).
 pub type NodeId = u32;
 
-/// A borrowed set of descriptors, one row each.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum DescriptorRows<'a> {
-    /// `n × dim` floats, row-major.
-    Float {
-        /// Floats per descriptor.
-        dim: usize,
-        /// The values.
-        data: &'a [f32],
-    },
-    /// `n × bytes` bit strings, row-major (ORB: 32 bytes).
-    Binary {
-        /// Bytes per descriptor.
-        bytes: usize,
-        /// The values.
-        data: &'a [u8],
-    },
-}
-
-impl<'a> DescriptorRows<'a> {
-    /// Float rows; `data.len()` must be a multiple of `dim`.
-    pub fn float(dim: usize, data: &'a [f32]) -> Result<Self> {
-        check_rows(dim, data.len())?;
-        Ok(Self::Float { dim, data })
-    }
-
-    /// Binary rows; `data.len()` must be a multiple of `bytes`.
-    pub fn binary(bytes: usize, data: &'a [u8]) -> Result<Self> {
-        check_rows(bytes, data.len())?;
-        Ok(Self::Binary { bytes, data })
-    }
-
-    /// Borrow the features crate's descriptors.
-    pub fn from_descriptors(d: &'a Descriptors) -> Result<Self> {
-        match d {
-            Descriptors::Float { dim, data } => Self::float(*dim, data),
-            Descriptors::Binary { bytes, data } => Self::binary(*bytes, data),
-        }
-    }
-
-    /// Number of rows.
-    pub fn len(&self) -> usize {
-        match self {
-            Self::Float { dim, data } => data.len().checked_div(*dim).unwrap_or(0),
-            Self::Binary { bytes, data } => data.len().checked_div(*bytes).unwrap_or(0),
-        }
-    }
-
-    /// True when there are no rows.
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
-
-    /// Their kind.
-    pub fn kind(&self) -> DescriptorKind {
-        match self {
-            Self::Float { .. } => DescriptorKind::Float,
-            Self::Binary { .. } => DescriptorKind::Binary,
-        }
-    }
-
-    /// Row length in its unit (floats or bytes).
-    pub fn dim(&self) -> usize {
-        match self {
-            Self::Float { dim, .. } => *dim,
-            Self::Binary { bytes, .. } => *bytes,
-        }
-    }
-}
-
-fn check_rows(dim: usize, len: usize) -> Result<()> {
-    if dim == 0 || !len.is_multiple_of(dim) {
-        return Err(SlamError::BadInput(format!(
-            "descriptor rows: {len} values is not a multiple of the row length {dim}"
-        )));
-    }
-    Ok(())
-}
+/// The borrowed descriptor view is the features crate's one (one definition for matching, the
+/// bag of words and the HPatches metrics); `Descriptors::rows()` borrows a frame's descriptors.
+pub use ssp_features::DescriptorRows;
 
 /// A sparse, L1-normalised TF-IDF vector over words (sorted by word id).
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -233,6 +157,7 @@ impl FeatureVector {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::DescriptorKind;
 
     #[test]
     fn l1_score_matches_the_definition() {

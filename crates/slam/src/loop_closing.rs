@@ -45,7 +45,7 @@ use crate::bow::{QueryOptions, Vocabulary};
 use crate::descriptor::Descriptors;
 use crate::frame::Grid;
 use crate::map::{KeyFrameId, Map, MapPointId};
-use crate::matcher::{project_in_frustum, MatchThresholds};
+use crate::matcher::{nearest_candidate, project_in_frustum, MatchThresholds};
 use crate::optim::pose_graph::{
     optimize_essential_graph, se3_of, sim3_of, EssentialGraphInput, EssentialGraphReport,
 };
@@ -610,23 +610,17 @@ impl LoopClosing {
                 proj.level.saturating_sub(1),
                 proj.level,
             );
-            let d_mp = mp.descriptor.as_ref();
-            let mut best = (usize::MAX, f32::INFINITY);
-            for i in idx {
-                if matched[i].is_some() {
-                    continue;
+            let best = nearest_candidate(
+                &mp.descriptor.as_ref(),
+                &key.features.descriptors,
+                idx,
+                |i| matched[i].is_some(),
+            );
+            if let Some((i, dist)) = best {
+                if dist <= self.thresholds.low {
+                    matched[i] = Some(m);
+                    n += 1;
                 }
-                let Some(d) = key.features.descriptors.row(i) else {
-                    continue;
-                };
-                let dist = d_mp.distance(&d).unwrap_or(f32::INFINITY);
-                if dist < best.1 {
-                    best = (i, dist);
-                }
-            }
-            if best.0 != usize::MAX && best.1 <= self.thresholds.low {
-                matched[best.0] = Some(m);
-                n += 1;
             }
         }
         Ok(n)
@@ -803,23 +797,17 @@ impl LoopClosing {
                     proj.level.saturating_sub(1),
                     proj.level,
                 );
-                let d_mp = mp.descriptor.as_ref();
-                let mut best = (usize::MAX, f32::INFINITY);
-                for i in idx {
-                    if taken.contains(&i) {
-                        continue;
+                let best = nearest_candidate(
+                    &mp.descriptor.as_ref(),
+                    &key.features.descriptors,
+                    idx,
+                    |i| taken.contains(&i),
+                );
+                if let Some((i, dist)) = best {
+                    if dist <= self.thresholds.low {
+                        taken.insert(i);
+                        actions.push((i, m));
                     }
-                    let Some(d) = key.features.descriptors.row(i) else {
-                        continue;
-                    };
-                    let dist = d_mp.distance(&d).unwrap_or(f32::INFINITY);
-                    if dist < best.1 {
-                        best = (i, dist);
-                    }
-                }
-                if best.0 != usize::MAX && best.1 <= self.thresholds.low {
-                    taken.insert(best.0);
-                    actions.push((best.0, m));
                 }
             }
         }

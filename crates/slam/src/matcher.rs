@@ -16,7 +16,7 @@
 //!   ORB-SLAM2's bag-of-words `SearchByBoW` for the reference-keyframe fallback (no vocabulary
 //!   yet).
 
-use crate::descriptor::DescriptorKind;
+use crate::descriptor::{DescriptorKind, DescriptorRef, Descriptors};
 use crate::frame::Frame;
 use crate::map::{KeyFrame, Map, MapPoint, MapPointId};
 use ssp_geometry::{Se3, StereoRig, Vec2, Vec3};
@@ -118,6 +118,31 @@ fn occupied(frame: &Frame, map: &Map, i: usize) -> bool {
     frame.map_points[i]
         .and_then(|m| map.map_point(m).ok())
         .is_some_and(|p| p.num_observations() > 0)
+}
+
+/// The candidate keypoint whose descriptor is nearest to `d_mp` (smallest distance, first one
+/// on ties), skipping those `skip` rejects and those without a descriptor or a comparable one:
+/// `(index, distance)`, or `None` when no candidate is left.
+pub(crate) fn nearest_candidate(
+    d_mp: &DescriptorRef<'_>,
+    descriptors: &Descriptors,
+    candidates: impl IntoIterator<Item = usize>,
+    skip: impl Fn(usize) -> bool,
+) -> Option<(usize, f32)> {
+    let mut best: Option<(usize, f32)> = None;
+    for i in candidates {
+        if skip(i) {
+            continue;
+        }
+        let Some(d) = descriptors.row(i) else {
+            continue;
+        };
+        let dist = d_mp.distance(&d).unwrap_or(f32::INFINITY);
+        if dist < best.map_or(f32::INFINITY, |b| b.1) {
+            best = Some((i, dist));
+        }
+    }
+    best
 }
 
 /// A match candidate: keypoint index, descriptor distance, octave.

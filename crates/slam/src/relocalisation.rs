@@ -27,7 +27,9 @@ use crate::bow::search_by_bow;
 use crate::frame::Frame;
 use crate::loop_closing::PlaceRecognition;
 use crate::map::{KeyFrameId, Map, MapPointId};
-use crate::matcher::{project_in_frustum, search_local_points, MatchThresholds, Projection};
+use crate::matcher::{
+    nearest_candidate, project_in_frustum, search_local_points, MatchThresholds, Projection,
+};
 use crate::optim::{optimize_pose, Measurement, PoseObservation, PoseOptOptions};
 use crate::Result;
 use rand::Rng;
@@ -143,23 +145,17 @@ fn search_keyframe_points(
             proj.level.saturating_sub(1),
             proj.level + 1,
         );
-        let d_mp = mp.descriptor.as_ref();
-        let mut best = (usize::MAX, f32::INFINITY);
-        for i in idx {
-            if frame.map_points[i].is_some() {
-                continue;
+        let best = nearest_candidate(
+            &mp.descriptor.as_ref(),
+            &frame.features.descriptors,
+            idx,
+            |i| frame.map_points[i].is_some(),
+        );
+        if let Some((i, dist)) = best {
+            if dist <= max_distance {
+                frame.map_points[i] = Some(*m);
+                n += 1;
             }
-            let Some(d) = frame.features.descriptors.row(i) else {
-                continue;
-            };
-            let dist = d_mp.distance(&d).unwrap_or(f32::INFINITY);
-            if dist < best.1 {
-                best = (i, dist);
-            }
-        }
-        if best.0 != usize::MAX && best.1 <= max_distance {
-            frame.map_points[best.0] = Some(*m);
-            n += 1;
         }
     }
     Ok(n)

@@ -17,9 +17,9 @@ else
     cargo test --workspace --locked
 fi
 # The Rerun recording (`rerun` feature of ssp-cli): its own clippy and tests, with the pinned
-# viewer CLI (rerun-sdk 0.36.3) installed so that `rerun rrd verify` runs. Opt-in with
-# SSP_RERUN_TESTS=1 until the feature build has been verified once (see docs/RESULTS.md, issue
-# 10); the SDK's first build takes ~20 minutes on 2 cores.
+# viewer CLI (rerun-sdk 0.36.3) installed so that `rerun rrd verify` runs. On with
+# SSP_RERUN_TESTS=1, which CI (.ci/run) sets; the SDK's first build takes ~20 minutes on 2
+# cores, so a local `scripts/test.sh` leaves it off by default.
 if [ "${SSP_RERUN_TESTS:-0}" = "1" ]; then
     echo "== rerun feature: clippy and tests"
     SSP_RERUN="$(bash scripts/setup-rerun.sh)"

@@ -18,14 +18,23 @@
 //!   (centres), `world/map/covisibility`, `world/map/loops`;
 //! - `timings/<component>` (ms) and `map/keyframes`, `map/points` as scalar plots.
 //!
-//! **Partial**: written against the 0.36.3 SDK sources, but the first build with the `rerun`
-//! feature had not finished when this module was written, so it has not been compiled, run or
-//! checked with `rerun rrd verify` yet (`crates/cli/tests/rerun_cli.rs` does that).
+//! A blueprint sent with the recording lays the viewer out (3-D world left; image, timings and
+//! map-size plots right) and makes it follow the latest frame. Checked: `rerun rrd verify`
+//! passes on `ssp run --rerun` and `ssp view` recordings (`crates/cli/tests/rerun_cli.rs`), and
+//! a viewer screenshot is in `docs/rerun-demo.png` (docs/RESULTS.md, "Rerun recording").
+//! **Partial**: covisibility and loop edges are logged only when a keyframe is made and at the
+//! end (not animated per frame), and the keypoints are coloured by class only when the
+//! extractor reports classes.
 
 #![allow(non_snake_case)]
 
 use crate::viz::{FrameRecord, MapSnapshot, Target, Visualizer};
 use anyhow::{Context, Result};
+use rerun::blueprint::components::{PanelState, PlayState};
+use rerun::blueprint::{
+    Blueprint, BlueprintActivation, BlueprintPanel, Horizontal, SelectionPanel, Spatial2DView,
+    Spatial3DView, TimePanel, TimeSeriesView, Vertical,
+};
 use rerun::{
     Color, EncodedImage, LineStrips2D, LineStrips3D, Pinhole, Points2D, Points3D, RecordingStream,
     RecordingStreamBuilder, Scalars, TextLog, Transform3D, ViewCoordinates,
@@ -44,8 +53,12 @@ pub const DEPTH_FAR_M: f32 = 40.0;
 const KEYPOINT_RADIUS: f32 = 2.0;
 /// Map point radius (metres).
 const MAP_POINT_RADIUS: f32 = 0.08;
-/// Line width of the trajectories (metres).
-const TRAJECTORY_RADIUS: f32 = 0.15;
+/// Line width of the estimated trajectories (metres).
+const TRAJECTORY_RADIUS: f32 = 0.1;
+/// Line width of the ground truth, wider so that it shows under an accurate estimate (metres).
+const GROUND_TRUTH_RADIUS: f32 = 0.25;
+/// Line width of the matches in the image (pixels).
+const MATCH_RADIUS: f32 = 0.5;
 /// Distance of the image plane in the 3-D view (metres; only the frustum's drawn size).
 const FRUSTUM_DEPTH_M: f32 = 2.0;
 const TRACKED: [u8; 3] = [40, 220, 60];
@@ -58,24 +71,16 @@ const KEYFRAME: [u8; 3] = [200, 60, 220];
 const COVISIBILITY: [u8; 4] = [120, 200, 120, 110];
 const LOOP: [u8; 3] = [255, 0, 160];
 
-/// CamVid's 11 classes (Sky, Building, Pole, Road, Pavement, Tree, SignSymbol, Fence, Car,
-/// Pedestrian, Bicyclist), in the SegNet colour convention; further classes cycle.
-const CLASS_COLOURS: [[u8; 3]; 11] = [
-    [128, 128, 128],
-    [128, 0, 0],
-    [192, 192, 128],
-    [128, 64, 128],
-    [60, 40, 222],
-    [128, 128, 0],
-    [192, 128, 128],
-    [64, 64, 128],
-    [64, 0, 128],
-    [64, 64, 0],
-    [0, 128, 192],
-];
-
+/// The semantic class colour: the SegNet CamVid palette the synthetic renderer uses for its
+/// label previews (`ssp_datasets::synth::CLASS_COLOURS`); classes beyond it take the last
+/// entry (Void).
 fn class_colour(c: u16) -> Color {
-    let [r, g, b] = CLASS_COLOURS[usize::from(c) % CLASS_COLOURS.len()];
+    let palette = &ssp_datasets::synth::CLASS_COLOURS;
+    let [r, g, b] = palette
+        .get(usize::from(c))
+        .or(palette.last())
+        .copied()
+        .unwrap_or([0, 0, 0]);
     Color::from_rgb(r, g, b)
 }
 
@@ -112,6 +117,42 @@ fn transform(T_w_c: &Se3) -> Transform3D {
     Transform3D::from_translation_mat3x3(p3(T_w_c), cols)
 }
 
+/// The viewer layout sent with the recording: the 3-D world (map, trajectories, camera) on the
+/// left; the left image with keypoints and matches, the timings plot and the map-size plots on
+/// the right; the time panel follows the latest frame, so a finished recording opens at its end.
+fn layout() -> Blueprint {
+    Blueprint::new(
+        Horizontal::new([
+            Spatial3DView::new("map and trajectories")
+                .with_origin("world")
+                .into(),
+            Vertical::new([
+                Spatial2DView::new("left image: keypoints, matches to the last keyframe")
+                    .with_origin("world/camera/image")
+                    .into(),
+                TimeSeriesView::new("timings (ms)")
+                    .with_origin("timings")
+                    .into(),
+                Horizontal::new([
+                    TimeSeriesView::new("keyframes")
+                        .with_origin("map/keyframes")
+                        .into(),
+                    TimeSeriesView::new("map points")
+                        .with_origin("map/points")
+                        .into(),
+                ])
+                .into(),
+            ])
+            .with_row_shares([0.4, 0.35, 0.25])
+            .into(),
+        ])
+        .with_column_shares([0.55, 0.45]),
+    )
+    .with_blueprint_panel(BlueprintPanel::new().with_state(PanelState::Collapsed))
+    .with_selection_panel(SelectionPanel::new().with_state(PanelState::Collapsed))
+    .with_time_panel(TimePanel::new().with_play_state(PlayState::Following))
+}
+
 /// A Rerun recording stream with the ssp-slam layout.
 pub struct RerunRecorder {
     rec: RecordingStream,
@@ -142,6 +183,9 @@ impl RerunRecorder {
                 .spawn()
                 .context("cannot spawn the rerun viewer (is `rerun` 0.36.3 on PATH?)")?,
         };
+        layout()
+            .send(&rec, BlueprintActivation::default())
+            .context("rerun: the viewer layout")?;
         Ok(Self {
             rec,
             target: target.clone(),
@@ -179,7 +223,7 @@ impl Visualizer for RerunRecorder {
                 "world/trajectory/ground_truth",
                 &LineStrips3D::new([strip])
                     .with_colors([rgb(GROUND_TRUTH)])
-                    .with_radii([TRAJECTORY_RADIUS])
+                    .with_radii([GROUND_TRUTH_RADIUS])
                     .with_labels(["ground truth"]),
             )?;
         }
@@ -233,14 +277,16 @@ impl Visualizer for RerunRecorder {
         let strips: Vec<Vec<[f32; 2]>> = f.matches.iter().map(|(a, b)| vec![*a, *b]).collect();
         self.rec.log(
             "world/camera/image/matches",
-            &LineStrips2D::new(strips).with_colors([rgb(MATCH)]),
+            &LineStrips2D::new(strips)
+                .with_colors([rgb(MATCH)])
+                .with_radii([MATCH_RADIUS]),
         )?;
         if let Some(T) = &f.gt_T_w_c {
             self.rec.log(
                 "world/trajectory/ground_truth_camera",
                 &Points3D::new([p3(T)])
                     .with_colors([rgb(GROUND_TRUTH)])
-                    .with_radii([3.0 * TRAJECTORY_RADIUS]),
+                    .with_radii([GROUND_TRUTH_RADIUS]),
             )?;
         }
         let t = &f.timing;

@@ -1,7 +1,7 @@
 //! `ssp run`: stereo SLAM ([`ssp_slam::System`]) over a KITTI-format sequence folder.
 //!
 //! ```text
-//! ssp run SEQUENCE_DIR [--config configs/KITTI00-02.toml | ORB-SLAM2.yaml] [--mode stereo]
+//! ssp run SEQUENCE_DIR [--config configs/KITTI00-02.toml | ORB-SLAM2.yaml] [--mode stereo|mono]
 //!         [--arch orb|sp-v1|sp|ssp] [--weights FILE] [--out DIR] [--deterministic] [--seed S]
 //!         [--max-frames N] [--rerun FILE.rrd | --rerun-connect ADDR | --spawn]
 //!         [--save-map FILE] [--load-map FILE [--localization-only]] [--json]
@@ -40,9 +40,18 @@
 //! `loop_frames` (the same as frame indices), `relocalisations` and `recoveries` (frames
 //! tracked again by bag of words / by the motion-model prediction after an outage).
 //!
-//! **Partial**: only `--mode stereo` exists. `--seed` seeds libtorch (the extractors are
+//! `--mode mono` runs the monocular SLAM ([`ssp_slam::System::track_mono`]) on the left images
+//! (`image_0`, or the raw layout's `*.jpg`; the camera is the config's, else calib.txt's P0 or
+//! cam.txt); its trajectory has an arbitrary scale (evaluate with `--align sim3`) and the
+//! frames before initialisation repeat the identity. Loop closing is off in the monocular
+//! mode (only SE(3) loop closing exists; relocalisation stays on with a vocabulary).
+//!
+//! **Partial**: `--seed` seeds libtorch (the extractors are
 //! deterministic on the CPU; in the threaded mode runs differ through thread timing).
-//! `--load-map` needs `System::from_map` in ssp-slam: see [`build_system`].
+//!
+//! `--load-map FILE` starts on a saved map ([`ssp_slam::map_restore`]): the first frame is
+//! relocalised in it by bag of words (a vocabulary is needed), then tracking goes on against
+//! it; with `--localization-only` no keyframe is inserted, else mapping continues.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -60,7 +69,8 @@ use ssp_features::{DescriptorKind, Extractor, Features, GrayImage, Keypoint};
 use ssp_geometry::{PinholeCamera, Se3, StereoRig};
 use ssp_slam::map_io::{self, MapHeader};
 use ssp_slam::{
-    FrameTiming, Map, MapPointId, ScalePyramid, SlamConfig, SlamError, System, TrackState,
+    FrameTiming, LoadedMapMode, Map, MapPointId, ScalePyramid, SlamConfig, SlamError, System,
+    TrackState,
 };
 
 use crate::extract::{ArchArg, ExtractorArgs, DEFAULT_SP_V1_WEIGHTS};
@@ -76,12 +86,18 @@ const ORB_LEVELS: u32 = 8;
 /// SuperPoint detects at one scale: a one-level pyramid.
 const SINGLE_SCALE: f64 = 1.0;
 
-/// Tracking mode (only stereo so far).
+/// Tracking mode.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum Mode {
     /// Rectified stereo (KITTI image_0 / image_1).
     Stereo,
+    /// Monocular (the left images only; ORB-SLAM2's two-view initialisation).
+    Mono,
 }
+
+/// Baseline given to the rig of a monocular run without a stereo calibration: only the left
+/// camera is used, the value only has to be valid (positive).
+const MONO_NOMINAL_BASELINE: f64 = 1.0;
 
 /// Arguments of `ssp run`.
 #[derive(Debug, Clone, Args)]
@@ -92,7 +108,7 @@ pub struct RunArgs {
     /// the camera of the sequence's calib.txt and ORB-SLAM2's KITTI parameters.
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Sensor mode.
+    /// Sensor mode: stereo (default) or mono (left images).
     #[arg(long, value_enum, default_value = "stereo")]
     pub mode: Mode,
     /// Extractor: orb, sp-v1, sp, ssp. Default: the project's default learned model (the
@@ -126,6 +142,10 @@ pub struct RunArgs {
     /// Keep at most K SuperPoint keypoints (default: the config's `n_features`).
     #[arg(long)]
     pub top_k: Option<usize>,
+    /// SuperPoint keypoint confidence threshold (default: Magic Leap's 0.015; small images such
+    /// as the 416x128 KITTI raw sample give fewer than ORB-SLAM2's 100 keypoints with it).
+    #[arg(long)]
+    pub detection_threshold: Option<f32>,
     /// Save a Rerun recording to this .rrd file (needs the `rerun` feature).
     #[arg(long, value_name = "FILE.rrd", conflicts_with_all = ["rerun_connect", "spawn"])]
     pub rerun: Option<PathBuf>,
@@ -446,6 +466,8 @@ struct BoxedExtractor {
     inner: Box<dyn Extractor>,
     record: bool,
     calls: usize,
+    /// Images extracted per frame: 2 (stereo: left, then right) or 1 (mono).
+    images_per_frame: usize,
     last_left: Vec<Keypoint>,
 }
 
@@ -455,6 +477,7 @@ impl BoxedExtractor {
             inner,
             record: false,
             calls: 0,
+            images_per_frame: 2,
             last_left: Vec::new(),
         }
     }
@@ -470,7 +493,7 @@ impl Extractor for BoxedExtractor {
     fn extract(&mut self, image: &GrayImage) -> ssp_features::Result<Features> {
         let f = self.inner.extract(image)?;
         // `System::track_stereo` extracts the left image, then the right one.
-        if self.record && self.calls.is_multiple_of(2) {
+        if self.record && self.calls.is_multiple_of(self.images_per_frame.max(1)) {
             self.last_left = f.keypoints.clone();
         }
         self.calls += 1;
@@ -510,6 +533,8 @@ fn ms_stats(values: impl Iterator<Item = f64>) -> MsStats {
 #[derive(Debug, Serialize)]
 struct RunStats {
     sequence: String,
+    /// `stereo` or `mono`.
+    mode: &'static str,
     arch: String,
     deterministic: bool,
     seed: u64,
@@ -537,6 +562,8 @@ struct RunStats {
     map_saved: Option<PathBuf>,
     /// The map file the run started from, if any.
     map_loaded: Option<PathBuf>,
+    /// With a loaded map: tracking only, no keyframe inserted (`--localization-only`).
+    localization_only: bool,
     /// The bag-of-words vocabulary (relocalisation, loop closing), if any.
     vocabulary: Option<PathBuf>,
     /// Whether loop closing ran.
@@ -551,6 +578,24 @@ struct RunStats {
     recoveries: Vec<usize>,
     /// Milliseconds spent in loop closing (detection, correction, global BA).
     loop_closing_ms: f64,
+    /// Per loop: inliers, matches, how far the current keyframe moved and the essential-graph
+    /// optimisation (vertices, edges by kind, cost before/after, iterations).
+    loop_details: Vec<LoopDetail>,
+}
+
+/// One closed loop in `stats.json`.
+#[derive(Debug, Clone, Serialize)]
+struct LoopDetail {
+    frames: [usize; 2],
+    inliers: usize,
+    matches: usize,
+    correction_m: f64,
+    essential_vertices: usize,
+    /// Loop connections, spanning tree, past loop edges, covisibility.
+    essential_edges: [usize; 4],
+    essential_cost_before: f64,
+    essential_cost_after: f64,
+    essential_iterations: usize,
 }
 
 /// Builds the extractor and the scale pyramid it detects on.
@@ -580,7 +625,9 @@ fn build_extractor(
             let ex = ExtractorArgs {
                 arch,
                 weights: model.weights.clone(),
-                threshold: ssp_features::postprocess::DEFAULT_THRESHOLD,
+                threshold: args
+                    .detection_threshold
+                    .unwrap_or(ssp_features::postprocess::DEFAULT_THRESHOLD),
                 nms: ssp_features::postprocess::DEFAULT_NMS_RADIUS,
                 border: ssp_features::postprocess::DEFAULT_BORDER,
                 top_k: Some(args.top_k.unwrap_or(n_features as usize)),
@@ -639,25 +686,33 @@ fn map_header(
     }
 }
 
-/// Builds the system, from scratch or from a loaded map.
-///
-/// **Partial**: starting from a loaded map needs a constructor `System::from_map` in ssp-slam
-/// (whose tracking then relocalises in that map); until it exists a loaded map is validated
-/// (format, checksum, extractor and vocabulary) and then refused with a clear error.
+/// Builds the system, from scratch or from a loaded map ([`System::from_map`]: localisation
+/// only, or continue mapping; the first frame is relocalised by bag of words, so a loaded map
+/// needs a vocabulary).
 fn build_system(
     config: SlamConfig,
     extractor: BoxedExtractor,
     loaded: Option<(PathBuf, Map)>,
-    _localization_only: bool,
+    localization_only: bool,
+    vocabulary: Option<&Path>,
 ) -> Result<System<BoxedExtractor>> {
-    if let Some((path, _map)) = loaded {
+    let Some((path, map)) = loaded else {
+        return Ok(System::new(config, extractor)?);
+    };
+    if vocabulary.is_none() {
         bail!(
-            "{}: the map is valid, but this build of ssp-slam cannot start tracking from a \
-             loaded map yet (System::from_map is missing)",
+            "{}: starting from a loaded map relocalises the first frame by bag of words, \
+             which needs a vocabulary (--vocab FILE)",
             path.display()
         );
     }
-    Ok(System::new(config, extractor)?)
+    let mode = if localization_only {
+        LoadedMapMode::LocalizationOnly
+    } else {
+        LoadedMapMode::ContinueMapping
+    };
+    System::from_map(config, extractor, map, mode)
+        .with_context(|| format!("cannot start from the map {}", path.display()))
 }
 
 fn to_gray(img: &image::GrayImage) -> Result<GrayImage> {
@@ -668,13 +723,12 @@ fn to_gray(img: &image::GrayImage) -> Result<GrayImage> {
     )?)
 }
 
-/// The keypoints of the last tracked frame with their map points. **Partial**: needs an
-/// accessor of ssp-slam's last frame; until then the keypoints come from the recording
-/// extractor and the tracked flags are unknown.
+/// The keypoints of the last tracked frame with their map points (`None` when the frame was
+/// not tracked: the recording extractor's keypoints are shown instead, without tracked flags).
 fn frame_observations(
-    _system: &System<BoxedExtractor>,
+    system: &System<BoxedExtractor>,
 ) -> Option<(Vec<Keypoint>, Vec<Option<MapPointId>>)> {
-    None
+    system.last_frame_observations()
 }
 
 /// A segment between two image points (pixels).
@@ -756,10 +810,10 @@ pub fn write_atomic(path: &Path, text: &str) -> Result<()> {
 
 /// Runs `ssp run`.
 pub fn run(args: RunArgs, quiet: bool) -> Result<()> {
-    let Mode::Stereo = args.mode;
+    let mono = args.mode == Mode::Mono;
     let seq = KittiSequence::open(&args.sequence, args.gt.as_deref())
         .with_context(|| format!("cannot open sequence {}", args.sequence.display()))?;
-    if seq.right.is_none() {
+    if !mono && seq.right.is_none() {
         bail!(
             "{}: no right images (image_1): stereo mode needs them",
             seq.dir.display()
@@ -769,7 +823,11 @@ pub fn run(args: RunArgs, quiet: bool) -> Result<()> {
         Some(p) => RunConfig::read(p)?,
         None => RunConfig::default(),
     };
-    let rig = cfg.rig(&seq)?;
+    let rig = match (mono, &cfg.camera, &seq.rig) {
+        // Monocular without a stereo calibration: the left camera alone.
+        (true, None, None) => StereoRig::new(seq.camera, MONO_NOMINAL_BASELINE)?,
+        _ => cfg.rig(&seq)?,
+    };
     tch::manual_seed(args.seed as i64);
     let model = default_model(args.arch, args.weights.clone())?;
     if !quiet && !args.json {
@@ -787,6 +845,7 @@ pub fn run(args: RunArgs, quiet: bool) -> Result<()> {
     let target = args.viz_target();
     let (mut extractor, pyramid) = build_extractor(&args, &model, &cfg, target.is_some())?;
     extractor.record = target.is_some();
+    extractor.images_per_frame = if mono { 1 } else { 2 };
     let arch = extractor.name().to_string();
     let vocab_path = args.vocab.clone().or_else(|| {
         let p = Path::new(PROJECT_ROOT)
@@ -810,6 +869,7 @@ pub fn run(args: RunArgs, quiet: bool) -> Result<()> {
     };
     let mut config = SlamConfig::new(rig, pyramid);
     config.deterministic = args.deterministic;
+    config.monocular = mono;
     if let Some(s) = &cfg.slam {
         if let Some(v) = s.fps {
             config.fps = v;
@@ -821,11 +881,19 @@ pub fn run(args: RunArgs, quiet: bool) -> Result<()> {
             config.min_init_points = v;
         }
     }
-    let mut system = build_system(config, extractor, loaded, args.localization_only)?;
+    let mut system = build_system(
+        config,
+        extractor,
+        loaded,
+        args.localization_only,
+        vocab_path.as_deref(),
+    )?;
     if let Some(p) = &vocab_path {
         let kind = system.extractor().descriptor_kind();
         let vocab = ssp_slam::bow::Vocabulary::load_for(p, kind, descriptor_dim(kind), None)?;
-        system.enable_back_end(std::sync::Arc::new(vocab), !args.no_loop_closing, args.seed)?;
+        // Monocular maps need Sim(3) loop closing, which does not exist yet.
+        let loop_closing = !args.no_loop_closing && !mono;
+        system.enable_back_end(std::sync::Arc::new(vocab), loop_closing, args.seed)?;
     } else if !quiet && !args.json {
         eprintln!(
             "no vocabulary for {}: no relocalisation, no loop closing",
@@ -870,9 +938,14 @@ pub fn run(args: RunArgs, quiet: bool) -> Result<()> {
         let left_img = seq.left_image(i)?;
         let left =
             to_gray(&left_img).with_context(|| format!("frame {i}: {}", seq.left[i].display()))?;
-        let right =
-            to_gray(&seq.right_image(i)?).with_context(|| format!("frame {i}: right image"))?;
-        let result = match system.track_stereo(&left, &right, seq.times[i]) {
+        let tracked = if mono {
+            system.track_mono(&left, seq.times[i])
+        } else {
+            let right =
+                to_gray(&seq.right_image(i)?).with_context(|| format!("frame {i}: right image"))?;
+            system.track_stereo(&left, &right, seq.times[i])
+        };
+        let result = match tracked {
             Ok(r) => {
                 let (kfs, mps) = system.with_map(|m| (m.num_keyframes(), m.num_map_points()));
                 bar.set_message(format!("{:?} kf {kfs} mp {mps}", r.state));
@@ -1004,6 +1077,7 @@ pub fn run(args: RunArgs, quiet: bool) -> Result<()> {
     let (keyframes, map_points) = system.with_map(|m| (m.num_keyframes(), m.num_map_points()));
     let stats = RunStats {
         sequence: seq.dir.display().to_string(),
+        mode: if mono { "mono" } else { "stereo" },
         arch,
         deterministic: args.deterministic,
         seed: args.seed,
@@ -1023,7 +1097,8 @@ pub fn run(args: RunArgs, quiet: bool) -> Result<()> {
         recording: args.rerun.clone(),
         map_saved: args.save_map.clone(),
         map_loaded: args.load_map.clone(),
-        loop_closing: vocab_path.is_some() && !args.no_loop_closing,
+        localization_only: system.is_localization_only(),
+        loop_closing: vocab_path.is_some() && !args.no_loop_closing && !mono,
         vocabulary: vocab_path,
         loops: system.back_end().map_or_else(Vec::new, |b| {
             b.closer
@@ -1046,6 +1121,23 @@ pub fn run(args: RunArgs, quiet: bool) -> Result<()> {
             .back_end()
             .map_or_else(Vec::new, |b| b.recoveries().to_vec()),
         loop_closing_ms: system.back_end().map_or(0.0, |b| b.loop_closing_ms()),
+        loop_details: system.back_end().map_or_else(Vec::new, |b| {
+            b.closer
+                .events()
+                .iter()
+                .map(|e| LoopDetail {
+                    frames: [e.frames.0, e.frames.1],
+                    inliers: e.inliers,
+                    matches: e.matches,
+                    correction_m: e.correction_m,
+                    essential_vertices: e.essential.vertices,
+                    essential_edges: e.essential.edges,
+                    essential_cost_before: e.essential.optimiser.initial_cost,
+                    essential_cost_after: e.essential.optimiser.final_cost,
+                    essential_iterations: e.essential.optimiser.iterations,
+                })
+                .collect()
+        }),
     };
     let text = serde_json::to_string_pretty(&stats)?;
     write_atomic(&args.out.join("stats.json"), &(text.clone() + "\n"))?;

@@ -4,25 +4,11 @@
 //! without it the verification is skipped with a message (CI installs it).
 #![cfg(feature = "rerun")]
 
+mod common;
+
+use common::{ok as ssp, render_tiny, s, synthetic_config};
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
-
-fn ssp(args: &[&str]) -> Output {
-    let out = Command::new(env!("CARGO_BIN_EXE_ssp"))
-        .args(args)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{args:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    out
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
+use std::process::Command;
 
 fn rerun_cli() -> Option<PathBuf> {
     let candidates = std::env::var_os("SSP_RERUN")
@@ -63,24 +49,10 @@ fn verify(rrd: &Path) {
 #[test]
 fn run_and_view_recordings_verify() {
     let tmp = tempfile::tempdir().unwrap();
-    let root = tmp.path().join("synth");
-    ssp(&[
-        "-q",
-        "synth",
-        "--preset",
-        "tiny",
-        "--procedural-textures",
-        "--frames",
-        "10",
-        "--out",
-        s(&root),
-        "--seq",
-        "00",
-    ]);
-    let seq = root.join("sequences/00");
+    let (seq, _) = render_tiny(&tmp.path().join("synth"), "00", &["--frames", "10"]);
     let out = tmp.path().join("run");
     let rrd = tmp.path().join("run.rrd");
-    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/synthetic.toml");
+    let config = synthetic_config();
     ssp(&[
         "-q",
         "run",

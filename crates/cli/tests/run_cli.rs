@@ -5,11 +5,15 @@
 //! trajectories must be identical, and the SE3-aligned ATE (RMSE of the translation errors,
 //! `ssp eval ape --align se3`) must stay below a bound measured with margin; a third run in the
 //! default threaded mode must track every frame with an ATE close to the deterministic one.
-//! Bad input (black, frozen, mis-sized and single frames) is checked in the other tests.
+//! Bad input (black, frozen, mis-sized and single frames) is checked in the other tests; the
+//! monocular mode (issue 8, `--mode mono`) on the tiny sequence and (ignored, long) on the real
+//! KITTI raw sample in the last two.
 
+mod common;
+
+use common::{kitti_poses as kitti_lines, ok, read_stats, render_tiny, s, ssp, synthetic_config};
 use serde_json::Value;
 use std::path::Path;
-use std::process::{Command, Output};
 
 /// Frames of the `tiny` preset.
 const TINY_FRAMES: usize = 40;
@@ -18,59 +22,11 @@ const TINY_FRAMES: usize = 40;
 /// below 1 % of the path length.
 const MAX_ATE_M: f64 = 0.15;
 
-fn ssp(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_ssp"))
-        .args(args)
-        .output()
-        .unwrap()
-}
-
-fn ok(args: &[&str]) -> Output {
-    let out = ssp(args);
-    assert!(
-        out.status.success(),
-        "{args:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    out
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
-
-/// Parses a KITTI trajectory: 12 finite numbers per line.
-fn kitti_lines(path: &Path) -> Vec<Vec<f64>> {
-    std::fs::read_to_string(path)
-        .unwrap()
-        .lines()
-        .map(|l| {
-            let v: Vec<f64> = l.split_whitespace().map(|x| x.parse().unwrap()).collect();
-            assert_eq!(v.len(), 12, "{}: {l}", path.display());
-            assert!(v.iter().all(|x| x.is_finite()));
-            v
-        })
-        .collect()
-}
-
 #[test]
 fn run_tiny_synthetic_deterministic_twice() {
     let tmp = tempfile::tempdir().unwrap();
-    let root = tmp.path().join("synth");
-    ok(&[
-        "-q",
-        "synth",
-        "--preset",
-        "tiny",
-        "--procedural-textures",
-        "--out",
-        s(&root),
-        "--seq",
-        "00",
-    ]);
-    let seq = root.join("sequences/00");
-    let gt = root.join("poses/00.txt");
-    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/synthetic.toml");
+    let (seq, gt) = render_tiny(&tmp.path().join("synth"), "00", &[]);
+    let config = synthetic_config();
     let mut trajectories = Vec::new();
     let mut det_ate = f64::NAN;
     for run in ["a", "b"] {
@@ -195,31 +151,10 @@ fn synth_tiny(
 ) -> (std::path::PathBuf, std::path::PathBuf) {
     let root = tmp.join(name);
     let n = frames.to_string();
-    let mut args = vec![
-        "-q",
-        "synth",
-        "--preset",
-        "tiny",
-        "--procedural-textures",
-        "--frames",
-        &n,
-        "--out",
-        s(&root),
-        "--seq",
-        "00",
-    ];
+    let mut args = vec!["--frames", n.as_str()];
     args.extend_from_slice(extra);
-    ok(&args);
-    let seq = root.join("sequences/00");
+    let (seq, _) = render_tiny(&root, "00", &args);
     (root, seq)
-}
-
-fn synthetic_config() -> std::path::PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/synthetic.toml")
-}
-
-fn read_stats(out: &Path) -> Value {
-    serde_json::from_str(&std::fs::read_to_string(out.join("stats.json")).unwrap()).unwrap()
 }
 
 fn untracked(stats: &Value) -> Vec<u64> {
@@ -399,4 +334,103 @@ fn run_rejects_missing_sequence_and_bad_config() {
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("bad.toml"), "{err}");
+}
+
+/// Sim3-aligned ATE (translation RMSE) of `traj` against `gt` with `ssp eval ape`.
+fn ate_sim3(gt: &Path, traj: &Path) -> f64 {
+    let ape: Value = serde_json::from_slice(
+        &ok(&["eval", "ape", s(gt), s(traj), "--align", "sim3", "--json"]).stdout,
+    )
+    .unwrap();
+    ape["rmse"].as_f64().unwrap()
+}
+
+/// Path length of a KITTI poses file (sum of the camera-centre steps).
+fn path_length(poses: &Path) -> f64 {
+    let p = kitti_lines(poses);
+    p.windows(2)
+        .map(|w| {
+            let d = [w[1][3] - w[0][3], w[1][7] - w[0][7], w[1][11] - w[0][11]];
+            (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt()
+        })
+        .sum()
+}
+
+/// Monocular mode (issue 8): `--mode mono` on the left images of the `tiny` sequence
+/// initialises within the first 30 frames (ORB-SLAM2 two-view initialisation), is never lost
+/// afterwards, and the Sim3-aligned ATE is below 2 % of the path (measured 0.139 m = 0.45 % with
+/// the shared photographs, see docs/RESULTS.md "Monocular (issue 8)").
+#[test]
+fn run_mono_tiny_synthetic() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (seq, gt) = render_tiny(&tmp.path().join("synth"), "00", &[]);
+    let out = tmp.path().join("mono");
+    ok(&[
+        "-q",
+        "run",
+        s(&seq),
+        "--config",
+        s(&synthetic_config()),
+        "--mode",
+        "mono",
+        "--arch",
+        "orb",
+        "--deterministic",
+        "--out",
+        s(&out),
+    ]);
+    let stats = read_stats(&out);
+    assert_eq!(stats["mode"], "mono", "{stats}");
+    assert_eq!(stats["frames"], TINY_FRAMES as u64, "{stats}");
+    assert_eq!(stats["frames_lost"], 0, "{stats}");
+    let untracked = untracked(&stats);
+    // Untracked frames are the ones before the initialisation (the reference frame itself
+    // takes keyframe 0's pose): a prefix of the sequence, shorter than 30 frames.
+    assert!(untracked.len() < 30, "{untracked:?}");
+    assert!(
+        untracked.iter().all(|&i| (i as usize) < 30),
+        "{untracked:?}"
+    );
+    assert_eq!(kitti_lines(&out.join("trajectory.txt")).len(), TINY_FRAMES);
+    let path = path_length(&gt);
+    let rmse = ate_sim3(&gt, &out.join("trajectory.txt"));
+    println!("tiny mono: Sim3 ATE {rmse:.4} m over {path:.1} m, untracked {untracked:?}");
+    assert!(rmse < 0.02 * path, "Sim3 ATE {rmse} m over a {path} m path");
+}
+
+/// Monocular mode on the real KITTI raw sample (108 frames, 416x128, ORB): initialises within
+/// 30 frames and tracks the rest. Long (about a minute with the dev build): `--ignored`.
+#[test]
+#[ignore]
+fn run_mono_real_kitti_raw() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../../shared/data/kitti/raw_2011_09_26_drive_0001_sync_02");
+    if !dir.is_dir() {
+        eprintln!("skipped: {} is missing", dir.display());
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("raw");
+    ok(&[
+        "-q",
+        "run",
+        s(&dir),
+        "--mode",
+        "mono",
+        "--arch",
+        "orb",
+        "--deterministic",
+        "--out",
+        s(&out),
+    ]);
+    let stats = read_stats(&out);
+    let untracked = untracked(&stats);
+    assert!(untracked.len() < 30, "{untracked:?}");
+    assert_eq!(stats["frames_lost"], 0, "{stats}");
+    let gt = dir.join("poses.txt");
+    let path = path_length(&gt);
+    let rmse = ate_sim3(&gt, &out.join("trajectory.txt"));
+    println!("KITTI raw mono (orb): Sim3 ATE {rmse:.3} m over {path:.1} m");
+    // Measured 1.81 m (1.7 %), mostly scale drift; the bound leaves a margin.
+    assert!(rmse < 0.06 * path, "Sim3 ATE {rmse} m over a {path} m path");
 }

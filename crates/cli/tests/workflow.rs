@@ -1,57 +1,20 @@
 //! End-to-end tests of the user's workflow (issue 10) on `tiny` synthetic stereo sequences
 //! rendered with procedural textures: `ssp run` with ORB and with the default learned model,
-//! evaluation, map saving (and the clear errors of loading a foreign or corrupt map), and
+//! evaluation, map saving (and the clear errors of loading a foreign or corrupt map), reloading
+//! the map in localisation-only and continue-mapping modes (first frame relocalised in it), and
 //! `ssp experiment` whose table must equal `ssp eval compare` on the same runs.
 
+mod common;
+
+use common::{fails_with, json, kitti_poses, ok, render_tiny, s, synthetic_config as config};
 use serde_json::Value;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 
 /// Frames of the sequences rendered here (short: the learned model runs on the CPU).
 const FRAMES: usize = 16;
 /// ATE bound (SE3-aligned RMSE, metres) on the 16-frame tiny path (≈ 12 m): 1 % of the path.
 /// Measured: see docs/RESULTS.md (issue 10 section).
 const MAX_ATE_M: f64 = 0.12;
-
-fn ssp(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_ssp"))
-        .args(args)
-        .output()
-        .unwrap()
-}
-
-fn ok(args: &[&str]) -> Output {
-    let out = ssp(args);
-    assert!(
-        out.status.success(),
-        "{args:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    out
-}
-
-fn fails_with(args: &[&str], needles: &[&str]) {
-    let out = ssp(args);
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success(), "{args:?} should fail");
-    for n in needles {
-        assert!(err.contains(n), "{args:?}: '{n}' not in: {err}");
-    }
-    assert!(!err.contains("panicked"), "{err}");
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
-
-fn json(out: &Output) -> Value {
-    serde_json::from_slice(&out.stdout)
-        .unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stdout)))
-}
-
-fn config() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/synthetic.toml")
-}
 
 /// Magic Leap's weights in the shared data (the default model while no ssp model is shipped).
 fn shared_weights() -> Option<PathBuf> {
@@ -80,36 +43,16 @@ fn config_with(dir: &Path, name: &str, from: &str, to: &str) -> PathBuf {
 /// Renders `tiny` (procedural textures) as ROOT/sequences/SEQ: `frames` frames from pose
 /// `start` of the preset's path.
 fn render(root: &Path, seq: &str, seed: u64, start: usize, frames: usize) -> (PathBuf, PathBuf) {
-    ok(&[
-        "-q",
-        "synth",
-        "--preset",
-        "tiny",
-        "--procedural-textures",
-        "--start",
-        &start.to_string(),
-        "--frames",
-        &frames.to_string(),
-        "--seed",
-        &seed.to_string(),
-        "--out",
-        s(root),
-        "--seq",
+    let (start, frames, seed) = (start.to_string(), frames.to_string(), seed.to_string());
+    render_tiny(
+        root,
         seq,
-    ]);
-    (
-        root.join("sequences").join(seq),
-        root.join("poses").join(format!("{seq}.txt")),
+        &["--start", &start, "--frames", &frames, "--seed", &seed],
     )
 }
 
 fn kitti_lines(path: &Path) -> usize {
-    let text = std::fs::read_to_string(path).unwrap();
-    for l in text.lines() {
-        let v: Vec<f64> = l.split_whitespace().map(|x| x.parse().unwrap()).collect();
-        assert_eq!(v.len(), 12, "{}: {l}", path.display());
-    }
-    text.lines().count()
+    kitti_poses(path).len()
 }
 
 #[test]
@@ -242,9 +185,56 @@ fn run_evaluate_save_map_with_orb_and_the_default_model() {
         ],
         &["orb.sspmap", "checksum mismatch"],
     );
-    // Reloading the map with the same extractor and continuing on the same sequence.
+    // Reloading the map in localisation mode: the first frame is relocalised in the saved map
+    // by bag of words, every frame is then tracked against it, no keyframe is added, and the
+    // poses are in the saved map's world frame, i.e. the ground truth's (the saving run started
+    // at the same first frame), so they match it without any alignment.
+    let saved_keyframes = maps[0].2["keyframes"].as_u64().unwrap();
+    let localised = tmp.path().join("localised");
+    let stats = json(&ok(&[
+        "run",
+        s(&seq),
+        "--config",
+        s(&config()),
+        "--arch",
+        "orb",
+        "--deterministic",
+        "--load-map",
+        s(orb_map),
+        "--localization-only",
+        "--out",
+        s(&localised),
+        "--json",
+    ]));
+    assert_eq!(stats["map_loaded"], s(orb_map));
+    assert_eq!(stats["localization_only"], true);
+    assert_eq!(stats["relocalisations"][0], 0, "{stats}");
+    assert_eq!(stats["frames_lost"], 0, "{stats}");
+    assert_eq!(
+        stats["keyframes"].as_u64().unwrap(),
+        saved_keyframes,
+        "{stats}"
+    );
+    assert_eq!(kitti_lines(&localised.join("trajectory.txt")), FRAMES);
+    let ape = json(&ok(&[
+        "eval",
+        "ape",
+        s(&gt),
+        s(&localised.join("trajectory.txt")),
+        "--align",
+        "none",
+        "--json",
+    ]));
+    let rmse = ape["rmse"].as_f64().unwrap();
+    assert!(
+        rmse < MAX_ATE_M,
+        "localisation: unaligned ATE {rmse} m ≥ {MAX_ATE_M} m"
+    );
+
+    // Reloading the map and continuing to map on the same sequence: the loaded keyframes are
+    // kept and new ones may join them.
     let again = tmp.path().join("again");
-    let out = ssp(&[
+    let stats = json(&ok(&[
         "run",
         s(&seq),
         "--config",
@@ -257,18 +247,15 @@ fn run_evaluate_save_map_with_orb_and_the_default_model() {
         "--out",
         s(&again),
         "--json",
-    ]);
-    let err = String::from_utf8_lossy(&out.stderr);
-    if out.status.success() {
-        let stats = json(&out);
-        assert_eq!(stats["map_loaded"], s(orb_map));
-        assert_eq!(kitti_lines(&again.join("trajectory.txt")), FRAMES);
-        // The loaded map's keyframes are kept (continue-mapping mode).
-        assert!(stats["keyframes"].as_u64() >= maps[0].2["keyframes"].as_u64());
-    } else {
-        // Partial (see run.rs): the map is validated, then tracking from it is refused.
-        assert!(err.contains("the map is valid"), "{err}");
-    }
+    ]));
+    assert_eq!(stats["map_loaded"], s(orb_map));
+    assert_eq!(stats["localization_only"], false);
+    assert_eq!(stats["relocalisations"][0], 0, "{stats}");
+    assert_eq!(kitti_lines(&again.join("trajectory.txt")), FRAMES);
+    assert!(
+        stats["keyframes"].as_u64().unwrap() >= saved_keyframes,
+        "{stats}"
+    );
 }
 
 #[test]

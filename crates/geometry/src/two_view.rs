@@ -25,6 +25,12 @@
 //!
 //! Unlike ORB-SLAM2, the best RANSAC model of each kind is refitted on all its inliers and the
 //! refit kept when it scores higher.
+//! Two more deviations in `reconstruct_from_homography` (issue 8): a second-best solution that
+//! is the same motion as the best (within 0.01 rad in rotation and translation direction: the
+//! decomposition's twin when the translation is parallel to the plane normal) is not counted as
+//! an ambiguity; and a real two-fold ambiguity on the plane's points is broken by all matches
+//! (the H outliers off the plane) when one solution then has fewer than 0.75 of the other's
+//! good points.
 //!
 //! Status: tested on synthetic scenes (general → F, planar → H, pure rotation refused) and on
 //! the real KITTI raw drive 0001 layout (LiDAR points projected through the ground-truth
@@ -344,6 +350,7 @@ fn select(uv1: &[Vec2], uv2: &[Vec2], inliers: &[bool]) -> (Vec<Vec2>, Vec<Vec2>
 }
 
 /// Result of checking one (R, t) hypothesis.
+#[derive(Clone)]
 struct Check {
     n_good: usize,
     parallax_deg: f64,
@@ -565,6 +572,22 @@ pub fn decompose_homography(camera: &PinholeCamera, h21: &Mat3) -> Result<Vec<(S
     Ok(out)
 }
 
+/// Two motions closer than this rotation angle (rad) and translation direction angle (rad)
+/// are the same solution of the homography decomposition.
+const SAME_MOTION_TOL: f64 = 1e-2;
+
+/// Whether two unit-translation motions agree within [`SAME_MOTION_TOL`].
+fn same_motion(a: &Se3, b: &Se3) -> bool {
+    let cos_r = (((a.rotation.transpose() * b.rotation).trace() - 1.0) / 2.0).clamp(-1.0, 1.0);
+    let (ta, tb) = (a.translation, b.translation);
+    let (na, nb) = (ta.norm(), tb.norm());
+    if !(na > 0.0 && nb > 0.0) {
+        return false;
+    }
+    let cos_t = (ta.dot(&tb) / (na * nb)).clamp(-1.0, 1.0);
+    cos_r.acos() < SAME_MOTION_TOL && cos_t.acos() < SAME_MOTION_TOL
+}
+
 /// Reconstruction from `H₂₁` (ORB-SLAM2 `ReconstructH`).
 pub fn reconstruct_from_homography(
     camera: &PinholeCamera,
@@ -576,29 +599,56 @@ pub fn reconstruct_from_homography(
 ) -> Result<(Se3, Vec<Option<Vec3>>, f64)> {
     let th2 = 4.0 * params.sigma * params.sigma;
     let n = count_inliers(inliers);
-    let mut best: Option<(Se3, Check)> = None;
-    let mut second_good = 0;
-    for (pose, _) in decompose_homography(camera, h21)? {
-        let c = check_rt(camera, &pose, uv1, uv2, inliers, th2);
-        let best_good = best.as_ref().map_or(0, |(_, b)| b.n_good);
-        if c.n_good > best_good {
-            second_good = best_good;
-            best = Some((pose, c));
-        } else if c.n_good > second_good {
-            second_good = c.n_good;
-        }
-    }
-    let Some((pose, check)) = best else {
+    let mut checked: Vec<(Se3, Check)> = decompose_homography(camera, h21)?
+        .into_iter()
+        .map(|(pose, _)| {
+            let c = check_rt(camera, &pose, uv1, uv2, inliers, th2);
+            (pose, c)
+        })
+        .collect();
+    // Best first (stable: the first of equal counts stays first).
+    checked.sort_by_key(|c| std::cmp::Reverse(c.1.n_good));
+    let Some((best_pose, best_check)) = checked.first().cloned() else {
         return Err(GeometryError::Degenerate(
             "H reconstruction: no solution".into(),
         ));
     };
+    // The twin solution of the decomposition coincides with the true one when the translation
+    // is parallel to the plane normal (e.g. driving towards a far wall): such a copy of the best
+    // motion is not an ambiguity (a deviation from ORB-SLAM2, which rejects it).
+    let second = checked
+        .iter()
+        .skip(1)
+        .filter(|(p, _)| !same_motion(p, &best_pose))
+        .max_by_key(|(_, c)| c.n_good)
+        .cloned();
+    let second_good = second.as_ref().map_or(0, |(_, c)| c.n_good);
+    let (pose, check) = if (second_good as f64) >= SECOND_BEST_RATIO * best_check.n_good as f64 {
+        // Ambiguous on the plane's points (the two-fold ambiguity of a homography): the
+        // matches off the plane (H outliers) decide when one solution puts clearly more of all
+        // matches in front with a small reprojection error (a deviation from ORB-SLAM2, which
+        // gives up here).
+        let all = vec![true; uv1.len()];
+        let a = check_rt(camera, &best_pose, uv1, uv2, &all, th2).n_good;
+        let (second_pose, second_check) = second.ok_or_else(|| {
+            GeometryError::Degenerate("H reconstruction: no second solution".into())
+        })?;
+        let b = check_rt(camera, &second_pose, uv1, uv2, &all, th2).n_good;
+        if (b as f64) < SECOND_BEST_RATIO * a as f64 {
+            (best_pose, best_check)
+        } else if (a as f64) < SECOND_BEST_RATIO * b as f64 {
+            (second_pose, second_check)
+        } else {
+            return Err(GeometryError::Degenerate(format!(
+                "H reconstruction: ambiguous ({} vs {second_good} good points on the plane, {a} \
+                 vs {b} of all matches)",
+                best_check.n_good
+            )));
+        }
+    } else {
+        (best_pose, best_check)
+    };
     let good = check.n_good;
-    if (second_good as f64) >= SECOND_BEST_RATIO * good as f64 {
-        return Err(GeometryError::Degenerate(format!(
-            "H reconstruction: ambiguous ({good} vs {second_good} good points)"
-        )));
-    }
     if good <= params.min_triangulated || (good as f64) <= params.min_good_ratio * n as f64 {
         return Err(GeometryError::Degenerate(format!(
             "H reconstruction: {good} good points of {n} inliers, need > {} and > {:.0} %",

@@ -16,15 +16,21 @@
 //!   points, grid — complete.
 //! - [`matcher`]: projection-guided matching (last frame, local map) and the brute-force
 //!   reference-keyframe matching that stands in for bag-of-words.
-//! - [`triangulation`]: new map points between covisible keyframes for stereo keypoints.
+//! - [`triangulation`]: new map points between covisible keyframes: stereo keypoints by
+//!   projection, keypoints without depth by epipolar search (ORB-SLAM2
+//!   `SearchForTriangulation`).
+//! - [`initializer`]: monocular two-view initialisation (matching in a window, H/F model
+//!   selection through `ssp_geometry::two_view`); the monocular mode of [`System`]
+//!   (`track_mono`, initial map with global BA and median-depth normalisation).
 //! - [`system`]: `System::new(config, extractor)`, `track_stereo`, `shutdown`, trajectory
 //!   accessors, per-component timings; map access through `System::with_map`.
 //! - [`fusion`]: ORB-SLAM2 `SearchInNeighbors` / `Fuse` of duplicate map points.
 //! - [`local_mapping`]: ORB-SLAM2 local mapping, in its own thread by default or inline with
-//!   `SlamConfig::deterministic`; local BA copied out of the map lock. **Partial**: no
-//!   triangulation of keypoints without a stereo match (epipolar search).
+//!   `SlamConfig::deterministic`; local BA copied out of the map lock.
 //! - [`map_io`]: versioned, checksummed binary map files (save/load, compatibility check of
 //!   extractor, descriptor and vocabulary).
+//! - [`map_restore`]: `System::from_map`, starting on a loaded map in localisation-only or
+//!   continue-mapping mode (first frame relocalised by bag of words).
 //! - [`bow`]: bag of words (vocabulary tree, TF-IDF, L1 score, direct/inverted index, binary
 //!   file format, `SearchByBoW`) — complete and tested.
 //! - [`loop_closing`]: place recognition (keyframe database, accumulated group scores), loop
@@ -45,10 +51,12 @@ pub mod descriptor;
 pub mod error;
 pub mod frame;
 pub mod fusion;
+pub mod initializer;
 pub mod local_mapping;
 pub mod loop_closing;
 pub mod map;
 pub mod map_io;
+pub mod map_restore;
 pub mod matcher;
 pub mod optim;
 pub mod relocalisation;
@@ -58,6 +66,7 @@ pub mod triangulation;
 pub use descriptor::{Descriptor, DescriptorDistance, DescriptorKind, Descriptors, Keypoint};
 pub use error::{Result, SlamError};
 pub use map::{KeyFrameId, Map, MapPointId, ScalePyramid};
+pub use map_restore::LoadedMapMode;
 pub use system::{
     FrameTiming, NoExtractor, SlamConfig, System, TrackResult, TrackState, TrajectoryPose,
 };

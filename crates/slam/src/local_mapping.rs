@@ -6,17 +6,19 @@
 //!    see [`crate::map`]);
 //! 2. **recent map point culling**: a point created at keyframe `s` is erased when its found
 //!    ratio `found / visible < 0.25`, or when `K`'s sequence number ≥ `s + 2` and fewer than 2
-//!    keyframes observe it; it leaves the recent list at `s + 3` (ORB-SLAM2 `MapPointCulling`);
-//! 3. **new points** by triangulation between `K` and its 10 best covisibles
-//!    ([`crate::triangulation`]);
+//!    (monocular: 3) keyframes observe it; it leaves the recent list at `s + 3` (ORB-SLAM2
+//!    `MapPointCulling`);
+//! 3. **new points** by triangulation between `K` and its 10 best covisibles (20 in the
+//!    monocular mode; keypoints without depth by epipolar search, [`crate::triangulation`]);
 //! 4. when no other keyframe waits: **fusion of duplicates** with the neighbours of `K`
 //!    ([`crate::fusion`], both directions), then **local bundle adjustment** over `K` and its
 //!    covisibles (all other observers fixed; 5 robust Huber iterations, outliers deactivated,
 //!    10 more without the kernel; observations still above χ² (5.991 mono, 7.815 stereo) are
 //!    removed) and **keyframe culling** (a covisible of `K` older than `K` is erased when more
-//!    than 90 % of its close points — depth < 35 b — are seen by ≥ 3 other keyframes at the
-//!    same or a finer octave; its pose is kept relative to its spanning-tree parent,
-//!    ORB-SLAM2's `mTcp`, so that trajectory entries referring to it stay valid).
+//!    than 90 % of its close points — depth < 35 b; all its points in the monocular mode —
+//!    are seen by ≥ 3 other keyframes at the same or a finer octave; its pose is kept relative
+//!    to its spanning-tree parent, ORB-SLAM2's `mTcp`, so that trajectory entries referring to
+//!    it stay valid).
 //!
 //! **Concurrency.** The map lives in a [`MapState`] behind a `Mutex`. The tracker holds the
 //! lock while it tracks one frame; local mapping holds it for each step above, except the
@@ -47,6 +49,9 @@ use std::time::Instant;
 const MIN_FOUND_RATIO: f64 = 0.25;
 /// Keyframes after creation when a point must be seen by at least 2 keyframes.
 const CULL_AFTER_KFS: u32 = 2;
+/// Observers a monocular point needs `CULL_AFTER_KFS` keyframes after its creation (ORB-SLAM2
+/// `MapPointCulling`: more than `cnThObs` = 2).
+const MIN_OBS_MONO: usize = 3;
 /// Keyframes after creation when a point leaves the recent list.
 const RECENT_KFS: u32 = 3;
 /// Keyframe culling (ORB-SLAM2): other observers needed for a point to be redundant.
@@ -121,6 +126,9 @@ pub struct MappingParams {
     pub thresholds: MatchThresholds,
     /// Close/far depth threshold (metres, ORB-SLAM2 `ThDepth` · baseline).
     pub th_depth: f64,
+    /// Monocular mode: no stereo depth (20 triangulation neighbours, keyframe culling counts
+    /// every point, ORB-SLAM2's `mbMonocular`).
+    pub monocular: bool,
 }
 
 /// Flags shared between tracking and the mapping thread (ORB-SLAM2's `mbAcceptKeyFrames`,
@@ -223,12 +231,13 @@ pub fn process_keyframe(
             return Ok(timing);
         }
         st.map.update_connections(new.kf)?;
-        cull_recent_points(&mut st, new.seq)?;
+        cull_recent_points(&mut st, new.seq, params.monocular)?;
         let created = crate::triangulation::create_new_map_points(
             &mut st.map,
             new.kf,
             &params.rig,
             &params.thresholds,
+            params.monocular,
         )?;
         st.recent_points
             .extend(created.into_iter().map(|m| (m, new.seq)));
@@ -262,7 +271,7 @@ pub fn process_keyframe(
     let t2 = Instant::now();
     {
         let mut st = shared.lock()?;
-        cull_keyframes(&mut st, new.kf, params.th_depth)?;
+        cull_keyframes(&mut st, new.kf, params.th_depth, params.monocular)?;
     }
     timing.local_map_ms += ms_since(t2);
     Ok(timing)
@@ -293,7 +302,10 @@ pub fn run_mapper(
 
 /// ORB-SLAM2 `MapPointCulling` relative to keyframe number `now`; points created by later
 /// keyframes (still queued in the threaded mode) are left for their turn.
-fn cull_recent_points(st: &mut MapState, now: u32) -> Result<()> {
+fn cull_recent_points(st: &mut MapState, now: u32, monocular: bool) -> Result<()> {
+    // Observations a point needs after CULL_AFTER_KFS keyframes: ORB-SLAM2 erases monocular
+    // points seen by ≤ 2 keyframes (`cnThObs` = 2); stereo keeps this crate's < 2.
+    let min_obs = if monocular { MIN_OBS_MONO } else { 2 };
     let recent = std::mem::take(&mut st.recent_points);
     let mut keep = Vec::with_capacity(recent.len());
     for (m, created) in recent {
@@ -305,7 +317,8 @@ fn cull_recent_points(st: &mut MapState, now: u32) -> Result<()> {
             continue;
         }
         let age = now - created;
-        if p.found_ratio() < MIN_FOUND_RATIO || (age >= CULL_AFTER_KFS && p.num_observations() < 2)
+        if p.found_ratio() < MIN_FOUND_RATIO
+            || (age >= CULL_AFTER_KFS && p.num_observations() < min_obs)
         {
             st.map.erase_map_point(m)?;
         } else if age < RECENT_KFS {
@@ -316,9 +329,10 @@ fn cull_recent_points(st: &mut MapState, now: u32) -> Result<()> {
     Ok(())
 }
 
-/// ORB-SLAM2 `KeyFrameCulling` (stereo), see the module doc. Only keyframes older than `kf`
-/// are candidates (never keyframe 0): those are already processed.
-fn cull_keyframes(st: &mut MapState, kf: KeyFrameId, th_depth: f64) -> Result<()> {
+/// ORB-SLAM2 `KeyFrameCulling`, see the module doc (`monocular`: every point counts, not only
+/// the close stereo ones). Only keyframes older than `kf` are candidates (never keyframe 0):
+/// those are already processed.
+fn cull_keyframes(st: &mut MapState, kf: KeyFrameId, th_depth: f64, monocular: bool) -> Result<()> {
     let candidates: Vec<KeyFrameId> = st
         .map
         .keyframe(kf)?
@@ -334,7 +348,9 @@ fn cull_keyframes(st: &mut MapState, kf: KeyFrameId, th_depth: f64) -> Result<()
         let (mut n_points, mut redundant) = (0usize, 0usize);
         for (i, m) in key.map_points().iter().enumerate() {
             let Some(m) = m else { continue };
-            if !key.features.stereo[i].is_some_and(|s| s.depth > 0.0 && s.depth < th_depth) {
+            if !monocular
+                && !key.features.stereo[i].is_some_and(|s| s.depth > 0.0 && s.depth < th_depth)
+            {
                 continue;
             }
             let Ok(mp) = st.map.map_point(*m) else {

@@ -27,17 +27,20 @@
 //! **Correction** (`CorrectLoop`): the current keyframe's neighbourhood is moved by
 //! `S_iw,corr = (T_iw T_wc) S_cw` and their map points with them, `p ← S_iw,corr⁻¹ T_iw p`;
 //! loop fusion replaces the current-side duplicates of loop points (and fuses the loop points
-//! projected into every neighbour, window 4); the new covisibility links become loop
-//! connections of the essential graph ([`crate::optim::pose_graph`]); finally a global bundle
-//! adjustment (all keyframes and points, the first keyframe fixed, 10 robust LM iterations).
+//! projected into every neighbour, window 4); the new covisibility links *to the loop side*
+//! (the matched keyframe and its covisibles) become loop connections of the essential graph
+//! ([`crate::optim::pose_graph`]) — ORB-SLAM2 takes every new link, but a link that fusion
+//! creates to a keyframe just outside the neighbourhood on the same side of the loop, measured
+//! from one corrected and one uncorrected pose, pins the loop's jump at the neighbourhood's
+//! border; finally a global bundle adjustment (all keyframes and points, the first keyframe
+//! fixed, 10 robust LM iterations).
 //!
 //! **Partial**: the global BA runs inline right after the pose graph (ORB-SLAM2 runs it in a
 //! background thread and merges it through the spanning tree); loop closing itself runs inline
 //! after local mapping, in the deterministic order, in both modes of [`crate::System`]. Sim(3)
-//! (monocular) loops are implemented here but untested end to end (there is no monocular mode).
-//! **Known problem**: on the rendered 600-frame `loop` sequence the loop is found and the
-//! revisited part is corrected to 0.3 m, but the middle of the loop is bent (ATE 8.65 m against
-//! 5.08 m without loop closing, docs/RESULTS.md); the cause is not found yet.
+//! (monocular) loops are implemented here but not yet measured end to end.
+//! On the rendered 600-frame `loop` sequence (ORB, docs/RESULTS.md) the essential graph
+//! converges (cost 365 → 0.04 in 13 iterations) and the SE(3)-aligned ATE falls to 0.86 m.
 
 use crate::bow::matching::BOW_MATCH_RATIO;
 use crate::bow::{search_by_bow, BowDatabase, BowVector, FeatureVector};
@@ -49,7 +52,10 @@ use crate::matcher::{nearest_candidate, project_in_frustum, MatchThresholds};
 use crate::optim::pose_graph::{
     optimize_essential_graph, se3_of, sim3_of, EssentialGraphInput, EssentialGraphReport,
 };
-use crate::optim::{bundle_adjust, BaObservation, BaOptions, BaProblem, Measurement};
+use crate::optim::{
+    bundle_adjust, optimize_pose, BaObservation, BaOptions, BaProblem, Measurement,
+    PoseObservation, PoseOptOptions,
+};
 use crate::{Result, SlamError};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -458,6 +464,17 @@ impl LoopClosing {
                     }
                 }
             }
+            if self.options.fix_scale {
+                // Reprojection refinement (ORB-SLAM2's `OptimizeSim3`, here SE(3)): Horn's
+                // closed form weighs every 3-D point alike, and a stereo point's depth error
+                // grows with z², so it leaves metres of error on a street scene; the pose of
+                // the current keyframe against the fixed loop points, with its keypoints'
+                // stereo/mono measurements and ORB-SLAM2's χ² rounds, removes it.
+                if let Some(T) = refine_loop_pose(map, rig, kf, &S_cw, &mut matched)? {
+                    S_cw = sim3_of(&T);
+                    self.search_by_projection(map, rig, kf, &S_cw, &loop_points, &mut matched)?;
+                }
+            }
             let n = matched.iter().flatten().count();
             tracing::debug!(
                 "loop candidate {c:?} for {kf:?}: {} bow, {n_inliers} inliers, {n} matches",
@@ -642,6 +659,16 @@ impl LoopClosing {
         let mut connected: Vec<KeyFrameId> = key.covisibles().iter().map(|&(k, _)| k).collect();
         connected.push(kf);
         connected.sort();
+        // The loop side: the matched keyframe and its covisibles before any fusion (whose
+        // points `loop_points` fuses into the neighbourhood).
+        let loop_side: BTreeSet<KeyFrameId> = map
+            .keyframe(found.loop_kf)?
+            .covisibles()
+            .iter()
+            .map(|&(k, _)| k)
+            .chain(std::iter::once(found.loop_kf))
+            .filter(|k| !connected.contains(k))
+            .collect();
         let mut previous: BTreeMap<KeyFrameId, BTreeSet<KeyFrameId>> = BTreeMap::new();
         let mut input = EssentialGraphInput {
             loop_kf: Some(found.loop_kf),
@@ -724,9 +751,16 @@ impl LoopClosing {
                 .map(|&(c, _)| c)
                 .collect();
             let prev = previous.get(&k).cloned().unwrap_or_default();
+            // Only links to the loop side are loop connections. Fusion can also raise a
+            // neighbour's weight with a keyframe just outside the neighbourhood (same side of
+            // the loop) above the covisibility threshold; measured from the corrected pose of
+            // one end and the uncorrected pose of the other, such an edge would encode the
+            // loop's jump as a constraint and pin it at the neighbourhood's border (seen on
+            // the 600-frame `loop` sequence: an essential graph stuck at 71 % of its initial
+            // cost). ORB-SLAM2 keeps every new link; this is the one deviation.
             let new: BTreeSet<KeyFrameId> = now
                 .into_iter()
-                .filter(|c| !prev.contains(c) && !connected.contains(c))
+                .filter(|c| !prev.contains(c) && !connected.contains(c) && loop_side.contains(c))
                 .collect();
             if !new.is_empty() {
                 input.loop_connections.insert(k, new);
@@ -833,6 +867,51 @@ impl LoopClosing {
         Ok(n)
     }
 }
+
+/// Pose-only refinement of the current keyframe `kf` against the loop points `matched` to its
+/// keypoints, from `S_cw`; outlier matches are dropped. `None` (nothing changed) when fewer
+/// than [`MIN_REFINED_INLIERS`] inliers remain.
+fn refine_loop_pose(
+    map: &Map,
+    rig: &StereoRig,
+    kf: KeyFrameId,
+    S_cw: &Sim3,
+    matched: &mut [Option<MapPointId>],
+) -> Result<Option<Se3>> {
+    let key = map.keyframe(kf)?;
+    let mut idx = Vec::new();
+    let mut obs = Vec::new();
+    for (i, m) in matched.iter().enumerate() {
+        let Some(m) = *m else { continue };
+        let (Ok(mp), Some(kp)) = (map.map_point(m), key.features.keypoints.get(i)) else {
+            continue;
+        };
+        let uv = Vec2::new(f64::from(kp.x), f64::from(kp.y));
+        let measurement = match key.features.stereo.get(i).copied().flatten() {
+            Some(st) => Measurement::Stereo(Vec3::new(uv.x, uv.y, st.u_right)),
+            None => Measurement::Mono(uv),
+        };
+        idx.push(i);
+        obs.push(PoseObservation {
+            p_w: mp.p_w,
+            measurement,
+            information: map.pyramid.inv_sigma2(u32::from(kp.octave)),
+        });
+    }
+    let res = optimize_pose(rig, &se3_of(S_cw), &obs, &PoseOptOptions::default());
+    if res.num_inliers < MIN_REFINED_INLIERS {
+        return Ok(None);
+    }
+    for (&i, &inlier) in idx.iter().zip(&res.inliers) {
+        if !inlier {
+            matched[i] = None;
+        }
+    }
+    Ok(Some(res.T_c_w))
+}
+
+/// Inliers a refined loop pose needs (ORB-SLAM2 `OptimizeSim3`: 20).
+const MIN_REFINED_INLIERS: usize = 20;
 
 /// Global bundle adjustment: every live keyframe and map point, the first keyframe fixed,
 /// `iterations` robust LM iterations (ORB-SLAM2 `GlobalBundleAdjustemnt`: 10).

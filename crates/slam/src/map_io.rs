@@ -31,6 +31,8 @@
 //! range, medoid descriptor, visibility counters) are then restored and every keyframe's
 //! covisibility recomputed. The spanning tree is therefore rebuilt, not copied: after keyframe
 //! culling it may differ from the tree of the run that saved the map.
+//! A point's first or reference keyframe that was culled is saved as the earliest keyframe
+//! still observing the point.
 //!
 //! [`check_compatible`] refuses a map made with another extractor, descriptor or vocabulary.
 
@@ -226,8 +228,15 @@ pub fn to_bytes(map: &Map, header: &MapHeader) -> Result<Vec<u8>> {
         (0..3).for_each(|i| w.f64(mp.normal[i]));
         w.f64(mp.min_distance);
         w.f64(mp.max_distance);
-        w.u32(mp.first_kf.0);
-        w.u32(mp.ref_kf.0);
+        // Keyframe culling may leave a point's first (or reference) keyframe id pointing at a
+        // culled keyframe, as in ORB-SLAM2 (`mnFirstKFid` is only an id); the file stores the
+        // earliest keyframe still observing the point instead, so that every id it holds exists.
+        let live = |k: KeyFrameId| map.keyframe(k).is_ok();
+        let earliest = mp.observations().keys().next().copied();
+        let first_kf = Some(mp.first_kf).filter(|&k| live(k)).or(earliest);
+        let ref_kf = Some(mp.ref_kf).filter(|&k| live(k)).or(earliest);
+        w.u32(first_kf.map_or(NO_POINT, |k| k.0));
+        w.u32(ref_kf.map_or(NO_POINT, |k| k.0));
         w.u32(mp.visible);
         w.u32(mp.found);
         let (kind, len) = match &mp.descriptor {

@@ -50,8 +50,12 @@
 //! (at once in the deterministic mode, when the mapping thread is idle otherwise, in the
 //! tracker's thread).
 //!
-//! **Partial (not yet implemented)**: triangulation of keypoints *without* a stereo match
-//! (epipolar search); loop closing in a thread of its own; monocular mode.
+//! **Monocular mode** ([`SlamConfig::monocular`], [`System::track_mono`]): two-view
+//! initialisation and monocular observations only, see the `mono` submodule
+//! (`system/mono.rs`) and [`crate::initializer`].
+//!
+//! **Partial (not yet implemented)**: loop closing in a thread of its own; Sim(3) loop
+//! closing for the monocular mode.
 
 use crate::descriptor::DescriptorKind;
 use crate::frame::{stereo_match, Frame, StereoOptions};
@@ -76,6 +80,8 @@ use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::Instant;
 
+mod mono;
+
 /// Minimum matches of the motion-model search before optimising (ORB-SLAM2: 20).
 const MIN_MOTION_MATCHES: usize = 20;
 /// Minimum inliers after a pose optimisation of steps 2 (ORB-SLAM2: 10).
@@ -86,6 +92,9 @@ const MIN_REFERENCE_MATCHES: usize = 15;
 const MIN_LOCAL_MAP_INLIERS: usize = 30;
 /// Projection window of the motion-model search for stereo (ORB-SLAM2: th = 7).
 const MOTION_WINDOW: f64 = 7.0;
+/// A local-map inlier count below this fraction of the last frame's tracked points triggers a
+/// second tracking attempt from the reference keyframe (not in ORB-SLAM2; see `is_weak`).
+const WEAK_TRACK_RATIO: f64 = 0.3;
 /// Window factor of the local-map search (ORB-SLAM2: th = 1 for stereo).
 const LOCAL_MAP_WINDOW: f64 = 1.0;
 /// Best covisibles added per local keyframe (ORB-SLAM2: 10).
@@ -130,6 +139,10 @@ pub struct SlamConfig {
     /// Run local mapping inline after each keyframe (bitwise reproducible) instead of in its
     /// own thread (ORB-SLAM2's concurrent design, the default).
     pub deterministic: bool,
+    /// Monocular mode ([`System::track_mono`]): two-view initialisation, monocular
+    /// observations only, arbitrary scale (see [`crate::initializer`]). Only the left camera
+    /// of `rig` is used.
+    pub monocular: bool,
 }
 
 impl SlamConfig {
@@ -144,6 +157,7 @@ impl SlamConfig {
             min_init_points: 500,
             thresholds: None,
             deterministic: false,
+            monocular: false,
         }
     }
 
@@ -225,25 +239,29 @@ struct Mapper {
 
 /// The SLAM system.
 pub struct System<E> {
-    config: SlamConfig,
+    pub(crate) config: SlamConfig,
     extractor: E,
     params: MappingParams,
-    shared: Arc<Shared>,
+    pub(crate) shared: Arc<Shared>,
     /// `None` in the deterministic (inline) mode.
     mapper: Option<Mapper>,
     /// The error that ended the mapping thread, returned by every later call.
     mapper_error: Option<SlamError>,
     thresholds: MatchThresholds,
-    state: TrackState,
+    pub(crate) state: TrackState,
     last_frame: Option<Frame>,
     velocity: Option<Se3>,
     reference_kf: Option<KeyFrameId>,
     last_kf_frame: usize,
-    n_frames: usize,
+    pub(crate) n_frames: usize,
     trajectory: Vec<TrajectoryEntry>,
     timings: Vec<FrameTiming>,
     /// Place recognition, loop closing, relocalisation ([`System::enable_back_end`]).
-    back_end: Option<crate::loop_closing::BackEnd>,
+    pub(crate) back_end: Option<crate::loop_closing::BackEnd>,
+    /// No keyframe insertion (a loaded map in localisation mode, [`crate::map_restore`]).
+    pub(crate) localization_only: bool,
+    /// Monocular two-view initialiser (used while not initialised in the monocular mode).
+    initializer: crate::initializer::Initializer,
 }
 
 /// Placeholder extractor for callers that extract features themselves and feed
@@ -289,6 +307,7 @@ impl<E> System<E> {
             rig: config.rig,
             thresholds,
             th_depth: config.th_depth(),
+            monocular: config.monocular,
         };
         let shared = Arc::new(Shared::new(Map::new(config.pyramid.clone())));
         let mapper = if config.deterministic {
@@ -313,6 +332,8 @@ impl<E> System<E> {
             trajectory: Vec::new(),
             timings: Vec::new(),
             back_end: None,
+            localization_only: false,
+            initializer: crate::initializer::Initializer::new(mono::INIT_SEED),
         })
     }
 }
@@ -427,7 +448,7 @@ impl<E> System<E> {
             descriptors: left.descriptors,
             stereo,
         };
-        let mut frame = match Frame::new(index, timestamp, left.width, left.height, features) {
+        let frame = match Frame::new(index, timestamp, left.width, left.height, features) {
             Ok(f) => f,
             Err(e) => {
                 self.record_unusable_frame(timestamp)?;
@@ -436,18 +457,36 @@ impl<E> System<E> {
         };
         self.n_frames += 1;
         timing.stereo_ms = ms_since(t0);
+        self.track_frame(frame, timing, timestamp)
+    }
 
+    /// Tracks a built frame (stereo or monocular): initialisation, tracking, keyframe
+    /// decision, local mapping hand-over, back end and the trajectory entry.
+    fn track_frame(
+        &mut self,
+        mut frame: Frame,
+        mut timing: FrameTiming,
+        timestamp: f64,
+    ) -> Result<TrackResult> {
+        let index = frame.index;
         let shared = Arc::clone(&self.shared);
         let t1 = Instant::now();
         let mut inliers = 0;
-        let mut keyframe = None;
+        let mut keyframes: Vec<NewKeyFrame> = Vec::new();
         {
             let mut st = shared.lock()?;
             // The mapper may have culled the reference keyframe: use its live ancestor.
             self.reference_kf = self.reference_kf.and_then(|r| st.live_keyframe(r));
-            if self.state == TrackState::NotInitialized {
+            if self.state == TrackState::NotInitialized && self.config.monocular {
+                keyframes = self.initialize_mono(&mut st, &mut frame)?;
+                if !keyframes.is_empty() {
+                    self.state = TrackState::Ok;
+                    inliers = frame.map_points.iter().flatten().count();
+                }
+                timing.tracking_ms = ms_since(t1);
+            } else if self.state == TrackState::NotInitialized {
                 if let Some(kf) = self.initialize(&mut st, &mut frame)? {
-                    keyframe = Some(NewKeyFrame {
+                    keyframes.push(NewKeyFrame {
                         kf,
                         seq: st.n_keyframes_created,
                         frame: index,
@@ -469,11 +508,33 @@ impl<E> System<E> {
                         }
                         _ => self.track(&st, &mut frame)?,
                     };
-                let local = if tracked {
+                let mut local = if tracked {
                     self.track_local_map(&mut st, &mut frame)?
                 } else {
                     None
                 };
+                if tracked && is_weak(local, self.last_frame.as_ref()) {
+                    // Second opinion (an extension of ORB-SLAM2): when the local map rejects
+                    // the motion-model pose, or keeps far fewer inliers than the last frame
+                    // had, the frame is tracked again from the reference keyframe (descriptor
+                    // matching without a position prior, starting at the last frame's pose)
+                    // and the hypothesis with more local-map inliers is kept. It catches an
+                    // abrupt change of angular velocity (a turn that starts or ends at once),
+                    // where the motion model extrapolates the old rotation, its window holds
+                    // the wrong keypoints and the pose converges near the wrong prediction:
+                    // on the synthetic `loop` sequence that cost 14–17° of yaw at each corner
+                    // and a lost frame. The frame's local points count twice in `visible`.
+                    let mut retry = frame.clone();
+                    let alternative = if self.track_reference_keyframe(&st, &mut retry)? {
+                        self.track_local_map(&mut st, &mut retry)?
+                    } else {
+                        None
+                    };
+                    if alternative.unwrap_or(0) > local.unwrap_or(0) {
+                        frame = retry;
+                        local = alternative;
+                    }
+                }
                 timing.tracking_ms = ms_since(t1);
                 match local {
                     Some(n) => {
@@ -489,9 +550,14 @@ impl<E> System<E> {
                                 orthonormal(velocity_root(T.compose(&Tl.inverse()), gap))
                             });
                         }
-                        if self.need_new_keyframe(&st, &frame, n)? {
+                        let need = if self.config.monocular {
+                            self.need_new_keyframe_mono(&st, &frame, n)?
+                        } else {
+                            self.need_new_keyframe(&st, &frame, n)?
+                        };
+                        if need {
                             let kf = self.create_keyframe(&mut st, &mut frame)?;
-                            keyframe = Some(NewKeyFrame {
+                            keyframes.push(NewKeyFrame {
                                 kf,
                                 seq: st.n_keyframes_created,
                                 frame: index,
@@ -519,7 +585,7 @@ impl<E> System<E> {
                 }
             }
         }
-        if let Some(new) = keyframe {
+        for &new in &keyframes {
             self.hand_to_local_mapping(new, &mut timing)?;
             if let Some(b) = self.back_end.as_mut() {
                 b.push_keyframe(new.kf);
@@ -555,7 +621,7 @@ impl<E> System<E> {
             state: self.state,
             T_w_c,
             inliers,
-            keyframe: keyframe.map(|k| k.kf),
+            keyframe: keyframes.last().map(|k| k.kf),
             timing,
         })
     }
@@ -689,6 +755,16 @@ impl<E> System<E> {
         self.state
     }
 
+    /// The latest frame's left keypoints and, per keypoint, the map point it was matched to
+    /// (inliers only), if that frame was tracked (for viewers: tracked keypoints, matches).
+    pub fn last_frame_observations(
+        &self,
+    ) -> Option<(Vec<ssp_features::Keypoint>, Vec<Option<MapPointId>>)> {
+        let f = self.last_frame.as_ref()?;
+        (self.state == TrackState::Ok && f.index + 1 == self.n_frames)
+            .then(|| (f.features.keypoints.clone(), f.map_points.clone()))
+    }
+
     /// Whether local mapping runs inline (deterministic mode).
     pub fn is_deterministic(&self) -> bool {
         self.config.deterministic
@@ -758,14 +834,13 @@ impl<E> System<E> {
             if let (Some(Tl), true) = (last.T_c_w, (1..=MAX_MOTION_GAP).contains(&gap)) {
                 frame.T_c_w = Some(orthonormal(velocity_power(v, gap).compose(&Tl)));
                 let rig = self.config.rig;
-                let mut n = search_by_projection_last(
-                    frame,
-                    last,
-                    &st.map,
-                    &rig,
-                    MOTION_WINDOW,
-                    &self.thresholds,
-                );
+                let window = if self.config.monocular {
+                    mono::MOTION_WINDOW_MONO
+                } else {
+                    MOTION_WINDOW
+                };
+                let mut n =
+                    search_by_projection_last(frame, last, &st.map, &rig, window, &self.thresholds);
                 if n < MIN_MOTION_MATCHES {
                     frame.map_points.iter_mut().for_each(|m| *m = None);
                     n = search_by_projection_last(
@@ -773,7 +848,7 @@ impl<E> System<E> {
                         last,
                         &st.map,
                         &rig,
-                        2.0 * MOTION_WINDOW,
+                        2.0 * window,
                         &self.thresholds,
                     );
                 }
@@ -924,6 +999,9 @@ impl<E> System<E> {
     }
 
     fn need_new_keyframe(&self, st: &MapState, frame: &Frame, inliers: usize) -> Result<bool> {
+        if self.localization_only {
+            return Ok(false);
+        }
         let n_kfs = st.map.num_keyframes();
         let min_obs = if n_kfs <= 2 { 2 } else { 3 };
         let n_ref = match self.reference_kf {
@@ -1033,6 +1111,13 @@ impl<E> Drop for System<E> {
     }
 }
 
+/// Whether a local-map result deserves a second opinion: none, or fewer than
+/// [`WEAK_TRACK_RATIO`] of the last frame's tracked points.
+fn is_weak(local: Option<usize>, last: Option<&Frame>) -> bool {
+    let last_tracked = last.map_or(0, |l| l.map_points.iter().flatten().count());
+    local.is_none_or(|n| (n as f64) < WEAK_TRACK_RATIO * last_tracked as f64)
+}
+
 /// `V^k` for a per-frame velocity `V` (`k` ≥ 1 compositions).
 fn velocity_power(V: Se3, k: usize) -> Se3 {
     (1..k).fold(V, |acc, _| V.compose(&acc))
@@ -1084,7 +1169,8 @@ impl<E> System<E> {
             options,
             loop_closing,
         ));
-        Ok(())
+        // A loaded map's keyframes join the keyframe database (crate::map_restore).
+        self.index_map_keyframes()
     }
 
     /// The back end, if enabled: loops closed, relocalisations.

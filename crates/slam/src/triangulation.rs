@@ -17,17 +17,52 @@
 //! The point is kept if it is in front of both cameras, its χ² in both (mono 5.991, stereo
 //! 7.815, σ² of the octave) passes, and the distance ratio is consistent with the octaves:
 //! `d₂/d₁ · 1.5 s ≥ s^l₁ / s^l₂` and `d₂/d₁ ≤ 1.5 s · s^l₁ / s^l₂`.
-//! Keypoints without a stereo match (mono) are not triangulated yet (needs an epipolar search).
+//!
+//! **Keypoints without a stereo match** (every keypoint in the monocular mode; in stereo only
+//! with [`EPIPOLAR_IN_STEREO`], off) are matched by an **epipolar search** (ORB-SLAM2
+//! `SearchForTriangulation`): with `T₂₁ = T_c2_w T_w_c1 = [R₂₁ | t₂₁]` the fundamental matrix
+//! `F₂₁ = K⁻ᵀ [t₂₁]ₓ R₂₁ K⁻¹` maps the keypoint `x₁` to the epipolar line `l₂ = F₂₁ x₁` in
+//! keyframe 2; the unmatched keypoints of 2 whose squared distance to it
+//! `(l₂ᵀ x₂)² / (a² + b²)` is below `3.84 σ²` (χ² 1 dof, σ² of the octave of `x₂`), whose
+//! octave is within one of `x₁`'s and which are not within `10 √s^l` px of the epipole
+//! `e₂ = K T₂₁ (0,0,0)` (when neither keypoint has depth) are compared by descriptor; the
+//! nearest (≤ `low`, ratio [`RATIO`] to the second) is the match, and each keypoint of 2 keeps
+//! its best claimant. ORB-SLAM2 restricts candidates to the same bag-of-words node; we test
+//! every unmatched keypoint of 2 against the line instead (no vocabulary is needed).
+//! Two monocular rays need a parallax of more than `acos(0.9998)` ≈ 1.15° (ORB-SLAM2).
+//!
+//! **Neighbours** (ORB-SLAM2): 10 best covisibles for stereo, 20 for monocular; a stereo pair
+//! closer than the baseline is skipped, a monocular one when `baseline / median scene depth of
+//! keyframe 2 < 0.01` ([`MIN_BASELINE_DEPTH_RATIO`]).
 
 use crate::map::{KeyFrame, KeyFrameId, Map, MapPointId};
 use crate::matcher::MatchThresholds;
 use crate::optim::{CHI2_MONO, CHI2_STEREO};
 use crate::Result;
-use nalgebra::{Matrix3x4, Matrix4};
+use nalgebra::{Matrix3, Matrix3x4, Matrix4, Vector3};
 use ssp_geometry::{Se3, StereoRig, Vec2, Vec3};
+
+/// Whether the stereo mode also triangulates keypoints without a stereo match by epipolar
+/// search (ORB-SLAM2 does). Off: on the `tiny` sequence with sp-v1 it raised the ATE from
+/// 0.044 m to 0.61 m (session 3, not yet understood: probably wrong matches along the line in
+/// the repeated procedural textures, which ORB-SLAM2's bag-of-words nodes and rotation check
+/// would reject); the monocular mode, which has no other source of points, always uses it.
+const EPIPOLAR_IN_STEREO: bool = false;
 
 /// Covisible keyframes searched (ORB-SLAM2 stereo: 10).
 pub const NEIGHBOURS: usize = 10;
+/// Covisible keyframes searched in the monocular mode (ORB-SLAM2: 20).
+pub const NEIGHBOURS_MONO: usize = 20;
+/// Monocular pairs need `baseline / median depth ≥ 0.01` (ORB-SLAM2 `CreateNewMapPoints`).
+pub const MIN_BASELINE_DEPTH_RATIO: f64 = 0.01;
+/// χ² (1 dof, 95 %) of the point-to-epipolar-line distance (ORB-SLAM2
+/// `CheckDistEpipolarLine`: 3.84).
+pub const CHI2_EPIPOLAR: f64 = 3.84;
+/// Keypoints closer than `√(EPIPOLE_RADIUS2 · s^l)` to the epipole are skipped (ORB-SLAM2:
+/// 100 · scale factor).
+const EPIPOLE_RADIUS2: f64 = 100.0;
+/// Two monocular rays need `cos(parallax)` below this (ORB-SLAM2: 0.9998).
+pub const MAX_MONO_PARALLAX_COS: f64 = 0.9998;
 /// Half size of the search window around the predicted position, in pixels at octave 0.
 pub const SEARCH_WINDOW: f64 = 10.0;
 /// Lowe ratio (ORB-SLAM2 `SearchForTriangulation`: 0.6).
@@ -35,21 +70,44 @@ pub const RATIO: f32 = 0.6;
 /// Scale-consistency slack (ORB-SLAM2: 1.5 · scale factor).
 const RATIO_FACTOR_SLACK: f64 = 1.5;
 
-/// Creates the new points; returns their ids.
+/// Creates the new points; returns their ids. `monocular`: no keyframe has stereo depth
+/// (neighbours and baseline test of the monocular mode).
 pub fn create_new_map_points(
     map: &mut Map,
     kf: KeyFrameId,
     rig: &StereoRig,
     thresholds: &MatchThresholds,
+    monocular: bool,
 ) -> Result<Vec<MapPointId>> {
-    let neighbours = map.keyframe(kf)?.best_covisibles(NEIGHBOURS);
+    let n_neighbours = if monocular {
+        NEIGHBOURS_MONO
+    } else {
+        NEIGHBOURS
+    };
+    let neighbours = map.keyframe(kf)?.best_covisibles(n_neighbours);
     let mut created = Vec::new();
     for n in neighbours {
         let (k1, k2) = (map.keyframe(kf)?, map.keyframe(n)?);
-        if (k1.camera_center() - k2.camera_center()).norm() < rig.baseline {
+        let baseline = (k1.camera_center() - k2.camera_center()).norm();
+        if monocular {
+            let Some(depth) = scene_median_depth(map, k2) else {
+                continue;
+            };
+            if baseline / depth < MIN_BASELINE_DEPTH_RATIO {
+                continue;
+            }
+        } else if baseline < rig.baseline {
             continue;
         }
-        let matches = search_pairs(map, k1, k2, rig, thresholds);
+        let mut matches = search_pairs(map, k1, k2, rig, thresholds);
+        if monocular || EPIPOLAR_IN_STEREO {
+            let taken: std::collections::BTreeSet<usize> = matches.iter().map(|m| m.1).collect();
+            matches.extend(
+                search_epipolar(map, k1, k2, rig, thresholds)
+                    .into_iter()
+                    .filter(|m| !taken.contains(&m.1)),
+            );
+        }
         let mut new_points = Vec::new();
         for (i1, i2) in matches {
             let (k1, k2) = (map.keyframe(kf)?, map.keyframe(n)?);
@@ -135,6 +193,113 @@ fn search_pairs(
         .collect()
 }
 
+/// Median depth (camera z) of the map points a keyframe observes (ORB-SLAM2
+/// `ComputeSceneMedianDepth`); `None` without points in front.
+pub fn scene_median_depth(map: &Map, kf: &KeyFrame) -> Option<f64> {
+    let mut z: Vec<f64> = kf
+        .map_points()
+        .iter()
+        .flatten()
+        .filter_map(|m| map.map_point(*m).ok())
+        .map(|p| kf.T_c_w.transform_point(&p.p_w).z)
+        .filter(|z| z.is_finite() && *z > 0.0)
+        .collect();
+    if z.is_empty() {
+        return None;
+    }
+    let mid = z.len() / 2;
+    z.select_nth_unstable_by(mid, f64::total_cmp);
+    Some(z[mid])
+}
+
+/// The fundamental matrix `F₂₁` (`x₂ᵀ F₂₁ x₁ = 0` in pixels) between two keyframes of one
+/// camera `K`: `K⁻ᵀ [t₂₁]ₓ R₂₁ K⁻¹` with `T₂₁ = T_c2_w T_w_c1`.
+pub fn fundamental_between(k: &Matrix3<f64>, T_c1_w: &Se3, T_c2_w: &Se3) -> Option<Matrix3<f64>> {
+    let T21 = T_c2_w.compose(&T_c1_w.inverse());
+    let t = T21.translation;
+    let tx = Matrix3::new(0.0, -t.z, t.y, t.z, 0.0, -t.x, -t.y, t.x, 0.0);
+    let k_inv = k.try_inverse()?;
+    Some(k_inv.transpose() * tx * T21.rotation * k_inv)
+}
+
+/// Epipolar-search matches `(i1, i2)` of the keypoints of `k1` without a map point and
+/// without stereo depth with unmatched keypoints of `k2` (see the module doc).
+fn search_epipolar(
+    map: &Map,
+    k1: &KeyFrame,
+    k2: &KeyFrame,
+    rig: &StereoRig,
+    thresholds: &MatchThresholds,
+) -> Vec<(usize, usize)> {
+    let cam = &rig.left;
+    let k = Matrix3::new(cam.fx, 0.0, cam.cx, 0.0, cam.fy, cam.cy, 0.0, 0.0, 1.0);
+    let Some(f21) = fundamental_between(&k, &k1.T_c_w, &k2.T_c_w) else {
+        return Vec::new();
+    };
+    // Epipole: the centre of camera 1 seen from camera 2 (none when it is behind).
+    let epipole = cam.project(&k2.T_c_w.transform_point(&k1.camera_center()));
+    let free2: Vec<usize> = (0..k2.features.len())
+        .filter(|&j| k2.map_points()[j].is_none())
+        .collect();
+    let mut best_for_2: Vec<Option<(f32, usize)>> = vec![None; k2.features.len()];
+    for i in 0..k1.features.len() {
+        if k1.map_points()[i].is_some() || k1.features.stereo[i].is_some() {
+            continue;
+        }
+        let kp1 = &k1.features.keypoints[i];
+        let Some(d1) = k1.features.descriptors.row(i) else {
+            continue;
+        };
+        let l = f21 * Vector3::new(f64::from(kp1.x), f64::from(kp1.y), 1.0);
+        let den = l.x * l.x + l.y * l.y;
+        if !(den > 0.0 && den.is_finite()) {
+            continue;
+        }
+        let (mut best, mut second) = ((usize::MAX, f32::INFINITY), f32::INFINITY);
+        for &j in &free2 {
+            let kp2 = &k2.features.keypoints[j];
+            if (i32::from(kp2.octave) - i32::from(kp1.octave)).abs() > 1 {
+                continue;
+            }
+            let (u2, v2) = (f64::from(kp2.x), f64::from(kp2.y));
+            let level2 = u32::from(kp2.octave);
+            let num = l.x * u2 + l.y * v2 + l.z;
+            if num * num / den >= CHI2_EPIPOLAR * map.pyramid.scale(level2).powi(2) {
+                continue;
+            }
+            if k2.features.stereo[j].is_none() {
+                if let Some(e) = epipole {
+                    let (ex, ey) = (e.x - u2, e.y - v2);
+                    if ex * ex + ey * ey < EPIPOLE_RADIUS2 * map.pyramid.scale(level2) {
+                        continue;
+                    }
+                }
+            }
+            let Some(d2) = k2.features.descriptors.row(j) else {
+                continue;
+            };
+            let d = d1.distance(&d2).unwrap_or(f32::INFINITY);
+            if d < best.1 {
+                second = best.1;
+                best = (j, d);
+            } else if d < second {
+                second = d;
+            }
+        }
+        if best.0 == usize::MAX || best.1 > thresholds.low || best.1 > RATIO * second {
+            continue;
+        }
+        if best_for_2[best.0].is_none_or(|b| best.1 < b.0) {
+            best_for_2[best.0] = Some((best.1, i));
+        }
+    }
+    best_for_2
+        .iter()
+        .enumerate()
+        .filter_map(|(j, b)| b.map(|(_, i)| (i, j)))
+        .collect()
+}
+
 /// Linear triangulation of normalised image points `x1`, `x2` seen from `T_c1_w`, `T_c2_w`.
 pub fn triangulate_dlt(T_c1_w: &Se3, x1: &Vec2, T_c2_w: &Se3, x2: &Vec2) -> Option<Vec3> {
     let p1: Matrix3x4<f64> = T_c1_w.to_matrix3x4();
@@ -188,6 +353,10 @@ fn triangulate_pair(
     let cos_s1 = s1.map_or(2.0, |s| cos_stereo_parallax(rig.baseline, s.depth));
     let cos_s2 = s2.map_or(2.0, |s| cos_stereo_parallax(rig.baseline, s.depth));
     let cos_stereo = cos_s1.min(cos_s2);
+    let mono_pair = s1.is_none() && s2.is_none();
+    if mono_pair && cos_rays >= MAX_MONO_PARALLAX_COS {
+        return None;
+    }
     let p_w = if cos_rays < cos_stereo && cos_rays > 0.0 {
         triangulate_dlt(&k1.T_c_w, &n1, &k2.T_c_w, &n2)?
     } else if s1.is_some() && cos_s1 <= cos_s2 {

@@ -71,4 +71,13 @@ fn drifted_ring_loop_is_detected_and_corrected() {
     );
     assert!(mb > 2.0, "the fixture should drift: {mb}");
     assert!(ma < mb / 4.0, "drift {mb:.2} m → {ma:.2} m after the loop");
+    // The essential graph must converge before the iteration cap, not crawl on conflicting
+    // edges (see `loop_closing::correct`: only links to the loop side are loop connections).
+    // The fixture's odometry is biased, so the optimum keeps part of the cost (68.5 → 8.8).
+    let pg = e.essential.optimiser;
+    assert!(
+        pg.iterations < ssp_slam::optim::pose_graph::PoseGraphOptions::default().max_iterations
+            && pg.final_cost < 0.2 * pg.initial_cost,
+        "essential graph stalled: {pg:?}"
+    );
 }

@@ -7,6 +7,12 @@
 //! tracking again within 5 frames after the blackout (frame 44 at the latest), and the pose
 //! after recovery must be right (error below 0.3 m). The same run without the back end is
 //! printed for comparison (its reference-keyframe fallback starts from the pose of frame 24).
+//!
+//! The same fixture checks a saved and reloaded map ([`ssp_slam::map_restore`]): a map made on
+//! frames 0–24 goes through the map file format and a new system starts on it at frame 10 of
+//! the drive; its first frame must be relocalised by bag of words, every pose must be in the
+//! saved map's world frame (within 0.3 m of the ground truth, where a fresh system would
+//! start at the origin, 10 m off), and in localisation-only mode no keyframe may be added.
 #![allow(non_snake_case)]
 
 use rand::{Rng, SeedableRng};
@@ -14,8 +20,11 @@ use rand_chacha::ChaCha8Rng;
 use ssp_features::{Descriptors, Features, Keypoint};
 use ssp_geometry::{Se3, Vec3};
 use ssp_slam::bow::{DescriptorRows, Vocabulary, VocabularyParams};
+use ssp_slam::map_io::{self, MapHeader};
 use ssp_slam::optim::synthetic::kitti_rig;
-use ssp_slam::{DescriptorKind, ScalePyramid, SlamConfig, System, TrackState};
+use ssp_slam::{
+    DescriptorKind, LoadedMapMode, NoExtractor, ScalePyramid, SlamConfig, System, TrackState,
+};
 use std::sync::Arc;
 
 const DIM: usize = 32;
@@ -129,13 +138,17 @@ fn vocabulary() -> Vocabulary {
     .unwrap()
 }
 
-fn run(back_end: bool) -> (Vec<TrackState>, Vec<Se3>, Vec<usize>, Vec<usize>) {
-    let w = world();
-    let mut rng = ChaCha8Rng::seed_from_u64(22);
+fn fixture_config() -> SlamConfig {
     let mut c = SlamConfig::new(kitti_rig(), ScalePyramid::new(1.0, 1).unwrap());
     c.min_init_points = 300;
     c.deterministic = true;
-    let mut sys = System::without_extractor(c, DescriptorKind::Float).unwrap();
+    c
+}
+
+fn run(back_end: bool) -> (Vec<TrackState>, Vec<Se3>, Vec<usize>, Vec<usize>) {
+    let w = world();
+    let mut rng = ChaCha8Rng::seed_from_u64(22);
+    let mut sys = System::without_extractor(fixture_config(), DescriptorKind::Float).unwrap();
     if back_end {
         sys.enable_back_end(Arc::new(vocabulary()), true, 0)
             .unwrap();
@@ -192,4 +205,71 @@ fn tracking_resumes_within_five_frames_after_a_blackout() {
             .count(),
         N_FRAMES - BLACK_TO - 1
     );
+}
+
+/// Frames mapped before saving, and the first frame of the drive the reloaded system sees.
+const MAPPED_FRAMES: usize = BLACK_FROM;
+const RELOAD_FROM: usize = 10;
+const RELOAD_FRAMES: usize = 10;
+
+#[test]
+fn a_reloaded_map_relocalises_the_first_frame_and_tracks_in_its_frame() {
+    let w = world();
+    let vocab = Arc::new(vocabulary());
+    let mut rng = ChaCha8Rng::seed_from_u64(23);
+    let mut sys = System::without_extractor(fixture_config(), DescriptorKind::Float).unwrap();
+    sys.enable_back_end(Arc::clone(&vocab), false, 0).unwrap();
+    for t in 0..MAPPED_FRAMES {
+        let (l, r) = features(&w, t, &mut rng);
+        sys.track_stereo_features(l, r, None, t as f64 * 0.1)
+            .unwrap();
+    }
+    sys.shutdown().unwrap();
+    let header = MapHeader {
+        extractor: "fixture".into(),
+        descriptor_kind: DescriptorKind::Float,
+        descriptor_dim: DIM,
+        vocabulary: Some("fixture".into()),
+    };
+    let bytes = sys.with_map(|m| map_io::to_bytes(m, &header)).unwrap();
+    let saved_keyframes = sys.with_map(|m| m.num_keyframes());
+    drop(sys);
+
+    for mode in [
+        LoadedMapMode::LocalizationOnly,
+        LoadedMapMode::ContinueMapping,
+    ] {
+        let (_, map) = map_io::from_bytes(&bytes, "fixture.sspmap").unwrap();
+        let mut sys: System<NoExtractor> =
+            System::without_extractor(fixture_config(), DescriptorKind::Float)
+                .unwrap()
+                .load_map(map, mode)
+                .unwrap();
+        sys.enable_back_end(Arc::clone(&vocab), false, 0).unwrap();
+        for k in 0..RELOAD_FRAMES {
+            let t = RELOAD_FROM + k;
+            let (l, r) = features(&w, t, &mut rng);
+            let res = sys
+                .track_stereo_features(l, r, None, k as f64 * 0.1)
+                .unwrap();
+            assert_eq!(res.state, TrackState::Ok, "{mode:?}: frame {k}");
+            let err = (res.T_w_c.translation - gt_pose(t).translation).norm();
+            assert!(err < 0.3, "{mode:?}: frame {k} (drive {t}): {err} m");
+        }
+        sys.shutdown().unwrap();
+        let b = sys.back_end().unwrap();
+        assert_eq!(
+            b.relocalisations().first().map(|r| r.0),
+            Some(0),
+            "{mode:?}"
+        );
+        let n_kf = sys.with_map(|m| m.num_keyframes());
+        match mode {
+            LoadedMapMode::LocalizationOnly => {
+                assert!(sys.is_localization_only());
+                assert_eq!(n_kf, saved_keyframes);
+            }
+            LoadedMapMode::ContinueMapping => assert!(n_kf >= saved_keyframes),
+        }
+    }
 }

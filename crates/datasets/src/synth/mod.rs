@@ -63,7 +63,7 @@ use image::ImageEncoder;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
-use render::{render_view, Tracer, ViewOptions};
+use render::{render_stereo, render_view, Tracer, ViewOptions};
 use serde_json::json;
 use ssp_geometry::{PinholeCamera, Se3, StereoRig, Vec3};
 use std::path::{Path, PathBuf};
@@ -647,9 +647,15 @@ fn render_frame(opt: &SynthOptions, plan: &Plan, scene: &Scene, k: usize) -> Fra
         ImageSpec::Render(k_img) => {
             let ((l, r), gt) = rayon::join(
                 || {
-                    rayon::join(
-                        || view(k_img, false, k_img == k),
-                        || view(k_img, true, false),
+                    let poses_l = blur_poses(opt, plan, scene, k_img, false);
+                    let poses_r = blur_poses(opt, plan, scene, k_img, true);
+                    render_stereo(
+                        &tracer,
+                        cam,
+                        &poses_l,
+                        &view_opts(0, k_img, k_img == k),
+                        &poses_r,
+                        &view_opts(1, k_img, false),
                     )
                 },
                 || (k_img != k).then(|| view(k, false, true)),

@@ -8,7 +8,9 @@
 //! **Acceleration.** The ground `y = 0` is intersected analytically (`t = −o_y/d_y`). Objects
 //! are binned per view into 8x8-pixel screen tiles ([`ViewBins`]): each primitive's bounding
 //! box is projected (its 8 corners; a primitive reaching closer than 5 cm goes to every tile),
-//! and the tiles its image rectangle overlaps list it, nearest corner depth `z_lo` first. A ray
+//! and the tiles that the convex hull of the projected corners may touch (the hull is the
+//! primitive's exact image when every corner is in front of the camera) list it, nearest corner
+//! depth `z_lo` first. A ray
 //! tests only its tile's list, skips entries whose rectangle misses its image point, and stops
 //! at the first entry with `z_lo ≥` the best hit so far (a hit's depth is at least `z_lo`).
 //! Since every primary ray of a view starts at the camera centre `o`, the view-constant parts
@@ -30,13 +32,20 @@
 //! Motion blur averages renders from poses interpolated on SE(3) over the shutter interval
 //! (`T(s) = T_a · exp(s · log(T_a⁻¹ T_b))`).
 //!
-//! **Speed (target not yet demonstrated).** See docs/RESULTS.md ("Synthetic sequences") and
-//! `ssp synth --bench`: PNG encoding is 2-3 % of the time; in a perf profile of rendering,
-//! texture sampling takes ≈ 30 % and the rest of shading plus the ray–primitive tests most of
-//! the remainder. The ≥ 10 stereo frames/s wall-clock target was not measured on an idle
-//! machine (the CPU time per frame measured under load projects to about 8-12 frames/s on
-//! two idle cores). Not tried yet: SIMD ray packets, f32 ray arithmetic, sharing shading
-//! between the stereo views.
+//! **Stereo.** [`render_stereo`] traces the two views of a rectified pair row by row together:
+//! with one pose per view and equal rotations, a pixel's left and right rays have the same
+//! direction, and the sky radiance depends on the direction alone, so a right ray that meets
+//! nothing reuses the left pixel's sky value when the left ray met nothing either (the same
+//! pixels as two [`render_view`] calls, tested).
+//!
+//! **Speed (≥ 10 stereo frames/s not yet demonstrated: no quiet machine to measure on; the CPU
+//! time per frame fell by 4-20 % side by side).** See docs/RESULTS.md ("Synthetic sequences")
+//! and `ssp synth --bench`. In a callgrind profile of rendering, texture sampling (mip level choice and bilinear lookups) is
+//! about two thirds of the instructions of a traced ray; the ray–primitive tests, the procedural
+//! patterns and the per-pixel finishing pass (edge detection, noise) share the rest. Filtered
+//! patterns are evaluated only where their factor is not exactly 0, and their divisions are
+//! multiplications by reciprocals computed once per pixel. Not tried: SIMD ray packets, f32
+//! ray arithmetic.
 
 use super::texture::fast_floor;
 use super::world::{Class, MatKind, Material, Shape, TextureSet, World};
@@ -111,14 +120,16 @@ pub struct Tracer<'a> {
 /// Box filter of the periodic pulse train `1[(x mod p) ∈ [start, start + width)]` over
 /// `[x − fw/2, x + fw/2]`, exactly, via its integral
 /// `I(x) = ⌊x/p⌋·w + clamp((x mod p) − start, 0, w)`.
+/// (Divisions are multiplications by reciprocals computed once per pixel or call.)
 #[inline]
-fn pulse(x: f64, period: f64, start: f64, width: f64, fw: f64) -> f64 {
+fn pulse(x: f64, period: f64, start: f64, width: f64, fw: Footprint) -> f64 {
+    let inv_period = 1.0 / period;
     let integral = |y: f64| {
-        let k = fast_floor(y / period);
+        let k = fast_floor(y * inv_period);
         let r = y - k * period;
         k * width + (r - start).clamp(0.0, width)
     };
-    if fw < 1e-9 {
+    if fw.width < MIN_FOOTPRINT_M {
         let r = x.rem_euclid(period);
         return if r >= start && r < start + width {
             1.0
@@ -126,16 +137,39 @@ fn pulse(x: f64, period: f64, start: f64, width: f64, fw: f64) -> f64 {
             0.0
         };
     }
-    ((integral(x + 0.5 * fw) - integral(x - 0.5 * fw)) / fw).clamp(0.0, 1.0)
+    ((integral(x + fw.half) - integral(x - fw.half)) * fw.inv).clamp(0.0, 1.0)
+}
+
+/// Smallest filter footprint (metres); below it patterns are point-sampled.
+const MIN_FOOTPRINT_M: f64 = 1e-9;
+
+/// A box-filter footprint `fw` with its half and reciprocal (of `max(fw, MIN_FOOTPRINT_M)`),
+/// computed once per pixel for all the patterns filtered there.
+#[derive(Debug, Clone, Copy)]
+struct Footprint {
+    width: f64,
+    half: f64,
+    inv: f64,
+}
+
+impl Footprint {
+    #[inline]
+    fn new(fw: f64) -> Self {
+        let w = fw.max(MIN_FOOTPRINT_M);
+        Self {
+            width: fw,
+            half: 0.5 * w,
+            inv: 1.0 / w,
+        }
+    }
 }
 
 /// Box filter of the indicator of `[a, b]` over `[x − fw/2, x + fw/2]`.
 #[inline]
-fn band(x: f64, a: f64, b: f64, fw: f64) -> f64 {
-    let fw = fw.max(1e-9);
-    let lo = (x - 0.5 * fw).max(a);
-    let hi = (x + 0.5 * fw).min(b);
-    ((hi - lo) / fw).clamp(0.0, 1.0)
+fn band(x: f64, a: f64, b: f64, fw: Footprint) -> f64 {
+    let lo = (x - fw.half).max(a);
+    let hi = (x + fw.half).min(b);
+    ((hi - lo) * fw.inv).clamp(0.0, 1.0)
 }
 
 #[inline]
@@ -144,7 +178,7 @@ fn lerp(a: f64, b: f64, t: f64) -> f64 {
 }
 
 impl Tracer<'_> {
-    #[inline]
+    #[inline(always)]
     fn tex_value(&self, m: &Material, u: f64, v: f64, fw: f64) -> f64 {
         let t = &self.tex.textures[m.texture as usize];
         let tpm = t.width() as f64 / m.metres_per_tile as f64;
@@ -158,21 +192,46 @@ impl Tracer<'_> {
     /// Albedo of a material at surface coordinates (u along, v up; metres), footprint fw.
     fn albedo(&self, m: &Material, u: f64, v: f64, fw: f64) -> f64 {
         let base = self.tex_value(m, u, v, fw);
+        let ff = Footprint::new(fw);
         match m.kind {
             MatKind::Plain => base,
             MatKind::Glass => base * 0.8,
             MatKind::Facade => {
                 let [floor, spacing, ww, wh] = m.params.map(f64::from);
-                let cu = pulse(u, spacing, 0.5 * (spacing - ww), ww, fw);
-                let cv = pulse(v, floor, 0.45 * (floor - wh), wh, fw);
+                // Each filtered pattern is evaluated only where its factor can matter: a
+                // product with a factor that is exactly 0 is 0 (all factors are finite), so
+                // skipping it leaves every value bit for bit the same.
+                let upper = band(v, floor, f64::INFINITY, ff);
+                let (cu, cv, fu, fv) = if upper > 0.0 {
+                    let cv = pulse(v, floor, 0.45 * (floor - wh), wh, ff);
+                    let cu = if cv != 0.0 {
+                        pulse(u, spacing, 0.5 * (spacing - ww), ww, ff)
+                    } else {
+                        0.0
+                    };
+                    // Window frames: a thin lighter rim around the glass.
+                    let fv = pulse(v, floor, 0.45 * (floor - wh) - 0.08, wh + 0.16, ff);
+                    let fu = if fv != 0.0 {
+                        pulse(u, spacing, 0.5 * (spacing - ww) - 0.08, ww + 0.16, ff)
+                    } else {
+                        0.0
+                    };
+                    (cu, cv, fu, fv)
+                } else {
+                    (0.0, 0.0, 0.0, 0.0)
+                };
                 // The ground floor has wide shop windows.
-                let shop = band(v, 0.4, 0.75 * floor, fw)
-                    * pulse(u, spacing, 0.1 * spacing, 0.8 * spacing, fw);
-                let upper = band(v, floor, f64::INFINITY, fw);
+                let shop = if upper < 1.0 {
+                    let b = band(v, 0.4, 0.75 * floor, ff);
+                    if b != 0.0 {
+                        b * pulse(u, spacing, 0.1 * spacing, 0.8 * spacing, ff)
+                    } else {
+                        0.0
+                    }
+                } else {
+                    0.0
+                };
                 let glass_mask = upper * cu * cv + (1.0 - upper) * shop;
-                // Window frames: a thin lighter rim around the glass.
-                let fu = pulse(u, spacing, 0.5 * (spacing - ww) - 0.08, ww + 0.16, fw);
-                let fv = pulse(v, floor, 0.45 * (floor - wh) - 0.08, wh + 0.16, fw);
                 let frame_mask = (upper * fu * fv - upper * cu * cv).max(0.0);
                 // Glass: dark, with a reflection derived from the wall texture's value.
                 let glass = 0.08 + 0.3 * (base / m.albedo.max(0.05) as f64 - 1.0).abs();
@@ -181,7 +240,7 @@ impl Tracer<'_> {
             }
             MatKind::Fence => {
                 let period = m.params[0] as f64;
-                let slat = pulse(u, period, 0.0, 0.65 * period, fw);
+                let slat = pulse(u, period, 0.0, 0.65 * period, ff);
                 lerp(0.05, base, slat)
             }
             MatKind::Sign => {
@@ -190,24 +249,24 @@ impl Tracer<'_> {
                 let r = x.hypot(y);
                 match m.params[0] as u32 {
                     0 => {
-                        let ring = band(r, 0.27, 0.37, fw);
-                        let bar = band(y, -0.05, 0.05, fw) * band(x, -0.2, 0.2, fw);
+                        let ring = band(r, 0.27, 0.37, ff);
+                        let bar = band(y, -0.05, 0.05, ff) * band(x, -0.2, 0.2, ff);
                         lerp(lerp(0.9, 0.2, ring), 0.15, bar * (1.0 - ring))
                     }
                     1 => {
                         // Triangle: inside if below the two slanted edges.
                         let edge = (y + 0.3) - (0.55 - 1.6 * x.abs());
-                        let inside = band(-edge, 0.0, 1.0, fw) * band(y, -0.3, 0.4, fw);
-                        let inner = band(-edge - 0.1, 0.0, 1.0, fw) * band(y, -0.2, 0.4, fw);
+                        let inside = band(-edge, 0.0, 1.0, ff) * band(y, -0.3, 0.4, ff);
+                        let inner = band(-edge - 0.1, 0.0, 1.0, ff) * band(y, -0.2, 0.4, ff);
                         lerp(0.4, lerp(0.2, 0.9, inner), inside)
                     }
                     2 => {
-                        let arrow = band(x, -0.06, 0.06, fw) * band(y, -0.25, 0.15, fw)
-                            + band(y - 0.15 + 1.2 * x.abs(), 0.0, 0.12, fw) * band(y, 0.0, 0.3, fw);
+                        let arrow = band(x, -0.06, 0.06, ff) * band(y, -0.25, 0.15, ff)
+                            + band(y - 0.15 + 1.2 * x.abs(), 0.0, 0.12, ff) * band(y, 0.0, 0.3, ff);
                         lerp(0.25, 0.95, arrow.min(1.0))
                     }
                     _ => {
-                        let stripes = pulse(x + y, 0.2, 0.0, 0.1, fw);
+                        let stripes = pulse(x + y, 0.2, 0.0, 0.1, ff);
                         lerp(0.9, 0.15, stripes)
                     }
                 }
@@ -338,7 +397,8 @@ impl Tracer<'_> {
 
     /// Traces one ray; `pixel_angle` is the angle of one pixel (1/fx); `candidates` are the
     /// primitives binned to the ray's screen tile ([`ViewBins::at`]) and `uv` the ray's image
-    /// point (pixels).
+    /// point (pixels). `sky`, if given, is the radiance of the sky in direction `d` (known from
+    /// another ray with the same direction), used instead of evaluating it.
     pub fn trace(
         &self,
         o: &Vec3,
@@ -346,6 +406,7 @@ impl Tracer<'_> {
         pixel_angle: f64,
         candidates: &[Candidate],
         uv: [f32; 2],
+        sky: Option<f32>,
     ) -> Sample {
         let t_ground = if d.y < 0.0 { -o.y / d.y } else { f64::INFINITY };
         let hit = self.intersect(d, t_ground.min(FAR_M), candidates, uv);
@@ -398,7 +459,7 @@ impl Tracer<'_> {
             };
         }
         Sample {
-            radiance: self.sky(&(d / d_norm), pixel_angle),
+            radiance: sky.unwrap_or_else(|| self.sky(&(d / d_norm), pixel_angle)),
             class: Class::Sky as u8,
             depth: 0.0,
             id: ID_SKY,
@@ -429,10 +490,16 @@ impl Tracer<'_> {
             };
             let mut a = self.tex_value(&asphalt, x, z, fw) * self.tex_value(&stains, x, z, fw);
             let s = q.map_or(0.0, |q| q.s);
+            let ff = Footprint::new(fw);
             let half = 0.5 * LINE_WIDTH_M;
-            let lane = band(d, LANE_LINE_M - half, LANE_LINE_M + half, fw)
-                * pulse(s, DASH_PERIOD_M, 0.0, DASH_LENGTH_M, fw);
-            let edge = band(d, EDGE_LINE_M - half, EDGE_LINE_M + half, fw);
+            // The dash pattern only matters across the lane line (exactly 0 elsewhere).
+            let across = band(d, LANE_LINE_M - half, LANE_LINE_M + half, ff);
+            let lane = if across != 0.0 {
+                across * pulse(s, DASH_PERIOD_M, 0.0, DASH_LENGTH_M, ff)
+            } else {
+                0.0
+            };
+            let edge = band(d, EDGE_LINE_M - half, EDGE_LINE_M + half, ff);
             let paint = (lane + edge).min(1.0);
             a = lerp(a, 0.75, paint);
             (a, Class::Road)
@@ -498,7 +565,9 @@ impl Tracer<'_> {
 /// the camera, the projected corners' rectangle contains the primitive's image (perspective
 /// projection keeps convex hulls), and the nearest corner depth `z_lo` bounds the depth of any
 /// hit from below. The primitive is appended to the tiles its rectangle (grown by
-/// [`BIN_MARGIN_PX`]) overlaps, in increasing `z_lo`; a primitive reaching closer than
+/// [`BIN_MARGIN_PX`]) overlaps and whose rays' image points (grown likewise) are not wholly
+/// outside one edge of the convex hull of the projected corners (a separating axis; the hull is
+/// the primitive's exact image), in increasing `z_lo`; a primitive reaching closer than
 /// [`Z_NEAR_M`] goes to every tile, one wholly behind the camera or beyond [`FAR_M`] to none.
 /// The result equals testing every primitive (no hit is missed); building the bins (a few
 /// hundred primitives × 8 corners) costs ≈ 1 % of a view (perf profile of this session).
@@ -546,15 +615,19 @@ impl ViewBins {
         let tiles_y = h.div_ceil(TILE_PX).max(1);
         let R_c_g = T_g_c.rotation.transpose();
         let t_g_c = T_g_c.translation;
-        // (candidate, tile rectangle [x0, y0, x1, y1] inclusive)
-        let mut spans: Vec<(Candidate, [usize; 4])> = Vec::with_capacity(world.prims.len());
+        // (candidate, its range in `tile_ids`)
+        let mut spans: Vec<(Candidate, std::ops::Range<usize>)> =
+            Vec::with_capacity(world.prims.len());
+        // Tiles each candidate is binned to, span after span.
+        let mut tile_ids: Vec<u32> = Vec::new();
         for (k, prim) in world.prims.iter().enumerate() {
             let corners = bounding_corners(&prim.shape);
             let mut z_lo = f64::INFINITY;
             let mut z_hi = f64::NEG_INFINITY;
             let mut uv_lo = [f64::INFINITY; 2];
             let mut uv_hi = [f64::NEG_INFINITY; 2];
-            for p_g in &corners {
+            let mut uv = [[0.0f64; 2]; 8];
+            for (p_g, q) in corners.iter().zip(uv.iter_mut()) {
                 let p_c = R_c_g * (p_g - t_g_c);
                 z_lo = z_lo.min(p_c.z);
                 z_hi = z_hi.max(p_c.z);
@@ -563,14 +636,17 @@ impl ViewBins {
                     let v = cam.fy * p_c.y / p_c.z + cam.cy;
                     uv_lo = [uv_lo[0].min(u), uv_lo[1].min(v)];
                     uv_hi = [uv_hi[0].max(u), uv_hi[1].max(v)];
+                    *q = [u, v];
                 }
             }
             if z_hi <= T_EPS || z_lo >= FAR_M {
                 continue;
             }
-            let (tiles, rect) = if z_lo < Z_NEAR_M {
+            let first = tile_ids.len();
+            let rect = if z_lo < Z_NEAR_M {
                 let all = f32::INFINITY;
-                ([0, 0, tiles_x - 1, tiles_y - 1], [-all, -all, all, all])
+                tile_ids.extend(0..(tiles_x * tiles_y) as u32);
+                [-all, -all, all, all]
             } else {
                 let x0 = uv_lo[0] - BIN_MARGIN_PX;
                 let y0 = uv_lo[1] - BIN_MARGIN_PX;
@@ -580,10 +656,18 @@ impl ViewBins {
                     continue;
                 }
                 let px = |x: f64, n: usize| (x.max(0.0) as usize).min(n - 1) / TILE_PX;
-                (
-                    [px(x0, w), px(y0, h), px(x1, w), px(y1, h)],
-                    [x0 as f32, y0 as f32, x1 as f32, y1 as f32],
-                )
+                let (tx0, ty0, tx1, ty1) = (px(x0, w), px(y0, h), px(x1, w), px(y1, h));
+                // Every corner is in front of the camera: the image is the convex hull of the
+                // projected corners, and a tile that hull misses needs no test.
+                let hull = ConvexHull::new(&uv);
+                for ty in ty0..=ty1 {
+                    for tx in tx0..=tx1 {
+                        if hull.may_touch(&tile_rect(tx, ty)) {
+                            tile_ids.push((ty * tiles_x + tx) as u32);
+                        }
+                    }
+                }
+                [x0 as f32, y0 as f32, x1 as f32, y1 as f32]
             };
             let c = Candidate {
                 geom: candidate_geometry(&prim.shape, &t_g_c),
@@ -591,16 +675,12 @@ impl ViewBins {
                 rect,
                 prim: k as u32,
             };
-            spans.push((c, tiles));
+            spans.push((c, first..tile_ids.len()));
         }
         spans.sort_by(|a, b| a.0.z_lo.total_cmp(&b.0.z_lo).then(a.0.prim.cmp(&b.0.prim)));
         let mut counts = vec![0u32; tiles_x * tiles_y + 1];
-        for (_, r) in &spans {
-            for ty in r[1]..=r[3] {
-                for tx in r[0]..=r[2] {
-                    counts[ty * tiles_x + tx + 1] += 1;
-                }
-            }
+        for &t in &tile_ids {
+            counts[t as usize + 1] += 1;
         }
         for i in 1..counts.len() {
             counts[i] += counts[i - 1];
@@ -611,13 +691,11 @@ impl ViewBins {
         if let Some(first) = spans.first() {
             items.resize(starts[starts.len() - 1] as usize, first.0);
         }
-        for &(cand, r) in &spans {
-            for ty in r[1]..=r[3] {
-                for tx in r[0]..=r[2] {
-                    let c = ty * tiles_x + tx;
-                    items[fill[c] as usize] = cand;
-                    fill[c] += 1;
-                }
+        for (cand, range) in &spans {
+            for &t in &tile_ids[range.clone()] {
+                let c = t as usize;
+                items[fill[c] as usize] = *cand;
+                fill[c] += 1;
             }
         }
         Self {
@@ -632,6 +710,65 @@ impl ViewBins {
     pub fn at(&self, x: usize, y: usize) -> &[Candidate] {
         let c = (y / TILE_PX) * self.tiles_x + x / TILE_PX;
         &self.items[self.starts[c] as usize..self.starts[c + 1] as usize]
+    }
+}
+
+/// Image rectangle `[u0, v0, u1, v1]` (pixels) of the points that rays of tile `(tx, ty)` pass
+/// through (pixel centres ± ½ px), grown by [`BIN_MARGIN_PX`].
+fn tile_rect(tx: usize, ty: usize) -> [f64; 4] {
+    let grow = 0.5 + BIN_MARGIN_PX;
+    let (x0, y0) = ((tx * TILE_PX) as f64, (ty * TILE_PX) as f64);
+    let last = (TILE_PX - 1) as f64;
+    [x0 - grow, y0 - grow, x0 + last + grow, y0 + last + grow]
+}
+
+/// Convex hull of (up to) 8 image points, counter-clockwise in (u, v) (Andrew's monotone
+/// chain, 1979): the interior lies where `cross(q − p, x − p) ≥ 0` for every edge `p → q`.
+struct ConvexHull {
+    pts: [[f64; 2]; 16],
+    n: usize,
+}
+
+/// `cross(b − a, c − a)`: positive when `a → b → c` turns counter-clockwise.
+#[inline]
+fn cross(a: &[f64; 2], b: &[f64; 2], c: &[f64; 2]) -> f64 {
+    (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+}
+
+impl ConvexHull {
+    fn new(points: &[[f64; 2]; 8]) -> Self {
+        let mut p = *points;
+        p.sort_by(|a, b| a[0].total_cmp(&b[0]).then(a[1].total_cmp(&b[1])));
+        let mut pts = [[0.0f64; 2]; 16];
+        let mut n = 0usize;
+        // Lower chain left to right, then upper chain right to left.
+        for pass in 0..2 {
+            let floor = n;
+            for i in 0..p.len() {
+                let q = if pass == 0 { p[i] } else { p[p.len() - 1 - i] };
+                while n >= floor + 2 && cross(&pts[n - 2], &pts[n - 1], &q) <= 0.0 {
+                    n -= 1;
+                }
+                pts[n] = q;
+                n += 1;
+            }
+            // The last point of a chain starts the next one.
+            n -= 1;
+        }
+        Self { pts, n: n.max(1) }
+    }
+
+    /// False only if the rectangle `[u0, v0, u1, v1]` lies wholly outside one hull edge (a
+    /// separating axis), i.e. no point of it is in the hull.
+    fn may_touch(&self, r: &[f64; 4]) -> bool {
+        let corners = [[r[0], r[1]], [r[2], r[1]], [r[2], r[3]], [r[0], r[3]]];
+        for i in 0..self.n {
+            let (a, b) = (&self.pts[i], &self.pts[(i + 1) % self.n]);
+            if corners.iter().all(|c| cross(a, b, c) < 0.0) {
+                return false;
+            }
+        }
+        true
     }
 }
 
@@ -758,117 +895,242 @@ pub fn render_view(
     poses_g_c: &[Se3],
     opt: &ViewOptions,
 ) -> View {
-    let (w, h) = (cam.width as usize, cam.height as usize);
-    let pixel_angle = 1.0 / cam.fx;
-    let mid = poses_g_c.len() / 2;
-    let ray = |T: &Se3, u: f64, v: f64| -> (Vec3, Vec3) {
+    let view = ViewSetup::new(tracer, cam, poses_g_c);
+    let mut first = Primary::new(cam, opt.ground_truth);
+    first
+        .rows_mut(cam.width as usize)
+        .enumerate()
+        .for_each(|(y, mut row)| view.primary_row(y, &mut row, None));
+    view.finish(&first, opt)
+}
+
+/// Renders a rectified stereo pair: left from `poses_l` with `opt_l`, right from `poses_r` with
+/// `opt_r` (as two [`render_view`] calls would, with the same pixels).
+///
+/// The two views are traced row by row together so that the right view reuses the left one's
+/// sky: the sky radiance is a function of the ray direction alone, and when both views have one
+/// pose with the same rotation (a rectified pair: the right camera is the left one translated
+/// along its x axis) a pixel's two rays have the same direction bit for bit. A right ray that
+/// meets nothing takes the left pixel's sky value when the left ray met nothing either.
+pub fn render_stereo(
+    tracer: &Tracer,
+    cam: &PinholeCamera,
+    poses_l: &[Se3],
+    opt_l: &ViewOptions,
+    poses_r: &[Se3],
+    opt_r: &ViewOptions,
+) -> (View, View) {
+    let share_sky =
+        poses_l.len() == 1 && poses_r.len() == 1 && poses_l[0].rotation == poses_r[0].rotation;
+    let (left, right) = rayon::join(
+        || ViewSetup::new(tracer, cam, poses_l),
+        || ViewSetup::new(tracer, cam, poses_r),
+    );
+    let w = cam.width as usize;
+    let mut first_l = Primary::new(cam, opt_l.ground_truth);
+    let mut first_r = Primary::new(cam, opt_r.ground_truth);
+    first_l
+        .rows_mut(w)
+        .zip(first_r.rows_mut(w))
+        .enumerate()
+        .for_each(|(y, (mut row_l, mut row_r))| {
+            left.primary_row(y, &mut row_l, None);
+            let sky = share_sky.then_some((&*row_l.id, &*row_l.rad));
+            right.primary_row(y, &mut row_r, sky);
+        });
+    rayon::join(
+        || left.finish(&first_l, opt_l),
+        || right.finish(&first_r, opt_r),
+    )
+}
+
+/// What the primary rays of a view saw, per pixel (row-major).
+struct Primary {
+    radiance: Vec<f32>,
+    ids: Vec<u32>,
+    /// Class ids and depths (empty without ground truth).
+    semantic: Vec<u8>,
+    depth_mm: Vec<u16>,
+}
+
+/// One row of a [`Primary`].
+struct PrimaryRow<'a> {
+    rad: &'a mut [f32],
+    id: &'a mut [u32],
+    sem: &'a mut [u8],
+    dep: &'a mut [u16],
+}
+
+impl Primary {
+    fn new(cam: &PinholeCamera, ground_truth: bool) -> Self {
+        let n = cam.width as usize * cam.height as usize;
+        let gt = if ground_truth { n } else { 0 };
+        Self {
+            radiance: vec![0.0; n],
+            ids: vec![0; n],
+            semantic: vec![0; gt],
+            depth_mm: vec![0; gt],
+        }
+    }
+
+    /// The rows, in parallel (without ground truth, rows get empty class and depth slices).
+    fn rows_mut(&mut self, w: usize) -> impl IndexedParallelIterator<Item = PrimaryRow<'_>> + '_ {
+        let rows = self
+            .radiance
+            .par_chunks_mut(w)
+            .zip(self.ids.par_chunks_mut(w));
+        if self.semantic.is_empty() {
+            rayon::iter::Either::Left(rows.map(|(rad, id)| PrimaryRow {
+                rad,
+                id,
+                sem: &mut [],
+                dep: &mut [],
+            }))
+        } else {
+            let gt = self
+                .semantic
+                .par_chunks_mut(w)
+                .zip(self.depth_mm.par_chunks_mut(w));
+            rayon::iter::Either::Right(rows.zip(gt).map(|((rad, id), (sem, dep))| PrimaryRow {
+                rad,
+                id,
+                sem,
+                dep,
+            }))
+        }
+    }
+}
+
+/// Per-view constants: poses, their tile bins and the camera-frame ray directions.
+struct ViewSetup<'a> {
+    tracer: &'a Tracer<'a>,
+    cam: &'a PinholeCamera,
+    poses_g_c: &'a [Se3],
+    bins: Vec<ViewBins>,
+    /// `(u − cx)/fx` of each column's pixel centres.
+    col_x: Vec<f64>,
+}
+
+impl<'a> ViewSetup<'a> {
+    fn new(tracer: &'a Tracer<'a>, cam: &'a PinholeCamera, poses_g_c: &'a [Se3]) -> Self {
+        let bins = poses_g_c
+            .iter()
+            .map(|T| ViewBins::build(tracer.world, cam, T))
+            .collect();
+        let col_x = (0..cam.width as usize)
+            .map(|x| (x as f64 - cam.cx) / cam.fx)
+            .collect();
+        Self {
+            tracer,
+            cam,
+            poses_g_c,
+            bins,
+            col_x,
+        }
+    }
+
+    /// Ray `(o, d)` of pose `T` through image point `(u, v)`.
+    #[inline]
+    fn ray(&self, T: &Se3, u: f64, v: f64) -> (Vec3, Vec3) {
+        let cam = self.cam;
         let d_c = Vec3::new((u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, 1.0);
         (T.translation, T.rotation * d_c)
-    };
-    let n = w * h;
-    let mut radiance = vec![0.0f32; n];
-    let mut ids = vec![0u32; n];
-    let mut semantic = if opt.ground_truth {
-        vec![0u8; n]
-    } else {
-        Vec::new()
-    };
-    let mut depth_mm = if opt.ground_truth {
-        vec![0u16; n]
-    } else {
-        Vec::new()
-    };
-    let blur = poses_g_c.len() as f32;
-    let bins: Vec<ViewBins> = poses_g_c
-        .iter()
-        .map(|T| ViewBins::build(tracer.world, cam, T))
-        .collect();
-    let row_pass = |y: usize, rad: &mut [f32], id: &mut [u32], sem: &mut [u8], dep: &mut [u16]| {
-        for x in 0..w {
-            let (u, v) = (x as f64, y as f64);
-            let (o, d) = ray(&poses_g_c[mid], u, v);
+    }
+
+    /// Traces the pixel centres of row `y`. `sky`: ids and radiances of the same row of a view
+    /// whose rays have the same directions (see [`render_stereo`]), whose sky values are reused.
+    fn primary_row(&self, y: usize, row: &mut PrimaryRow, sky: Option<(&[u32], &[f32])>) {
+        let cam = self.cam;
+        let pixel_angle = 1.0 / cam.fx;
+        let mid = self.poses_g_c.len() / 2;
+        let blur = self.poses_g_c.len() as f32;
+        let row_y = (y as f64 - cam.cy) / cam.fy;
+        let T_mid = &self.poses_g_c[mid];
+        for (x, &col_x) in self.col_x.iter().enumerate() {
+            let d_c = Vec3::new(col_x, row_y, 1.0);
             let uv = [x as f32, y as f32];
-            let s = tracer.trace(&o, &d, pixel_angle, bins[mid].at(x, y), uv);
+            let (o, d) = (T_mid.translation, T_mid.rotation * d_c);
+            let sky_value = sky.and_then(|(ids, rad)| (ids[x] == ID_SKY).then(|| rad[x]));
+            let s = self
+                .tracer
+                .trace(&o, &d, pixel_angle, self.bins[mid].at(x, y), uv, sky_value);
             let mut acc = s.radiance;
-            for (k, T) in poses_g_c.iter().enumerate() {
+            for (k, T) in self.poses_g_c.iter().enumerate() {
                 if k != mid {
-                    let (o, d) = ray(T, u, v);
-                    acc += tracer
-                        .trace(&o, &d, pixel_angle, bins[k].at(x, y), uv)
+                    let (o, d) = (T.translation, T.rotation * d_c);
+                    acc += self
+                        .tracer
+                        .trace(&o, &d, pixel_angle, self.bins[k].at(x, y), uv, None)
                         .radiance;
                 }
             }
-            rad[x] = acc / blur;
-            id[x] = s.id;
-            if !sem.is_empty() {
-                sem[x] = s.class;
+            row.rad[x] = acc / blur;
+            row.id[x] = s.id;
+            if !row.sem.is_empty() {
+                row.sem[x] = s.class;
                 let mm = s.depth * 1000.0 + 0.5;
-                dep[x] = if s.depth > 0.0 && mm < MAX_DEPTH_MM + 0.5 {
+                row.dep[x] = if s.depth > 0.0 && mm < MAX_DEPTH_MM + 0.5 {
                     mm as u16
                 } else {
                     0
                 };
             }
         }
-    };
-    if opt.ground_truth {
-        radiance
-            .par_chunks_mut(w)
-            .zip(ids.par_chunks_mut(w))
-            .zip(semantic.par_chunks_mut(w).zip(depth_mm.par_chunks_mut(w)))
-            .enumerate()
-            .for_each(|(y, ((r, i), (s, d)))| row_pass(y, r, i, s, d));
-    } else {
-        radiance
-            .par_chunks_mut(w)
-            .zip(ids.par_chunks_mut(w))
-            .enumerate()
-            .for_each(|(y, (r, i))| row_pass(y, r, i, &mut [], &mut []));
     }
-    // Edge anti-aliasing and conversion to 8 bits.
-    let mut grey = vec![0u8; n];
-    grey.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-        for (x, out) in row.iter_mut().enumerate() {
-            let i = y * w + x;
-            let id = ids[i];
-            let r0 = radiance[i];
-            // An edge: a 4-neighbour shows another primitive and differs visibly.
-            let differs = |k: usize| ids[k] != id && (radiance[k] - r0).abs() > EDGE_CONTRAST;
-            let edge = opt.aa_edges
-                && ((x > 0 && differs(i - 1))
-                    || (x + 1 < w && differs(i + 1))
-                    || (y > 0 && differs(i - w))
-                    || (y + 1 < h && differs(i + w)));
-            let mut r = radiance[i];
-            if edge {
-                let mut acc = 0.0f32;
-                for (dx, dy) in RGSS {
-                    for (T, b) in poses_g_c.iter().zip(&bins) {
-                        let (u, v) = (x as f64 + dx, y as f64 + dy);
-                        let (o, d) = ray(T, u, v);
-                        let uv = [u as f32, v as f32];
-                        acc += tracer.trace(&o, &d, pixel_angle, b.at(x, y), uv).radiance;
+
+    /// Edge anti-aliasing, exposure, noise and conversion to 8 bits.
+    fn finish(&self, first: &Primary, opt: &ViewOptions) -> View {
+        let (w, h) = (self.cam.width as usize, self.cam.height as usize);
+        let pixel_angle = 1.0 / self.cam.fx;
+        let blur = self.poses_g_c.len() as f32;
+        let (ids, radiance) = (&first.ids, &first.radiance);
+        let mut grey = vec![0u8; w * h];
+        grey.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+            for (x, out) in row.iter_mut().enumerate() {
+                let i = y * w + x;
+                let id = ids[i];
+                let r0 = radiance[i];
+                // An edge: a 4-neighbour shows another primitive and differs visibly.
+                let differs = |k: usize| ids[k] != id && (radiance[k] - r0).abs() > EDGE_CONTRAST;
+                let edge = opt.aa_edges
+                    && ((x > 0 && differs(i - 1))
+                        || (x + 1 < w && differs(i + 1))
+                        || (y > 0 && differs(i - w))
+                        || (y + 1 < h && differs(i + w)));
+                let mut r = radiance[i];
+                if edge {
+                    let mut acc = 0.0f32;
+                    for (dx, dy) in RGSS {
+                        for (T, b) in self.poses_g_c.iter().zip(&self.bins) {
+                            let (u, v) = (x as f64 + dx, y as f64 + dy);
+                            let (o, d) = self.ray(T, u, v);
+                            let uv = [u as f32, v as f32];
+                            acc += self
+                                .tracer
+                                .trace(&o, &d, pixel_angle, b.at(x, y), uv, None)
+                                .radiance;
+                        }
                     }
+                    r = acc / (RGSS.len() as f32 * blur);
                 }
-                r = acc / (RGSS.len() as f32 * blur);
+                let noise = if opt.noise_sigma > 0.0 {
+                    opt.noise_sigma
+                        * gaussian(splitmix(
+                            opt.noise_seed ^ (i as u64).wrapping_mul(0x2545_F491_4F6C_DD1D),
+                        ))
+                } else {
+                    0.0
+                };
+                let value = 255.0 * opt.gain * r + noise;
+                // Round half up (positive after the clamp) without a libm call.
+                *out = (value.clamp(0.0, 255.0) + 0.5) as u8;
             }
-            let noise = if opt.noise_sigma > 0.0 {
-                opt.noise_sigma
-                    * gaussian(splitmix(
-                        opt.noise_seed ^ (i as u64).wrapping_mul(0x2545_F491_4F6C_DD1D),
-                    ))
-            } else {
-                0.0
-            };
-            let value = 255.0 * opt.gain * r + noise;
-            // Round half up (positive after the clamp) without a libm call.
-            *out = (value.clamp(0.0, 255.0) + 0.5) as u8;
+        });
+        View {
+            grey,
+            semantic: first.semantic.clone(),
+            depth_mm: first.depth_mm.clone(),
         }
-    });
-    View {
-        grey,
-        semantic,
-        depth_mm,
     }
 }
 
@@ -894,14 +1156,57 @@ mod tests {
 
     #[test]
     fn pulse_filter_is_exact_box_average() {
+        let f = Footprint::new;
         // Period 1, pulse on [0.25, 0.75): average over a whole period is 0.5.
-        assert!((pulse(0.3, 1.0, 0.25, 0.5, 1.0) - 0.5).abs() < 1e-12);
-        assert!((pulse(0.5, 1.0, 0.25, 0.5, 0.1) - 1.0).abs() < 1e-12);
-        assert!((pulse(0.0, 1.0, 0.25, 0.5, 0.1)).abs() < 1e-12);
+        assert!((pulse(0.3, 1.0, 0.25, 0.5, f(1.0)) - 0.5).abs() < 1e-12);
+        assert!((pulse(0.5, 1.0, 0.25, 0.5, f(0.1)) - 1.0).abs() < 1e-12);
+        assert!((pulse(0.0, 1.0, 0.25, 0.5, f(0.1))).abs() < 1e-12);
         // Half the footprint inside: 0.5.
-        assert!((pulse(0.25, 1.0, 0.25, 0.5, 0.1) - 0.5).abs() < 1e-9);
-        assert!((band(1.0, 0.0, 1.0, 0.2) - 0.5).abs() < 1e-12);
+        assert!((pulse(0.25, 1.0, 0.25, 0.5, f(0.1)) - 0.5).abs() < 1e-9);
+        assert!((band(1.0, 0.0, 1.0, f(0.2)) - 0.5).abs() < 1e-12);
+        // A point footprint samples the pattern.
+        assert_eq!(pulse(0.3, 1.0, 0.25, 0.5, f(0.0)), 1.0);
+        assert_eq!(pulse(0.8, 1.0, 0.25, 0.5, f(0.0)), 0.0);
         assert!((gaussian(splitmix(3)) as f64).abs() < 4.0);
+    }
+
+    #[test]
+    fn hull_rejects_only_rectangles_outside_it() {
+        // A diamond |u − 10| + |v − 10| ≤ 5 given as 8 points (with repeats and an inner one).
+        let pts = [
+            [15.0, 10.0],
+            [10.0, 15.0],
+            [5.0, 10.0],
+            [10.0, 5.0],
+            [10.0, 10.0],
+            [15.0, 10.0],
+            [12.0, 10.0],
+            [10.0, 5.0],
+        ];
+        let hull = ConvexHull::new(&pts);
+        assert_eq!(hull.n, 4);
+        // Inside, straddling an edge, and containing the whole diamond.
+        assert!(hull.may_touch(&[9.0, 9.0, 11.0, 11.0]));
+        assert!(hull.may_touch(&[12.0, 12.0, 14.0, 14.0]));
+        assert!(hull.may_touch(&[0.0, 0.0, 20.0, 20.0]));
+        // Inside the bounding rectangle [5, 15]² but beyond the diamond's corner edge.
+        assert!(!hull.may_touch(&[13.5, 13.5, 15.0, 15.0]));
+        assert!(!hull.may_touch(&[5.0, 5.0, 6.0, 6.0]));
+        // Degenerate hulls (a segment, a point) never reject a rectangle through them.
+        let seg = ConvexHull::new(&[
+            [0.0, 0.0],
+            [4.0, 4.0],
+            [2.0, 2.0],
+            [0.0, 0.0],
+            [1.0, 1.0],
+            [3.0, 3.0],
+            [4.0, 4.0],
+            [2.0, 2.0],
+        ]);
+        assert!(seg.may_touch(&[1.5, 1.5, 2.5, 2.5]));
+        assert!(!seg.may_touch(&[3.0, 0.0, 4.0, 1.0]));
+        let point = ConvexHull::new(&[[1.0, 1.0]; 8]);
+        assert!(point.may_touch(&[0.0, 0.0, 2.0, 2.0]));
     }
 
     #[test]

@@ -461,6 +461,55 @@ fn kitti00_preset_follows_the_real_path() {
     assert!((wr.P0[0] - KITTI_FX * 160.0 / 1241.0).abs() < 1e-9);
 }
 
+/// The joint stereo renderer (which reuses the left view's sky in the right view) gives exactly
+/// the pixels of two separate [`render_view`] calls, with one pose per view and with motion blur.
+#[test]
+fn stereo_rendering_equals_two_separate_views() {
+    let preset = Preset::Tiny;
+    let poses = path::rebase_and_round(&path::procedural_poses(preset, 12)).unwrap();
+    let tex = TextureSet::procedural(0);
+    let world = build_world(&poses, 0, &tex).unwrap();
+    let rig = stereo_rig(preset.image_scale(), None, None).unwrap();
+    let tracer = Tracer {
+        world: &world,
+        tex: &tex,
+    };
+    let T_cl_cr = Se3::new(
+        ssp_geometry::Mat3::identity(),
+        Vec3::new(rig.baseline, 0.0, 0.0),
+    );
+    let opt = |seed: u64, gt: bool| ViewOptions {
+        noise_sigma: 1.0,
+        gain: 1.1,
+        noise_seed: seed,
+        ground_truth: gt,
+        aa_edges: true,
+    };
+    for ks in [vec![6usize], vec![5, 6, 7]] {
+        let left: Vec<Se3> = ks.iter().map(|&k| world.T_g_w.compose(&poses[k])).collect();
+        let right: Vec<Se3> = ks
+            .iter()
+            .map(|&k| world.T_g_w.compose(&poses[k].compose(&T_cl_cr)))
+            .collect();
+        let (l, r) = render::render_stereo(
+            &tracer,
+            &rig.left,
+            &left,
+            &opt(1, true),
+            &right,
+            &opt(2, false),
+        );
+        let l1 = render_view(&tracer, &rig.left, &left, &opt(1, true));
+        let r1 = render_view(&tracer, &rig.left, &right, &opt(2, false));
+        assert!(l.grey == l1.grey && r.grey == r1.grey, "poses {ks:?}");
+        assert!(l.semantic == l1.semantic && l.depth_mm == l1.depth_mm);
+        assert!(r.semantic.is_empty() && r.depth_mm.is_empty());
+        // The scene is a street with sky: the right view is not a copy of the left one.
+        assert!(l.grey != r.grey);
+        assert!(l.semantic.contains(&(Class::Sky as u8)));
+    }
+}
+
 /// Renders full-resolution frames of a preset for looking at (`SSP_PREVIEW_PRESET`,
 /// `SSP_PREVIEW_FRAMES` comma-separated, output in `SSP_PREVIEW_DIR`, default
 /// /tmp/ssp_synth_preview): the world is built from the whole preset path.

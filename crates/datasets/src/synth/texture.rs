@@ -36,6 +36,9 @@ const PHOTO_EXTENSIONS: [&str; 4] = ["png", "jpg", "jpeg", "ppm"];
 /// drivers).
 const BRILINEAR_BAND: f64 = 0.2;
 
+/// Reciprocal of the width `1 − 2·BAND` of the blend ramp.
+const BRILINEAR_RAMP_INV: f64 = 1.0 / (1.0 - 2.0 * BRILINEAR_BAND);
+
 /// `2^−k`, the level-k scale of level-0 texel coordinates (more levels than any texture has:
 /// sides are at most 2^13).
 const MIP_SCALE: [f64; 16] = {
@@ -87,15 +90,15 @@ impl Level16 {
         self.data[i] as f32 * (1.0 / TEXEL_MAX)
     }
 
-    #[inline]
+    #[inline(always)]
     fn bilinear(&self, x: f64, y: f64) -> f32 {
         let xf = x - 0.5;
         let yf = y - 0.5;
-        let x0 = fast_floor(xf);
-        let y0 = fast_floor(yf);
-        let ax = (xf - x0) as f32;
-        let ay = (yf - y0) as f32;
-        let (xi, yi) = (x0 as i64, y0 as i64);
+        let xi = floor_i64(xf);
+        let yi = floor_i64(yf);
+        // The same values as `xf − fast_floor(xf)` (one float-to-integer conversion fewer).
+        let ax = (xf - xi as f64) as f32;
+        let ay = (yf - yi as f64) as f32;
         let (c0, c1) = (mirror(xi, self.width), mirror(xi + 1, self.width));
         let r0 = mirror(yi, self.height) * self.width;
         let r1 = mirror(yi + 1, self.height) * self.width;
@@ -118,6 +121,13 @@ pub fn fast_floor(x: f64) -> f64 {
     } else {
         t
     }
+}
+
+/// `⌊x⌋` as an integer, equal to `fast_floor(x) as i64`; valid for |x| < 2⁵³.
+#[inline]
+fn floor_i64(x: f64) -> i64 {
+    let i = x as i64;
+    i - ((i as f64) > x) as i64
 }
 
 /// Piecewise-linear `log2 x` for x ≥ 1 (exponent plus mantissa − 1; error < 0.09), enough to
@@ -204,7 +214,7 @@ impl Texture {
         let k = lod as usize;
         // "Brilinear" blend: a single level near integer levels of detail, a linear blend
         // between them in the middle (see the module doc).
-        let frac = (((lod - k as f64) - BRILINEAR_BAND) / (1.0 - 2.0 * BRILINEAR_BAND)) as f32;
+        let frac = (((lod - k as f64) - BRILINEAR_BAND) * BRILINEAR_RAMP_INV) as f32;
         let scale0 = MIP_SCALE[k];
         if frac >= 1.0 {
             return self.levels[k + 1].bilinear(x * scale0 * 0.5, y * scale0 * 0.5);

@@ -264,18 +264,6 @@ impl Segment {
         ((px * px + pz * pz).sqrt(), self.s0 + t * len2.sqrt())
     }
 
-    /// Squared distance from q.
-    #[inline]
-    fn distance2(&self, q: [f64; 2]) -> f64 {
-        let dx = self.b[0] - self.a[0];
-        let dz = self.b[1] - self.a[1];
-        let len2 = dx * dx + dz * dz;
-        let t = (((q[0] - self.a[0]) * dx + (q[1] - self.a[1]) * dz) / len2).clamp(0.0, 1.0);
-        let px = self.a[0] + t * dx - q[0];
-        let pz = self.a[1] + t * dz - q[1];
-        px * px + pz * pz
-    }
-
     fn length(&self) -> f64 {
         ((self.b[0] - self.a[0]).powi(2) + (self.b[1] - self.a[1]).powi(2)).sqrt()
     }
@@ -518,6 +506,44 @@ pub struct World {
     pub road_grid: Grid2,
     /// Number of objects per class name (for world.json).
     pub object_counts: Vec<(String, usize)>,
+    /// `segments` prepared for the renderer's per-pixel road queries.
+    segment_queries: Vec<SegmentQuery>,
+}
+
+/// A street segment prepared for distance queries: start `a`, direction `e = b − a`,
+/// `1/‖e‖²` and `‖e‖`, so that the foot parameter `t = clamp((q − a)·e / ‖e‖², 0, 1)` costs
+/// no division.
+#[derive(Debug, Clone, Copy)]
+struct SegmentQuery {
+    a: [f64; 2],
+    e: [f64; 2],
+    inv_len2: f64,
+    len: f64,
+    s0: f64,
+}
+
+impl SegmentQuery {
+    fn new(seg: &Segment) -> Self {
+        let e = [seg.b[0] - seg.a[0], seg.b[1] - seg.a[1]];
+        let len2 = e[0] * e[0] + e[1] * e[1];
+        Self {
+            a: seg.a,
+            e,
+            inv_len2: 1.0 / len2,
+            len: len2.sqrt(),
+            s0: seg.s0,
+        }
+    }
+
+    /// Foot parameter in [0, 1] and the squared distance of q from its foot point.
+    #[inline]
+    fn foot(&self, q: [f64; 2]) -> (f64, f64) {
+        let t = (((q[0] - self.a[0]) * self.e[0] + (q[1] - self.a[1]) * self.e[1]) * self.inv_len2)
+            .clamp(0.0, 1.0);
+        let px = self.a[0] + t * self.e[0] - q[0];
+        let pz = self.a[1] + t * self.e[1] - q[1];
+        (t, px * px + pz * pz)
+    }
 }
 
 /// The nearest street point of a ground point.
@@ -533,20 +559,20 @@ impl World {
     /// Nearest street segment of a ground point (within the road query distance).
     #[inline]
     pub fn road_at(&self, q: [f64; 2]) -> Option<RoadQuery> {
-        let mut best = f64::INFINITY;
-        let mut best_k = u32::MAX;
+        let mut best: Option<(f64, f64, &SegmentQuery)> = None;
         for &k in self.road_grid.items_at(q) {
-            let d2 = self.segments[k as usize].distance2(q);
-            if d2 < best {
-                best = d2;
-                best_k = k;
+            let Some(seg) = self.segment_queries.get(k as usize) else {
+                continue;
+            };
+            let (t, d2) = seg.foot(q);
+            if best.is_none_or(|(_, b, _)| d2 < b) {
+                best = Some((t, d2, seg));
             }
         }
-        if best_k == u32::MAX {
-            return None;
-        }
-        let (d, s) = self.segments[best_k as usize].distance(q);
-        Some(RoadQuery { d, s })
+        best.map(|(t, d2, seg)| RoadQuery {
+            d: d2.sqrt(),
+            s: seg.s0 + t * seg.len,
+        })
     }
 }
 
@@ -1359,6 +1385,7 @@ pub fn build_world(poses_w_c: &[Se3], seed: u64, tex: &TextureSet) -> Result<Wor
     let sun_az: f64 = rng.random_range(0.0..std::f64::consts::TAU);
     let el = SUN_ELEVATION_DEG.to_radians();
     let sun_g = Vec3::new(el.cos() * sun_az.cos(), el.sin(), el.cos() * sun_az.sin());
+    let segment_queries = segments.iter().map(SegmentQuery::new).collect();
     Ok(World {
         T_g_w,
         ground_residual_m,
@@ -1367,6 +1394,7 @@ pub fn build_world(poses_w_c: &[Se3], seed: u64, tex: &TextureSet) -> Result<Wor
         prims,
         road_grid,
         object_counts: counts,
+        segment_queries,
     })
 }
 

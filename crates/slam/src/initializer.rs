@@ -1,0 +1,512 @@
+//! Monocular two-view initialisation (ORB-SLAM2's `Tracking::MonocularInitialization`,
+//! `ORBmatcher::SearchForInitialization` and `Initializer`; Mur-Artal, Montiel & Tardós,
+//! "ORB-SLAM", T-RO 2015, section IV).
+//!
+//! 1. **Reference frame.** The first frame with more than [`MIN_INIT_KEYPOINTS`] keypoints.
+//!    Each of its keypoints carries a "previously matched" pixel, initially its own position.
+//! 2. **Matching** ([`search_for_initialization`]). For each reference keypoint the keypoints
+//!    of the current frame within one octave of it (ORB-SLAM2 matches octave 0 only, with twice
+//!    the features during initialisation; we keep the extractor's budget and use every octave)
+//!    inside a window of half size [`INIT_WINDOW`] px around its previously matched pixel are
+//!    compared by descriptor
+//!    distance (Hamming for binary, L2 for float descriptors, through
+//!    [`crate::descriptor::DescriptorRef::distance`]); the best is kept when its distance is
+//!    `≤ low` (ORB-SLAM2 `TH_LOW`) and `< 0.9 ·` the second best (ORB-SLAM2's `nnratio` 0.9).
+//!    A current keypoint claimed twice keeps neither (ORB-SLAM2 erases the older match only;
+//!    we erase both, which is stricter). The matched pixels become the new "previously
+//!    matched" positions, so the window follows the motion over the frames.
+//!    ORB-SLAM2's rotation-consistency histogram is not applied: [`crate::Keypoint`] has no
+//!    orientation.
+//! 3. **Two-view geometry** ([`reconstruct_two_view`], on `ssp_geometry::two_view`'s models
+//!    and reconstructions): parallel homography
+//!    (normalised DLT) and fundamental (normalised 8-point) RANSAC on the same random 8-point
+//!    sets (200 iterations, fixed seed), ORB-SLAM2's symmetric transfer scores (χ² 5.991 for H
+//!    in each image, 3.841 for F's point–line distance, σ = 1 px), model selection
+//!    `R_H = S_H / (S_H + S_F) > 0.40` → homography; reconstruction from H (Faugeras–Lustman,
+//!    8 solutions) or from `E = Kᵀ F K` (4 solutions), each checked for cheirality,
+//!    reprojection error, parallax ≥ 1° and at least 50 triangulated points (> 80 % of the
+//!    inliers: [`MIN_GOOD_RATIO`], ORB-SLAM2 has 90 %). Deviation: when the chosen model's
+//!    reconstruction is refused the other one is tried (see [`reconstruct_two_view`]).
+//! 4. With fewer than [`MIN_INIT_MATCHES`] matches the reference is dropped and the current
+//!    frame becomes the next candidate reference (ORB-SLAM2 deletes its initialiser); a
+//!    rejected reconstruction keeps the reference and tries again with the next frame.
+//!
+//! The map built from an accepted result (two keyframes, global BA, median depth normalised to
+//! 1) is in [`crate::system`] (`System::track_mono_features`); its scale is arbitrary.
+
+use crate::descriptor::Descriptors;
+use crate::frame::Frame;
+use crate::matcher::MatchThresholds;
+use crate::{Result, SlamError};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use ssp_geometry::two_view::{
+    find_models, reconstruct_from_fundamental, reconstruct_from_homography, TwoViewModel,
+    TwoViewParams, TwoViewResult,
+};
+use ssp_geometry::{PinholeCamera, Vec2};
+
+/// Keypoints a frame needs to start or continue an initialisation (ORB-SLAM2: > 100).
+pub const MIN_INIT_KEYPOINTS: usize = 100;
+/// Matches needed to try the two-view reconstruction (ORB-SLAM2: 100).
+pub const MIN_INIT_MATCHES: usize = 100;
+/// Half size of the matching window around the previously matched pixel (ORB-SLAM2: 100 px).
+pub const INIT_WINDOW: f64 = 100.0;
+/// Lowe ratio of the initial matching (ORB-SLAM2 `ORBmatcher matcher(0.9, true)`).
+pub const INIT_RATIO: f32 = 0.9;
+/// Fraction of the model's inliers that must triangulate as good points (ORB-SLAM2: 0.9).
+/// Deviation: 0.8. On the real KITTI raw sample (416x128, forward driving) 0.9 refused every
+/// pair until frame 13 by a few points (e.g. 269 good of 318 inliers) and the late, 106-point
+/// map that passed had a wrong translation direction (Sim3 ATE 9.7 m); with 0.8 the map is
+/// made from frames 0 and 1 (140 points) and the ATE is 1.8 m (docs/RESULTS.md, issue 8).
+pub const MIN_GOOD_RATIO: f64 = 0.8;
+/// Octaves searched around the reference keypoint's (see the module doc).
+const INIT_OCTAVE_SLACK: u32 = 1;
+
+/// Matches between the reference frame and the current one (ORB-SLAM2
+/// `SearchForInitialization`): per reference keypoint, the index of its current keypoint.
+/// `prev_matched` holds the window centre per reference keypoint and is updated with the
+/// matched positions. Returns the matches and their count.
+pub fn search_for_initialization(
+    reference: &Frame,
+    current: &Frame,
+    prev_matched: &mut [Vec2],
+    window: f64,
+    thresholds: &MatchThresholds,
+) -> Result<(Vec<Option<usize>>, usize)> {
+    if prev_matched.len() != reference.len() {
+        return Err(SlamError::BadInput(format!(
+            "initial matching: {} window centres for {} reference keypoints",
+            prev_matched.len(),
+            reference.len()
+        )));
+    }
+    let mut matches12: Vec<Option<usize>> = vec![None; reference.len()];
+    // Per current keypoint: (reference keypoint, distance) of the match claiming it.
+    let mut matches21: Vec<Option<(usize, f32)>> = vec![None; current.len()];
+    let mut clashed = vec![false; current.len()];
+    for (i1, kp1) in reference.features.keypoints.iter().enumerate() {
+        let level = u32::from(kp1.octave);
+        let Some(d1) = reference.features.descriptors.row(i1) else {
+            continue;
+        };
+        let centre = prev_matched[i1];
+        let candidates = current.grid.features_in_area(
+            &current.features.keypoints,
+            centre.x,
+            centre.y,
+            window,
+            level.saturating_sub(INIT_OCTAVE_SLACK),
+            level + INIT_OCTAVE_SLACK,
+        );
+        let (best, second) = best_two(&d1, &current.features.descriptors, &candidates);
+        let Some((i2, d)) = best else { continue };
+        if d > thresholds.low || d >= INIT_RATIO * second {
+            continue;
+        }
+        if clashed[i2] {
+            continue;
+        }
+        if let Some((other, _)) = matches21[i2] {
+            // Two reference keypoints want the same current one: ambiguous, drop both.
+            matches12[other] = None;
+            matches21[i2] = None;
+            clashed[i2] = true;
+            continue;
+        }
+        matches12[i1] = Some(i2);
+        matches21[i2] = Some((i1, d));
+    }
+    let mut n = 0;
+    for (i1, m) in matches12.iter().enumerate() {
+        if let Some(i2) = m {
+            let k = &current.features.keypoints[*i2];
+            prev_matched[i1] = Vec2::new(f64::from(k.x), f64::from(k.y));
+            n += 1;
+        }
+    }
+    Ok((matches12, n))
+}
+
+/// Best and second-best distances of `d1` among `candidates`: `(Some((index, d)), d₂)`.
+fn best_two(
+    d1: &crate::descriptor::DescriptorRef<'_>,
+    descriptors: &Descriptors,
+    candidates: &[usize],
+) -> (Option<(usize, f32)>, f32) {
+    let mut best: Option<(usize, f32)> = None;
+    let mut second = f32::INFINITY;
+    for &j in candidates {
+        let Some(d2) = descriptors.row(j) else {
+            continue;
+        };
+        let d = d1.distance(&d2).unwrap_or(f32::INFINITY);
+        match best {
+            Some((_, b)) if d >= b => second = second.min(d),
+            _ => {
+                second = best.map_or(second, |b| b.1);
+                best = Some((j, d));
+            }
+        }
+    }
+    (best, second)
+}
+
+/// ORB-SLAM2's two-view initialisation (parallel H/F RANSAC, selection by `R_H`, the chosen
+/// model's reconstruction) with one deviation: when the chosen model's reconstruction is
+/// refused, the other model's is tried, and accepted only if it passes its own checks
+/// (single clear solution, enough good points, parallax ≥ 1°). Forward motion past facades
+/// often gives `R_H > 0.40` with the two-fold homography ambiguity unresolved, where the
+/// fundamental matrix reconstructs unambiguously. The error lists both refusals.
+pub fn reconstruct_two_view<R: rand::Rng>(
+    camera: &PinholeCamera,
+    uv1: &[Vec2],
+    uv2: &[Vec2],
+    params: &TwoViewParams,
+    rng: &mut R,
+) -> std::result::Result<TwoViewResult, String> {
+    let (h, f) = find_models(uv1, uv2, params, rng).map_err(|e| e.to_string())?;
+    let score_h = h.as_ref().map_or(0.0, |m| m.score);
+    let score_f = f.as_ref().map_or(0.0, |m| m.score);
+    if score_h + score_f <= 0.0 {
+        return Err("neither H nor F explains any match".into());
+    }
+    let ratio = score_h / (score_h + score_f);
+    let try_h = || {
+        let m = h.as_ref().ok_or("no homography")?;
+        reconstruct_from_homography(camera, &m.matrix, uv1, uv2, &m.inliers, params)
+            .map(|r| (TwoViewModel::Homography, r))
+            .map_err(|e| e.to_string())
+    };
+    let try_f = || {
+        let m = f.as_ref().ok_or("no fundamental matrix")?;
+        reconstruct_from_fundamental(camera, &m.matrix, uv1, uv2, &m.inliers, params)
+            .map(|r| (TwoViewModel::Fundamental, r))
+            .map_err(|e| e.to_string())
+    };
+    let chosen = if ratio > params.homography_ratio {
+        try_h().or_else(|eh| try_f().map_err(|ef| format!("R_H {ratio:.2}: {eh}; then {ef}")))
+    } else {
+        try_f().or_else(|ef| try_h().map_err(|eh| format!("R_H {ratio:.2}: {ef}; then {eh}")))
+    };
+    let (model, (T_c2_c1, points_c1, parallax_deg)) = chosen?;
+    let n_triangulated = points_c1.iter().filter(|p| p.is_some()).count();
+    Ok(TwoViewResult {
+        model,
+        T_c2_c1,
+        points_c1,
+        n_triangulated,
+        parallax_deg,
+        score_h,
+        score_f,
+    })
+}
+
+/// What one initialisation attempt gave.
+#[derive(Debug, Clone, PartialEq)]
+pub enum InitAttempt {
+    /// The current frame became the (new) reference.
+    NewReference,
+    /// Not enough matches: the reference was dropped (the current frame is the new one when
+    /// it has enough keypoints).
+    TooFewMatches(usize),
+    /// The two-view reconstruction was rejected (ambiguous, low parallax...): keep trying.
+    Rejected(String),
+    /// Success: matches (reference index → current index) and the reconstruction, whose
+    /// `points_c1[k]` belongs to `pairs[k]`.
+    Accepted {
+        /// Matched keypoint pairs `(i_reference, i_current)`.
+        pairs: Vec<(usize, usize)>,
+        /// The two-view result (camera 1 = the reference frame).
+        result: Box<TwoViewResult>,
+    },
+}
+
+/// The monocular initialiser's state between frames.
+#[derive(Debug, Clone)]
+pub struct Initializer {
+    /// The reference frame, once chosen.
+    pub reference: Option<Frame>,
+    /// Window centre per reference keypoint.
+    prev_matched: Vec<Vec2>,
+    /// Two-view parameters (ORB-SLAM2's, except [`MIN_GOOD_RATIO`]).
+    pub params: TwoViewParams,
+    /// Seed of the RANSAC sampling.
+    pub seed: u64,
+    /// Attempts so far (varies the RANSAC seed between frames, deterministically).
+    attempts: u64,
+}
+
+impl Initializer {
+    /// An initialiser without a reference.
+    pub fn new(seed: u64) -> Self {
+        Self {
+            reference: None,
+            prev_matched: Vec::new(),
+            params: TwoViewParams {
+                min_good_ratio: MIN_GOOD_RATIO,
+                ..TwoViewParams::default()
+            },
+            seed,
+            attempts: 0,
+        }
+    }
+
+    fn set_reference(&mut self, frame: &Frame) -> InitAttempt {
+        self.prev_matched = frame
+            .features
+            .keypoints
+            .iter()
+            .map(|k| Vec2::new(f64::from(k.x), f64::from(k.y)))
+            .collect();
+        self.reference = Some(frame.clone());
+        InitAttempt::NewReference
+    }
+
+    /// One step of ORB-SLAM2's `MonocularInitialization` with `current`.
+    pub fn step(
+        &mut self,
+        camera: &PinholeCamera,
+        current: &Frame,
+        thresholds: &MatchThresholds,
+    ) -> Result<InitAttempt> {
+        let Some(reference) = self.reference.as_ref() else {
+            if current.len() > MIN_INIT_KEYPOINTS {
+                return Ok(self.set_reference(current));
+            }
+            return Ok(InitAttempt::TooFewMatches(0));
+        };
+        if current.len() <= MIN_INIT_KEYPOINTS {
+            self.reference = None;
+            return Ok(InitAttempt::TooFewMatches(0));
+        }
+        let (matches, n) = search_for_initialization(
+            reference,
+            current,
+            &mut self.prev_matched,
+            INIT_WINDOW,
+            thresholds,
+        )?;
+        if n < MIN_INIT_MATCHES {
+            self.reference = None;
+            self.set_reference(current);
+            return Ok(InitAttempt::TooFewMatches(n));
+        }
+        let pairs: Vec<(usize, usize)> = matches
+            .iter()
+            .enumerate()
+            .filter_map(|(i1, m)| m.map(|i2| (i1, i2)))
+            .collect();
+        let px = |f: &Frame, i: usize| {
+            let k = &f.features.keypoints[i];
+            Vec2::new(f64::from(k.x), f64::from(k.y))
+        };
+        let uv1: Vec<Vec2> = pairs.iter().map(|&(a, _)| px(reference, a)).collect();
+        let uv2: Vec<Vec2> = pairs.iter().map(|&(_, b)| px(current, b)).collect();
+        let mut rng = ChaCha8Rng::seed_from_u64(self.seed.wrapping_add(self.attempts));
+        self.attempts += 1;
+        match reconstruct_two_view(camera, &uv1, &uv2, &self.params, &mut rng) {
+            Ok(result) => Ok(InitAttempt::Accepted {
+                pairs,
+                result: Box::new(result),
+            }),
+            Err(e) => Ok(InitAttempt::Rejected(e)),
+        }
+    }
+
+    /// Forgets the reference (after a failed map creation).
+    pub fn reset(&mut self) {
+        self.reference = None;
+        self.prev_matched.clear();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::map::FrameFeatures;
+    use nalgebra::Vector6;
+    use rand::Rng;
+    use ssp_features::Keypoint;
+    use ssp_geometry::{Se3, Vec3};
+
+    const DIM: usize = 16;
+
+    fn camera() -> PinholeCamera {
+        PinholeCamera::new(500.0, 500.0, 320.0, 240.0, 640, 480).unwrap()
+    }
+
+    /// Seeded points: a slanted plane (`planar`) or a volume 4..14 m deep, each with a unique
+    /// random unit descriptor.
+    fn world(planar: bool, seed: u64) -> (Vec<Vec3>, Vec<[f32; DIM]>) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut pts = Vec::new();
+        let mut desc = Vec::new();
+        for _ in 0..600 {
+            let (x, y) = (rng.random_range(-5.0..5.0), rng.random_range(-4.0..4.0));
+            let z = if planar {
+                8.0 + 0.3 * x
+            } else {
+                rng.random_range(4.0..14.0)
+            };
+            pts.push(Vec3::new(x, y, z));
+            let mut d = [0.0_f32; DIM];
+            d.iter_mut()
+                .for_each(|v| *v = rng.random_range(-1.0f32..1.0));
+            let n = d.iter().map(|v| v * v).sum::<f32>().sqrt();
+            d.iter_mut().for_each(|v| *v /= n);
+            desc.push(d);
+        }
+        (pts, desc)
+    }
+
+    /// The frame seen from `T_c_w` (pixel noise ±0.3 px, descriptor noise ±0.02).
+    fn frame(
+        index: usize,
+        pts: &[Vec3],
+        desc: &[[f32; DIM]],
+        T_c_w: &Se3,
+        rng: &mut ChaCha8Rng,
+    ) -> Frame {
+        let cam = camera();
+        let mut kps = Vec::new();
+        let mut data = Vec::new();
+        for (w, (p, d)) in pts.iter().zip(desc).enumerate() {
+            let Some(uv) = cam.project(&T_c_w.transform_point(p)) else {
+                continue;
+            };
+            if !cam.contains(&uv, 2.0) {
+                continue;
+            }
+            kps.push(Keypoint {
+                x: (uv.x + rng.random_range(-0.3..0.3)) as f32,
+                y: (uv.y + rng.random_range(-0.3..0.3)) as f32,
+                // The world point's index, to check the matches.
+                score: w as f32,
+                octave: 0,
+                class: None,
+            });
+            data.extend(d.iter().map(|v| v + rng.random_range(-0.02f32..0.02)));
+        }
+        let n = kps.len();
+        let features = FrameFeatures {
+            keypoints: kps,
+            descriptors: Descriptors::Float { dim: DIM, data },
+            stereo: vec![None; n],
+        };
+        Frame::new(index, index as f64 * 0.1, 640, 480, features).unwrap()
+    }
+
+    /// Runs the initialiser over a reference at the origin and `T_c2_c1`; returns the result.
+    fn run(planar: bool, T_c2_c1: Se3) -> (Frame, Frame, Vec<(usize, usize)>, TwoViewResult) {
+        let (pts, desc) = world(planar, 7);
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let f1 = frame(0, &pts, &desc, &Se3::identity(), &mut rng);
+        let f2 = frame(1, &pts, &desc, &T_c2_c1, &mut rng);
+        let th = MatchThresholds::for_kind(crate::DescriptorKind::Float);
+        let mut init = Initializer::new(5);
+        assert_eq!(
+            init.step(&camera(), &f1, &th).unwrap(),
+            InitAttempt::NewReference
+        );
+        match init.step(&camera(), &f2, &th).unwrap() {
+            InitAttempt::Accepted { pairs, result } => (f1, f2, pairs, *result),
+            other => panic!("not accepted: {other:?}"),
+        }
+    }
+
+    /// Rotation angle error (rad) and translation direction angle (rad) to the truth.
+    fn errors(est: &Se3, gt: &Se3) -> (f64, f64) {
+        let dr = (est.rotation.transpose() * gt.rotation).trace();
+        let rot = ((dr - 1.0) / 2.0).clamp(-1.0, 1.0).acos();
+        let cos_t = est.translation.normalize().dot(&gt.translation.normalize());
+        (rot, cos_t.clamp(-1.0, 1.0).acos())
+    }
+
+    #[test]
+    fn general_scene_selects_the_fundamental_matrix() {
+        // 0.6 m sideways and forward with a small yaw: parallax of several degrees.
+        let gt = Se3::exp(&Vector6::new(-0.6, 0.05, -0.3, 0.01, -0.04, 0.005));
+        let (f1, f2, pairs, r) = run(false, gt);
+        assert_eq!(
+            r.model,
+            TwoViewModel::Fundamental,
+            "S_H {} S_F {}",
+            r.score_h,
+            r.score_f
+        );
+        assert!(r.score_h / (r.score_h + r.score_f) <= 0.40);
+        let (rot, dir) = errors(&r.T_c2_c1, &gt);
+        assert!(rot < 2e-3, "rotation error {rot} rad");
+        assert!(dir < 0.03, "translation direction error {dir} rad");
+        assert!(r.n_triangulated > 300, "{} points", r.n_triangulated);
+        // Every match pairs the same world point (the keypoint score holds its index).
+        let correct = pairs
+            .iter()
+            .filter(|&&(a, b)| f1.features.keypoints[a].score == f2.features.keypoints[b].score)
+            .count();
+        assert_eq!(correct, pairs.len());
+        assert!(pairs.len() > 400, "{} matches", pairs.len());
+        // Triangulated points agree with the world (frame 1) up to the scale of |t| = 1,
+        // within 5 % (0.3 px noise over a 0.67 m baseline at up to 14 m).
+        let scale = gt.translation.norm();
+        let (pts, _) = world(false, 7);
+        let mut close = 0;
+        for (&(a, _), p) in pairs.iter().zip(&r.points_c1) {
+            let Some(p) = p else { continue };
+            let q = pts[f1.features.keypoints[a].score as usize];
+            if (p * scale - q).norm() < 0.05 * q.norm() {
+                close += 1;
+            }
+        }
+        assert!(
+            close as f64 > 0.95 * r.n_triangulated as f64,
+            "{close} of {}",
+            r.n_triangulated
+        );
+    }
+
+    #[test]
+    fn planar_scene_selects_the_homography() {
+        // Sideways: the two physically valid H solutions then differ in which points they put
+        // behind a camera (as in ssp_geometry's planar test).
+        let gt = Se3::exp(&Vector6::new(-1.0, 0.05, 0.0, 0.0, -0.03, 0.0));
+        let (_, _, _, r) = run(true, gt);
+        assert_eq!(
+            r.model,
+            TwoViewModel::Homography,
+            "S_H {} S_F {}",
+            r.score_h,
+            r.score_f
+        );
+        assert!(r.score_h / (r.score_h + r.score_f) > 0.40);
+        let (rot, dir) = errors(&r.T_c2_c1, &gt);
+        assert!(rot < 2e-3, "rotation error {rot} rad");
+        assert!(dir < 0.03, "translation direction error {dir} rad");
+    }
+
+    #[test]
+    fn too_few_matches_and_no_parallax() {
+        let th = MatchThresholds::for_kind(crate::DescriptorKind::Float);
+        let (pts, desc) = world(false, 7);
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let f1 = frame(0, &pts, &desc, &Se3::identity(), &mut rng);
+        // Another world: no descriptor matches → the current frame becomes the reference.
+        let (pts2, desc2) = world(false, 8);
+        let f2 = frame(1, &pts2, &desc2, &Se3::identity(), &mut rng);
+        let mut init = Initializer::new(1);
+        init.step(&camera(), &f1, &th).unwrap();
+        assert!(matches!(
+            init.step(&camera(), &f2, &th).unwrap(),
+            InitAttempt::TooFewMatches(n) if n < MIN_INIT_MATCHES
+        ));
+        assert_eq!(init.reference.as_ref().map(|f| f.index), Some(1));
+        // Same pose again: matches but no parallax → rejected, reference kept.
+        let f3 = frame(2, &pts2, &desc2, &Se3::identity(), &mut rng);
+        assert!(matches!(
+            init.step(&camera(), &f3, &th).unwrap(),
+            InitAttempt::Rejected(_)
+        ));
+        assert_eq!(init.reference.as_ref().map(|f| f.index), Some(1));
+    }
+}

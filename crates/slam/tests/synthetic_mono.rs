@@ -1,0 +1,213 @@
+//! End-to-end monocular SLAM on a synthetic world (issue 8, "Monocular mode").
+//!
+//! Test fixture, not an extractor: a seeded set of 3-D points is projected into the left camera
+//! of the KITTI rig along a known trajectory (1 m per frame forward with a slow weave); every
+//! point carries a unique random unit descriptor (plus per-observation noise), the keypoints get
+//! ±0.3 px noise, and random clutter keypoints are added. The system gets these features
+//! through `track_mono_features`, so what is tested is the two-view initialisation, monocular
+//! tracking, keyframe insertion, epipolar-search triangulation and local BA. The trajectory has
+//! an arbitrary scale: it is compared after a Sim(3) (Umeyama) alignment, as evo's
+//! `--align --correct_scale`.
+#![allow(non_snake_case)]
+
+use nalgebra::Vector6;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use ssp_features::{Descriptors, Features, Keypoint};
+use ssp_geometry::{umeyama, Se3, Vec3};
+use ssp_slam::optim::synthetic::kitti_rig;
+use ssp_slam::{DescriptorKind, ScalePyramid, SlamConfig, SlamError, System, TrackState};
+
+const DIM: usize = 32;
+const N_POINTS: usize = 9000;
+const PIXEL_NOISE: f32 = 0.3;
+const DESCRIPTOR_NOISE: f32 = 0.03;
+const CLUTTER: usize = 60;
+
+struct World {
+    points: Vec<Vec3>,
+    descriptors: Vec<[f32; DIM]>,
+}
+
+fn unit(rng: &mut ChaCha8Rng) -> [f32; DIM] {
+    let mut d = [0.0_f32; DIM];
+    for v in d.iter_mut() {
+        *v = rng.random_range(-1.0..1.0);
+    }
+    let n = d.iter().map(|v| v * v).sum::<f32>().sqrt();
+    d.iter_mut().for_each(|v| *v /= n);
+    d
+}
+
+fn world(seed: u64) -> World {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let points = (0..N_POINTS)
+        .map(|_| {
+            Vec3::new(
+                rng.random_range(-30.0..30.0),
+                rng.random_range(-5.0..2.0),
+                rng.random_range(-5.0..170.0),
+            )
+        })
+        .collect();
+    let descriptors = (0..N_POINTS).map(|_| unit(&mut rng)).collect();
+    World {
+        points,
+        descriptors,
+    }
+}
+
+/// Ground-truth camera → world pose at frame `t`: 1 m per frame forward with a slow weave.
+fn gt_pose(t: usize) -> Se3 {
+    let t = t as f64;
+    let yaw = 0.15 * (t / 15.0).sin();
+    let r = Se3::exp(&Vector6::new(0.0, 0.0, 0.0, 0.0, yaw, 0.0));
+    Se3::new(r.rotation, Vec3::new(4.0 * (t / 15.0).cos() - 4.0, 0.0, t))
+}
+
+/// Left-image features of frame `t`.
+fn render(world: &World, t: usize, rng: &mut ChaCha8Rng) -> Features {
+    let cam = kitti_rig().left;
+    let T_c_w = gt_pose(t).inverse();
+    let (w, h) = (cam.width as usize, cam.height as usize);
+    let mut kps = Vec::new();
+    let mut data = Vec::new();
+    let mut push = |x: f32, y: f32, d: &[f32]| {
+        kps.push(Keypoint {
+            x,
+            y,
+            score: 1.0,
+            octave: 0,
+            class: None,
+        });
+        data.extend_from_slice(d);
+    };
+    for (p, d) in world.points.iter().zip(&world.descriptors) {
+        let p_c = T_c_w.transform_point(p);
+        if !(1.0..80.0).contains(&p_c.z) {
+            continue;
+        }
+        let Some(uv) = cam.project(&p_c) else {
+            continue;
+        };
+        if !cam.contains(&uv, 2.0) {
+            continue;
+        }
+        let mut n = *d;
+        n.iter_mut()
+            .for_each(|v| *v += rng.random_range(-DESCRIPTOR_NOISE..DESCRIPTOR_NOISE));
+        let (nx, ny) = (
+            rng.random_range(-PIXEL_NOISE..PIXEL_NOISE),
+            rng.random_range(-PIXEL_NOISE..PIXEL_NOISE),
+        );
+        push(uv.x as f32 + nx, uv.y as f32 + ny, &n);
+    }
+    for _ in 0..CLUTTER {
+        let d = unit(rng);
+        push(
+            rng.random_range(0.0..w as f32),
+            rng.random_range(0.0..h as f32),
+            &d,
+        );
+    }
+    Features {
+        width: w,
+        height: h,
+        keypoints: kps,
+        descriptors: Descriptors::Float { dim: DIM, data },
+        labels: None,
+    }
+}
+
+fn config() -> SlamConfig {
+    let mut c = SlamConfig::new(kitti_rig(), ScalePyramid::new(1.0, 1).unwrap());
+    c.deterministic = true;
+    c.monocular = true;
+    c
+}
+
+/// Sim(3)-aligned translation RMSE of `est` against `gt` and the path length of `gt`.
+fn sim3_rmse(est: &[Se3], gt: &[Se3]) -> (f64, f64) {
+    let x: Vec<Vec3> = est.iter().map(|p| p.translation).collect();
+    let y: Vec<Vec3> = gt.iter().map(|p| p.translation).collect();
+    let s = umeyama(&x, &y, true).unwrap();
+    let sse: f64 = x
+        .iter()
+        .zip(&y)
+        .map(|(a, b)| (s.transform_point(a) - b).norm_squared())
+        .sum();
+    let path: f64 = y.windows(2).map(|w| (w[1] - w[0]).norm()).sum();
+    ((sse / x.len() as f64).sqrt(), path)
+}
+
+#[test]
+fn monocular_slam_initialises_early_and_tracks_within_two_percent() {
+    let n = 40;
+    let w = world(3);
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let mut sys = System::without_extractor(config(), DescriptorKind::Float).unwrap();
+    let mut states = Vec::new();
+    for t in 0..n {
+        let r = sys
+            .track_mono_features(render(&w, t, &mut rng), t as f64 * 0.1)
+            .unwrap();
+        states.push(r.state);
+    }
+    sys.shutdown().unwrap();
+    let first = states
+        .iter()
+        .position(|&s| s == TrackState::Ok)
+        .expect("never initialised");
+    assert!(first < 30, "initialised at frame {first}");
+    assert!(
+        states[first..].iter().all(|&s| s == TrackState::Ok),
+        "{states:?}"
+    );
+    let traj = sys.trajectory().unwrap();
+    assert_eq!(traj.len(), n);
+    // The tracked frames (from the initialisation on; the reference frame is keyframe 0).
+    let tracked: Vec<usize> = (0..n)
+        .filter(|&i| traj[i].state == TrackState::Ok)
+        .collect();
+    assert!(tracked.len() >= n - first, "{} tracked", tracked.len());
+    let T_w_c0 = gt_pose(0);
+    let est: Vec<Se3> = tracked.iter().map(|&i| traj[i].T_w_c).collect();
+    let gt: Vec<Se3> = tracked
+        .iter()
+        .map(|&i| T_w_c0.inverse().compose(&gt_pose(i)))
+        .collect();
+    let (rmse, path) = sim3_rmse(&est, &gt);
+    let n_kf = sys.with_map(|m| m.num_keyframes());
+    let n_mp = sys.with_map(|m| m.num_map_points());
+    println!(
+        "synthetic mono: initialised at frame {first}, {} tracked, {n_kf} keyframes, {n_mp} \
+         points, path {path:.1} m, Sim3 ATE {rmse:.4} m ({:.3} %)",
+        tracked.len(),
+        100.0 * rmse / path
+    );
+    assert!(rmse < 0.02 * path, "Sim3 ATE {rmse} m over a {path} m path");
+    // Epipolar-search triangulation keeps the map growing past the initial two keyframes.
+    assert!(n_kf >= 4, "{n_kf} keyframes");
+}
+
+#[test]
+fn monocular_calls_need_the_monocular_config() {
+    let mut c = config();
+    c.monocular = false;
+    let mut sys = System::without_extractor(c, DescriptorKind::Float).unwrap();
+    let w = world(3);
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let e = sys
+        .track_mono_features(render(&w, 0, &mut rng), 0.0)
+        .unwrap_err();
+    assert!(
+        matches!(
+            e,
+            SlamError::Config {
+                field: "monocular",
+                ..
+            }
+        ),
+        "{e}"
+    );
+}

@@ -142,7 +142,7 @@ fn search_pairs(
     thresholds: &MatchThresholds,
 ) -> Vec<(usize, usize)> {
     let T_w_c1 = k1.T_w_c();
-    let mut best_for_2: Vec<Option<(f32, usize)>> = vec![None; k2.features.len()];
+    let mut claims = Claims::new(k2.features.len());
     for i in 0..k1.features.len() {
         if k1.map_points()[i].is_some() {
             continue;
@@ -160,37 +160,72 @@ fn search_pairs(
         let Some(d1) = k1.features.descriptors.row(i) else {
             continue;
         };
-        let (mut best, mut second) = ((usize::MAX, f32::INFINITY), f32::INFINITY);
-        for (j, k) in k2.features.keypoints.iter().enumerate() {
-            if k2.map_points()[j].is_some()
-                || (f64::from(k.x) - uv2.x).abs() > radius
-                || (f64::from(k.y) - uv2.y).abs() > radius
-            {
-                continue;
-            }
-            let Some(d2) = k2.features.descriptors.row(j) else {
-                continue;
-            };
-            let d = d1.distance(&d2).unwrap_or(f32::INFINITY);
-            if d < best.1 {
-                second = best.1;
-                best = (j, d);
-            } else if d < second {
-                second = d;
-            }
-        }
-        if best.0 == usize::MAX || best.1 > thresholds.low || best.1 > RATIO * second {
-            continue;
-        }
-        if best_for_2[best.0].is_none_or(|b| best.1 < b.0) {
-            best_for_2[best.0] = Some((best.1, i));
+        let candidates = k2
+            .features
+            .keypoints
+            .iter()
+            .enumerate()
+            .filter_map(|(j, k)| {
+                (k2.map_points()[j].is_none()
+                    && (f64::from(k.x) - uv2.x).abs() <= radius
+                    && (f64::from(k.y) - uv2.y).abs() <= radius)
+                    .then_some(j)
+            });
+        if let Some(m) = ratio_nearest(&d1, k2, candidates, thresholds) {
+            claims.offer(i, m);
         }
     }
-    best_for_2
-        .iter()
-        .enumerate()
-        .filter_map(|(j, b)| b.map(|(_, i)| (i, j)))
-        .collect()
+    claims.pairs()
+}
+
+/// The keypoint of `k2` among `candidates` whose descriptor is nearest to `d1`, if it passes
+/// `low` and the Lowe ratio [`RATIO`] against the second nearest (ORB-SLAM2
+/// `SearchForTriangulation`).
+fn ratio_nearest(
+    d1: &ssp_features::DescriptorRef<'_>,
+    k2: &KeyFrame,
+    candidates: impl Iterator<Item = usize>,
+    thresholds: &MatchThresholds,
+) -> Option<(usize, f32)> {
+    let (mut best, mut second) = ((usize::MAX, f32::INFINITY), f32::INFINITY);
+    for j in candidates {
+        let Some(d2) = k2.features.descriptors.row(j) else {
+            continue;
+        };
+        let d = d1.distance(&d2).unwrap_or(f32::INFINITY);
+        if d < best.1 {
+            second = best.1;
+            best = (j, d);
+        } else if d < second {
+            second = d;
+        }
+    }
+    (best.0 != usize::MAX && best.1 <= thresholds.low && best.1 <= RATIO * second).then_some(best)
+}
+
+/// Per keypoint of keyframe 2, the closest keypoint of keyframe 1 that claimed it.
+struct Claims(Vec<Option<(f32, usize)>>);
+
+impl Claims {
+    fn new(n2: usize) -> Self {
+        Self(vec![None; n2])
+    }
+
+    /// Keypoint `i` of keyframe 1 claims `j` of keyframe 2 at distance `d`.
+    fn offer(&mut self, i: usize, (j, d): (usize, f32)) {
+        if self.0[j].is_none_or(|b| d < b.0) {
+            self.0[j] = Some((d, i));
+        }
+    }
+
+    /// The kept pairs `(i1, i2)` in keyframe-2 order.
+    fn pairs(self) -> Vec<(usize, usize)> {
+        self.0
+            .iter()
+            .enumerate()
+            .filter_map(|(j, b)| b.map(|(_, i)| (i, j)))
+            .collect()
+    }
 }
 
 /// Median depth (camera z) of the map points a keyframe observes (ORB-SLAM2
@@ -241,7 +276,7 @@ fn search_epipolar(
     let free2: Vec<usize> = (0..k2.features.len())
         .filter(|&j| k2.map_points()[j].is_none())
         .collect();
-    let mut best_for_2: Vec<Option<(f32, usize)>> = vec![None; k2.features.len()];
+    let mut claims = Claims::new(k2.features.len());
     for i in 0..k1.features.len() {
         if k1.map_points()[i].is_some() || k1.features.stereo[i].is_some() {
             continue;
@@ -255,49 +290,32 @@ fn search_epipolar(
         if !(den > 0.0 && den.is_finite()) {
             continue;
         }
-        let (mut best, mut second) = ((usize::MAX, f32::INFINITY), f32::INFINITY);
-        for &j in &free2 {
+        let candidates = free2.iter().copied().filter(|&j| {
             let kp2 = &k2.features.keypoints[j];
             if (i32::from(kp2.octave) - i32::from(kp1.octave)).abs() > 1 {
-                continue;
+                return false;
             }
             let (u2, v2) = (f64::from(kp2.x), f64::from(kp2.y));
             let level2 = u32::from(kp2.octave);
             let num = l.x * u2 + l.y * v2 + l.z;
             if num * num / den >= CHI2_EPIPOLAR * map.pyramid.scale(level2).powi(2) {
-                continue;
+                return false;
             }
             if k2.features.stereo[j].is_none() {
                 if let Some(e) = epipole {
                     let (ex, ey) = (e.x - u2, e.y - v2);
                     if ex * ex + ey * ey < EPIPOLE_RADIUS2 * map.pyramid.scale(level2) {
-                        continue;
+                        return false;
                     }
                 }
             }
-            let Some(d2) = k2.features.descriptors.row(j) else {
-                continue;
-            };
-            let d = d1.distance(&d2).unwrap_or(f32::INFINITY);
-            if d < best.1 {
-                second = best.1;
-                best = (j, d);
-            } else if d < second {
-                second = d;
-            }
-        }
-        if best.0 == usize::MAX || best.1 > thresholds.low || best.1 > RATIO * second {
-            continue;
-        }
-        if best_for_2[best.0].is_none_or(|b| best.1 < b.0) {
-            best_for_2[best.0] = Some((best.1, i));
+            true
+        });
+        if let Some(m) = ratio_nearest(&d1, k2, candidates, thresholds) {
+            claims.offer(i, m);
         }
     }
-    best_for_2
-        .iter()
-        .enumerate()
-        .filter_map(|(j, b)| b.map(|(_, i)| (i, j)))
-        .collect()
+    claims.pairs()
 }
 
 /// Linear triangulation of normalised image points `x1`, `x2` seen from `T_c1_w`, `T_c2_w`.

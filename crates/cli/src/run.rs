@@ -581,6 +581,9 @@ struct RunStats {
     /// Per loop: inliers, matches, how far the current keyframe moved and the essential-graph
     /// optimisation (vertices, edges by kind, cost before/after, iterations).
     loop_details: Vec<LoopDetail>,
+    /// Background global BAs after the loops (threaded mode; the deterministic mode runs them
+    /// inside the correction): snapshot size, iterations, cost, aborted, what the merge changed.
+    global_ba: Vec<ssp_slam::loop_closing::GlobalBaReport>,
 }
 
 /// One closed loop in `stats.json`.
@@ -891,8 +894,8 @@ pub fn run(args: RunArgs, quiet: bool) -> Result<()> {
     if let Some(p) = &vocab_path {
         let kind = system.extractor().descriptor_kind();
         let vocab = ssp_slam::bow::Vocabulary::load_for(p, kind, descriptor_dim(kind), None)?;
-        // Monocular maps need Sim(3) loop closing, which does not exist yet.
-        let loop_closing = !args.no_loop_closing && !mono;
+        // Monocular maps close loops in Sim(3) (`SlamConfig::monocular` → `fix_scale` off).
+        let loop_closing = !args.no_loop_closing;
         system.enable_back_end(std::sync::Arc::new(vocab), loop_closing, args.seed)?;
     } else if !quiet && !args.json {
         eprintln!(
@@ -1098,7 +1101,7 @@ pub fn run(args: RunArgs, quiet: bool) -> Result<()> {
         map_saved: args.save_map.clone(),
         map_loaded: args.load_map.clone(),
         localization_only: system.is_localization_only(),
-        loop_closing: vocab_path.is_some() && !args.no_loop_closing && !mono,
+        loop_closing: vocab_path.is_some() && !args.no_loop_closing,
         vocabulary: vocab_path,
         loops: system.back_end().map_or_else(Vec::new, |b| {
             b.closer
@@ -1138,6 +1141,9 @@ pub fn run(args: RunArgs, quiet: bool) -> Result<()> {
                 })
                 .collect()
         }),
+        global_ba: system
+            .back_end()
+            .map_or_else(Vec::new, |b| b.global_ba_reports().to_vec()),
     };
     let text = serde_json::to_string_pretty(&stats)?;
     write_atomic(&args.out.join("stats.json"), &(text.clone() + "\n"))?;

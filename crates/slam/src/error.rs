@@ -44,6 +44,10 @@ pub enum SlamError {
     /// The local mapping thread failed, panicked or stopped (threaded mode).
     #[error("local mapping: {0}")]
     LocalMapping(String),
+    /// The loop-closing thread (or its background global BA) failed, panicked or stopped
+    /// (threaded mode).
+    #[error("loop closing: {0}")]
+    LoopClosing(String),
     /// A configuration value is out of its valid range.
     #[error("configuration: {field} = {value}: {reason}")]
     Config {

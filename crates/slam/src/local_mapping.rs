@@ -29,6 +29,10 @@
 //! keyframe decision and raises an abort flag that stops the running bundle adjustment before
 //! its next linearisation when it inserts a keyframe anyway. In the inline mode the same code
 //! runs with an uncontended lock, in a fixed order, so a run is bitwise reproducible.
+//! The thread holds a gate ([`Shared::stop_local_mapping`]) while it processes a keyframe: the
+//! loop-closing thread takes it to keep local mapping stopped between two keyframes during a
+//! loop correction or a global-BA merge (ORB-SLAM2 `RequestStop` / `isStopped`), and each
+//! finished keyframe is handed to that thread ([`Shared::loop_inbox`]).
 //!
 //! A failure of the mapping thread ends it; the tracker returns its error on the next call
 //! ([`crate::SlamError::LocalMapping`]); a panic inside it poisons the lock, which the tracker
@@ -36,9 +40,9 @@
 
 use crate::map::{KeyFrameId, Map, MapPointId};
 use crate::matcher::MatchThresholds;
-use crate::optim::{bundle_adjust_abortable, BaObservation, BaOptions, BaProblem, Measurement};
+use crate::optim::{bundle_adjust_abortable, BaObservation, BaOptions, BaProblem};
 use crate::{Result, SlamError};
-use ssp_geometry::{Se3, StereoRig, Vec2, Vec3};
+use ssp_geometry::{Se3, StereoRig};
 use std::collections::{BTreeMap, BTreeSet};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::mpsc::{Receiver, Sender};
@@ -141,6 +145,10 @@ pub struct MappingFlags {
     pub abort_ba: AtomicBool,
     /// Keyframes sent and not yet taken up by the mapper (ORB-SLAM2 `KeyframesInQueue`).
     pub queued: AtomicUsize,
+    /// Map corrections made by the loop-closing thread so far (loop corrections and global-BA
+    /// merges; ORB-SLAM2's `mnBigChangeIdx`): the tracker re-reads its last frame's pose from
+    /// its reference keyframe when this changes.
+    pub corrections: AtomicUsize,
 }
 
 impl Default for MappingFlags {
@@ -149,6 +157,7 @@ impl Default for MappingFlags {
             accept_keyframes: AtomicBool::new(true),
             abort_ba: AtomicBool::new(false),
             queued: AtomicUsize::new(0),
+            corrections: AtomicUsize::new(0),
         }
     }
 }
@@ -160,6 +169,13 @@ pub struct Shared {
     pub state: Mutex<MapState>,
     /// Coordination flags.
     pub flags: MappingFlags,
+    /// Held by the mapping thread while it processes a keyframe; whoever else holds it keeps
+    /// local mapping stopped between two keyframes (ORB-SLAM2 `RequestStop` / `isStopped`, see
+    /// [`Shared::stop_local_mapping`]).
+    mapping_gate: Mutex<()>,
+    /// Where the mapping thread hands each finished keyframe: the loop-closing thread's inbox
+    /// ([`crate::loop_closing::LoopClosingThread`]), when there is one.
+    pub loop_inbox: Mutex<Option<Sender<crate::loop_closing::LoopMessage>>>,
 }
 
 impl Shared {
@@ -168,6 +184,32 @@ impl Shared {
         Self {
             state: Mutex::new(MapState::new(map)),
             flags: MappingFlags::default(),
+            mapping_gate: Mutex::new(()),
+            loop_inbox: Mutex::new(None),
+        }
+    }
+
+    /// Stops local mapping (ORB-SLAM2 `RequestStop` + wait for `isStopped`): raises the abort
+    /// flag of a running local BA and waits until the keyframe being processed is finished;
+    /// the mapping thread takes no other keyframe while the guard lives. Lock order: this
+    /// gate before the map lock. Without a mapping thread it returns at once.
+    pub fn stop_local_mapping(&self) -> MutexGuard<'_, ()> {
+        self.flags.abort_ba.store(true, Ordering::SeqCst);
+        // The gate guards no data: a poisoned gate is still a valid gate.
+        self.mapping_gate
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
+    /// Hands a finished keyframe to the loop-closing thread, if one is attached.
+    fn hand_to_loop_closing(&self, kf: KeyFrameId) {
+        let inbox = self
+            .loop_inbox
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        if let Some(tx) = inbox.as_ref() {
+            // A stopped loop closer reports its own error to the tracker.
+            let _ = tx.send(crate::loop_closing::LoopMessage::KeyFrame(kf));
         }
     }
 
@@ -289,7 +331,16 @@ pub fn run_mapper(
         shared.flags.accept_keyframes.store(false, Ordering::SeqCst);
         // `queued` counts the keyframes still waiting, not the one being processed.
         shared.flags.queued.fetch_sub(1, Ordering::SeqCst);
-        let timing = process_keyframe(&shared, &params, new)?;
+        let timing = {
+            // Not stopped by the loop closer while this keyframe is processed.
+            let _running = shared
+                .mapping_gate
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner);
+            process_keyframe(&shared, &params, new)?
+        };
+        // ORB-SLAM2: local mapping inserts each processed keyframe into the loop closer's queue.
+        shared.hand_to_loop_closing(new.kf);
         // The tracker may be gone at shutdown; a lost timing is harmless.
         let _ = timings.send((new.frame, timing));
         if shared.flags.queued.load(Ordering::SeqCst) == 0 {
@@ -454,18 +505,14 @@ impl LocalBaJob {
                 let Some(&pi) = pose_index.get(&k) else {
                     continue;
                 };
-                let kfr = map.keyframe(k)?;
-                let kp = &kfr.features.keypoints[i];
-                let uv = Vec2::new(f64::from(kp.x), f64::from(kp.y));
-                let measurement = match kfr.features.stereo[i] {
-                    Some(s) => Measurement::Stereo(Vec3::new(uv.x, uv.y, s.u_right)),
-                    None => Measurement::Mono(uv),
+                let Some((measurement, level)) = map.keyframe(k)?.ba_measurement(i) else {
+                    continue;
                 };
                 problem.observations.push(BaObservation::new(
                     pi,
                     j,
                     measurement,
-                    map.pyramid.inv_sigma2(u32::from(kp.octave)),
+                    map.pyramid.inv_sigma2(level),
                 ));
                 obs_keys.push((k, *m));
             }

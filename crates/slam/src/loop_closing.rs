@@ -35,10 +35,40 @@
 //! border; finally a global bundle adjustment (all keyframes and points, the first keyframe
 //! fixed, 10 robust LM iterations).
 //!
-//! **Partial**: the global BA runs inline right after the pose graph (ORB-SLAM2 runs it in a
-//! background thread and merges it through the spanning tree); loop closing itself runs inline
-//! after local mapping, in the deterministic order, in both modes of [`crate::System`]. Sim(3)
-//! (monocular) loops are implemented here but not yet measured end to end.
+//! **Threads** ([`LoopClosingThread`], the default mode of [`crate::System`], after ORB-SLAM2's
+//! `LoopClosing::Run`): loop closing runs in its own thread, fed by the local mapping thread
+//! with each keyframe it has finished ([`crate::local_mapping::Shared::loop_inbox`]). Detection
+//! and verification run under the map lock (tracking and local mapping wait between their own
+//! steps: our map has a single lock, where ORB-SLAM2 lets tracking run). A verified loop first
+//! aborts and joins a running global BA (ORB-SLAM2 `mbStopGBA`), then stops local mapping
+//! between two keyframes (`RequestStop` / `isStopped`:
+//! [`crate::local_mapping::Shared::stop_local_mapping`], which also aborts its running local
+//! BA), and is corrected under the map lock (tracking waits, then re-reads its last frame's pose
+//! from its reference keyframe, ORB-SLAM2 `UpdateLastFrame`). The **global BA** then runs on a
+//! snapshot of every keyframe and point ([`GlobalBaJob`]) in a thread of its own, without any
+//! lock, and is merged with local mapping stopped ([`merge_global_ba`]: snapshot keyframes take
+//! their optimised pose, keyframes created meanwhile are corrected through the spanning tree,
+//! `T_c_w,corr = T_c_w · T_w_p · T_p_w,corr`; snapshot points take their optimised position,
+//! other points move with their reference keyframe). Its result is reported in
+//! [`BackEnd::global_ba_reports`]. [`crate::System::shutdown`] drains the queue, waits for the
+//! running global BA and its merge, and joins the threads; errors and panics of either thread
+//! become [`SlamError::LoopClosing`] on the tracker's next call. In the deterministic mode
+//! ([`crate::SlamConfig::deterministic`]) everything runs inline after local mapping, global BA
+//! included, in the same order as before the thread existed (bit-identical trajectories).
+//!
+//! **Sim(3)** (monocular maps, `fix_scale = false`, which [`crate::System::enable_back_end`]
+//! sets for [`crate::SlamConfig::monocular`]): Horn's closed form with scale inside RANSAC, the
+//! neighbourhood corrected by the similarity (poses `T = [R | t/s]` of `S_iw,corr`, points
+//! `p ← S_iw,corr⁻¹ S_iw p`), a Sim(3) essential graph, then the global BA on monocular
+//! observations. On the synthetic monocular ring with 0.5 % scale drift per keyframe
+//! (`tests/loop_sim3.rs`) the loop's scale jump is estimated within 1.7 % and the second lap's
+//! local scale goes from 0.72 to 0.97.
+//!
+//! **Partial**: the Sim(3) transform has no reprojection refinement (ORB-SLAM2's
+//! `OptimizeSim3`; the SE(3) path has `refine_loop_pose`), so its scale is Horn's; the
+//! monocular loop is not yet measured end to end on a rendered sequence; keyframes still
+//! queued for local mapping during a correction are not corrected (as in ORB-SLAM2), and a
+//! keyframe not yet in the spanning tree when a global BA merges keeps its pose.
 //! On the rendered 600-frame `loop` sequence (ORB, docs/RESULTS.md) the essential graph
 //! converges (cost 365 → 0.04 in 13 iterations) and the SE(3)-aligned ATE falls to 0.86 m.
 
@@ -47,22 +77,27 @@ use crate::bow::{search_by_bow, BowDatabase, BowVector, FeatureVector};
 use crate::bow::{QueryOptions, Vocabulary};
 use crate::descriptor::Descriptors;
 use crate::frame::Grid;
+use crate::local_mapping::{orthonormal, Shared};
 use crate::map::{KeyFrameId, Map, MapPointId};
 use crate::matcher::{nearest_candidate, project_in_frustum, MatchThresholds};
 use crate::optim::pose_graph::{
     optimize_essential_graph, se3_of, sim3_of, EssentialGraphInput, EssentialGraphReport,
 };
 use crate::optim::{
-    bundle_adjust, optimize_pose, BaObservation, BaOptions, BaProblem, Measurement,
-    PoseObservation, PoseOptOptions,
+    bundle_adjust_abortable, optimize_pose, BaObservation, BaOptions, BaProblem, BaReport,
+    Measurement, PoseObservation, PoseOptOptions,
 };
 use crate::{Result, SlamError};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use ssp_geometry::horn::{sim3_ransac, Sim3Problem, Sim3RansacParams};
 use ssp_geometry::{Se3, Sim3, StereoRig, Vec2, Vec3};
-use std::collections::{BTreeMap, BTreeSet};
-use std::sync::Arc;
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{self, Receiver, Sender};
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::thread::JoinHandle;
+use std::time::Instant;
 
 /// Depth of the direct index from the root (ORB-SLAM2: 4 levels up from the leaves of its
 /// L = 6 tree, i.e. depth 2).
@@ -308,6 +343,20 @@ impl LoopClosing {
         rig: &StereoRig,
         kf: KeyFrameId,
     ) -> Result<Option<LoopEvent>> {
+        let Some(found) = self.detect_and_verify(map, rig, kf)? else {
+            return Ok(None);
+        };
+        self.close(map, rig, kf, found, true).map(Some)
+    }
+
+    /// Detection and geometric verification of a new keyframe (which then joins the
+    /// database); reads the map only.
+    fn detect_and_verify(
+        &mut self,
+        map: &Map,
+        rig: &StereoRig,
+        kf: KeyFrameId,
+    ) -> Result<Option<LoopMatch>> {
         if map.keyframe(kf).is_err() {
             return Ok(None); // culled by local mapping
         }
@@ -321,12 +370,27 @@ impl LoopClosing {
         if candidates.is_empty() {
             return Ok(None);
         }
-        let Some(found) = self.verify(map, rig, kf, &candidates)? else {
-            return Ok(None);
-        };
-        let event = self.correct(map, rig, kf, found)?;
+        self.verify(map, rig, kf, &candidates)
+    }
+
+    /// Corrects a verified loop and records it; `inline_gba`: run the global BA at once (the
+    /// deterministic order) instead of leaving it to the caller's background thread.
+    fn close(
+        &mut self,
+        map: &mut Map,
+        rig: &StereoRig,
+        kf: KeyFrameId,
+        found: LoopMatch,
+        inline_gba: bool,
+    ) -> Result<LoopEvent> {
+        let event = self.correct(map, rig, kf, found, inline_gba)?;
         self.events.push(event.clone());
-        Ok(Some(event))
+        Ok(event)
+    }
+
+    /// Global BA iterations after a loop (0: none).
+    pub fn global_ba_iterations(&self) -> usize {
+        self.options.global_ba_iterations
     }
 
     /// `DetectLoop`: consistent candidates.
@@ -650,6 +714,7 @@ impl LoopClosing {
         rig: &StereoRig,
         kf: KeyFrameId,
         found: LoopMatch,
+        inline_gba: bool,
     ) -> Result<LoopEvent> {
         map.update_connections(kf)?;
         let key = map.keyframe(kf)?;
@@ -769,7 +834,7 @@ impl LoopClosing {
         self.loop_edges.push((kf, found.loop_kf));
         input.loop_edges = self.loop_edges.clone();
         let essential = optimize_essential_graph(map, &input)?;
-        if self.options.global_ba_iterations > 0 {
+        if inline_gba && self.options.global_ba_iterations > 0 {
             global_bundle_adjustment(map, rig, self.options.global_ba_iterations)?;
         }
         self.last_loop_kf = kf.0;
@@ -914,80 +979,225 @@ fn refine_loop_pose(
 const MIN_REFINED_INLIERS: usize = 20;
 
 /// Global bundle adjustment: every live keyframe and map point, the first keyframe fixed,
-/// `iterations` robust LM iterations (ORB-SLAM2 `GlobalBundleAdjustemnt`: 10).
+/// `iterations` robust LM iterations (ORB-SLAM2 `GlobalBundleAdjustemnt`: 10), written back
+/// at once (the deterministic order).
 pub fn global_bundle_adjustment(map: &mut Map, rig: &StereoRig, iterations: usize) -> Result<()> {
-    let kf_ids: Vec<KeyFrameId> = map.keyframes().map(|k| k.id).collect();
-    if kf_ids.len() < 2 {
+    let Some(mut job) = GlobalBaJob::prepare(map, rig)? else {
         return Ok(());
-    }
-    let index: BTreeMap<KeyFrameId, usize> =
-        kf_ids.iter().enumerate().map(|(i, &k)| (k, i)).collect();
-    let mut problem = BaProblem {
-        rig: *rig,
-        poses: Vec::with_capacity(kf_ids.len()),
-        pose_fixed: (0..kf_ids.len()).map(|i| i == 0).collect(),
-        points: Vec::new(),
-        observations: Vec::new(),
     };
-    for &k in &kf_ids {
-        problem.poses.push(map.keyframe(k)?.T_c_w);
+    job.solve(iterations, &AtomicBool::new(false))?;
+    for (i, &k) in job.kf_ids.iter().enumerate() {
+        map.keyframe_mut(k)?.T_c_w = job.pose(i, k)?;
     }
-    let mut point_ids = Vec::new();
-    for mp in map.map_points() {
-        let j = problem.points.len();
-        let mut n = 0;
-        for (&k, &i) in mp.observations() {
-            let Some(&pi) = index.get(&k) else { continue };
-            let kf = map.keyframe(k)?;
-            let Some(kp) = kf.features.keypoints.get(i) else {
+    for (j, &m) in job.point_ids.iter().enumerate() {
+        map.map_point_mut(m)?.p_w = job.problem.points[j];
+        map.update_normal_and_depth(m)?;
+    }
+    Ok(())
+}
+
+/// A global bundle adjustment copied out of the map (ORB-SLAM2 `RunGlobalBundleAdjustment`'s
+/// snapshot): every live keyframe (the first one fixed) and every observed map point.
+#[derive(Debug, Clone)]
+pub struct GlobalBaJob {
+    kf_ids: Vec<KeyFrameId>,
+    point_ids: Vec<MapPointId>,
+    problem: BaProblem,
+}
+
+impl GlobalBaJob {
+    /// The snapshot of `map`; `None` with fewer than 2 keyframes or no observation.
+    pub fn prepare(map: &Map, rig: &StereoRig) -> Result<Option<Self>> {
+        let kf_ids: Vec<KeyFrameId> = map.keyframes().map(|k| k.id).collect();
+        if kf_ids.len() < 2 {
+            return Ok(None);
+        }
+        let index: BTreeMap<KeyFrameId, usize> =
+            kf_ids.iter().enumerate().map(|(i, &k)| (k, i)).collect();
+        let mut problem = BaProblem {
+            rig: *rig,
+            poses: Vec::with_capacity(kf_ids.len()),
+            pose_fixed: (0..kf_ids.len()).map(|i| i == 0).collect(),
+            points: Vec::new(),
+            observations: Vec::new(),
+        };
+        for &k in &kf_ids {
+            problem.poses.push(map.keyframe(k)?.T_c_w);
+        }
+        let mut point_ids = Vec::new();
+        for mp in map.map_points() {
+            let j = problem.points.len();
+            let mut n = 0;
+            for (&k, &i) in mp.observations() {
+                let Some(&pi) = index.get(&k) else { continue };
+                let Some((measurement, level)) = map.keyframe(k)?.ba_measurement(i) else {
+                    continue;
+                };
+                problem.observations.push(BaObservation::new(
+                    pi,
+                    j,
+                    measurement,
+                    map.pyramid.inv_sigma2(level),
+                ));
+                n += 1;
+            }
+            if n == 0 {
                 continue;
-            };
-            let uv = Vec2::new(f64::from(kp.x), f64::from(kp.y));
-            let measurement = match kf.features.stereo.get(i).copied().flatten() {
-                Some(s) => Measurement::Stereo(Vec3::new(uv.x, uv.y, s.u_right)),
-                None => Measurement::Mono(uv),
-            };
-            problem.observations.push(BaObservation::new(
-                pi,
-                j,
-                measurement,
-                map.pyramid.inv_sigma2(u32::from(kp.octave)),
-            ));
-            n += 1;
+            }
+            problem.points.push(mp.p_w);
+            point_ids.push(mp.id);
         }
-        if n == 0 {
-            continue;
+        if problem.observations.is_empty() {
+            return Ok(None);
         }
-        problem.points.push(mp.p_w);
-        point_ids.push(mp.id);
+        Ok(Some(Self {
+            kf_ids,
+            point_ids,
+            problem,
+        }))
     }
-    if problem.observations.is_empty() {
-        return Ok(());
+
+    /// Keyframes and points of the snapshot.
+    pub fn size(&self) -> (usize, usize) {
+        (self.kf_ids.len(), self.point_ids.len())
     }
-    bundle_adjust(
-        &mut problem,
-        &BaOptions {
-            max_iterations: iterations,
-            ..BaOptions::default()
-        },
-    )?;
-    for (i, &k) in kf_ids.iter().enumerate() {
-        let T: Se3 = problem.poses[i];
+
+    /// Optimises the snapshot (`iterations` robust LM iterations), stopping before the next
+    /// linearisation once `abort` is raised (ORB-SLAM2 `mbStopGBA`).
+    pub fn solve(&mut self, iterations: usize, abort: &AtomicBool) -> Result<BaReport> {
+        bundle_adjust_abortable(
+            &mut self.problem,
+            &BaOptions {
+                max_iterations: iterations,
+                ..BaOptions::default()
+            },
+            abort,
+        )
+    }
+
+    /// The optimised pose `i` (keyframe `k`), re-orthonormalised; a non-finite one is an error.
+    fn pose(&self, i: usize, k: KeyFrameId) -> Result<Se3> {
+        let T: Se3 = self.problem.poses[i];
         if !T.translation.iter().all(|v| v.is_finite()) {
             return Err(SlamError::InvalidProblem(format!(
                 "global BA: keyframe {k:?} pose is not finite"
             )));
         }
-        map.keyframe_mut(k)?.T_c_w = Se3::new(
+        Ok(Se3::new(
             ssp_geometry::so3::orthonormalize(&T.rotation),
             T.translation,
-        );
+        ))
     }
-    for (j, &m) in point_ids.iter().enumerate() {
-        map.map_point_mut(m)?.p_w = problem.points[j];
+
+    /// The optimised poses and points, to merge with [`merge_global_ba`].
+    pub fn result(&self) -> Result<GlobalBaResult> {
+        let mut out = GlobalBaResult::default();
+        for (i, &k) in self.kf_ids.iter().enumerate() {
+            out.T_c_w.insert(k, self.pose(i, k)?);
+        }
+        for (j, &m) in self.point_ids.iter().enumerate() {
+            out.p_w.insert(m, self.problem.points[j]);
+        }
+        Ok(out)
+    }
+}
+
+/// Optimised poses and points of a background global BA.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct GlobalBaResult {
+    /// World → camera pose of each keyframe of the snapshot.
+    pub T_c_w: BTreeMap<KeyFrameId, Se3>,
+    /// Position of each map point of the snapshot.
+    pub p_w: BTreeMap<MapPointId, Vec3>,
+}
+
+/// What [`merge_global_ba`] changed.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct GlobalBaMerge {
+    /// Live keyframes that took their optimised pose.
+    pub optimised_keyframes: usize,
+    /// Keyframes created during the BA, corrected through the spanning tree.
+    pub propagated_keyframes: usize,
+    /// Live points that took their optimised position.
+    pub optimised_points: usize,
+    /// Points created during the BA, moved with their reference keyframe.
+    pub moved_points: usize,
+}
+
+/// Merges a background global BA into a map that kept changing meanwhile (ORB-SLAM2
+/// `RunGlobalBundleAdjustment`, after the optimisation), from the roots of the spanning tree
+/// down: a keyframe of the snapshot takes its optimised pose `T_c_w,gba`; a keyframe `c`
+/// created meanwhile is corrected as its parent `p` was, keeping the relative pose it has now,
+/// `T_c_w,corr = (T_c_w · T_w_p) · T_p_w,corr` (ORB-SLAM2's `mTcwBefGBA` bookkeeping); then a
+/// point of the snapshot takes its optimised position, and any other point follows its
+/// reference keyframe `r` (its first live observer if `r` is gone):
+/// `p_w ← T_r_w,corr⁻¹ · T_r_w,before · p_w`. Keyframes and points erased meanwhile are skipped;
+/// a keyframe outside the tree (no path from a root) keeps its pose.
+pub fn merge_global_ba(map: &mut Map, result: &GlobalBaResult) -> Result<GlobalBaMerge> {
+    let mut report = GlobalBaMerge::default();
+    let mut corrected: BTreeMap<KeyFrameId, Se3> = BTreeMap::new();
+    let mut queue: VecDeque<KeyFrameId> = VecDeque::new();
+    for kf in map.keyframes().filter(|k| k.parent().is_none()) {
+        let T = result.T_c_w.get(&kf.id).copied().unwrap_or(kf.T_c_w);
+        corrected.insert(kf.id, T);
+        queue.push_back(kf.id);
+    }
+    while let Some(k) = queue.pop_front() {
+        let key = map.keyframe(k)?;
+        let T_w_k = key.T_w_c();
+        let T_k_w_corr = corrected[&k];
+        for &c in key.children() {
+            let Ok(child) = map.keyframe(c) else { continue };
+            if corrected.contains_key(&c) {
+                continue; // a broken tree with a cycle: visit once
+            }
+            let T = match result.T_c_w.get(&c) {
+                Some(T) => *T,
+                None => {
+                    report.propagated_keyframes += 1;
+                    orthonormal(child.T_c_w.compose(&T_w_k).compose(&T_k_w_corr))
+                }
+            };
+            corrected.insert(c, T);
+            queue.push_back(c);
+        }
+    }
+    let mut before: BTreeMap<KeyFrameId, Se3> = BTreeMap::new();
+    for (&k, &T) in &corrected {
+        let key = map.keyframe_mut(k)?;
+        before.insert(k, key.T_c_w);
+        key.T_c_w = T;
+    }
+    report.optimised_keyframes = corrected.len() - report.propagated_keyframes;
+    let ids: Vec<MapPointId> = map.map_points().map(|p| p.id).collect();
+    for m in ids {
+        let mp = map.map_point(m)?;
+        let p_w = match result.p_w.get(&m) {
+            Some(p) => {
+                report.optimised_points += 1;
+                *p
+            }
+            None => {
+                let reference = if map.keyframe(mp.ref_kf).is_ok() {
+                    Some(mp.ref_kf)
+                } else {
+                    mp.observations().keys().next().copied()
+                };
+                let Some((T_before, T_corr)) =
+                    reference.and_then(|r| Some((before.get(&r)?, corrected.get(&r)?)))
+                else {
+                    continue;
+                };
+                report.moved_points += 1;
+                T_corr
+                    .inverse()
+                    .transform_point(&T_before.transform_point(&mp.p_w))
+            }
+        };
+        map.map_point_mut(m)?.p_w = p_w;
         map.update_normal_and_depth(m)?;
     }
-    Ok(())
+    Ok(report)
 }
 
 /// Where tracking stood when it was lost: the last tracked pose, the velocity then, and the
@@ -1015,6 +1225,30 @@ pub struct BackEnd {
     relocalisations: Vec<(usize, KeyFrameId)>,
     recoveries: Vec<usize>,
     loop_ms: f64,
+    global_ba: Vec<GlobalBaReport>,
+}
+
+/// One background global BA (threaded mode).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct GlobalBaReport {
+    /// The keyframe whose loop started it.
+    pub loop_kf: u32,
+    /// Keyframes and points of the snapshot.
+    pub keyframes: usize,
+    /// See `keyframes`.
+    pub points: usize,
+    /// Linearisations done.
+    pub iterations: usize,
+    /// Robust cost before and after.
+    pub initial_cost: f64,
+    /// See `initial_cost`.
+    pub final_cost: f64,
+    /// Stopped by a newer loop (or by dropping the system): nothing merged.
+    pub aborted: bool,
+    /// The merge, when not aborted.
+    pub merge: GlobalBaMerge,
+    /// Milliseconds from the snapshot to the end of the merge.
+    pub ms: f64,
 }
 
 impl BackEnd {
@@ -1034,6 +1268,7 @@ impl BackEnd {
             relocalisations: Vec::new(),
             recoveries: Vec::new(),
             loop_ms: 0.0,
+            global_ba: Vec::new(),
         }
     }
 
@@ -1127,8 +1362,266 @@ impl BackEnd {
         &self.recoveries
     }
 
-    /// Milliseconds spent in loop closing so far.
+    /// Milliseconds spent in loop closing so far (detection, verification, correction; the
+    /// background global BAs are in [`BackEnd::global_ba_reports`]).
     pub fn loop_closing_ms(&self) -> f64 {
         self.loop_ms
     }
+
+    /// The background global BAs run so far (threaded mode; the deterministic mode runs them
+    /// inline inside the loop correction).
+    pub fn global_ba_reports(&self) -> &[GlobalBaReport] {
+        &self.global_ba
+    }
+}
+
+/// Messages to the loop-closing thread.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LoopMessage {
+    /// A keyframe local mapping has finished.
+    KeyFrame(KeyFrameId),
+    /// Finish the queue, wait for the running global BA (and its merge), stop.
+    Stop,
+}
+
+/// Loop closing in its own thread (ORB-SLAM2's `LoopClosing::Run`), fed by local mapping
+/// through [`Shared::loop_inbox`]. Per keyframe it detects and verifies under the map lock
+/// (tracking and local mapping wait between their own steps); on a loop it aborts a running
+/// global BA and joins it, stops local mapping ([`Shared::stop_local_mapping`]), corrects the
+/// loop under the map lock (tracking waits), and starts a global BA on a snapshot in a thread
+/// of its own, which merges its result through the spanning tree ([`merge_global_ba`]) with
+/// local mapping stopped. Lock order everywhere: mapping gate, map, back end.
+pub struct LoopClosingThread {
+    inbox: Sender<LoopMessage>,
+    stop_gba: Arc<AtomicBool>,
+    back_end: Arc<Mutex<BackEnd>>,
+    handle: Option<JoinHandle<Result<()>>>,
+}
+
+impl LoopClosingThread {
+    /// Starts the thread around `back_end` and attaches its inbox to `shared` (the mapping
+    /// thread then hands it every keyframe it finishes).
+    pub fn spawn(shared: Arc<Shared>, back_end: BackEnd, rig: StereoRig) -> Result<Self> {
+        let (inbox, rx) = mpsc::channel();
+        let stop_gba = Arc::new(AtomicBool::new(false));
+        let back_end = Arc::new(Mutex::new(back_end));
+        let (sh, be, stop) = (
+            Arc::clone(&shared),
+            Arc::clone(&back_end),
+            Arc::clone(&stop_gba),
+        );
+        let handle = std::thread::Builder::new()
+            .name("ssp-loop-closing".into())
+            .spawn(move || run_loop_closing(&sh, &be, &rig, &rx, &stop))
+            .map_err(|e| SlamError::LoopClosing(format!("cannot start the thread: {e}")))?;
+        *shared
+            .loop_inbox
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner) = Some(inbox.clone());
+        Ok(Self {
+            inbox,
+            stop_gba,
+            back_end,
+            handle: Some(handle),
+        })
+    }
+
+    /// Queues a keyframe (normally local mapping does it); `false` if the thread is gone.
+    pub fn send(&self, kf: KeyFrameId) -> bool {
+        self.inbox.send(LoopMessage::KeyFrame(kf)).is_ok()
+    }
+
+    /// The back end, locked. Do not take the map lock while holding it (lock order: map
+    /// first).
+    pub fn back_end(&self) -> Result<MutexGuard<'_, BackEnd>> {
+        lock_back_end(&self.back_end)
+    }
+
+    /// The back end, locked even if a panicking thread poisoned the lock (for reports).
+    pub fn back_end_for_reading(&self) -> MutexGuard<'_, BackEnd> {
+        self.back_end
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
+    /// The thread's error if it has stopped (it only stops on an error or a panic before
+    /// [`LoopClosingThread::finish`]).
+    pub fn check(&mut self) -> Result<()> {
+        if !self.handle.as_ref().is_some_and(JoinHandle::is_finished) {
+            return Ok(());
+        }
+        Err(match self.handle.take().map(JoinHandle::join) {
+            Some(Ok(Err(e))) => loop_error(e),
+            Some(Err(_)) => SlamError::LoopClosing("the loop-closing thread panicked".into()),
+            Some(Ok(Ok(()))) | None => {
+                SlamError::LoopClosing("the loop-closing thread has stopped".into())
+            }
+        })
+    }
+
+    /// Processes every queued keyframe, waits for the running global BA and its merge, joins
+    /// the thread and returns the back end (with its loops and reports).
+    pub fn finish(mut self, shared: &Shared) -> Result<BackEnd> {
+        *shared
+            .loop_inbox
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner) = None;
+        // A send error means the thread is gone; join tells why.
+        let _ = self.inbox.send(LoopMessage::Stop);
+        let result = self.handle.take().map(JoinHandle::join);
+        match result {
+            Some(Ok(Ok(()))) | None => {}
+            Some(Ok(Err(e))) => return Err(loop_error(e)),
+            Some(Err(_)) => {
+                return Err(SlamError::LoopClosing(
+                    "the loop-closing thread panicked".into(),
+                ))
+            }
+        }
+        let back_end = Arc::clone(&self.back_end);
+        // The thread (and the global BA it joined) has ended: ours is the last other copy.
+        drop(self);
+        match Arc::try_unwrap(back_end) {
+            Ok(m) => m
+                .into_inner()
+                .map_err(|_| SlamError::LoopClosing("the back end lock is poisoned".into())),
+            Err(_) => Err(SlamError::LoopClosing(
+                "the back end is still shared after the thread ended".into(),
+            )),
+        }
+    }
+}
+
+impl Drop for LoopClosingThread {
+    /// Stops the thread without waiting for the global BA (it is aborted, nothing merged).
+    fn drop(&mut self) {
+        self.stop_gba.store(true, Ordering::SeqCst);
+        let _ = self.inbox.send(LoopMessage::Stop);
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}
+
+/// A loop-closing error as [`SlamError::LoopClosing`] (kept as is if it already is one).
+fn loop_error(e: SlamError) -> SlamError {
+    match e {
+        SlamError::LoopClosing(_) => e,
+        other => SlamError::LoopClosing(other.to_string()),
+    }
+}
+
+fn lock_back_end(b: &Mutex<BackEnd>) -> Result<MutexGuard<'_, BackEnd>> {
+    b.lock().map_err(|_| {
+        SlamError::LoopClosing("the back end lock is poisoned: a SLAM thread panicked".into())
+    })
+}
+
+/// The body of the loop-closing thread, see [`LoopClosingThread`].
+fn run_loop_closing(
+    shared: &Arc<Shared>,
+    back_end: &Arc<Mutex<BackEnd>>,
+    rig: &StereoRig,
+    inbox: &Receiver<LoopMessage>,
+    stop_gba: &Arc<AtomicBool>,
+) -> Result<()> {
+    let mut gba: Option<JoinHandle<Result<()>>> = None;
+    while let Ok(LoopMessage::KeyFrame(kf)) = inbox.recv() {
+        let t = Instant::now();
+        let found = {
+            let st = shared.lock()?;
+            let mut b = lock_back_end(back_end)?;
+            b.closer.detect_and_verify(&st.map, rig, kf)?
+        };
+        if let Some(found) = found {
+            // ORB-SLAM2 `CorrectLoop`: stop a running global BA, then local mapping.
+            if let Some(h) = gba.take() {
+                stop_gba.store(true, Ordering::SeqCst);
+                join_gba(h)?;
+            }
+            stop_gba.store(false, Ordering::SeqCst);
+            let _stopped = shared.stop_local_mapping();
+            let mut st = shared.lock()?;
+            let mut b = lock_back_end(back_end)?;
+            // Local mapping may have culled either keyframe since the verification.
+            if st.map.keyframe(kf).is_ok() && st.map.keyframe(found.loop_kf).is_ok() {
+                b.closer.close(&mut st.map, rig, kf, found, false)?;
+                shared.flags.corrections.fetch_add(1, Ordering::SeqCst);
+                let iterations = b.closer.options.global_ba_iterations;
+                if iterations > 0 {
+                    if let Some(job) = GlobalBaJob::prepare(&st.map, rig)? {
+                        let (sh, be, stop) = (
+                            Arc::clone(shared),
+                            Arc::clone(back_end),
+                            Arc::clone(stop_gba),
+                        );
+                        let h = std::thread::Builder::new()
+                            .name("ssp-global-ba".into())
+                            .spawn(move || run_global_ba(&sh, &be, job, iterations, kf, &stop))
+                            .map_err(|e| {
+                                SlamError::LoopClosing(format!("cannot start the global BA: {e}"))
+                            })?;
+                        gba = Some(h);
+                    }
+                }
+            }
+        }
+        lock_back_end(back_end)?.loop_ms += t.elapsed().as_secs_f64() * 1e3;
+    }
+    if let Some(h) = gba.take() {
+        join_gba(h)?;
+    }
+    Ok(())
+}
+
+fn join_gba(h: JoinHandle<Result<()>>) -> Result<()> {
+    match h.join() {
+        Ok(r) => r,
+        Err(_) => Err(SlamError::LoopClosing(
+            "the global BA thread panicked".into(),
+        )),
+    }
+}
+
+/// The background global BA of the loop closed at `loop_kf`: optimise the snapshot without any
+/// lock, then (unless aborted) merge it with local mapping stopped and the map locked.
+fn run_global_ba(
+    shared: &Shared,
+    back_end: &Mutex<BackEnd>,
+    mut job: GlobalBaJob,
+    iterations: usize,
+    loop_kf: KeyFrameId,
+    stop: &AtomicBool,
+) -> Result<()> {
+    let t = Instant::now();
+    let (keyframes, points) = job.size();
+    let ba = job.solve(iterations, stop)?;
+    let mut report = GlobalBaReport {
+        loop_kf: loop_kf.0,
+        keyframes,
+        points,
+        iterations: ba.iterations,
+        initial_cost: ba.initial_cost,
+        final_cost: ba.final_cost,
+        aborted: true,
+        merge: GlobalBaMerge::default(),
+        ms: 0.0,
+    };
+    if !stop.load(Ordering::SeqCst) {
+        let result = job.result()?;
+        let _stopped = shared.stop_local_mapping();
+        let mut st = shared.lock()?;
+        if !stop.load(Ordering::SeqCst) {
+            report.merge = merge_global_ba(&mut st.map, &result)?;
+            report.aborted = false;
+            shared.flags.corrections.fetch_add(1, Ordering::SeqCst);
+        }
+        report.ms = t.elapsed().as_secs_f64() * 1e3;
+        lock_back_end(back_end)?.global_ba.push(report);
+        return Ok(());
+    }
+    report.ms = t.elapsed().as_secs_f64() * 1e3;
+    lock_back_end(back_end)?.global_ba.push(report);
+    tracing::info!("global BA after the loop at {loop_kf:?}: aborted by a newer loop");
+    Ok(())
 }

@@ -7,8 +7,8 @@
 //! - Covisibility: the weight of edge (k, l) is the number of map points both observe; an edge
 //!   exists when the weight is ≥ [`COVISIBILITY_MIN_WEIGHT`] (15, ORB-SLAM2); a keyframe with no
 //!   such neighbour is connected to its best one alone.
-//! - Spanning tree: a new keyframe's parent is its best covisible keyframe at the time of its
-//!   first connection; when a keyframe is culled its children are re-parented greedily to the
+//! - Spanning tree: a new keyframe's parent is its best older covisible keyframe at the time
+//!   of its first connection; when a keyframe is culled its children are re-parented greedily to the
 //!   covisible candidate of highest weight (ORB-SLAM2's `KeyFrame::SetBadFlag`).
 //! - Map point geometry: the viewing normal is the mean of the unit rays `(p_w − O_k)/‖·‖` over
 //!   the observing keyframes (`O_k` = camera centre); from the reference keyframe's distance
@@ -166,6 +166,19 @@ pub struct KeyFrame {
 }
 
 impl KeyFrame {
+    /// The measurement of keypoint `i` for a bundle adjustment, with its pyramid level:
+    /// stereo `(u_L, v, u_R)` when the keypoint has a right match, else monocular `(u, v)`;
+    /// `None` for an index out of range.
+    pub fn ba_measurement(&self, i: usize) -> Option<(crate::optim::Measurement, u32)> {
+        let kp = self.features.keypoints.get(i)?;
+        let uv = ssp_geometry::Vec2::new(f64::from(kp.x), f64::from(kp.y));
+        let m = match self.features.stereo.get(i).copied().flatten() {
+            Some(s) => crate::optim::Measurement::Stereo(Vec3::new(uv.x, uv.y, s.u_right)),
+            None => crate::optim::Measurement::Mono(uv),
+        };
+        Some((m, u32::from(kp.octave)))
+    }
+
     /// Camera centre `O = −Rᵀ t` in the world.
     pub fn camera_center(&self) -> Vec3 {
         self.T_c_w.inverse().translation
@@ -648,7 +661,12 @@ impl Map {
         k.connections = connections;
         k.set_ordered();
         if k.first_connection && kf.0 != 0 {
-            if let Some(&(parent, _)) = k.ordered.first() {
+            // The best *older* covisible: in the threaded mode newer keyframes already share
+            // points with `kf` when the mapper connects it, and a newer parent could close a
+            // cycle (X → Y → X) that cuts both subtrees off the root. In ORB-SLAM2 every
+            // covisible is older at this point (a keyframe enters the map when local mapping
+            // processes it), so this is its rule; inline, the order is unchanged.
+            if let Some(&(parent, _)) = k.ordered.iter().find(|(p, _)| *p < kf) {
                 k.first_connection = false;
                 k.parent = Some(parent);
                 self.keyframe_mut(parent)?.children.insert(kf);

@@ -287,7 +287,8 @@ pub fn search_by_descriptor(
     map: &Map,
     thresholds: &MatchThresholds,
 ) -> usize {
-    let mut taken: Vec<Option<(f32, usize)>> = vec![None; frame.len()];
+    // Keep the closest of several keyframe points claiming one keypoint.
+    let mut claims = Claims::new(frame.len());
     for (i, mp_id) in kf.map_points().iter().enumerate() {
         let Some(mp_id) = *mp_id else { continue };
         if !map.contains_point(mp_id) {
@@ -296,34 +297,71 @@ pub fn search_by_descriptor(
         let Some(dk) = kf.features.descriptors.row(i) else {
             continue;
         };
-        let mut best = (usize::MAX, f32::INFINITY);
-        let mut second = f32::INFINITY;
-        for j in 0..frame.len() {
-            let Some(df) = frame.features.descriptors.row(j) else {
-                continue;
-            };
-            let d = dk.distance(&df).unwrap_or(f32::INFINITY);
-            if d < best.1 {
-                second = best.1;
-                best = (j, d);
-            } else if d < second {
-                second = d;
+        let all = 0..frame.len();
+        let table = &frame.features.descriptors;
+        if let Some(m) = ratio_nearest(&dk, table, all, thresholds.low, REFERENCE_RATIO) {
+            claims.offer(i, m);
+        }
+    }
+    let pairs = claims.pairs();
+    for &(i, j) in &pairs {
+        frame.map_points[j] = kf.map_points()[i];
+    }
+    pairs.len()
+}
+
+/// The row of `table` among `candidates` whose descriptor is nearest to `d1`, with its
+/// distance, if that distance is at most `low` and at most `ratio` times the second nearest
+/// (Lowe's ratio test, as in ORB-SLAM2's `SearchByBoW` and `SearchForTriangulation`).
+pub(crate) fn ratio_nearest(
+    d1: &DescriptorRef<'_>,
+    table: &Descriptors,
+    candidates: impl Iterator<Item = usize>,
+    low: f32,
+    ratio: f32,
+) -> Option<(usize, f32)> {
+    let (mut best, mut second) = ((usize::MAX, f32::INFINITY), f32::INFINITY);
+    for j in candidates {
+        let Some(d2) = table.row(j) else {
+            continue;
+        };
+        let d = d1.distance(&d2).unwrap_or(f32::INFINITY);
+        if d < best.1 {
+            second = best.1;
+            best = (j, d);
+        } else if d < second {
+            second = d;
+        }
+    }
+    (best.0 != usize::MAX && best.1 <= low && best.1 <= ratio * second).then_some(best)
+}
+
+/// Per keypoint `j` of a target, the closest source keypoint `i` that claimed it: a one-to-one
+/// matching that keeps, for each target keypoint, the best of its claimants.
+pub(crate) struct Claims(Vec<Option<(f32, usize)>>);
+
+impl Claims {
+    /// No claims on `n` target keypoints.
+    pub(crate) fn new(n: usize) -> Self {
+        Self(vec![None; n])
+    }
+
+    /// Source keypoint `i` claims target keypoint `j` at distance `d` (ignored when `j` is
+    /// out of range).
+    pub(crate) fn offer(&mut self, i: usize, (j, d): (usize, f32)) {
+        if let Some(slot) = self.0.get_mut(j) {
+            if slot.is_none_or(|b| d < b.0) {
+                *slot = Some((d, i));
             }
         }
-        if best.0 == usize::MAX || best.1 > thresholds.low || best.1 > REFERENCE_RATIO * second {
-            continue;
-        }
-        // Keep the closest of several keyframe points claiming one keypoint.
-        if taken[best.0].is_none_or(|t| best.1 < t.0) {
-            taken[best.0] = Some((best.1, i));
-        }
     }
-    let mut n = 0;
-    for (j, t) in taken.iter().enumerate() {
-        if let Some((_, i)) = t {
-            frame.map_points[j] = kf.map_points()[*i];
-            n += 1;
-        }
+
+    /// The kept pairs `(i, j)` in target order.
+    pub(crate) fn pairs(self) -> Vec<(usize, usize)> {
+        self.0
+            .iter()
+            .enumerate()
+            .filter_map(|(j, b)| b.map(|(_, i)| (i, j)))
+            .collect()
     }
-    n
 }

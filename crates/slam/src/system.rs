@@ -46,16 +46,26 @@
 //! **Back end** ([`System::enable_back_end`], off by default): with a vocabulary, a lost frame
 //! is first recovered from the motion-model prediction over the outage, then by bag-of-words
 //! relocalisation ([`crate::relocalisation`]), then by the reference keyframe as before; new
-//! keyframes go to loop closing ([`crate::loop_closing`]) once local mapping has finished them
-//! (at once in the deterministic mode, when the mapping thread is idle otherwise, in the
-//! tracker's thread).
+//! keyframes go to loop closing ([`crate::loop_closing`]) once local mapping has finished them.
+//! By default loop closing runs in **its own thread**
+//! ([`crate::loop_closing::LoopClosingThread`]), fed by the mapping thread; it stops local
+//! mapping for a correction, runs the global BA in the background and merges it through the
+//! spanning tree; tracking waits on the map lock meanwhile and then re-reads its last frame's
+//! pose from its reference keyframe (each frame's trajectory entry is taken relative to its
+//! reference keyframe as tracked). The tracker reaches the back end (relocalisation) through
+//! its lock (order: map, then back end), [`System::shutdown`] drains and joins the thread and
+//! puts the back end back, and a failure or panic of the thread is reported as
+//! [`SlamError::LoopClosing`] by the next call. With [`SlamConfig::deterministic`] loop closing
+//! and the global BA run inline in the tracker's thread right after inline local mapping, as
+//! before (bit-identical trajectories). Monocular configurations close loops in Sim(3).
 //!
 //! **Monocular mode** ([`SlamConfig::monocular`], [`System::track_mono`]): two-view
 //! initialisation and monocular observations only, see the `mono` submodule
 //! (`system/mono.rs`) and [`crate::initializer`].
 //!
-//! **Partial (not yet implemented)**: loop closing in a thread of its own; Sim(3) loop
-//! closing for the monocular mode.
+//! **Partial**: the monocular (Sim(3)) loop closing is tested on a synthetic map
+//! (`tests/loop_sim3.rs`) but not yet measured end to end on a rendered sequence; detection and
+//! verification hold the map lock, so tracking waits for them (ORB-SLAM2 tracks meanwhile).
 
 use crate::descriptor::DescriptorKind;
 use crate::frame::{stereo_match, Frame, StereoOptions};
@@ -63,6 +73,7 @@ use crate::local_mapping::{
     ms_since, orthonormal, process_keyframe, run_mapper, MapState, MapperMessage, MappingParams,
     MappingTiming, NewKeyFrame, Shared,
 };
+use crate::loop_closing::{BackEnd, LoopClosingThread};
 use crate::map::{FrameFeatures, KeyFrameId, Map};
 use crate::map::{MapPointId, ScalePyramid};
 use crate::matcher::{
@@ -74,9 +85,10 @@ use crate::{Result, SlamError};
 use ssp_features::{Extractor, Features, GrayImage};
 use ssp_geometry::{Se3, StereoRig, Vec2, Vec3};
 use std::collections::{BTreeMap, BTreeSet};
+use std::ops::{Deref, DerefMut};
 use std::sync::atomic::Ordering;
 use std::sync::mpsc::{self, Receiver, Sender};
-use std::sync::Arc;
+use std::sync::{Arc, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::Instant;
 
@@ -245,8 +257,14 @@ pub struct System<E> {
     pub(crate) shared: Arc<Shared>,
     /// `None` in the deterministic (inline) mode.
     mapper: Option<Mapper>,
-    /// The error that ended the mapping thread, returned by every later call.
+    /// The error that ended the mapping or the loop-closing thread, returned by every later
+    /// call.
     mapper_error: Option<SlamError>,
+    /// Loop closing in its own thread (threaded mode with a back end); it then owns the back
+    /// end until [`System::shutdown`] puts it back in `back_end`.
+    loop_thread: Option<LoopClosingThread>,
+    /// [`crate::local_mapping::MappingFlags::corrections`] when the last frame was tracked.
+    seen_corrections: usize,
     thresholds: MatchThresholds,
     pub(crate) state: TrackState,
     last_frame: Option<Frame>,
@@ -322,6 +340,8 @@ impl<E> System<E> {
             shared,
             mapper,
             mapper_error: None,
+            loop_thread: None,
+            seen_corrections: 0,
             thresholds,
             state: TrackState::NotInitialized,
             last_frame: None,
@@ -473,10 +493,24 @@ impl<E> System<E> {
         let t1 = Instant::now();
         let mut inliers = 0;
         let mut keyframes: Vec<NewKeyFrame> = Vec::new();
+        let mut tracked_ref: Option<(KeyFrameId, Se3)> = None;
         {
             let mut st = shared.lock()?;
             // The mapper may have culled the reference keyframe: use its live ancestor.
             self.reference_kf = self.reference_kf.and_then(|r| st.live_keyframe(r));
+            // The loop-closing thread moved the map since the last frame: re-read the last
+            // frame's pose from its reference keyframe (ORB-SLAM2 `UpdateLastFrame`).
+            let corrections = self.shared.flags.corrections.load(Ordering::SeqCst);
+            if corrections != self.seen_corrections {
+                self.seen_corrections = corrections;
+                if let Some(last) = self.last_frame.as_mut() {
+                    if let Some(e) = self.trajectory.get(last.index) {
+                        if e.state == TrackState::Ok && e.reference.is_some() {
+                            last.T_c_w = Some(orthonormal(pose_of(&st, e)?.inverse()));
+                        }
+                    }
+                }
+            }
             if self.state == TrackState::NotInitialized && self.config.monocular {
                 keyframes = self.initialize_mono(&mut st, &mut frame)?;
                 if !keyframes.is_empty() {
@@ -499,15 +533,16 @@ impl<E> System<E> {
                 // A bit-identical repeat of the last tracked image carries no pose information
                 // (a real camera's noise never repeats): flag it lost, keep the motion model.
                 let frozen = is_repeat(&frame, self.last_frame.as_ref());
-                let tracked = !frozen
-                    && match (self.state, self.back_end.as_mut()) {
-                        (TrackState::Lost, Some(b)) => {
+                let recovered = !frozen
+                    && self.state == TrackState::Lost
+                    && match back_end_mut(&mut self.back_end, &self.loop_thread)? {
+                        Some(mut b) => {
                             let r = self.reference_kf;
                             b.recover(&mut frame, &st.map, r, &self.config.rig, &self.thresholds)?
-                                || self.track(&st, &mut frame)?
                         }
-                        _ => self.track(&st, &mut frame)?,
+                        None => false,
                     };
+                let tracked = !frozen && (recovered || self.track(&st, &mut frame)?);
                 let mut local = if tracked {
                     self.track_local_map(&mut st, &mut frame)?
                 } else {
@@ -540,7 +575,7 @@ impl<E> System<E> {
                     Some(n) => {
                         inliers = n;
                         self.state = TrackState::Ok;
-                        if let Some(b) = self.back_end.as_mut() {
+                        if let Some(mut b) = back_end_mut(&mut self.back_end, &self.loop_thread)? {
                             b.on_tracked();
                         }
                         if let (Some(last), Some(T)) = (&self.last_frame, frame.T_c_w) {
@@ -571,7 +606,7 @@ impl<E> System<E> {
                         }
                     }
                     None => {
-                        if let Some(b) = self.back_end.as_mut() {
+                        if let Some(mut b) = back_end_mut(&mut self.back_end, &self.loop_thread)? {
                             let last = self.last_frame.as_ref();
                             b.on_lost(
                                 last.and_then(|l| l.T_c_w),
@@ -582,6 +617,15 @@ impl<E> System<E> {
                         // The velocity is kept: the next frame predicts over the gap.
                         self.state = TrackState::Lost;
                     }
+                }
+            }
+            // With loop closing in its own thread the map may move before the trajectory entry
+            // is written: take the frame's pose relative to its reference keyframe as tracked.
+            if self.loop_thread.is_some() {
+                if let (TrackState::Ok, Some(T), Some(r)) =
+                    (self.state, frame.T_c_w, self.reference_kf)
+                {
+                    tracked_ref = Some((r, T.compose(&st.keyframe_T_w_c(r)?)));
                 }
             }
         }
@@ -600,11 +644,14 @@ impl<E> System<E> {
         let st = shared.lock()?;
         let entry = match (T_c_w, self.reference_kf) {
             (Some(T), Some(r)) => {
-                let T_w_ref = st.keyframe_T_w_c(r)?;
+                let T_c_ref = match tracked_ref {
+                    Some((r0, T_c_ref)) if r0 == r => T_c_ref,
+                    _ => T.compose(&st.keyframe_T_w_c(r)?),
+                };
                 TrajectoryEntry {
                     timestamp,
                     reference: Some(r),
-                    T_c_ref: T.compose(&T_w_ref),
+                    T_c_ref,
                     state: TrackState::Ok,
                 }
             }
@@ -665,6 +712,10 @@ impl<E> System<E> {
         if let Some(e) = &self.mapper_error {
             return Err(e.clone());
         }
+        if let Some(Err(e)) = self.loop_thread.as_mut().map(LoopClosingThread::check) {
+            self.mapper_error = Some(e.clone());
+            return Err(e);
+        }
         let Some(m) = &mut self.mapper else {
             return Ok(());
         };
@@ -716,12 +767,32 @@ impl<E> System<E> {
     }
 
     /// Finishes the run: in the threaded mode, lets local mapping process every queued
-    /// keyframe and joins its thread. Returns the thread's error if it failed. Later calls to
-    /// the trajectory accessors see the final map; tracking after `shutdown` runs inline.
+    /// keyframe and joins its thread, then lets loop closing process the keyframes local
+    /// mapping handed it, waits for the running global BA and its merge, and joins that thread
+    /// (the back end is then inline again, see [`System::back_end`]). Returns a thread's error
+    /// if it failed. Later calls to the trajectory accessors see the final map; tracking after
+    /// `shutdown` runs inline.
     pub fn shutdown(&mut self) -> Result<()> {
         if let Some(e) = &self.mapper_error {
             return Err(e.clone());
         }
+        self.shutdown_mapper()?;
+        let Some(t) = self.loop_thread.take() else {
+            return Ok(());
+        };
+        match t.finish(&self.shared) {
+            Ok(b) => {
+                self.back_end = Some(b);
+                Ok(())
+            }
+            Err(e) => {
+                self.mapper_error = Some(e.clone());
+                Err(e)
+            }
+        }
+    }
+
+    fn shutdown_mapper(&mut self) -> Result<()> {
         let Some(mut m) = self.mapper.take() else {
             return Ok(());
         };
@@ -1161,8 +1232,12 @@ impl<E> System<E> {
     ) -> Result<()> {
         let options = crate::loop_closing::LoopClosingOptions {
             seed,
+            // Monocular maps drift in scale: Sim(3) loops (ORB-SLAM2 `mbFixScale` = !mono).
+            fix_scale: !self.config.monocular,
             ..Default::default()
         };
+        // A running loop closer is replaced (stopped, its global BA aborted).
+        self.loop_thread = None;
         self.back_end = Some(crate::loop_closing::BackEnd::new(
             vocabulary,
             self.thresholds,
@@ -1170,17 +1245,32 @@ impl<E> System<E> {
             loop_closing,
         ));
         // A loaded map's keyframes join the keyframe database (crate::map_restore).
-        self.index_map_keyframes()
+        self.index_map_keyframes()?;
+        if self.mapper.is_some() {
+            // Threaded mode: loop closing in its own thread, fed by local mapping.
+            if let Some(b) = self.back_end.take() {
+                let t = LoopClosingThread::spawn(Arc::clone(&self.shared), b, self.config.rig)?;
+                self.loop_thread = Some(t);
+            }
+        }
+        Ok(())
     }
 
-    /// The back end, if enabled: loops closed, relocalisations.
-    pub fn back_end(&self) -> Option<&crate::loop_closing::BackEnd> {
-        self.back_end.as_ref()
+    /// The back end, if enabled: loops closed, relocalisations, global BAs. While the
+    /// loop-closing thread runs (threaded mode, before [`System::shutdown`]) this locks it:
+    /// drop the view before calling [`System::with_map`] or tracking (lock order: map first).
+    pub fn back_end(&self) -> Option<BackEndView<'_>> {
+        match (&self.back_end, &self.loop_thread) {
+            (Some(b), _) => Some(BackEndView::Inline(b)),
+            (None, Some(t)) => Some(BackEndView::Threaded(t.back_end_for_reading())),
+            (None, None) => None,
+        }
     }
 
-    /// Loop closing on the keyframes local mapping has finished: at once in the deterministic
-    /// mode, when the mapping thread is idle otherwise. A corrected map moves the current
-    /// frame's pose with its reference keyframe.
+    /// Loop closing inline, on the keyframes local mapping has finished: at once in the
+    /// deterministic mode (or after [`System::shutdown`], when the mapping thread is idle). A
+    /// corrected map moves the current frame's pose with its reference keyframe. In the
+    /// threaded mode the back end lives in the loop-closing thread and this does nothing.
     fn run_back_end(&mut self, frame: &mut Frame) -> Result<()> {
         let Some(b) = self.back_end.as_mut() else {
             return Ok(());
@@ -1205,5 +1295,62 @@ impl<E> System<E> {
             }
         }
         Ok(())
+    }
+}
+
+/// The back end, inline or inside the loop-closing thread ([`System::back_end`]).
+pub enum BackEndView<'a> {
+    /// Owned by the system (deterministic mode, or after [`System::shutdown`]).
+    Inline(&'a BackEnd),
+    /// Locked inside the loop-closing thread.
+    Threaded(MutexGuard<'a, BackEnd>),
+}
+
+impl Deref for BackEndView<'_> {
+    type Target = BackEnd;
+    fn deref(&self) -> &BackEnd {
+        match self {
+            Self::Inline(b) => b,
+            Self::Threaded(g) => g,
+        }
+    }
+}
+
+/// Mutable access to the back end, wherever it lives.
+enum BackEndMut<'a> {
+    Inline(&'a mut BackEnd),
+    Threaded(MutexGuard<'a, BackEnd>),
+}
+
+impl Deref for BackEndMut<'_> {
+    type Target = BackEnd;
+    fn deref(&self) -> &BackEnd {
+        match self {
+            Self::Inline(b) => b,
+            Self::Threaded(g) => g,
+        }
+    }
+}
+
+impl DerefMut for BackEndMut<'_> {
+    fn deref_mut(&mut self) -> &mut BackEnd {
+        match self {
+            Self::Inline(b) => b,
+            Self::Threaded(g) => g,
+        }
+    }
+}
+
+/// The back end for the tracker (which holds the map lock: map before back end).
+fn back_end_mut<'a>(
+    inline: &'a mut Option<BackEnd>,
+    thread: &'a Option<LoopClosingThread>,
+) -> Result<Option<BackEndMut<'a>>> {
+    if let Some(b) = inline.as_mut() {
+        return Ok(Some(BackEndMut::Inline(b)));
+    }
+    match thread {
+        Some(t) => Ok(Some(BackEndMut::Threaded(t.back_end()?))),
+        None => Ok(None),
     }
 }

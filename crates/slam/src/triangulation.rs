@@ -36,7 +36,7 @@
 //! keyframe 2 < 0.01` ([`MIN_BASELINE_DEPTH_RATIO`]).
 
 use crate::map::{KeyFrame, KeyFrameId, Map, MapPointId};
-use crate::matcher::MatchThresholds;
+use crate::matcher::{ratio_nearest, Claims, MatchThresholds};
 use crate::optim::{CHI2_MONO, CHI2_STEREO};
 use crate::Result;
 use nalgebra::{Matrix3, Matrix3x4, Matrix4, Vector3};
@@ -171,61 +171,12 @@ fn search_pairs(
                     && (f64::from(k.y) - uv2.y).abs() <= radius)
                     .then_some(j)
             });
-        if let Some(m) = ratio_nearest(&d1, k2, candidates, thresholds) {
+        let table = &k2.features.descriptors;
+        if let Some(m) = ratio_nearest(&d1, table, candidates, thresholds.low, RATIO) {
             claims.offer(i, m);
         }
     }
     claims.pairs()
-}
-
-/// The keypoint of `k2` among `candidates` whose descriptor is nearest to `d1`, if it passes
-/// `low` and the Lowe ratio [`RATIO`] against the second nearest (ORB-SLAM2
-/// `SearchForTriangulation`).
-fn ratio_nearest(
-    d1: &ssp_features::DescriptorRef<'_>,
-    k2: &KeyFrame,
-    candidates: impl Iterator<Item = usize>,
-    thresholds: &MatchThresholds,
-) -> Option<(usize, f32)> {
-    let (mut best, mut second) = ((usize::MAX, f32::INFINITY), f32::INFINITY);
-    for j in candidates {
-        let Some(d2) = k2.features.descriptors.row(j) else {
-            continue;
-        };
-        let d = d1.distance(&d2).unwrap_or(f32::INFINITY);
-        if d < best.1 {
-            second = best.1;
-            best = (j, d);
-        } else if d < second {
-            second = d;
-        }
-    }
-    (best.0 != usize::MAX && best.1 <= thresholds.low && best.1 <= RATIO * second).then_some(best)
-}
-
-/// Per keypoint of keyframe 2, the closest keypoint of keyframe 1 that claimed it.
-struct Claims(Vec<Option<(f32, usize)>>);
-
-impl Claims {
-    fn new(n2: usize) -> Self {
-        Self(vec![None; n2])
-    }
-
-    /// Keypoint `i` of keyframe 1 claims `j` of keyframe 2 at distance `d`.
-    fn offer(&mut self, i: usize, (j, d): (usize, f32)) {
-        if self.0[j].is_none_or(|b| d < b.0) {
-            self.0[j] = Some((d, i));
-        }
-    }
-
-    /// The kept pairs `(i1, i2)` in keyframe-2 order.
-    fn pairs(self) -> Vec<(usize, usize)> {
-        self.0
-            .iter()
-            .enumerate()
-            .filter_map(|(j, b)| b.map(|(_, i)| (i, j)))
-            .collect()
-    }
 }
 
 /// Median depth (camera z) of the map points a keyframe observes (ORB-SLAM2
@@ -311,7 +262,8 @@ fn search_epipolar(
             }
             true
         });
-        if let Some(m) = ratio_nearest(&d1, k2, candidates, thresholds) {
+        let table = &k2.features.descriptors;
+        if let Some(m) = ratio_nearest(&d1, table, candidates, thresholds.low, RATIO) {
             claims.offer(i, m);
         }
     }

@@ -44,27 +44,14 @@ fn drifted_ring_loop_is_detected_and_corrected() {
     let before: Vec<f64> = (PER_LAP..N_KF)
         .map(|k| centre_error(&map, kfs[k], k))
         .collect();
-    let mut events = Vec::new();
-    for (k, &kf) in kfs.iter().enumerate() {
-        if let Some(e) = lc.process_keyframe(&mut map, &rig, kf).unwrap() {
-            events.push((k, e));
-        }
-    }
-    assert!(!events.is_empty(), "no loop detected");
-    let (k, e) = &events[0];
-    assert!(*k >= PER_LAP, "false loop on the first lap at keyframe {k}");
+    let (k, e) = first_revisit_loop(&mut lc, &mut map, &rig, &kfs);
     let loop_k = e.loop_kf.0 as usize;
-    // The loop keyframe shows the same place: within 3 keyframes of k − 60.
-    assert!(
-        (loop_k as i64 - (*k as i64 - PER_LAP as i64)).abs() <= 3,
-        "keyframe {k} matched with {loop_k}"
-    );
     assert!(e.matches >= 40 && e.inliers >= 20, "{e:?}");
     let after: Vec<f64> = (PER_LAP..N_KF)
         .map(|k| centre_error(&map, kfs[k], k))
         .collect();
     let mb = before.iter().cloned().fold(0.0, f64::max);
-    let ma = after[*k - PER_LAP..].iter().cloned().fold(0.0, f64::max);
+    let ma = after[k - PER_LAP..].iter().cloned().fold(0.0, f64::max);
     eprintln!(
         "loop {k} ↔ {loop_k}: {} inliers, {} matches; drift {mb:.2} m → {ma:.2} m; {:?}",
         e.inliers, e.matches, e.essential

@@ -146,9 +146,19 @@ fn fixture_config() -> SlamConfig {
 }
 
 fn run(back_end: bool) -> (Vec<TrackState>, Vec<Se3>, Vec<usize>, Vec<usize>) {
+    run_mode(back_end, true)
+}
+
+/// [`run`] with local mapping (and loop closing) inline (`deterministic`) or in their threads.
+fn run_mode(
+    back_end: bool,
+    deterministic: bool,
+) -> (Vec<TrackState>, Vec<Se3>, Vec<usize>, Vec<usize>) {
     let w = world();
     let mut rng = ChaCha8Rng::seed_from_u64(22);
-    let mut sys = System::without_extractor(fixture_config(), DescriptorKind::Float).unwrap();
+    let mut config = fixture_config();
+    config.deterministic = deterministic;
+    let mut sys = System::without_extractor(config, DescriptorKind::Float).unwrap();
     if back_end {
         sys.enable_back_end(Arc::new(vocabulary()), true, 0)
             .unwrap();
@@ -159,7 +169,7 @@ fn run(back_end: bool) -> (Vec<TrackState>, Vec<Se3>, Vec<usize>, Vec<usize>) {
         let (l, r) = features(&w, t, &mut rng);
         let res = sys
             .track_stereo_features(l, r, None, t as f64 * 0.1)
-            .unwrap();
+            .unwrap_or_else(|e| panic!("frame {t}: {e}"));
         states.push(res.state);
         poses.push(res.T_w_c);
     }
@@ -174,13 +184,9 @@ fn run(back_end: bool) -> (Vec<TrackState>, Vec<Se3>, Vec<usize>, Vec<usize>) {
     (states, poses, reloc, rec)
 }
 
-#[test]
-fn tracking_resumes_within_five_frames_after_a_blackout() {
-    let (states, poses, reloc, rec) = run(true);
-    assert!(states[..BLACK_FROM].iter().all(|s| *s == TrackState::Ok));
-    assert!(states[BLACK_FROM..=BLACK_TO]
-        .iter()
-        .all(|s| *s == TrackState::Lost));
+/// The first frame tracked again after the blackout, checked to be within
+/// [`MAX_FRAMES_TO_RECOVER`] of its end.
+fn first_tracked_after_blackout(states: &[TrackState], reloc: &[usize], rec: &[usize]) -> usize {
     let first_ok = (BLACK_TO + 1..N_FRAMES)
         .find(|&t| states[t] == TrackState::Ok)
         .expect("never tracked again");
@@ -188,6 +194,17 @@ fn tracking_resumes_within_five_frames_after_a_blackout() {
         first_ok <= BLACK_TO + MAX_FRAMES_TO_RECOVER,
         "tracked again at frame {first_ok} (relocalisations {reloc:?}, predictions {rec:?})"
     );
+    first_ok
+}
+
+#[test]
+fn tracking_resumes_within_five_frames_after_a_blackout() {
+    let (states, poses, reloc, rec) = run(true);
+    assert!(states[..BLACK_FROM].iter().all(|s| *s == TrackState::Ok));
+    assert!(states[BLACK_FROM..=BLACK_TO]
+        .iter()
+        .all(|s| *s == TrackState::Lost));
+    let first_ok = first_tracked_after_blackout(&states, &reloc, &rec);
     assert!(states[first_ok..].iter().all(|s| *s == TrackState::Ok));
     for (t, pose) in poses.iter().enumerate().skip(first_ok) {
         let err = (pose.translation - gt_pose(t).translation).norm();
@@ -206,6 +223,48 @@ fn tracking_resumes_within_five_frames_after_a_blackout() {
         N_FRAMES - BLACK_TO - 1
     );
 }
+
+/// The same recovery with local mapping and loop closing in their own threads: the keyframe
+/// database is then filled by the loop-closing thread, and the tracker reaches the back end
+/// through its lock.
+#[test]
+fn threaded_back_end_recovers_after_a_blackout() {
+    let (states, poses, reloc, rec) = run_mode(true, false);
+    let first_ok = first_tracked_after_blackout(&states, &reloc, &rec);
+    assert!(!reloc.is_empty() || !rec.is_empty());
+    // The threaded keyframe timing varies from run to run (errors of 0.30–0.53 m after the
+    // blackout seen over 10 runs, with or without the loop-closing thread, against < 0.3 m
+    // inline); a wrong recovery would be metres off.
+    for (t, pose) in poses.iter().enumerate().skip(first_ok) {
+        let err = (pose.translation - gt_pose(t).translation).norm();
+        assert!(err < THREADED_MAX_ERROR_M, "frame {t}: {err} m");
+    }
+}
+
+/// Dropping a threaded system with its loop-closing thread, without `shutdown`, returns (the
+/// threads are stopped and joined, a running global BA aborted).
+#[test]
+fn dropping_a_threaded_system_without_shutdown_returns() {
+    let w = world();
+    let mut rng = ChaCha8Rng::seed_from_u64(22);
+    let mut config = fixture_config();
+    config.deterministic = false;
+    let mut sys = System::without_extractor(config, DescriptorKind::Float).unwrap();
+    sys.enable_back_end(Arc::new(vocabulary()), true, 0)
+        .unwrap();
+    for t in 0..BLACK_FROM {
+        let (l, r) = features(&w, t, &mut rng);
+        let res = sys
+            .track_stereo_features(l, r, None, t as f64 * 0.1)
+            .unwrap();
+        assert_eq!(res.state, TrackState::Ok, "frame {t}");
+    }
+    assert!(sys.back_end().is_some());
+    drop(sys);
+}
+
+/// Position error bound after the blackout in the threaded mode (metres).
+const THREADED_MAX_ERROR_M: f64 = 1.0;
 
 /// Frames mapped before saving, and the first frame of the drive the reloaded system sees.
 const MAPPED_FRAMES: usize = BLACK_FROM;

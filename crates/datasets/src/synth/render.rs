@@ -38,14 +38,19 @@
 //! nothing reuses the left pixel's sky value when the left ray met nothing either (the same
 //! pixels as two [`render_view`] calls, tested).
 //!
-//! **Speed (≥ 10 stereo frames/s not yet demonstrated: no quiet machine to measure on; the CPU
-//! time per frame fell by 4-20 % side by side).** See docs/RESULTS.md ("Synthetic sequences")
-//! and `ssp synth --bench`. In a callgrind profile of rendering, texture sampling (mip level choice and bilinear lookups) is
-//! about two thirds of the instructions of a traced ray; the ray–primitive tests, the procedural
-//! patterns and the per-pixel finishing pass (edge detection, noise) share the rest. Filtered
+//! **Speed.** On the project's 2-core machine, a quiet window, all outputs written:
+//! 11.7 (`loop`) and 12.3 (`kitti00`) stereo frames/s over 100 frames at 1241x376, and 10.1
+//! over all 1000 frames of `kitti00`. See docs/RESULTS.md ("Synthetic sequences") and
+//! `ssp synth --bench`. In a callgrind profile of rendering, the primary rays' box tests and
+//! shading take about half of the instructions and texture sampling (mip level choice and
+//! bilinear lookups) about a fifth; the procedural patterns and the per-pixel finishing pass
+//! (edge detection, noise) share the rest. Filtered
 //! patterns are evaluated only where their factor is not exactly 0, and their divisions are
-//! multiplications by reciprocals computed once per pixel. Not tried: SIMD ray packets, f32
-//! ray arithmetic.
+//! multiplications by reciprocals computed once per pixel. The row loops (primary rays and the
+//! edge pass) exist twice: compiled for baseline x86-64 and for x86-64-v3 (AVX2, FMA, BMI,
+//! SSE4.1 `roundsd`), chosen at run time by CPUID, with the tracer inlined into each; both give
+//! the same bytes (tested). With the branch-free mirror addressing of the textures, this cut
+//! the instructions of rendering by 14 % (callgrind, 12 `loop` frames, docs/RESULTS.md). Not tried: SIMD ray packets, f32 ray arithmetic.
 
 use super::texture::fast_floor;
 use super::world::{Class, MatKind, Material, Shape, TextureSet, World};
@@ -190,6 +195,7 @@ impl Tracer<'_> {
     }
 
     /// Albedo of a material at surface coordinates (u along, v up; metres), footprint fw.
+    #[inline(always)]
     fn albedo(&self, m: &Material, u: f64, v: f64, fw: f64) -> f64 {
         let base = self.tex_value(m, u, v, fw);
         let ff = Footprint::new(fw);
@@ -277,7 +283,7 @@ impl Tracer<'_> {
     /// Closest object hit along `o + t d` (`o` the view's centre, which the candidates' geometry
     /// holds) for `t ∈ (T_EPS, t_max)` among the candidates of the ray's screen tile (nearest
     /// depth bound first): (t, primitive, normal in G).
-    #[inline]
+    #[inline(always)]
     fn intersect(
         &self,
         d: &Vec3,
@@ -313,7 +319,7 @@ impl Tracer<'_> {
 
     /// Ray–primitive test against a candidate's view-constant geometry (the ray starts at the
     /// view's centre): (t, outward normal in G) with `T_EPS < t < t_max`.
-    #[inline]
+    #[inline(always)]
     fn hit_candidate(
         c: &Candidate,
         d: &Vec3,
@@ -399,6 +405,7 @@ impl Tracer<'_> {
     /// primitives binned to the ray's screen tile ([`ViewBins::at`]) and `uv` the ray's image
     /// point (pixels). `sky`, if given, is the radiance of the sky in direction `d` (known from
     /// another ray with the same direction), used instead of evaluating it.
+    #[inline(always)]
     pub fn trace(
         &self,
         o: &Vec3,
@@ -467,6 +474,7 @@ impl Tracer<'_> {
     }
 
     /// Albedo and class of the ground at (x, z).
+    #[inline(always)]
     fn ground(&self, x: f64, z: f64, fw: f64) -> (f64, Class) {
         let tex = self.tex;
         let stains = Material {
@@ -540,6 +548,7 @@ impl Tracer<'_> {
     }
 
     /// Sky radiance in unit direction `dn` (G, y up): a gradient and clouds at infinity.
+    #[inline(always)]
     fn sky(&self, dn: &Vec3, pixel_angle: f64) -> f32 {
         let e = dn.y.max(0.0);
         let base = 0.9 - 0.3 * e;
@@ -1001,6 +1010,31 @@ impl Primary {
     }
 }
 
+/// Whether [`has_x86_64_v3`] may choose the x86-64-v3 copy of the tracer (on by default;
+/// [`use_fast_copy`] turns it off, e.g. for a test that compares the two copies).
+static FAST_COPY: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
+
+/// Allows (default) or forbids the x86-64-v3 copy of the tracer; both copies give the same
+/// pixels, so this only changes the speed.
+pub fn use_fast_copy(allowed: bool) {
+    FAST_COPY.store(allowed, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// Whether the CPU has the x86-64-v3 features the tracer's fast copy is compiled for (std
+/// caches the CPUID answer, so this is a few loads).
+#[cfg(target_arch = "x86_64")]
+#[inline]
+fn has_x86_64_v3() -> bool {
+    FAST_COPY.load(std::sync::atomic::Ordering::Relaxed)
+        && is_x86_feature_detected!("avx2")
+        && is_x86_feature_detected!("fma")
+        && is_x86_feature_detected!("bmi1")
+        && is_x86_feature_detected!("bmi2")
+        && is_x86_feature_detected!("lzcnt")
+        && is_x86_feature_detected!("popcnt")
+        && is_x86_feature_detected!("sse4.2")
+}
+
 /// Per-view constants: poses, their tile bins and the camera-frame ray directions.
 struct ViewSetup<'a> {
     tracer: &'a Tracer<'a>,
@@ -1039,7 +1073,29 @@ impl<'a> ViewSetup<'a> {
 
     /// Traces the pixel centres of row `y`. `sky`: ids and radiances of the same row of a view
     /// whose rays have the same directions (see [`render_stereo`]), whose sky values are reused.
+    ///
+    /// Dispatches to a copy of the tracer compiled for x86-64-v3 (AVX2, FMA, BMI, SSE4.1's
+    /// `roundsd` for the many floors) when the CPU has it ([`has_x86_64_v3`]); the baseline
+    /// build stays portable. Both copies compute the same values: Rust never contracts `a·b + c`
+    /// into an FMA on its own, and every operation is IEEE-exact in both instruction sets.
     fn primary_row(&self, y: usize, row: &mut PrimaryRow, sky: Option<(&[u32], &[f32])>) {
+        #[cfg(target_arch = "x86_64")]
+        if has_x86_64_v3() {
+            // SAFETY: the CPU supports every feature `primary_row_v3` is compiled for.
+            return unsafe { self.primary_row_v3(y, row, sky) };
+        }
+        self.primary_row_impl(y, row, sky)
+    }
+
+    /// [`Self::primary_row_impl`] compiled for x86-64-v3.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma,bmi1,bmi2,lzcnt,popcnt,sse4.1,sse4.2")]
+    fn primary_row_v3(&self, y: usize, row: &mut PrimaryRow, sky: Option<(&[u32], &[f32])>) {
+        self.primary_row_impl(y, row, sky)
+    }
+
+    #[inline(always)]
+    fn primary_row_impl(&self, y: usize, row: &mut PrimaryRow, sky: Option<(&[u32], &[f32])>) {
         let cam = self.cam;
         let pixel_angle = 1.0 / cam.fx;
         let mid = self.poses_g_c.len() / 2;
@@ -1081,11 +1137,38 @@ impl<'a> ViewSetup<'a> {
     /// Edge anti-aliasing, exposure, noise and conversion to 8 bits.
     fn finish(&self, first: &Primary, opt: &ViewOptions) -> View {
         let (w, h) = (self.cam.width as usize, self.cam.height as usize);
+        let mut grey = vec![0u8; w * h];
+        grey.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+            #[cfg(target_arch = "x86_64")]
+            if has_x86_64_v3() {
+                // SAFETY: the CPU supports every feature `finish_row_v3` is compiled for.
+                return unsafe { self.finish_row_v3(first, opt, y, row) };
+            }
+            self.finish_row(first, opt, y, row)
+        });
+        View {
+            grey,
+            semantic: first.semantic.clone(),
+            depth_mm: first.depth_mm.clone(),
+        }
+    }
+
+    /// [`Self::finish_row`] compiled for x86-64-v3 (see [`Self::primary_row`]).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma,bmi1,bmi2,lzcnt,popcnt,sse4.1,sse4.2")]
+    fn finish_row_v3(&self, first: &Primary, opt: &ViewOptions, y: usize, row: &mut [u8]) {
+        self.finish_row(first, opt, y, row)
+    }
+
+    /// Edge anti-aliasing, exposure, noise and conversion to 8 bits of row `y`.
+    #[inline(always)]
+    fn finish_row(&self, first: &Primary, opt: &ViewOptions, y: usize, row: &mut [u8]) {
+        let w = self.cam.width as usize;
+        let h = self.cam.height as usize;
         let pixel_angle = 1.0 / self.cam.fx;
         let blur = self.poses_g_c.len() as f32;
         let (ids, radiance) = (&first.ids, &first.radiance);
-        let mut grey = vec![0u8; w * h];
-        grey.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+        {
             for (x, out) in row.iter_mut().enumerate() {
                 let i = y * w + x;
                 let id = ids[i];
@@ -1125,11 +1208,6 @@ impl<'a> ViewSetup<'a> {
                 // Round half up (positive after the clamp) without a libm call.
                 *out = (value.clamp(0.0, 255.0) + 0.5) as u8;
             }
-        });
-        View {
-            grey,
-            semantic: first.semantic.clone(),
-            depth_mm: first.depth_mm.clone(),
         }
     }
 }

@@ -510,6 +510,43 @@ fn stereo_rendering_equals_two_separate_views() {
     }
 }
 
+/// The tracer's x86-64-v3 copy (AVX2/FMA/SSE4.1, chosen at run time) and its baseline copy
+/// give the same bytes on a full-resolution frame of the `loop` street (textured photos,
+/// edges, noise, ground truth). Other tests may run meanwhile with either copy: they agree.
+#[test]
+fn fast_and_baseline_tracer_copies_agree() {
+    let preset = Preset::Loop;
+    let poses = path::rebase_and_round(&path::procedural_poses(preset, 20)).unwrap();
+    let tex = match textures() {
+        TextureSource::Photos(d) => TextureSet::from_photos(&d, 0).unwrap(),
+        TextureSource::Procedural => TextureSet::procedural(0),
+    };
+    let world = build_world(&poses, 0, &tex).unwrap();
+    let rig = stereo_rig(preset.image_scale(), None, None).unwrap();
+    let tracer = Tracer {
+        world: &world,
+        tex: &tex,
+    };
+    let T = [world.T_g_w.compose(&poses[15])];
+    let opt = ViewOptions {
+        noise_sigma: 1.0,
+        gain: 1.0,
+        noise_seed: 3,
+        ground_truth: true,
+        aa_edges: true,
+    };
+    render::use_fast_copy(true);
+    let fast = render_view(&tracer, &rig.left, &T, &opt);
+    render::use_fast_copy(false);
+    let base = render_view(&tracer, &rig.left, &T, &opt);
+    render::use_fast_copy(true);
+    assert!(fast.grey == base.grey, "grey images differ");
+    assert!(fast.semantic == base.semantic && fast.depth_mm == base.depth_mm);
+    // A street, not an empty frame: several classes are in view.
+    let classes: std::collections::BTreeSet<u8> = base.semantic.iter().copied().collect();
+    assert!(classes.len() >= 4, "classes {classes:?}");
+}
+
 /// Renders full-resolution frames of a preset for looking at (`SSP_PREVIEW_PRESET`,
 /// `SSP_PREVIEW_FRAMES` comma-separated, output in `SSP_PREVIEW_DIR`, default
 /// /tmp/ssp_synth_preview): the world is built from the whole preset path.
@@ -582,7 +619,8 @@ fn preview_for_eyes() {
 /// Speed at KITTI resolution, phase by phase ([`bench`]; the same as `ssp synth --bench`):
 /// `cargo test --release -p ssp-datasets --lib synth::tests::bench_synth -- --ignored --nocapture`
 /// (`SSP_BENCH_PRESET`, default loop; `SSP_BENCH_FRAMES`, default 100; `SSP_BENCH_PROCEDURAL`
-/// and `SSP_BENCH_NOAA` switch to procedural textures and off edge anti-aliasing). Figures go to
+/// and `SSP_BENCH_NOAA` switch to procedural textures and off edge anti-aliasing;
+/// `SSP_BENCH_BASELINE` uses the baseline x86-64 copy of the tracer). Figures go to
 /// docs/RESULTS.md, not into assertions.
 #[test]
 #[ignore]
@@ -607,6 +645,10 @@ fn bench_synth() {
     }
     if std::env::var("SSP_BENCH_NOAA").is_ok() {
         opt.aa_edges = false;
+    }
+    // The baseline x86-64 copy of the tracer instead of the x86-64-v3 one (same pixels).
+    if std::env::var("SSP_BENCH_BASELINE").is_ok() {
+        render::use_fast_copy(false);
     }
     let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
     let r = bench(&opt).unwrap();

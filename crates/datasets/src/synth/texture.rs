@@ -169,12 +169,12 @@ impl Level {
 /// `i mod 2n` is a bit mask (two's complement makes it right for negative `i` too).
 #[inline]
 fn mirror(i: i64, n: usize) -> usize {
-    let m = (i as u64 & (2 * n as u64 - 1)) as usize;
-    if m >= n {
-        2 * n - 1 - m
-    } else {
-        m
-    }
+    let mask = 2 * n - 1;
+    let m = (i as u64 as usize) & mask;
+    // m ∈ [n, 2n) ⇔ bit n set; then 2n − 1 − m = m XOR (2n − 1) (no borrow below 2n), so
+    // the reflection is a branch-free XOR with a mask.
+    let flip = ((m & n) != 0) as usize;
+    m ^ (flip.wrapping_neg() & mask)
 }
 
 /// A mip-mapped grey texture.
@@ -203,7 +203,7 @@ impl Texture {
     }
 
     /// Trilinear sample at level-0 texel coordinates with a footprint of `footprint` texels.
-    #[inline]
+    #[inline(always)]
     pub fn sample(&self, x: f64, y: f64, footprint: f64) -> f32 {
         let lod = fast_log2(footprint.max(1.0));
         let top = (self.levels.len() - 1) as f64;

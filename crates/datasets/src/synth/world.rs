@@ -557,7 +557,7 @@ pub struct RoadQuery {
 
 impl World {
     /// Nearest street segment of a ground point (within the road query distance).
-    #[inline]
+    #[inline(always)]
     pub fn road_at(&self, q: [f64; 2]) -> Option<RoadQuery> {
         let mut best: Option<(f64, f64, &SegmentQuery)> = None;
         for &k in self.road_grid.items_at(q) {

@@ -38,11 +38,27 @@ pub fn bias() -> Se3 {
 
 /// Map (drifted) camera → world poses: the true relative motions composed with the bias.
 pub fn map_poses() -> Vec<Se3> {
+    map_poses_with(0.0)
+}
+
+/// Map scale at keyframe k for a per-keyframe scale drift (a monocular tracker's map shrinks
+/// by `1 − drift` per keyframe): `(1 − drift)^k`.
+pub fn map_scale(k: usize, drift: f64) -> f64 {
+    (1.0 - drift).powi(k as i32)
+}
+
+/// [`map_poses`] with a scale drift: each relative motion (and the bias) is scaled by the map
+/// scale of the keyframe it reaches.
+pub fn map_poses_with(scale_drift: f64) -> Vec<Se3> {
     let mut out = vec![gt_pose(0)];
     for k in 1..N_KF {
+        let s = map_scale(k, scale_drift);
         let rel = gt_pose(k - 1).inverse().compose(&gt_pose(k));
+        let rel = Se3::new(rel.rotation, rel.translation * s);
+        let b = bias();
+        let b = Se3::new(b.rotation, b.translation * s);
         let prev = out[k - 1];
-        out.push(prev.compose(&rel).compose(&bias()));
+        out.push(prev.compose(&rel).compose(&b));
     }
     out
 }
@@ -111,12 +127,19 @@ pub struct Built {
 }
 
 pub fn build_map(w: &World) -> Built {
+    build_map_with(w, false, 0.0)
+}
+
+/// [`build_map`], monocular (no stereo match: what a monocular tracker's keyframes hold) and
+/// with a per-keyframe scale drift: a point is placed at `T_w_c,map · (s_k p_c)`, s_k the map
+/// scale of the keyframe that creates it ([`map_scale`]).
+pub fn build_map_with(w: &World, mono: bool, scale_drift: f64) -> Built {
     let rig = kitti_rig();
     let mut rng = ChaCha8Rng::seed_from_u64(12);
     let mut map = Map::new(ScalePyramid::new(1.2, 8).unwrap());
     let mut kfs = Vec::new();
     let mut training = Vec::new();
-    let poses = map_poses();
+    let poses = map_poses_with(scale_drift);
     // World point → (map point, its map position, last keyframe that saw it). A point not seen
     // for more than TRACKED_GAP keyframes is lost to the tracker: seen again, it is created anew.
     let mut created: BTreeMap<usize, (MapPointId, Vec3, usize)> = BTreeMap::new();
@@ -151,7 +174,11 @@ pub fn build_map(w: &World) -> Built {
                     rng.random_range(-PIXEL_NOISE..PIXEL_NOISE),
                     rng.random_range(-PIXEL_NOISE..PIXEL_NOISE),
                 );
-            let ur = uv.x - rig.bf() / p_c.z + rng.random_range(-PIXEL_NOISE..PIXEL_NOISE);
+            let ur = if mono {
+                None
+            } else {
+                Some(uv.x - rig.bf() / p_c.z + rng.random_range(-PIXEL_NOISE..PIXEL_NOISE))
+            };
             data.extend_from_slice(&noisy(&w.descriptors[i], &mut rng));
             keypoints.push(Keypoint {
                 x: uv.x as f32,
@@ -160,7 +187,7 @@ pub fn build_map(w: &World) -> Built {
                 score: 1.0,
                 class: None,
             });
-            stereo.push(Some(StereoMatch {
+            stereo.push(ur.map(|ur| StereoMatch {
                 u_right: ur,
                 depth: rig.bf() / (uv.x - ur),
             }));
@@ -184,7 +211,7 @@ pub fn build_map(w: &World) -> Built {
                     }
                 }
                 None => {
-                    let p_map = T_w_c_map.transform_point(&p_c);
+                    let p_map = T_w_c_map.transform_point(&(p_c * map_scale(k, scale_drift)));
                     let m = map.add_map_point(p_map, kf, idx).unwrap();
                     created.insert(i, (m, p_map, k));
                 }
@@ -268,4 +295,30 @@ pub fn view_features(w: &World, T_w_c: &Se3, seed: u64) -> FrameFeatures {
         descriptors: Descriptors::Binary { bytes: 32, data },
         stereo,
     }
+}
+
+/// Feeds the ring's keyframes to `lc` in order and returns the first loop it closes, with the
+/// index of the keyframe that closed it, after checking that it is a real revisit: on the
+/// second lap, matched with the keyframe of the same place (within 3 of `k − PER_LAP`).
+pub fn first_revisit_loop(
+    lc: &mut ssp_slam::loop_closing::LoopClosing,
+    map: &mut Map,
+    rig: &ssp_geometry::StereoRig,
+    kfs: &[KeyFrameId],
+) -> (usize, ssp_slam::loop_closing::LoopEvent) {
+    let mut events = Vec::new();
+    for (k, &kf) in kfs.iter().enumerate() {
+        if let Some(e) = lc.process_keyframe(map, rig, kf).unwrap() {
+            events.push((k, e));
+        }
+    }
+    assert!(!events.is_empty(), "no loop detected");
+    let (k, e) = events.swap_remove(0);
+    assert!(k >= PER_LAP, "false loop on the first lap at keyframe {k}");
+    let loop_k = e.loop_kf.0 as usize;
+    assert!(
+        (loop_k as i64 - (k as i64 - PER_LAP as i64)).abs() <= 3,
+        "keyframe {k} matched with {loop_k}"
+    );
+    (k, e)
 }

@@ -665,13 +665,42 @@ pub fn reconstruct_from_homography(
     Ok((pose, check.points, check.parallax_deg))
 }
 
-/// Full ORB-SLAM2 monocular initialisation from matched pixels of two frames of one camera.
+/// Full ORB-SLAM2 monocular initialisation from matched pixels of two frames of one camera:
+/// parallel H/F RANSAC, the model chosen by `R_H = S_H / (S_H + S_F)` against
+/// `params.homography_ratio`, and that model's reconstruction only.
 pub fn initialize<R: Rng>(
     camera: &PinholeCamera,
     uv1: &[Vec2],
     uv2: &[Vec2],
     params: &TwoViewParams,
     rng: &mut R,
+) -> Result<TwoViewResult> {
+    initialize_models(camera, uv1, uv2, params, rng, false)
+}
+
+/// [`initialize`] with one deviation from ORB-SLAM2: when the chosen model's reconstruction is
+/// refused, the other model's is tried, and accepted only if it passes its own checks (single
+/// clear solution, enough good points, parallax). Forward motion past facades often gives
+/// `R_H > 0.40` with the two-fold homography ambiguity unresolved, where the fundamental matrix
+/// reconstructs unambiguously. The error then names both refusals.
+pub fn initialize_with_fallback<R: Rng>(
+    camera: &PinholeCamera,
+    uv1: &[Vec2],
+    uv2: &[Vec2],
+    params: &TwoViewParams,
+    rng: &mut R,
+) -> Result<TwoViewResult> {
+    initialize_models(camera, uv1, uv2, params, rng, true)
+}
+
+/// [`initialize`] (`fallback = false`) and [`initialize_with_fallback`].
+fn initialize_models<R: Rng>(
+    camera: &PinholeCamera,
+    uv1: &[Vec2],
+    uv2: &[Vec2],
+    params: &TwoViewParams,
+    rng: &mut R,
+    fallback: bool,
 ) -> Result<TwoViewResult> {
     let (h, f) = find_models(uv1, uv2, params, rng)?;
     let score_h = h.as_ref().map_or(0.0, |m| m.score);
@@ -682,20 +711,31 @@ pub fn initialize<R: Rng>(
         ));
     }
     let ratio = score_h / (score_h + score_f);
-    let (model, result) = if ratio > params.homography_ratio {
-        let m = h.ok_or_else(|| GeometryError::Degenerate("no homography".into()))?;
-        (
-            TwoViewModel::Homography,
-            reconstruct_from_homography(camera, &m.matrix, uv1, uv2, &m.inliers, params)?,
-        )
-    } else {
-        let m = f.ok_or_else(|| GeometryError::Degenerate("no fundamental matrix".into()))?;
-        (
-            TwoViewModel::Fundamental,
-            reconstruct_from_fundamental(camera, &m.matrix, uv1, uv2, &m.inliers, params)?,
-        )
+    let try_h = || {
+        let m = h
+            .as_ref()
+            .ok_or_else(|| GeometryError::Degenerate("no homography".into()))?;
+        reconstruct_from_homography(camera, &m.matrix, uv1, uv2, &m.inliers, params)
+            .map(|r| (TwoViewModel::Homography, r))
     };
-    let (T_c2_c1, points_c1, parallax_deg) = result;
+    let try_f = || {
+        let m = f
+            .as_ref()
+            .ok_or_else(|| GeometryError::Degenerate("no fundamental matrix".into()))?;
+        reconstruct_from_fundamental(camera, &m.matrix, uv1, uv2, &m.inliers, params)
+            .map(|r| (TwoViewModel::Fundamental, r))
+    };
+    let homography_first = ratio > params.homography_ratio;
+    let first = if homography_first { try_h() } else { try_f() };
+    let chosen = match first {
+        Err(e1) if fallback => {
+            let second = if homography_first { try_f() } else { try_h() };
+            second
+                .map_err(|e2| GeometryError::Degenerate(format!("R_H {ratio:.2}: {e1}; then {e2}")))
+        }
+        other => other,
+    };
+    let (model, (T_c2_c1, points_c1, parallax_deg)) = chosen?;
     let n_triangulated = points_c1.iter().filter(|p| p.is_some()).count();
     Ok(TwoViewResult {
         model,

@@ -17,8 +17,7 @@
 //!    matched" positions, so the window follows the motion over the frames.
 //!    ORB-SLAM2's rotation-consistency histogram is not applied: [`crate::Keypoint`] has no
 //!    orientation.
-//! 3. **Two-view geometry** ([`reconstruct_two_view`], on `ssp_geometry::two_view`'s models
-//!    and reconstructions): parallel homography
+//! 3. **Two-view geometry** ([`two_view::initialize_with_fallback`]): parallel homography
 //!    (normalised DLT) and fundamental (normalised 8-point) RANSAC on the same random 8-point
 //!    sets (200 iterations, fixed seed), ORB-SLAM2's symmetric transfer scores (χ² 5.991 for H
 //!    in each image, 3.841 for F's point–line distance, σ = 1 px), model selection
@@ -26,7 +25,7 @@
 //!    8 solutions) or from `E = Kᵀ F K` (4 solutions), each checked for cheirality,
 //!    reprojection error, parallax ≥ 1° and at least 50 triangulated points (> 80 % of the
 //!    inliers: [`MIN_GOOD_RATIO`], ORB-SLAM2 has 90 %). Deviation: when the chosen model's
-//!    reconstruction is refused the other one is tried (see [`reconstruct_two_view`]).
+//!    reconstruction is refused the other one is tried (see [`two_view::initialize_with_fallback`]).
 //! 4. With fewer than [`MIN_INIT_MATCHES`] matches the reference is dropped and the current
 //!    frame becomes the next candidate reference (ORB-SLAM2 deletes its initialiser); a
 //!    rejected reconstruction keeps the reference and tries again with the next frame.
@@ -34,16 +33,12 @@
 //! The map built from an accepted result (two keyframes, global BA, median depth normalised to
 //! 1) is in [`crate::system`] (`System::track_mono_features`); its scale is arbitrary.
 
-use crate::descriptor::Descriptors;
 use crate::frame::Frame;
-use crate::matcher::MatchThresholds;
+use crate::matcher::{nearest_two, MatchThresholds};
 use crate::{Result, SlamError};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use ssp_geometry::two_view::{
-    find_models, reconstruct_from_fundamental, reconstruct_from_homography, TwoViewModel,
-    TwoViewParams, TwoViewResult,
-};
+use ssp_geometry::two_view::{self, TwoViewParams, TwoViewResult};
 use ssp_geometry::{PinholeCamera, Vec2};
 
 /// Keypoints a frame needs to start or continue an initialisation (ORB-SLAM2: > 100).
@@ -99,7 +94,8 @@ pub fn search_for_initialization(
             level.saturating_sub(INIT_OCTAVE_SLACK),
             level + INIT_OCTAVE_SLACK,
         );
-        let (best, second) = best_two(&d1, &current.features.descriptors, &candidates);
+        let table = &current.features.descriptors;
+        let (best, second) = nearest_two(&d1, table, candidates.iter().copied());
         let Some((i2, d)) = best else { continue };
         if d > thresholds.low || d >= INIT_RATIO * second {
             continue;
@@ -126,80 +122,6 @@ pub fn search_for_initialization(
         }
     }
     Ok((matches12, n))
-}
-
-/// Best and second-best distances of `d1` among `candidates`: `(Some((index, d)), d₂)`.
-fn best_two(
-    d1: &crate::descriptor::DescriptorRef<'_>,
-    descriptors: &Descriptors,
-    candidates: &[usize],
-) -> (Option<(usize, f32)>, f32) {
-    let mut best: Option<(usize, f32)> = None;
-    let mut second = f32::INFINITY;
-    for &j in candidates {
-        let Some(d2) = descriptors.row(j) else {
-            continue;
-        };
-        let d = d1.distance(&d2).unwrap_or(f32::INFINITY);
-        match best {
-            Some((_, b)) if d >= b => second = second.min(d),
-            _ => {
-                second = best.map_or(second, |b| b.1);
-                best = Some((j, d));
-            }
-        }
-    }
-    (best, second)
-}
-
-/// ORB-SLAM2's two-view initialisation (parallel H/F RANSAC, selection by `R_H`, the chosen
-/// model's reconstruction) with one deviation: when the chosen model's reconstruction is
-/// refused, the other model's is tried, and accepted only if it passes its own checks
-/// (single clear solution, enough good points, parallax ≥ 1°). Forward motion past facades
-/// often gives `R_H > 0.40` with the two-fold homography ambiguity unresolved, where the
-/// fundamental matrix reconstructs unambiguously. The error lists both refusals.
-pub fn reconstruct_two_view<R: rand::Rng>(
-    camera: &PinholeCamera,
-    uv1: &[Vec2],
-    uv2: &[Vec2],
-    params: &TwoViewParams,
-    rng: &mut R,
-) -> std::result::Result<TwoViewResult, String> {
-    let (h, f) = find_models(uv1, uv2, params, rng).map_err(|e| e.to_string())?;
-    let score_h = h.as_ref().map_or(0.0, |m| m.score);
-    let score_f = f.as_ref().map_or(0.0, |m| m.score);
-    if score_h + score_f <= 0.0 {
-        return Err("neither H nor F explains any match".into());
-    }
-    let ratio = score_h / (score_h + score_f);
-    let try_h = || {
-        let m = h.as_ref().ok_or("no homography")?;
-        reconstruct_from_homography(camera, &m.matrix, uv1, uv2, &m.inliers, params)
-            .map(|r| (TwoViewModel::Homography, r))
-            .map_err(|e| e.to_string())
-    };
-    let try_f = || {
-        let m = f.as_ref().ok_or("no fundamental matrix")?;
-        reconstruct_from_fundamental(camera, &m.matrix, uv1, uv2, &m.inliers, params)
-            .map(|r| (TwoViewModel::Fundamental, r))
-            .map_err(|e| e.to_string())
-    };
-    let chosen = if ratio > params.homography_ratio {
-        try_h().or_else(|eh| try_f().map_err(|ef| format!("R_H {ratio:.2}: {eh}; then {ef}")))
-    } else {
-        try_f().or_else(|ef| try_h().map_err(|eh| format!("R_H {ratio:.2}: {ef}; then {eh}")))
-    };
-    let (model, (T_c2_c1, points_c1, parallax_deg)) = chosen?;
-    let n_triangulated = points_c1.iter().filter(|p| p.is_some()).count();
-    Ok(TwoViewResult {
-        model,
-        T_c2_c1,
-        points_c1,
-        n_triangulated,
-        parallax_deg,
-        score_h,
-        score_f,
-    })
 }
 
 /// What one initialisation attempt gave.
@@ -305,12 +227,12 @@ impl Initializer {
         let uv2: Vec<Vec2> = pairs.iter().map(|&(_, b)| px(current, b)).collect();
         let mut rng = ChaCha8Rng::seed_from_u64(self.seed.wrapping_add(self.attempts));
         self.attempts += 1;
-        match reconstruct_two_view(camera, &uv1, &uv2, &self.params, &mut rng) {
+        match two_view::initialize_with_fallback(camera, &uv1, &uv2, &self.params, &mut rng) {
             Ok(result) => Ok(InitAttempt::Accepted {
                 pairs,
                 result: Box::new(result),
             }),
-            Err(e) => Ok(InitAttempt::Rejected(e)),
+            Err(e) => Ok(InitAttempt::Rejected(e.to_string())),
         }
     }
 
@@ -324,10 +246,12 @@ impl Initializer {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::descriptor::Descriptors;
     use crate::map::FrameFeatures;
     use nalgebra::Vector6;
     use rand::Rng;
     use ssp_features::Keypoint;
+    use ssp_geometry::two_view::TwoViewModel;
     use ssp_geometry::{Se3, Vec3};
 
     const DIM: usize = 16;

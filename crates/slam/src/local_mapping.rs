@@ -40,7 +40,7 @@
 
 use crate::map::{KeyFrameId, Map, MapPointId};
 use crate::matcher::MatchThresholds;
-use crate::optim::{bundle_adjust_abortable, BaObservation, BaOptions, BaProblem};
+use crate::optim::{bundle_adjust_abortable, BaOptions, BaProblem};
 use crate::{Result, SlamError};
 use ssp_geometry::{Se3, StereoRig};
 use std::collections::{BTreeMap, BTreeSet};
@@ -505,15 +505,10 @@ impl LocalBaJob {
                 let Some(&pi) = pose_index.get(&k) else {
                     continue;
                 };
-                let Some((measurement, level)) = map.keyframe(k)?.ba_measurement(i) else {
+                let Some(o) = map.ba_observation(k, i, pi, j)? else {
                     continue;
                 };
-                problem.observations.push(BaObservation::new(
-                    pi,
-                    j,
-                    measurement,
-                    map.pyramid.inv_sigma2(level),
-                ));
+                problem.observations.push(o);
                 obs_keys.push((k, *m));
             }
         }

@@ -84,8 +84,8 @@ use crate::optim::pose_graph::{
     optimize_essential_graph, se3_of, sim3_of, EssentialGraphInput, EssentialGraphReport,
 };
 use crate::optim::{
-    bundle_adjust_abortable, optimize_pose, BaObservation, BaOptions, BaProblem, BaReport,
-    Measurement, PoseObservation, PoseOptOptions,
+    bundle_adjust_abortable, optimize_pose, BaOptions, BaProblem, BaReport, Measurement,
+    PoseObservation, PoseOptOptions,
 };
 use crate::{Result, SlamError};
 use rand::SeedableRng;
@@ -1030,15 +1030,10 @@ impl GlobalBaJob {
             let mut n = 0;
             for (&k, &i) in mp.observations() {
                 let Some(&pi) = index.get(&k) else { continue };
-                let Some((measurement, level)) = map.keyframe(k)?.ba_measurement(i) else {
+                let Some(o) = map.ba_observation(k, i, pi, j)? else {
                     continue;
                 };
-                problem.observations.push(BaObservation::new(
-                    pi,
-                    j,
-                    measurement,
-                    map.pyramid.inv_sigma2(level),
-                ));
+                problem.observations.push(o);
                 n += 1;
             }
             if n == 0 {

@@ -166,19 +166,6 @@ pub struct KeyFrame {
 }
 
 impl KeyFrame {
-    /// The measurement of keypoint `i` for a bundle adjustment, with its pyramid level:
-    /// stereo `(u_L, v, u_R)` when the keypoint has a right match, else monocular `(u, v)`;
-    /// `None` for an index out of range.
-    pub fn ba_measurement(&self, i: usize) -> Option<(crate::optim::Measurement, u32)> {
-        let kp = self.features.keypoints.get(i)?;
-        let uv = ssp_geometry::Vec2::new(f64::from(kp.x), f64::from(kp.y));
-        let m = match self.features.stereo.get(i).copied().flatten() {
-            Some(s) => crate::optim::Measurement::Stereo(Vec3::new(uv.x, uv.y, s.u_right)),
-            None => crate::optim::Measurement::Mono(uv),
-        };
-        Some((m, u32::from(kp.octave)))
-    }
-
     /// Camera centre `O = −Rᵀ t` in the world.
     pub fn camera_center(&self) -> Vec3 {
         self.T_c_w.inverse().translation
@@ -299,6 +286,35 @@ pub struct Map {
 }
 
 impl Map {
+    /// The bundle-adjustment observation of keypoint `i` of keyframe `kf` between pose `pose`
+    /// and point `point` of a problem: stereo `(u_L, v, u_R)` when the keypoint has a right
+    /// match, else monocular `(u, v)`, weighted by its pyramid level's `1/σ²`; `None` for a
+    /// keypoint index out of range.
+    pub fn ba_observation(
+        &self,
+        kf: KeyFrameId,
+        i: usize,
+        pose: usize,
+        point: usize,
+    ) -> Result<Option<crate::optim::BaObservation>> {
+        let key = self.keyframe(kf)?;
+        let Some(kp) = key.features.keypoints.get(i) else {
+            return Ok(None);
+        };
+        let uv = ssp_geometry::Vec2::new(f64::from(kp.x), f64::from(kp.y));
+        let measurement = match key.features.stereo.get(i).copied().flatten() {
+            Some(s) => crate::optim::Measurement::Stereo(Vec3::new(uv.x, uv.y, s.u_right)),
+            None => crate::optim::Measurement::Mono(uv),
+        };
+        let weight = self.pyramid.inv_sigma2(u32::from(kp.octave));
+        Ok(Some(crate::optim::BaObservation::new(
+            pose,
+            point,
+            measurement,
+            weight,
+        )))
+    }
+
     /// An empty map.
     pub fn new(pyramid: ScalePyramid) -> Self {
         Self {

@@ -320,6 +320,17 @@ pub(crate) fn ratio_nearest(
     low: f32,
     ratio: f32,
 ) -> Option<(usize, f32)> {
+    let (best, second) = nearest_two(d1, table, candidates);
+    best.filter(|&(_, d)| d <= low && d <= ratio * second)
+}
+
+/// The row of `table` among `candidates` nearest to `d1` with its distance (`None` when no
+/// candidate has a finite distance), and the second-nearest distance (∞ if none).
+pub(crate) fn nearest_two(
+    d1: &DescriptorRef<'_>,
+    table: &Descriptors,
+    candidates: impl Iterator<Item = usize>,
+) -> (Option<(usize, f32)>, f32) {
     let (mut best, mut second) = ((usize::MAX, f32::INFINITY), f32::INFINITY);
     for j in candidates {
         let Some(d2) = table.row(j) else {
@@ -333,7 +344,7 @@ pub(crate) fn ratio_nearest(
             second = d;
         }
     }
-    (best.0 != usize::MAX && best.1 <= low && best.1 <= ratio * second).then_some(best)
+    ((best.0 != usize::MAX).then_some(best), second)
 }
 
 /// Per keypoint `j` of a target, the closest source keypoint `i` that claimed it: a one-to-one

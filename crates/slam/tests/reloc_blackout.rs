@@ -15,9 +15,12 @@
 //! start at the origin, 10 m off), and in localisation-only mode no keyframe may be added.
 #![allow(non_snake_case)]
 
+mod point_world;
+
+use point_world::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use ssp_features::{Descriptors, Features, Keypoint};
+use ssp_features::Features;
 use ssp_geometry::{Se3, Vec3};
 use ssp_slam::bow::{DescriptorRows, Vocabulary, VocabularyParams};
 use ssp_slam::map_io::{self, MapHeader};
@@ -27,43 +30,21 @@ use ssp_slam::{
 };
 use std::sync::Arc;
 
-const DIM: usize = 32;
 const N_POINTS: usize = 8000;
 const N_FRAMES: usize = 60;
 const BLACK_FROM: usize = 25;
 const BLACK_TO: usize = 39;
 const MAX_FRAMES_TO_RECOVER: usize = 5;
 
-struct World {
-    points: Vec<Vec3>,
-    descriptors: Vec<[f32; DIM]>,
-}
-
-fn unit(rng: &mut ChaCha8Rng) -> [f32; DIM] {
-    let mut d = [0f32; DIM];
-    d.iter_mut().for_each(|v| *v = rng.random_range(-1.0..1.0));
-    let n = d.iter().map(|v| v * v).sum::<f32>().sqrt();
-    d.iter_mut().for_each(|v| *v /= n);
-    d
-}
-
 fn world() -> World {
-    let mut rng = ChaCha8Rng::seed_from_u64(21);
-    let points = (0..N_POINTS)
-        .map(|_| {
-            let side = if rng.random_bool(0.5) { -1.0 } else { 1.0 };
-            Vec3::new(
-                side * rng.random_range(4.0..12.0),
-                rng.random_range(-4.0..1.5),
-                rng.random_range(-5.0..400.0),
-            )
-        })
-        .collect();
-    let descriptors = (0..N_POINTS).map(|_| unit(&mut rng)).collect();
-    World {
-        points,
-        descriptors,
-    }
+    world_of(21, N_POINTS, |rng| {
+        let side = if rng.random_bool(0.5) { -1.0 } else { 1.0 };
+        Vec3::new(
+            side * rng.random_range(4.0..12.0),
+            rng.random_range(-4.0..1.5),
+            rng.random_range(-5.0..400.0),
+        )
+    })
 }
 
 fn gt_pose(t: usize) -> Se3 {
@@ -94,25 +75,18 @@ fn features(w: &World, t: usize, rng: &mut ChaCha8Rng) -> (Features, Features) {
             }
             let ny = rng.random_range(-0.3..0.3);
             for (kps, ds, u) in [(&mut lk, &mut ld, s.x), (&mut rk, &mut rd, s.z)] {
-                kps.push(Keypoint {
-                    x: (u + rng.random_range(-0.3..0.3)) as f32,
-                    y: (s.y + ny) as f32,
-                    score: 1.0,
-                    octave: 0,
-                    class: None,
-                });
+                kps.push(keypoint(
+                    (u + rng.random_range(-0.3..0.3)) as f32,
+                    (s.y + ny) as f32,
+                ));
                 ds.extend(d.iter().map(|v| v + rng.random_range(-0.03..0.03)));
             }
         }
     }
-    let f = |keypoints, data| Features {
-        width,
-        height,
-        keypoints,
-        descriptors: Descriptors::Float { dim: DIM, data },
-        labels: None,
-    };
-    (f(lk, ld), f(rk, rd))
+    (
+        float_features(width, height, lk, ld),
+        float_features(width, height, rk, rd),
+    )
 }
 
 /// A vocabulary trained on a different drive of the same kind of street (another seed).

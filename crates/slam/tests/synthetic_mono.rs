@@ -10,76 +10,30 @@
 //! `--align --correct_scale`.
 #![allow(non_snake_case)]
 
-use nalgebra::Vector6;
+mod point_world;
+
+use point_world::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use ssp_features::{Descriptors, Features, Keypoint};
+use ssp_features::Features;
 use ssp_geometry::{umeyama, Se3, Vec3};
 use ssp_slam::optim::synthetic::kitti_rig;
 use ssp_slam::{DescriptorKind, ScalePyramid, SlamConfig, SlamError, System, TrackState};
 
-const DIM: usize = 32;
 const N_POINTS: usize = 9000;
 const PIXEL_NOISE: f32 = 0.3;
 const DESCRIPTOR_NOISE: f32 = 0.03;
 const CLUTTER: usize = 60;
 
-struct World {
-    points: Vec<Vec3>,
-    descriptors: Vec<[f32; DIM]>,
-}
-
-fn unit(rng: &mut ChaCha8Rng) -> [f32; DIM] {
-    let mut d = [0.0_f32; DIM];
-    for v in d.iter_mut() {
-        *v = rng.random_range(-1.0..1.0);
-    }
-    let n = d.iter().map(|v| v * v).sum::<f32>().sqrt();
-    d.iter_mut().for_each(|v| *v /= n);
-    d
-}
-
-fn world(seed: u64) -> World {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let points = (0..N_POINTS)
-        .map(|_| {
-            Vec3::new(
-                rng.random_range(-30.0..30.0),
-                rng.random_range(-5.0..2.0),
-                rng.random_range(-5.0..170.0),
-            )
-        })
-        .collect();
-    let descriptors = (0..N_POINTS).map(|_| unit(&mut rng)).collect();
-    World {
-        points,
-        descriptors,
-    }
-}
-
-/// Ground-truth camera → world pose at frame `t`: 1 m per frame forward with a slow weave.
-fn gt_pose(t: usize) -> Se3 {
-    let t = t as f64;
-    let yaw = 0.15 * (t / 15.0).sin();
-    let r = Se3::exp(&Vector6::new(0.0, 0.0, 0.0, 0.0, yaw, 0.0));
-    Se3::new(r.rotation, Vec3::new(4.0 * (t / 15.0).cos() - 4.0, 0.0, t))
-}
-
 /// Left-image features of frame `t`.
 fn render(world: &World, t: usize, rng: &mut ChaCha8Rng) -> Features {
     let cam = kitti_rig().left;
-    let T_c_w = gt_pose(t).inverse();
+    let T_c_w = weave_pose(t).inverse();
     let (w, h) = (cam.width as usize, cam.height as usize);
     let mut kps = Vec::new();
     let mut data = Vec::new();
     let mut push = |x: f32, y: f32, d: &[f32]| {
-        kps.push(Keypoint {
-            x,
-            y,
-            score: 1.0,
-            octave: 0,
-            class: None,
-        });
+        kps.push(keypoint(x, y));
         data.extend_from_slice(d);
     };
     for (p, d) in world.points.iter().zip(&world.descriptors) {
@@ -110,13 +64,7 @@ fn render(world: &World, t: usize, rng: &mut ChaCha8Rng) -> Features {
             &d,
         );
     }
-    Features {
-        width: w,
-        height: h,
-        keypoints: kps,
-        descriptors: Descriptors::Float { dim: DIM, data },
-        labels: None,
-    }
+    float_features(w, h, kps, data)
 }
 
 fn config() -> SlamConfig {
@@ -143,7 +91,7 @@ fn sim3_rmse(est: &[Se3], gt: &[Se3]) -> (f64, f64) {
 #[test]
 fn monocular_slam_initialises_early_and_tracks_within_two_percent() {
     let n = 40;
-    let w = world(3);
+    let w = box_world(3, N_POINTS);
     let mut rng = ChaCha8Rng::seed_from_u64(4);
     let mut sys = System::without_extractor(config(), DescriptorKind::Float).unwrap();
     let mut states = Vec::new();
@@ -170,11 +118,11 @@ fn monocular_slam_initialises_early_and_tracks_within_two_percent() {
         .filter(|&i| traj[i].state == TrackState::Ok)
         .collect();
     assert!(tracked.len() >= n - first, "{} tracked", tracked.len());
-    let T_w_c0 = gt_pose(0);
+    let T_w_c0 = weave_pose(0);
     let est: Vec<Se3> = tracked.iter().map(|&i| traj[i].T_w_c).collect();
     let gt: Vec<Se3> = tracked
         .iter()
-        .map(|&i| T_w_c0.inverse().compose(&gt_pose(i)))
+        .map(|&i| T_w_c0.inverse().compose(&weave_pose(i)))
         .collect();
     let (rmse, path) = sim3_rmse(&est, &gt);
     let n_kf = sys.with_map(|m| m.num_keyframes());
@@ -195,7 +143,7 @@ fn monocular_calls_need_the_monocular_config() {
     let mut c = config();
     c.monocular = false;
     let mut sys = System::without_extractor(c, DescriptorKind::Float).unwrap();
-    let w = world(3);
+    let w = box_world(3, N_POINTS);
     let mut rng = ChaCha8Rng::seed_from_u64(4);
     let e = sys
         .track_mono_features(render(&w, 0, &mut rng), 0.0)

@@ -8,87 +8,32 @@
 //! insertion, local mapping and bundle adjustment — not feature extraction.
 #![allow(non_snake_case)]
 
-use nalgebra::Vector6;
+mod point_world;
+
+use point_world::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use ssp_features::{Descriptors, Extractor, FeatureError, Features, GrayImage, Keypoint};
-use ssp_geometry::{Se3, Vec3};
+use ssp_geometry::Se3;
 use ssp_slam::optim::synthetic::kitti_rig;
 use ssp_slam::{DescriptorKind, ScalePyramid, SlamConfig, System, TrackState};
 
-const DIM: usize = 32;
 const N_POINTS: usize = 9000;
 const PIXEL_NOISE: f32 = 0.3;
 const DESCRIPTOR_NOISE: f32 = 0.03;
 const CLUTTER: usize = 60;
 
-struct World {
-    points: Vec<Vec3>,
-    descriptors: Vec<[f32; DIM]>,
-}
-
-fn unit(rng: &mut ChaCha8Rng) -> [f32; DIM] {
-    let mut d = [0.0_f32; DIM];
-    for v in d.iter_mut() {
-        *v = rng.random_range(-1.0..1.0);
-    }
-    let n = d.iter().map(|v| v * v).sum::<f32>().sqrt();
-    d.iter_mut().for_each(|v| *v /= n);
-    d
-}
-
-fn world(seed: u64) -> World {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let points = (0..N_POINTS)
-        .map(|_| {
-            Vec3::new(
-                rng.random_range(-30.0..30.0),
-                rng.random_range(-5.0..2.0),
-                rng.random_range(-5.0..170.0),
-            )
-        })
-        .collect();
-    let descriptors = (0..N_POINTS).map(|_| unit(&mut rng)).collect();
-    World {
-        points,
-        descriptors,
-    }
-}
-
-/// Ground-truth camera → world pose at frame `t`: 1 m per frame forward with a slow weave.
-fn gt_pose(t: usize) -> Se3 {
-    let t = t as f64;
-    let yaw = 0.15 * (t / 15.0).sin();
-    Se3::exp(&Vector6::new(0.0, 0.0, 0.0, 0.0, yaw, 0.0))
-        .compose(&Se3::identity())
-        .retract_left(&Vector6::zeros())
-        .pipe(|r| Se3::new(r.rotation, Vec3::new(4.0 * (t / 15.0).cos() - 4.0, 0.0, t)))
-}
-
-trait Pipe: Sized {
-    fn pipe<T>(self, f: impl FnOnce(Self) -> T) -> T {
-        f(self)
-    }
-}
-impl Pipe for Se3 {}
-
 /// Left and right features of frame `t`.
 fn render(world: &World, t: usize, rng: &mut ChaCha8Rng) -> (Features, Features) {
     let rig = kitti_rig();
-    let T_c_w = gt_pose(t).inverse();
+    let T_c_w = weave_pose(t).inverse();
     let (w, h) = (rig.left.width as usize, rig.left.height as usize);
     let mut lk = Vec::new();
     let mut ld = Vec::new();
     let mut rk = Vec::new();
     let mut rd = Vec::new();
     let push = |kps: &mut Vec<Keypoint>, ds: &mut Vec<f32>, x: f32, y: f32, d: &[f32]| {
-        kps.push(Keypoint {
-            x,
-            y,
-            score: 1.0,
-            octave: 0,
-            class: None,
-        });
+        kps.push(keypoint(x, y));
         ds.extend_from_slice(d);
     };
     for (p, d) in world.points.iter().zip(&world.descriptors) {
@@ -135,14 +80,7 @@ fn render(world: &World, t: usize, rng: &mut ChaCha8Rng) -> (Features, Features)
         );
         push(&mut rk, &mut rd, x, y, &d);
     }
-    let f = |keypoints, data| Features {
-        width: w,
-        height: h,
-        keypoints,
-        descriptors: Descriptors::Float { dim: DIM, data },
-        labels: None,
-    };
-    (f(lk, ld), f(rk, rd))
+    (float_features(w, h, lk, ld), float_features(w, h, rk, rd))
 }
 
 fn config() -> SlamConfig {
@@ -163,7 +101,7 @@ fn run_mode(
     seed: u64,
     deterministic: bool,
 ) -> (Vec<Se3>, Vec<Se3>, Vec<TrackState>, usize) {
-    let w = world(seed);
+    let w = box_world(seed, N_POINTS);
     let mut rng = ChaCha8Rng::seed_from_u64(seed + 1);
     let mut c = config();
     c.deterministic = deterministic;
@@ -175,7 +113,7 @@ fn run_mode(
             .track_stereo_features(l, r, None, t as f64 * 0.1)
             .unwrap();
         if std::env::var_os("SSP_SLAM_DEBUG").is_some() {
-            let gt = gt_pose(0).inverse().compose(&gt_pose(t));
+            let gt = weave_pose(0).inverse().compose(&weave_pose(t));
             println!(
                 "frame {t}: {nk} kps, err {:.3} m rot {:.4} orth {:.2e} gt_orth {:.2e} yaw {:.4}, {:?}, {} inliers, kf {:?}, {} points, {} kfs",
                 (res.T_w_c.translation - gt.translation).norm(),
@@ -211,9 +149,9 @@ fn run_mode(
         median(&|t| t.local_map_ms, true),
         median(&|t| t.local_ba_ms, true)
     );
-    let T_w_c0 = gt_pose(0);
+    let T_w_c0 = weave_pose(0);
     let gt: Vec<Se3> = (0..n)
-        .map(|t| T_w_c0.inverse().compose(&gt_pose(t)))
+        .map(|t| T_w_c0.inverse().compose(&weave_pose(t)))
         .collect();
     (
         traj.iter().map(|p| p.T_w_c).collect(),
@@ -309,7 +247,7 @@ impl Extractor for Replay {
 
 #[test]
 fn bad_input_is_reported_and_keeps_one_pose_per_frame() {
-    let w = world(5);
+    let w = box_world(5, N_POINTS);
     let mut rng = ChaCha8Rng::seed_from_u64(6);
     let mut queue = std::collections::VecDeque::new();
     for t in 0..3 {
@@ -362,7 +300,7 @@ fn bad_input_is_reported_and_keeps_one_pose_per_frame() {
 
 #[test]
 fn lost_and_static_frames_do_not_panic() {
-    let w = world(7);
+    let w = box_world(7, N_POINTS);
     let mut rng = ChaCha8Rng::seed_from_u64(8);
     let mut sys = System::without_extractor(config(), DescriptorKind::Float).unwrap();
     let (l0, r0) = render(&w, 0, &mut rng);
@@ -403,7 +341,7 @@ fn lost_and_static_frames_do_not_panic() {
     assert_eq!(traj.len(), 5);
     assert_eq!(traj[3].state, TrackState::Lost);
     assert_eq!(traj[3].T_w_c, traj[2].T_w_c);
-    let gt = gt_pose(0).inverse().compose(&gt_pose(1));
+    let gt = weave_pose(0).inverse().compose(&weave_pose(1));
     let err = (traj[4].T_w_c.translation - gt.translation).norm();
     assert!(err < 0.05, "recovered pose off by {err} m");
 }
@@ -413,7 +351,7 @@ fn lost_and_static_frames_do_not_panic() {
 #[test]
 fn recovers_after_black_and_frozen_frames() {
     let n = 24;
-    let w = world(11);
+    let w = box_world(11, N_POINTS);
     let mut rng = ChaCha8Rng::seed_from_u64(12);
     let mut sys = System::without_extractor(config(), DescriptorKind::Float).unwrap();
     let mut previous = None;
@@ -458,7 +396,7 @@ fn recovers_after_black_and_frozen_frames() {
         assert_eq!(p.state, expected, "frame {t}");
     }
     let gt: Vec<Se3> = (0..n)
-        .map(|t| gt_pose(0).inverse().compose(&gt_pose(t)))
+        .map(|t| weave_pose(0).inverse().compose(&weave_pose(t)))
         .collect();
     for t in [9, 16, n - 1] {
         let err = (traj[t].T_w_c.translation - gt[t].translation).norm();

@@ -16,6 +16,7 @@ pub mod horn;
 pub mod pnp;
 pub mod se3;
 pub mod sim3;
+pub mod sim3_opt;
 pub mod so3;
 pub mod triangulation;
 pub mod two_view;

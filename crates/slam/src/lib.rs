@@ -36,7 +36,8 @@
 //! - [`loop_closing`]: place recognition (keyframe database, accumulated group scores), loop
 //!   detection with temporal consistency, Horn + RANSAC verification, loop fusion, essential
 //!   graph, global BA; [`loop_closing::BackEnd`] is what [`System::enable_back_end`] turns on.
-//!   **Partial**: runs in the tracker's thread (not its own), global BA inline, stereo only.
+//!   It runs in its own thread with the global BA in the background (inline in the
+//!   deterministic mode), SE(3) for stereo and Sim(3) for monocular maps.
 //! - [`relocalisation`]: BoW + EPnP RANSAC + pose optimisation, and the recovery from the
 //!   motion-model prediction after an outage.
 //! - [`optim::pose_graph`]: Sim(3)/SE(3) pose graph (LM, faer dense Cholesky) and ORB-SLAM2's

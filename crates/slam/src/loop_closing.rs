@@ -19,10 +19,12 @@
 //! (ratio 0.75, strict descriptor threshold), ≥ 20; Horn's closed form inside RANSAC
 //! ([`ssp_geometry::horn::sim3_ransac`]; SE(3) for stereo, Sim(3) for monocular), ≥ 20 inliers;
 //! a refinement that re-estimates the transform from all the matches found by projecting the
-//! candidate's points with it (standing in for ORB-SLAM2's `SearchBySim3` + `OptimizeSim3`:
-//! Horn on 3-D points instead of a reprojection optimisation); then the map points of the
-//! candidate and its covisibles are projected with `S_cw = S_cm S_mw` (window 10 px × scale) and
-//! the loop is accepted with ≥ [`LoopClosingOptions::min_loop_matches`] (40) matched points.
+//! candidate's points with it (standing in for ORB-SLAM2's `SearchBySim3`); then ORB-SLAM2's
+//! `OptimizeSim3`, a reprojection refinement ([`ssp_geometry::sim3_opt`] for the monocular
+//! Sim(3), the pose of the current keyframe against the loop points for the stereo SE(3)) that
+//! must keep ≥ 20 inliers; then the map points of the candidate and its covisibles are
+//! projected with `S_cw = S_cm S_mw` (window 10 px × scale) and the loop is accepted with
+//! ≥ [`LoopClosingOptions::min_loop_matches`] (40) matched points.
 //!
 //! **Correction** (`CorrectLoop`): the current keyframe's neighbourhood is moved by
 //! `S_iw,corr = (T_iw T_wc) S_cw` and their map points with them, `p ← S_iw,corr⁻¹ T_iw p`;
@@ -64,9 +66,10 @@
 //! (`tests/loop_sim3.rs`) the loop's scale jump is estimated within 1.7 % and the second lap's
 //! local scale goes from 0.72 to 0.97.
 //!
-//! **Partial**: the Sim(3) transform has no reprojection refinement (ORB-SLAM2's
-//! `OptimizeSim3`; the SE(3) path has `refine_loop_pose`), so its scale is Horn's; the
-//! monocular loop is not yet measured end to end on a rendered sequence; keyframes still
+//! On the rendered half-resolution `loop` (docs/RESULTS.md, "Session 5") monocular ORB and
+//! sp-v1 close the loop and their Sim(3)-aligned ATE falls by ×0.18 and ×0.54.
+//!
+//! **Partial**: keyframes still
 //! queued for local mapping during a correction are not corrected (as in ORB-SLAM2), and a
 //! keyframe not yet in the spanning tree when a global BA merges keeps its pose.
 //! On the rendered 600-frame `loop` sequence (ORB, docs/RESULTS.md) the essential graph
@@ -91,6 +94,7 @@ use crate::{Result, SlamError};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use ssp_geometry::horn::{sim3_ransac, Sim3Problem, Sim3RansacParams};
+use ssp_geometry::sim3_opt::{optimize_sim3, Sim3OptOptions};
 use ssp_geometry::{Se3, Sim3, StereoRig, Vec2, Vec3};
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -528,6 +532,25 @@ impl LoopClosing {
                     }
                 }
             }
+            if !self.options.fix_scale {
+                // Reprojection refinement of the similarity (ORB-SLAM2's `OptimizeSim3`):
+                // Horn's closed form weighs far points, whose triangulated depth is the least
+                // certain, as much as near ones, and so sets the scale correction poorly.
+                // Matches it rejects lose their pairing; the current keyframe's unpaired
+                // projection matches are searched again with the refined transform.
+                match optimize_loop_sim3(map, rig, kf, c, &S_cw, &matched)? {
+                    Some((S, inl)) => {
+                        S_cw = S;
+                        n_inliers = inl.len();
+                        matched = vec![None; cur.features.len()];
+                        for &(i, _, b) in &inl {
+                            matched[i] = Some(b);
+                        }
+                        self.search_by_projection(map, rig, kf, &S_cw, &loop_points, &mut matched)?;
+                    }
+                    None => continue,
+                }
+            }
             if self.options.fix_scale {
                 // Reprojection refinement (ORB-SLAM2's `OptimizeSim3`, here SE(3)): Horn's
                 // closed form weighs every 3-D point alike, and a stereo point's depth error
@@ -568,45 +591,7 @@ impl LoopClosing {
         pairs: &[(usize, MapPointId, MapPointId)],
         max_iterations: Option<usize>,
     ) -> Result<Option<(Sim3, Vec<(usize, MapPointId, MapPointId)>)>> {
-        let k1 = map.keyframe(kf)?;
-        let k2 = map.keyframe(c)?;
-        let mut kept = Vec::with_capacity(pairs.len());
-        let (mut p1, mut p2, mut uv1, mut uv2, mut s1, mut s2) =
-            (vec![], vec![], vec![], vec![], vec![], vec![]);
-        for &(i, a, b) in pairs {
-            let pa = k1.T_c_w.transform_point(&map.map_point(a)?.p_w);
-            let pb_point = map.map_point(b)?;
-            let pb = k2.T_c_w.transform_point(&pb_point.p_w);
-            let kp1 = &k1.features.keypoints[i];
-            // Pixel of b in keyframe 2: its keypoint if observed there, else its projection.
-            let (q2, oct2) = match pb_point.observations().get(&c) {
-                Some(&j) => {
-                    let kp = &k2.features.keypoints[j];
-                    (Vec2::new(f64::from(kp.x), f64::from(kp.y)), kp.octave)
-                }
-                None => match rig.left.project(&pb) {
-                    Some(q) => (q, 0),
-                    None => continue,
-                },
-            };
-            p1.push(pa);
-            p2.push(pb);
-            uv1.push(Vec2::new(f64::from(kp1.x), f64::from(kp1.y)));
-            uv2.push(q2);
-            s1.push(1.0 / map.pyramid.inv_sigma2(u32::from(kp1.octave)));
-            s2.push(1.0 / map.pyramid.inv_sigma2(u32::from(oct2)));
-            kept.push((i, a, b));
-        }
-        let problem = Sim3Problem {
-            camera1: &rig.left,
-            camera2: &rig.left,
-            p_c1: &p1,
-            p_c2: &p2,
-            uv1: &uv1,
-            uv2: &uv2,
-            sigma2_1: &s1,
-            sigma2_2: &s2,
-        };
+        let data = PairData::new(map, rig, kf, c, pairs)?;
         let mut params = Sim3RansacParams {
             min_inliers: self.options.min_sim3_inliers,
             fix_scale: self.options.fix_scale,
@@ -615,19 +600,13 @@ impl LoopClosing {
         if let Some(m) = max_iterations {
             params.max_iterations = m;
         }
-        let Ok(res) = sim3_ransac(&problem, &params, &mut self.rng) else {
+        let Ok(res) = sim3_ransac(&data.problem(rig), &params, &mut self.rng) else {
             return Ok(None);
         };
         if res.n_inliers < self.options.min_sim3_inliers {
             return Ok(None);
         }
-        let inl = kept
-            .iter()
-            .zip(&res.inliers)
-            .filter(|(_, &f)| f)
-            .map(|(p, _)| *p)
-            .collect();
-        Ok(Some((res.S_c1_c2, inl)))
+        Ok(Some((res.S_c1_c2, data.select(&res.inliers))))
     }
 
     /// Map points of `c` and its covisible keyframes (id order, unique).
@@ -977,6 +956,126 @@ fn refine_loop_pose(
 
 /// Inliers a refined loop pose needs (ORB-SLAM2 `OptimizeSim3`: 20).
 const MIN_REFINED_INLIERS: usize = 20;
+
+/// The two keyframes' view of loop point pairs `(keypoint in 1, point of 1, point of 2)`: each
+/// point in its keyframe's camera frame, the pixel at which each keyframe sees it (keyframe 2:
+/// its keypoint if it observes the point, else the point's projection, as ORB-SLAM2's
+/// `Sim3Solver` takes the loop side's points from the candidate's covisibles too) and the
+/// keypoint variances. Pairs whose point projects behind keyframe 2 are left out.
+struct PairData {
+    kept: Vec<(usize, MapPointId, MapPointId)>,
+    p1: Vec<Vec3>,
+    p2: Vec<Vec3>,
+    uv1: Vec<Vec2>,
+    uv2: Vec<Vec2>,
+    s1: Vec<f64>,
+    s2: Vec<f64>,
+}
+
+impl PairData {
+    fn new(
+        map: &Map,
+        rig: &StereoRig,
+        kf: KeyFrameId,
+        c: KeyFrameId,
+        pairs: &[(usize, MapPointId, MapPointId)],
+    ) -> Result<Self> {
+        let k1 = map.keyframe(kf)?;
+        let k2 = map.keyframe(c)?;
+        let mut d = PairData {
+            kept: Vec::with_capacity(pairs.len()),
+            p1: vec![],
+            p2: vec![],
+            uv1: vec![],
+            uv2: vec![],
+            s1: vec![],
+            s2: vec![],
+        };
+        for &(i, a, b) in pairs {
+            let pa = k1.T_c_w.transform_point(&map.map_point(a)?.p_w);
+            let pb_point = map.map_point(b)?;
+            let pb = k2.T_c_w.transform_point(&pb_point.p_w);
+            let kp1 = &k1.features.keypoints[i];
+            let (q2, oct2) = match pb_point.observations().get(&c) {
+                Some(&j) => {
+                    let kp = &k2.features.keypoints[j];
+                    (Vec2::new(f64::from(kp.x), f64::from(kp.y)), kp.octave)
+                }
+                None => match rig.left.project(&pb) {
+                    Some(q) => (q, 0),
+                    None => continue,
+                },
+            };
+            d.p1.push(pa);
+            d.p2.push(pb);
+            d.uv1.push(Vec2::new(f64::from(kp1.x), f64::from(kp1.y)));
+            d.uv2.push(q2);
+            d.s1.push(1.0 / map.pyramid.inv_sigma2(u32::from(kp1.octave)));
+            d.s2.push(1.0 / map.pyramid.inv_sigma2(u32::from(oct2)));
+            d.kept.push((i, a, b));
+        }
+        Ok(d)
+    }
+
+    fn problem<'a>(&'a self, rig: &'a StereoRig) -> Sim3Problem<'a> {
+        Sim3Problem {
+            camera1: &rig.left,
+            camera2: &rig.left,
+            p_c1: &self.p1,
+            p_c2: &self.p2,
+            uv1: &self.uv1,
+            uv2: &self.uv2,
+            sigma2_1: &self.s1,
+            sigma2_2: &self.s2,
+        }
+    }
+
+    /// The pairs whose flag is set.
+    fn select(&self, flags: &[bool]) -> Vec<(usize, MapPointId, MapPointId)> {
+        self.kept
+            .iter()
+            .zip(flags)
+            .filter(|(_, &f)| f)
+            .map(|(p, _)| *p)
+            .collect()
+    }
+}
+
+/// ORB-SLAM2's `OptimizeSim3` for a monocular loop: refines `S_c1_c2` by the two-sided
+/// reprojection errors of every matched pair with a current-side point
+/// ([`ssp_geometry::sim3_opt`]). Returns the refined `S_cw` and the inlier pairs, or `None`
+/// when fewer than [`MIN_REFINED_INLIERS`] remain (the candidate is rejected, as ORB-SLAM2).
+#[allow(clippy::type_complexity)]
+fn optimize_loop_sim3(
+    map: &Map,
+    rig: &StereoRig,
+    kf: KeyFrameId,
+    c: KeyFrameId,
+    S_cw: &Sim3,
+    matched: &[Option<MapPointId>],
+) -> Result<Option<(Sim3, Vec<(usize, MapPointId, MapPointId)>)>> {
+    let cur = map.keyframe(kf)?;
+    let pairs: Vec<(usize, MapPointId, MapPointId)> = matched
+        .iter()
+        .enumerate()
+        .filter_map(|(i, m)| {
+            let b = (*m)?;
+            let a = cur.map_points().get(i).copied().flatten()?;
+            (map.contains_point(a) && map.contains_point(b)).then_some((i, a, b))
+        })
+        .collect();
+    let data = PairData::new(map, rig, kf, c, &pairs)?;
+    let S_c2_w = sim3_of(&map.keyframe(c)?.T_c_w);
+    let S_c1_c2 = S_cw.compose(&S_c2_w.inverse());
+    let res = optimize_sim3(&data.problem(rig), &S_c1_c2, &Sim3OptOptions::default())?;
+    if res.n_inliers < MIN_REFINED_INLIERS {
+        return Ok(None);
+    }
+    Ok(Some((
+        res.S_c1_c2.compose(&S_c2_w),
+        data.select(&res.inliers),
+    )))
+}
 
 /// Global bundle adjustment: every live keyframe and map point, the first keyframe fixed,
 /// `iterations` robust LM iterations (ORB-SLAM2 `GlobalBundleAdjustemnt`: 10), written back

@@ -90,7 +90,7 @@ use std::sync::atomic::Ordering;
 use std::sync::mpsc::{self, Receiver, Sender};
 use std::sync::{Arc, MutexGuard};
 use std::thread::JoinHandle;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 mod mono;
 
@@ -271,6 +271,9 @@ pub struct System<E> {
     velocity: Option<Se3>,
     reference_kf: Option<KeyFrameId>,
     last_kf_frame: usize,
+    /// Monocular: the last frame made a keyframe, or needed one while the mapper was busy, so
+    /// the next one waits for the mapper ([`System::wait_for_deferred_keyframe`]).
+    keyframe_deferred: bool,
     pub(crate) n_frames: usize,
     trajectory: Vec<TrajectoryEntry>,
     timings: Vec<FrameTiming>,
@@ -348,6 +351,7 @@ impl<E> System<E> {
             velocity: None,
             reference_kf: None,
             last_kf_frame: 0,
+            keyframe_deferred: false,
             n_frames: 0,
             trajectory: Vec::new(),
             timings: Vec::new(),
@@ -490,6 +494,7 @@ impl<E> System<E> {
     ) -> Result<TrackResult> {
         let index = frame.index;
         let shared = Arc::clone(&self.shared);
+        self.wait_for_deferred_keyframe();
         let t1 = Instant::now();
         let mut inliers = 0;
         let mut keyframes: Vec<NewKeyFrame> = Vec::new();
@@ -514,6 +519,7 @@ impl<E> System<E> {
             if self.state == TrackState::NotInitialized && self.config.monocular {
                 keyframes = self.initialize_mono(&mut st, &mut frame)?;
                 if !keyframes.is_empty() {
+                    self.keyframe_deferred = true;
                     self.state = TrackState::Ok;
                     inliers = frame.map_points.iter().flatten().count();
                 }
@@ -548,7 +554,12 @@ impl<E> System<E> {
                 } else {
                     None
                 };
-                if tracked && is_weak(local, self.last_frame.as_ref()) {
+                let weak_ratio = if self.config.monocular {
+                    mono::WEAK_TRACK_RATIO_MONO
+                } else {
+                    WEAK_TRACK_RATIO
+                };
+                if tracked && is_weak(local, self.last_frame.as_ref(), weak_ratio) {
                     // Second opinion (an extension of ORB-SLAM2): when the local map rejects
                     // the motion-model pose, or keeps far fewer inliers than the last frame
                     // had, the frame is tracked again from the reference keyframe (descriptor
@@ -559,6 +570,7 @@ impl<E> System<E> {
                     // the wrong keypoints and the pose converges near the wrong prediction:
                     // on the synthetic `loop` sequence that cost 14–17° of yaw at each corner
                     // and a lost frame. The frame's local points count twice in `visible`.
+                    // The monocular mode asks for it sooner (`WEAK_TRACK_RATIO_MONO`).
                     let mut retry = frame.clone();
                     let alternative = if self.track_reference_keyframe(&st, &mut retry)? {
                         self.track_local_map(&mut st, &mut retry)?
@@ -592,6 +604,8 @@ impl<E> System<E> {
                         };
                         if need {
                             let kf = self.create_keyframe(&mut st, &mut frame)?;
+                            // Monocular: the next frame tracks against this keyframe's points.
+                            self.keyframe_deferred = self.config.monocular;
                             keyframes.push(NewKeyFrame {
                                 kf,
                                 seq: st.n_keyframes_created,
@@ -1182,11 +1196,11 @@ impl<E> Drop for System<E> {
     }
 }
 
-/// Whether a local-map result deserves a second opinion: none, or fewer than
-/// [`WEAK_TRACK_RATIO`] of the last frame's tracked points.
-fn is_weak(local: Option<usize>, last: Option<&Frame>) -> bool {
+/// Whether a local-map result deserves a second opinion: none, or fewer than `ratio`
+/// ([`WEAK_TRACK_RATIO`], monocular `WEAK_TRACK_RATIO_MONO`) of the last frame's tracked points.
+fn is_weak(local: Option<usize>, last: Option<&Frame>, ratio: f64) -> bool {
     let last_tracked = last.map_or(0, |l| l.map_points.iter().flatten().count());
-    local.is_none_or(|n| (n as f64) < WEAK_TRACK_RATIO * last_tracked as f64)
+    local.is_none_or(|n| (n as f64) < ratio * last_tracked as f64)
 }
 
 /// `V^k` for a per-frame velocity `V` (`k` ≥ 1 compositions).

@@ -11,7 +11,8 @@
 //! (`S_cw.scale` within 5 % of the true ratio), and after the correction (Sim(3) correction of
 //! the neighbourhood, Sim(3) essential graph, global BA on monocular observations) the local
 //! scale of the second lap — mean distance between consecutive keyframes over the true 3.14 m
-//! step — is within 10 % of 1 (from ≈ 0.72), and its keyframes' drift falls by more than 2x.
+//! step — is within 10 % of 1 (from ≈ 0.72) and within 6 % of the first lap's, and its
+//! keyframes' drift falls by more than 4x.
 #![allow(non_snake_case)]
 
 mod loop_fixture;
@@ -69,13 +70,16 @@ fn a_monocular_loop_with_scale_drift_is_closed_in_sim3() {
     // current keyframe's map scale to the loop keyframe's.
     let true_ratio = map_scale(k, SCALE_DRIFT) / map_scale(loop_k, SCALE_DRIFT);
     let scale_after = local_scale(&map, &kfs, k..N_KF);
+    // The scale of the second lap against the first (gauge-free: a monocular map's global
+    // scale is free in the global BA).
+    let consistency = scale_after / local_scale(&map, &kfs, 0..PER_LAP);
     let drift_after = (k..N_KF)
         .map(|k| centre_error(&map, kfs[k], k))
         .fold(0.0, f64::max);
     eprintln!(
         "loop {k} ↔ {loop_k}: {} inliers, {} matches, S_cw scale {:.4} (true {true_ratio:.4}); \
-         local scale of the second lap {scale_before:.3} → {scale_after:.3}; drift \
-         {drift_before:.2} m → {drift_after:.2} m; {:?}",
+         local scale of the second lap {scale_before:.3} → {scale_after:.3} (against the \
+         first lap {consistency:.3}); drift {drift_before:.2} m → {drift_after:.2} m; {:?}",
         e.inliers, e.matches, e.S_cw.scale, e.essential
     );
     assert!(
@@ -92,7 +96,12 @@ fn a_monocular_loop_with_scale_drift_is_closed_in_sim3() {
         "local scale {scale_before:.3} → {scale_after:.3}"
     );
     assert!(
-        drift_after < drift_before / 2.0,
+        (consistency - 1.0).abs() < 0.06,
+        "second lap / first lap scale {consistency:.3}"
+    );
+    // Session 5 (OptimizeSim3, translation residuals in scene-depth units): 8.26 → 0.78 m.
+    assert!(
+        drift_after < drift_before / 4.0,
         "drift {drift_before:.2} m → {drift_after:.2} m"
     );
 }

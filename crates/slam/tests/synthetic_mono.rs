@@ -67,9 +67,9 @@ fn render(world: &World, t: usize, rng: &mut ChaCha8Rng) -> Features {
     float_features(w, h, kps, data)
 }
 
-fn config() -> SlamConfig {
+fn config(deterministic: bool) -> SlamConfig {
     let mut c = SlamConfig::new(kitti_rig(), ScalePyramid::new(1.0, 1).unwrap());
-    c.deterministic = true;
+    c.deterministic = deterministic;
     c.monocular = true;
     c
 }
@@ -90,10 +90,21 @@ fn sim3_rmse(est: &[Se3], gt: &[Se3]) -> (f64, f64) {
 
 #[test]
 fn monocular_slam_initialises_early_and_tracks_within_two_percent() {
+    mono_run(true);
+}
+
+/// The default mode (local mapping in its own thread): the frame after each keyframe waits for
+/// the mapper, so the threaded run tracks as well as the inline one.
+#[test]
+fn threaded_monocular_slam_tracks_within_two_percent() {
+    mono_run(false);
+}
+
+fn mono_run(deterministic: bool) {
     let n = 40;
     let w = box_world(3, N_POINTS);
     let mut rng = ChaCha8Rng::seed_from_u64(4);
-    let mut sys = System::without_extractor(config(), DescriptorKind::Float).unwrap();
+    let mut sys = System::without_extractor(config(deterministic), DescriptorKind::Float).unwrap();
     let mut states = Vec::new();
     for t in 0..n {
         let r = sys
@@ -128,7 +139,7 @@ fn monocular_slam_initialises_early_and_tracks_within_two_percent() {
     let n_kf = sys.with_map(|m| m.num_keyframes());
     let n_mp = sys.with_map(|m| m.num_map_points());
     println!(
-        "synthetic mono: initialised at frame {first}, {} tracked, {n_kf} keyframes, {n_mp} \
+        "synthetic mono (deterministic {deterministic}): initialised at frame {first}, {} tracked, {n_kf} keyframes, {n_mp} \
          points, path {path:.1} m, Sim3 ATE {rmse:.4} m ({:.3} %)",
         tracked.len(),
         100.0 * rmse / path
@@ -140,7 +151,7 @@ fn monocular_slam_initialises_early_and_tracks_within_two_percent() {
 
 #[test]
 fn monocular_calls_need_the_monocular_config() {
-    let mut c = config();
+    let mut c = config(true);
     c.monocular = false;
     let mut sys = System::without_extractor(c, DescriptorKind::Float).unwrap();
     let w = box_world(3, N_POINTS);

@@ -11,6 +11,15 @@
 //! the normal equations `(H + λ diag H) δ = −b`, `H = Σ Jᵀ w J`, `b = Σ Jᵀ w e`, solved with
 //! faer's dense Cholesky; damping as in [`super::ba`] (Nielsen).
 //!
+//! **Units**: identity information weighs one unit of translation like one radian and one
+//! e-fold of scale. A stereo map is metric, so that is a fixed choice; a monocular map's unit
+//! is arbitrary, and there the translation residual is divided by the map's median scene depth
+//! ([`PoseGraph::translation_unit`]), the unit ORB-SLAM2's initialisation gives a monocular map.
+//! Without it the solution depends on the unit: measured in metres on the monocular ring of
+//! `tests/loop_sim3.rs` (3.1 m between keyframes, points ~10 m away), the free vertices
+//! shrink their scale to shrink the loop's translation residuals, and the first lap comes out
+//! 45 % too large.
+//!
 //! **Jacobians**: central finite differences of the exact residual (step 1e-6), as g2o does for
 //! `EdgeSim3` (which has no analytic linearisation). Near convergence they equal the first-order
 //! analytic form `∂e/∂δⱼ = Ad(S_ij)`, `∂e/∂δᵢ = −I` (to O(‖e‖)); a unit test checks both.
@@ -33,6 +42,7 @@
 //! Cholesky) — beyond it the optimiser returns an error instead of allocating gigabytes.
 
 use crate::map::{KeyFrameId, Map, MapPointId};
+use crate::triangulation::scene_median_depth;
 use crate::{Result, SlamError};
 use faer::linalg::solvers::Solve;
 use faer::{Mat, Side};
@@ -116,6 +126,10 @@ pub struct PoseGraph {
     pub edges: Vec<PoseGraphEdge>,
     /// SE(3) graph (scale held at its value) instead of Sim(3).
     pub fix_scale: bool,
+    /// Length that counts as one unit of translation residual: the information is
+    /// `diag(1/u², 1/u², 1/u², 1, 1, 1, 1)` (1 = ORB-SLAM2's identity information). See the
+    /// module doc, "Units".
+    pub translation_unit: f64,
 }
 
 /// Options of [`optimize_pose_graph`].
@@ -201,6 +215,12 @@ impl PoseGraph {
                 )));
             }
         }
+        if !(self.translation_unit.is_finite() && self.translation_unit > 0.0) {
+            return Err(SlamError::InvalidProblem(format!(
+                "pose graph translation unit {}",
+                self.translation_unit
+            )));
+        }
         if let Some(k) = self.poses.iter().position(|p| {
             !(p.scale.is_finite()
                 && p.scale > 0.0
@@ -216,12 +236,35 @@ impl PoseGraph {
         Ok(())
     }
 
-    /// Total cost `Σ w ‖e‖²` at the given poses.
+    /// Total cost `Σ w ‖D e‖²` at the given poses (`D` = [`Self::translation_unit`] scaling).
     pub fn cost_at(&self, poses: &[Sim3]) -> f64 {
         self.edges
             .iter()
-            .map(|e| e.weight * edge_residual(&e.S_ij, &poses[e.i], &poses[e.j]).norm_squared())
+            .map(|e| {
+                let r = self.whiten(edge_residual(&e.S_ij, &poses[e.i], &poses[e.j]));
+                e.weight * r.norm_squared()
+            })
             .sum()
+    }
+
+    /// `D e`: the translation part of a residual in units of [`Self::translation_unit`].
+    fn whiten(&self, mut e: Vec7) -> Vec7 {
+        let inv = 1.0 / self.translation_unit;
+        for k in 0..3 {
+            e[k] *= inv;
+        }
+        e
+    }
+
+    /// `D J` for a Jacobian of [`edge_residual`].
+    fn whiten_jacobian(&self, mut j: Mat7) -> Mat7 {
+        let inv = 1.0 / self.translation_unit;
+        for r in 0..3 {
+            for c in 0..7 {
+                j[(r, c)] *= inv;
+            }
+        }
+        j
     }
 }
 
@@ -266,8 +309,9 @@ pub fn optimize_pose_graph(
         let mut b = vec![0.0; dim];
         for e in &graph.edges {
             let (Si, Sj) = (&graph.poses[e.i], &graph.poses[e.j]);
-            let r = edge_residual(&e.S_ij, Si, Sj);
+            let r = graph.whiten(edge_residual(&e.S_ij, Si, Sj));
             let (ji, jj) = edge_jacobians(&e.S_ij, Si, Sj);
+            let (ji, jj) = (graph.whiten_jacobian(ji), graph.whiten_jacobian(jj));
             let blocks = [(block[e.i], ji), (block[e.j], jj)];
             for &(ba, ja) in &blocks {
                 if ba == usize::MAX {
@@ -504,11 +548,25 @@ pub fn optimize_essential_graph(
             }
         }
     }
+    // Units (module doc): a monocular map's unit is arbitrary, so its translation residuals
+    // are measured in its median scene depth, the unit ORB-SLAM2's initialisation gives it.
+    let translation_unit = if input.fix_scale {
+        1.0
+    } else {
+        let mut depths: Vec<f64> = map
+            .keyframes()
+            .filter_map(|kf| scene_median_depth(map, kf))
+            .filter(|d| d.is_finite() && *d > 0.0)
+            .collect();
+        depths.sort_by(f64::total_cmp);
+        depths.get(depths.len() / 2).copied().unwrap_or(1.0)
+    };
     let mut graph = PoseGraph {
         poses,
         fixed,
         edges,
         fix_scale: input.fix_scale,
+        translation_unit,
     };
     let optimiser = optimize_pose_graph(&mut graph, &PoseGraphOptions::default())?;
     // Keyframes.
@@ -608,9 +666,14 @@ mod tests {
         assert!((e1 - e0 - ji * d).norm() < 1e-7);
     }
 
-    /// A ring of `n` poses with odometry edges (biased, as drift) and one loop edge: the
-    /// optimised ring is within a quarter of the drifted chain's maximum error.
-    fn ring(fix_scale: bool) {
+    /// `D S D⁻¹` for the change of unit `D p = k p`: the same similarity with lengths × k.
+    fn in_unit(S: &Sim3, k: f64) -> Sim3 {
+        Sim3::new(S.rotation, S.translation * k, S.scale)
+    }
+
+    /// A ring of `n` poses with odometry edges (biased, as drift) and one loop edge, in a
+    /// length unit `1/k` (translations × k): the graph (first pose fixed) and the ground truth.
+    fn ring_problem(fix_scale: bool, k: f64) -> (PoseGraph, Vec<Sim3>) {
         let n = 40;
         let mut rng = ChaCha8Rng::seed_from_u64(4);
         // Ground truth: a circle of radius 20, camera looking along the tangent.
@@ -651,22 +714,34 @@ mod tests {
             S_ij: gt[n - 1].compose(&gt[0].inverse()),
             weight: 1.0,
         });
-        let err = |poses: &[Sim3]| -> f64 {
-            poses
-                .iter()
-                .zip(&gt)
-                .map(|(a, b)| (sim3_center(a) - sim3_center(b)).norm())
-                .fold(0.0, f64::max)
-        };
-        let before = err(&drifted);
-        let mut graph = PoseGraph {
-            poses: drifted,
+        for e in &mut edges {
+            e.S_ij = in_unit(&e.S_ij, k);
+        }
+        let graph = PoseGraph {
+            poses: drifted.iter().map(|S| in_unit(S, k)).collect(),
             fixed: (0..n).map(|k| k == 0).collect(),
             edges,
             fix_scale,
+            translation_unit: 1.0,
         };
+        (graph, gt.iter().map(|S| in_unit(S, k)).collect())
+    }
+
+    /// Largest camera-centre distance between two pose lists.
+    fn max_centre_error(a: &[Sim3], b: &[Sim3]) -> f64 {
+        a.iter()
+            .zip(b)
+            .map(|(a, b)| (sim3_center(a) - sim3_center(b)).norm())
+            .fold(0.0, f64::max)
+    }
+
+    /// The ring of [`ring_problem`]: the optimised ring is within a quarter of the drifted
+    /// chain's maximum error.
+    fn ring(fix_scale: bool) {
+        let (mut graph, gt) = ring_problem(fix_scale, 1.0);
+        let before = max_centre_error(&graph.poses, &gt);
         let rep = optimize_pose_graph(&mut graph, &PoseGraphOptions::default()).unwrap();
-        let after = err(&graph.poses);
+        let after = max_centre_error(&graph.poses, &gt);
         assert!(rep.final_cost < 1e-2 * rep.initial_cost, "{rep:?}");
         assert!(before > 3.0, "drift {before}");
         // The bias is systematic, so the least-squares optimum spreads the loop error over the
@@ -675,6 +750,34 @@ mod tests {
         if fix_scale {
             assert!(graph.poses.iter().all(|p| (p.scale - 1.0).abs() < 1e-12));
         }
+    }
+
+    #[test]
+    fn translation_unit_makes_the_sim3_solution_independent_of_the_map_unit() {
+        let solve = |k: f64, unit: f64| {
+            let (mut g, _) = ring_problem(false, k);
+            g.translation_unit = unit;
+            optimize_pose_graph(&mut g, &PoseGraphOptions::default()).unwrap();
+            // Back in the unit of k = 1.
+            g.poses
+                .iter()
+                .map(|S| in_unit(S, 1.0 / k))
+                .collect::<Vec<_>>()
+        };
+        let reference = solve(1.0, 1.0);
+        // The same ring in a unit ten times smaller, residuals measured in that unit: the same
+        // solution.
+        let scaled = solve(10.0, 10.0);
+        assert!(max_centre_error(&reference, &scaled) < 1e-6);
+        // With identity information the solution moves with the unit: a little on this ring
+        // (3.5e-4), where the loop edge is exact; on the monocular ring of `tests/loop_sim3.rs`
+        // the first lap's scale came out 45 % too large.
+        let unweighted = solve(10.0, 1.0);
+        let moved = max_centre_error(&reference, &unweighted);
+        assert!(moved > 1e-5, "{moved}");
+        let (mut g, _) = ring_problem(false, 1.0);
+        g.translation_unit = 0.0;
+        assert!(optimize_pose_graph(&mut g, &PoseGraphOptions::default()).is_err());
     }
 
     #[test]
@@ -694,6 +797,7 @@ mod tests {
             fixed: vec![true],
             edges: vec![],
             fix_scale: true,
+            translation_unit: 1.0,
         };
         assert!(optimize_pose_graph(&mut g, &PoseGraphOptions::default()).is_err());
         g.fixed = vec![true, false];

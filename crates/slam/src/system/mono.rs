@@ -18,15 +18,18 @@
 //! - **Keyframe decision** (ORB-SLAM2 `NeedNewKeyFrame`, monocular): with `n_ref` the
 //!   reference keyframe's points with ≥ 2 (≤ 2 keyframes) or ≥ 3 observations, insert when
 //!   `(frames since last KF ≥ fps ∨ local mapping idle) ∧ inliers < 0.9 n_ref ∧ inliers > 15`;
-//!   a busy mapper only gets its BA interrupted (no queueing in the monocular mode).
+//!   a busy mapper only gets its BA interrupted (no queueing in the monocular mode), and in the
+//!   threaded mode the next frame waits for it ([`System::wait_for_deferred_keyframe`]).
 //! - **Local mapping** ([`crate::local_mapping`] with `monocular`): new points by the epipolar
 //!   search of [`crate::triangulation`] over the 20 best covisibles, keyframe culling over all
 //!   points, and recent points erased when fewer than 3 keyframes see them 2 keyframes after
 //!   their creation (ORB-SLAM2 `cnThObs` = 2 for monocular).
 //!
-//! **Partial**: loop closing is SE(3) only (a monocular map drifts in scale and needs Sim(3)
-//! loop closing, which is not implemented); ORB-SLAM2's reset when tracking is lost within
-//! the first 5 keyframes is not done (the system stays lost until relocalised).
+//! - **Loop closing** with Sim(3) ([`crate::loop_closing`], `fix_scale = false`): the scale drift
+//!   is corrected with the loop.
+//!
+//! **Partial**: ORB-SLAM2's reset when tracking is lost within the first 5 keyframes is not
+//! done (the system stays lost until relocalised).
 
 use super::*;
 use crate::initializer::InitAttempt;
@@ -38,6 +41,14 @@ pub(super) const INIT_SEED: u64 = 2015;
 /// Motion-model projection window in the monocular mode (ORB-SLAM2 `TrackWithMotionModel`:
 /// th = 15 for monocular, 7 for stereo).
 pub(super) const MOTION_WINDOW_MONO: f64 = 15.0;
+/// Local-map inliers, as a fraction of the last frame's tracked points, below which a
+/// monocular frame is tracked a second time from the reference keyframe (stereo:
+/// [`WEAK_TRACK_RATIO`] = 0.3; not in ORB-SLAM2). A monocular frame sees fewer, less certain
+/// points, and a wrong motion-model pose keeps more of them: on the half-resolution `loop`
+/// (docs/RESULTS.md, "Session 5") the first frame of the fourth turn (true yaw +6.9°) converged
+/// to −3° with 60 inliers against the last frame's 115 (52 %), kept tracking on that wrong pose
+/// and was lost for 43 frames; 0.6, 0.7 and 0.8 all track the whole sequence.
+pub(super) const WEAK_TRACK_RATIO_MONO: f64 = 0.7;
 /// Inlier ratio to the reference keyframe below which a keyframe is needed (ORB-SLAM2
 /// monocular `thRefRatio` = 0.9).
 const REF_RATIO_MONO: f64 = 0.9;
@@ -46,6 +57,41 @@ pub const INIT_BA_ITERATIONS: usize = 20;
 /// Points keyframe 1 must track after the initial BA (ORB-SLAM2: `TrackedMapPoints(1) < 100`
 /// resets).
 pub const MIN_INIT_TRACKED: usize = 100;
+
+/// Longest a monocular frame waits for a busy mapper after a deferred keyframe; beyond it the
+/// frame is tracked without waiting (a guard: the mapper takes well under a second per
+/// keyframe).
+const MAX_KEYFRAME_WAIT: Duration = Duration::from_secs(10);
+
+impl<E> System<E> {
+    /// Back-pressure on the tracker in the threaded monocular mode (not in ORB-SLAM2). ORB-SLAM2
+    /// inserts a monocular keyframe only while local mapping is idle, and its examples feed the
+    /// frames at the camera's rate, so on a fast machine the mapper is idle when a keyframe is
+    /// needed. `ssp run` feeds recorded frames as fast as they are tracked, and then the tracker
+    /// outran the mapper: on the half-resolution `loop` at load 5 it tracked frames 3–16 with
+    /// one keyframe, its inliers fell from 163 to 30, and it was lost for the remaining 283
+    /// frames (docs/RESULTS.md, "Session 5"). Waiting only when a keyframe was needed but
+    /// refused still lost it at frame 100: each frame then tracked before the mapper had
+    /// triangulated the last keyframe's new points, and 1.8 m between frames needs them. So
+    /// after a monocular keyframe (or a refused one) the next frame waits (at most
+    /// [`MAX_KEYFRAME_WAIT`], without holding the map lock) until the mapper has processed it
+    /// and accepts keyframes again. Its image is extracted before it waits, so extraction still
+    /// runs beside mapping, and frames after a non-keyframe never wait.
+    pub(super) fn wait_for_deferred_keyframe(&mut self) {
+        if !std::mem::take(&mut self.keyframe_deferred) {
+            return;
+        }
+        let Some(m) = &self.mapper else { return };
+        let start = Instant::now();
+        while !self.shared.flags.accept_keyframes.load(Ordering::SeqCst) {
+            let gone = m.handle.as_ref().is_none_or(|h| h.is_finished());
+            if gone || start.elapsed() > MAX_KEYFRAME_WAIT {
+                break;
+            }
+            std::thread::sleep(Duration::from_micros(200));
+        }
+    }
+}
 
 impl<E: Extractor> System<E> {
     /// Tracks one image of a monocular camera (the left camera of the configured rig). Needs
@@ -291,7 +337,7 @@ impl<E> System<E> {
 
     /// ORB-SLAM2 `NeedNewKeyFrame` for a monocular camera (see the module doc).
     pub(super) fn need_new_keyframe_mono(
-        &self,
+        &mut self,
         st: &MapState,
         frame: &Frame,
         inliers: usize,
@@ -310,6 +356,8 @@ impl<E> System<E> {
         let c1a = since >= self.config.fps as usize;
         let c1b = idle;
         let c2 = (inliers as f64) < REF_RATIO_MONO * n_ref as f64 && inliers > MIN_KF_INLIERS;
+        // Wanted, but the mapper is busy: the next frame waits for it.
+        self.keyframe_deferred = c2 && !idle;
         if !((c1a || c1b) && c2) {
             return Ok(false);
         }

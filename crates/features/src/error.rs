@@ -129,6 +129,17 @@ pub enum FeatureError {
     /// A requested device is not available.
     #[error("device {0} is not available in this libtorch build")]
     DeviceUnavailable(String),
+    /// An int8 scales (calibration) file that does not fit.
+    #[error("{path}: invalid int8 scales: {reason}")]
+    Int8Scales {
+        /// The file.
+        path: PathBuf,
+        /// What was wrong (names the value).
+        reason: String,
+    },
+    /// An error of one of the int8 operators (oneDNN, through the C++ shim).
+    #[error("int8 operator: {0}")]
+    Int8Op(String),
     /// An error reported by libtorch.
     #[cfg(feature = "nn")]
     #[error("libtorch: {0}")]

@@ -13,9 +13,9 @@
 //! [`DescriptorDistance`].
 //!
 //! Status (what is partial): the CUDA path (`DeviceChoice::Cuda`, `Precision::F16`) is written
-//! but untested (no GPU on the development machine); there is no int8 path (bf16 on oneDNN/AMX
-//! only: libtorch's quantised convolutions are `quantized::` operators that tch 0.26 does not
-//! bind, see [`onednn`]); `pth` reads zip-format `torch.save` files only (not the legacy pre-1.6 format); OpenCV's
+//! but untested (no GPU on the development machine); the int8 path ([`int8`], oneDNN's quantised
+//! convolutions through a C++ shim) is CPU only and needs a calibration file per weights (one
+//! ships for Magic Leap's sp-v1); `pth` reads zip-format `torch.save` files only (not the legacy pre-1.6 format); OpenCV's
 //! ORB stands in for ORB-SLAM2's own quadtree-distributed ORB extractor.
 #![allow(non_snake_case)]
 
@@ -27,6 +27,8 @@ pub mod pth;
 pub mod types;
 pub mod weights;
 
+#[cfg(feature = "nn")]
+pub mod int8;
 #[cfg(feature = "nn")]
 pub mod net;
 #[cfg(feature = "nn")]

@@ -21,10 +21,10 @@
 //!   convolution (one input channel) runs dense in f32. Kept selectable (`--backend onednn`)
 //!   for comparison; it measured slower than channels-last in bf16 (see docs/RESULTS.md).
 //!
-//! Precision f32 or bf16 (`Kind::Float` / `Kind::BFloat16`). int8 is not offered: libtorch's
-//! quantised convolutions (`quantized::conv2d` with prepacked FBGEMM/oneDNN weights) are
-//! registered as `quantized::` operators that tch 0.26 does not bind, so they are not
-//! reachable from Rust without a C++ shim.
+//! Precision f32 or bf16 (`Kind::Float` / `Kind::BFloat16`). int8 is the separate executor of
+//! [`crate::int8`] (same folded convolutions and merged heads, oneDNN's quantised convolutions
+//! through a small C++ shim, since tch 0.26 does not bind the `onednn::` / `quantized::`
+//! operators).
 //!
 //! Both `sp-v1` and `sp`/`ssp` have 8 encoder convolutions with 2x2 max-pools after the 2nd, 4th
 //! and 6th, and two-convolution heads at 1/8 resolution, so one executor serves all three.
@@ -42,14 +42,14 @@ use crate::weights::{Arch, NamedTensor, WeightSet};
 /// PyTorch's default BatchNorm epsilon.
 pub const BN_EPS: f32 = 1e-5;
 /// Encoder convolutions.
-const ENCODER_CONVS: usize = 8;
+pub(crate) const ENCODER_CONVS: usize = 8;
 /// Index of the first detector-head convolution in the executor's list (then `Pb`, `Da`, `Db`,
 /// and for `ssp` `Sa`, `Sb`).
-const HEAD_P: usize = ENCODER_CONVS;
+pub(crate) const HEAD_P: usize = ENCODER_CONVS;
 /// Index of the first descriptor-head convolution.
-const HEAD_D: usize = ENCODER_CONVS + 2;
+pub(crate) const HEAD_D: usize = ENCODER_CONVS + 2;
 /// Index of the first semantic-head convolution (`ssp`).
-const HEAD_S: usize = ENCODER_CONVS + 4;
+pub(crate) const HEAD_S: usize = ENCODER_CONVS + 4;
 /// Norm floor of the descriptor normalisation.
 const NORM_EPS: f64 = 1e-12;
 /// Max-pool window and stride.
@@ -67,12 +67,17 @@ pub enum FastLayout {
 
 /// A convolution with BatchNorm folded in (dense f32 data, `out x inp x k x k`).
 #[derive(Debug, Clone)]
-struct Conv {
-    w: Vec<f32>,
-    b: Vec<f32>,
-    out: usize,
-    inp: usize,
-    k: usize,
+pub(crate) struct Conv {
+    /// Weights, `out x inp x k x k` row-major.
+    pub(crate) w: Vec<f32>,
+    /// Biases, `out`.
+    pub(crate) b: Vec<f32>,
+    /// Output channels.
+    pub(crate) out: usize,
+    /// Input channels.
+    pub(crate) inp: usize,
+    /// Kernel side.
+    pub(crate) k: usize,
 }
 
 impl Conv {
@@ -142,7 +147,7 @@ impl Conv {
     }
 
     /// `[a; b]`: two convolutions of the same input stacked along the output channels.
-    fn stack(a: &Self, b: &Self) -> Self {
+    pub(crate) fn stack(a: &Self, b: &Self) -> Self {
         Self {
             w: [a.w.as_slice(), b.w.as_slice()].concat(),
             b: [a.b.as_slice(), b.b.as_slice()].concat(),
@@ -153,7 +158,7 @@ impl Conv {
     }
 
     /// `[a 0; 0 b]`: two convolutions of the two halves of a stacked input, as one.
-    fn block_diagonal(a: &Self, b: &Self) -> Self {
+    pub(crate) fn block_diagonal(a: &Self, b: &Self) -> Self {
         let (inp, kk) = (a.inp + b.inp, a.k * a.k);
         let mut w = vec![0.0f32; (a.out + b.out) * inp * kk];
         for o in 0..a.out {
@@ -173,20 +178,64 @@ impl Conv {
         }
     }
 
-    fn dims(&self) -> [i64; 4] {
+    pub(crate) fn dims(&self) -> [i64; 4] {
         [self.out, self.inp, self.k, self.k].map(|d| d as i64)
     }
 
-    fn pad(&self) -> i64 {
+    pub(crate) fn pad(&self) -> i64 {
         (self.k / 2) as i64
     }
 
-    fn dense(&self) -> Result<(Tensor, Tensor)> {
+    pub(crate) fn dense(&self) -> Result<(Tensor, Tensor)> {
         Ok((
             Tensor::f_from_slice(&self.w)?.f_reshape(self.dims())?,
             Tensor::f_from_slice(&self.b)?,
         ))
     }
+}
+
+/// The network's convolutions with BatchNorm folded in, unmerged: the 8 encoder convolutions,
+/// then `Pa`, `Pb`, `Da`, `Db`, and for `ssp` `Sa`, `Sb` (see [`HEAD_P`], [`HEAD_D`], [`HEAD_S`]).
+pub(crate) fn folded_convs(w: &WeightSet) -> Result<Vec<Conv>> {
+    let mut convs = Vec::new();
+    match w.meta.arch {
+        Arch::SpV1 => {
+            for n in [
+                "conv1a", "conv1b", "conv2a", "conv2b", "conv3a", "conv3b", "conv4a", "conv4b",
+                "convPa", "convPb", "convDa", "convDb",
+            ] {
+                convs.push(Conv::from_set(w, n, None)?);
+            }
+        }
+        Arch::Sp | Arch::Ssp => {
+            for b in 1..=4 {
+                for c in 1..=2 {
+                    convs.push(Conv::from_set(
+                        w,
+                        &format!("enc{b}.conv{c}"),
+                        Some(&format!("enc{b}.bn{c}")),
+                    )?);
+                }
+            }
+            for t in ["P", "D"] {
+                convs.push(Conv::from_set(
+                    w,
+                    &format!("conv{t}a"),
+                    Some(&format!("bn{t}a")),
+                )?);
+                convs.push(Conv::from_set(
+                    w,
+                    &format!("conv{t}b"),
+                    Some(&format!("bn{t}b")),
+                )?);
+            }
+            if w.meta.arch == Arch::Ssp {
+                convs.push(Conv::from_set(w, "convSa", Some("bnSa"))?);
+                convs.push(Conv::from_set(w, "convSb", None)?);
+            }
+        }
+    }
+    Ok(convs)
 }
 
 /// An NCHW tensor whose memory is NHWC (PyTorch's channels-last format, made by strides).
@@ -250,44 +299,7 @@ impl OneDnnNet {
                 reason: "the oneDNN executors run f32 or bf16".into(),
             });
         }
-        let mut convs = Vec::new();
-        match w.meta.arch {
-            Arch::SpV1 => {
-                for n in [
-                    "conv1a", "conv1b", "conv2a", "conv2b", "conv3a", "conv3b", "conv4a", "conv4b",
-                    "convPa", "convPb", "convDa", "convDb",
-                ] {
-                    convs.push(Conv::from_set(w, n, None)?);
-                }
-            }
-            Arch::Sp | Arch::Ssp => {
-                for b in 1..=4 {
-                    for c in 1..=2 {
-                        convs.push(Conv::from_set(
-                            w,
-                            &format!("enc{b}.conv{c}"),
-                            Some(&format!("enc{b}.bn{c}")),
-                        )?);
-                    }
-                }
-                for t in ["P", "D"] {
-                    convs.push(Conv::from_set(
-                        w,
-                        &format!("conv{t}a"),
-                        Some(&format!("bn{t}a")),
-                    )?);
-                    convs.push(Conv::from_set(
-                        w,
-                        &format!("conv{t}b"),
-                        Some(&format!("bn{t}b")),
-                    )?);
-                }
-                if w.meta.arch == Arch::Ssp {
-                    convs.push(Conv::from_set(w, "convSa", Some("bnSa"))?);
-                    convs.push(Conv::from_set(w, "convSb", None)?);
-                }
-            }
-        }
+        let convs = folded_convs(w)?;
         let has_semantic = convs.len() > HEAD_S;
         let mut merged: Vec<Conv> = convs[..ENCODER_CONVS].to_vec();
         merged.push(Conv::stack(&convs[HEAD_P], &convs[HEAD_D]));
@@ -373,7 +385,7 @@ impl OneDnnNet {
     }
 
     /// Splits the merged head output `1 x 321 x Hc x Wc` (f32) into logits and unit descriptors.
-    fn split(heads: Tensor, sem: Option<Tensor>, x: &Tensor) -> Result<NetOutput> {
+    pub(crate) fn split(heads: Tensor, sem: Option<Tensor>, x: &Tensor) -> Result<NetOutput> {
         let c = DETECTOR_CHANNELS as i64;
         let total = heads.size().get(1).copied().unwrap_or(0);
         let logits = heads.f_narrow(1, 0, c)?;
@@ -497,7 +509,7 @@ impl OneDnnNet {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::net;
     use crate::weights::{NamedTensor, WeightMeta};
@@ -505,7 +517,7 @@ mod tests {
     use tch::nn;
 
     /// Random weights of `arch` (fixed seed) with non-trivial BatchNorm statistics.
-    fn random_weights(arch: Arch, classes: usize) -> WeightSet {
+    pub(crate) fn random_weights(arch: Arch, classes: usize) -> WeightSet {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
         let tensors = arch
             .parameters(classes)

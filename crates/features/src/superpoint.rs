@@ -5,8 +5,10 @@
 //! the original image and reported in its pixel coordinates (see [`crate::postprocess`]).
 //!
 //! Precision: `f32` (default), `bf16` (weights and activations in bfloat16; on CPUs with AVX-512
-//! BF16 / AMX, oneDNN runs the convolutions on those units), `f16` (CUDA only). Outputs are
-//! converted to `f32` before post-processing.
+//! BF16 / AMX, oneDNN runs the convolutions on those units), `f16` (CUDA only), `int8` (CPU
+//! only: the executor of [`crate::int8`], uint8 activations with calibrated scales, int8
+//! weights; needs an [`Int8Scales`] file, see [`SuperPointExtractor::with_int8_scales`]).
+//! Outputs are converted to `f32` before post-processing.
 //!
 //! Executors ([`Backend`]): on the CPU the default is the channels-last oneDNN executor of
 //! [`crate::onednn`] (BatchNorm folded, heads merged; the fastest measured, docs/RESULTS.md);
@@ -20,6 +22,7 @@ use std::time::Instant;
 use tch::{nn, Device, Kind, Tensor};
 
 use crate::error::{FeatureError, Result};
+use crate::int8::{Int8Net, Int8Scales};
 use crate::net::{self, SuperPointNet};
 use crate::onednn::{FastLayout, OneDnnNet};
 use crate::postprocess::{self, padded_size, PostConfig, RawMaps, CELL};
@@ -39,26 +42,40 @@ pub enum Precision {
     Bf16,
     /// IEEE half (CUDA only).
     F16,
+    /// uint8 activations and int8 weights (CPU only, calibrated scales).
+    Int8,
 }
 
 impl Precision {
-    /// Parses `f32`, `bf16`, `f16`.
+    /// Parses `f32`, `bf16`, `f16`, `int8`.
     pub fn parse(s: &str) -> Result<Self> {
         match s {
             "f32" | "fp32" => Ok(Self::F32),
             "bf16" => Ok(Self::Bf16),
             "f16" | "fp16" | "half" => Ok(Self::F16),
+            "int8" | "i8" => Ok(Self::Int8),
             other => Err(FeatureError::InvalidConfig {
                 name: "precision",
                 value: other.into(),
-                reason: "expected f32, bf16 or f16".into(),
+                reason: "expected f32, bf16, f16 or int8".into(),
             }),
         }
     }
 
+    /// The name `parse` accepts.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::F32 => "f32",
+            Self::Bf16 => "bf16",
+            Self::F16 => "f16",
+            Self::Int8 => "int8",
+        }
+    }
+
+    /// Kind of the float network (the int8 executor keeps f32 weights for the eager modules).
     fn kind(self) -> Kind {
         match self {
-            Self::F32 => Kind::Float,
+            Self::F32 | Self::Int8 => Kind::Float,
             Self::Bf16 => Kind::BFloat16,
             Self::F16 => Kind::Half,
         }
@@ -191,6 +208,7 @@ pub struct SuperPointExtractor {
     net: Box<dyn SuperPointNet>,
     _vs: nn::VarStore,
     fast: Option<OneDnnNet>,
+    int8: Option<Int8Net>,
     device: Device,
     options: SuperPointOptions,
 }
@@ -212,8 +230,20 @@ pub fn load_weights(path: &Path, arch: Option<Arch>) -> Result<WeightSet> {
 }
 
 impl SuperPointExtractor {
-    /// Builds the network for `w` and loads it.
+    /// Builds the network for `w` and loads it (`Precision::Int8` needs
+    /// [`Self::with_int8_scales`]).
     pub fn new(w: &WeightSet, options: SuperPointOptions) -> Result<Self> {
+        Self::with_int8_scales(w, options, None)
+    }
+
+    /// Builds the network for `w`; `scales` (with the path of their file, for messages) are the
+    /// activation scales of the int8 executor, required with `Precision::Int8`, ignored
+    /// otherwise.
+    pub fn with_int8_scales(
+        w: &WeightSet,
+        options: SuperPointOptions,
+        scales: Option<(&Int8Scales, &Path)>,
+    ) -> Result<Self> {
         options.post.validate()?;
         let device = options.device.to_tch()?;
         if options.precision == Precision::F16 && device == Device::Cpu {
@@ -247,8 +277,36 @@ impl SuperPointExtractor {
             Precision::F32 => {}
             Precision::Bf16 => vs.bfloat16(),
             Precision::F16 => vs.half(),
+            Precision::Int8 => {}
         }
         vs.freeze();
+        let int8 = if options.precision == Precision::Int8 {
+            if device != Device::Cpu
+                || !matches!(options.backend, Backend::Auto | Backend::ChannelsLast)
+            {
+                return Err(FeatureError::InvalidConfig {
+                    name: "precision",
+                    value: "int8".into(),
+                    reason: format!(
+                        "the int8 executor runs on the CPU with backend auto or channels-last, not {:?} on {:?}",
+                        options.backend, options.device
+                    ),
+                });
+            }
+            let Some((s, path)) = scales else {
+                return Err(FeatureError::InvalidConfig {
+                    name: "precision",
+                    value: "int8".into(),
+                    reason: format!(
+                        "int8 needs activation scales for {} (a file made by `ssp weights calibrate`, --int8-scales FILE)",
+                        w.meta.arch.name()
+                    ),
+                });
+            };
+            Some(Int8Net::new(w, s, path)?)
+        } else {
+            None
+        };
         let layout = match options.backend {
             Backend::Eager => None,
             Backend::Auto => (device == Device::Cpu && tch::utils::has_mkldnn())
@@ -269,8 +327,8 @@ impl SuperPointExtractor {
             }
         };
         let fast = match layout {
-            Some(l) => Some(OneDnnNet::new(w, options.precision.kind(), l)?),
-            None => None,
+            Some(l) if int8.is_none() => Some(OneDnnNet::new(w, options.precision.kind(), l)?),
+            _ => None,
         };
         Ok(Self {
             arch: w.meta.arch,
@@ -278,6 +336,7 @@ impl SuperPointExtractor {
             net,
             _vs: vs,
             fast,
+            int8,
             device,
             options,
         })
@@ -333,9 +392,10 @@ impl SuperPointExtractor {
         let semantic = self.options.semantic;
         let out = tch::no_grad(|| -> Result<_> {
             let x = Tensor::f_from_slice(&padded)?.f_view([1, 1, h8 as i64, w8 as i64])?;
-            let o = match &self.fast {
-                Some(f) => f.forward(&x, semantic)?,
-                None => {
+            let o = match (&self.int8, &self.fast) {
+                (Some(q), _) => q.forward(&x, semantic)?,
+                (None, Some(f)) => f.forward(&x, semantic)?,
+                (None, None) => {
                     let x = x.f_to_device(self.device)?.f_to_kind(kind)?;
                     self.net.forward(&x, false, semantic)
                 }

@@ -13,6 +13,13 @@ timed separately. `network_cpu_ms` is the process CPU time (all threads) per net
 less sensitive than wall time to other processes on a shared machine. Rows `pytorch` use PyTorch's default NCHW layout, rows `pytorch-cl` the
 channels-last layout (PyTorch's own fast path to oneDNN).
 
+Precision `int8` (with `--int8-scales FILE`, the JSON of `ssp weights calibrate`): the same
+quantisation as the Rust int8 executor (crates/features/src/int8.rs): uint8 activations with the
+file's scales, int8 weights per output channel (max |w| / 127), oneDNN's `qconv_prepack` (with the
+input shape) / `qconv_pointwise` (fused ReLU and requantisation; f32 out for the 1x1 heads) and
+`quantized::max_pool2d` on plain uint8 channels-last tensors. Here the two heads stay four
+convolutions (the Rust side merges them into two); one row `pytorch-cl` int8.
+
 Run: benches/venv/bin/python benches/superpoint_torch_bench.py --weights W --threads 2
 """
 import argparse
@@ -193,6 +200,63 @@ def flops(w8, h8):
     return total
 
 
+class Int8SuperPointV1:
+    """SuperPoint v1 on oneDNN's quantised convolutions (see the module docstring)."""
+
+    def __init__(self, net, scales_path):
+        sc = json.load(open(scales_path))
+        if sc.get("format") != "ssp-int8-scales" or sc.get("arch") != "sp-v1":
+            raise SystemExit(f"{scales_path}: not an sp-v1 int8 scales file")
+        out = {l["name"]: float(l["out_scale"]) for l in sc["layers"]}
+        x_in = float(sc["input_scale"])
+        self.input_scale = x_in
+        self.layers = {}
+        prev = x_in
+        for name in GGUF_LAYERS[:8]:
+            self.layers[name] = self._layer(getattr(net, name), prev, out[name])
+            prev = out[name]
+        enc = prev
+        self.layers["convPa"] = self._layer(net.convPa, enc, out["convPa"])
+        self.layers["convPb"] = self._layer(net.convPb, out["convPa"], None)
+        self.layers["convDa"] = self._layer(net.convDa, enc, out["convDa"])
+        self.layers["convDb"] = self._layer(net.convDb, out["convDa"], None)
+        self.packed = {}
+
+    @staticmethod
+    def _layer(conv, x_scale, out_scale):
+        w = conv.weight.detach().float()
+        s = w.abs().amax(dim=(1, 2, 3)) / 127.0
+        s = torch.where(s > 0, s, torch.ones_like(s))
+        wq = torch.clamp(torch.round(w / s.view(-1, 1, 1, 1)), -127, 127).to(torch.int8).contiguous()
+        return dict(w=wq, s=s.contiguous(), zp=torch.zeros(w.shape[0], dtype=torch.int64),
+                    b=conv.bias.detach().float(), x_scale=x_scale, out_scale=out_scale,
+                    pad=[conv.padding[0], conv.padding[1]])
+
+    def _conv(self, name, q):
+        l = self.layers[name]
+        key = (name, tuple(q.shape))
+        if key not in self.packed:
+            self.packed[key] = torch.ops.onednn.qconv_prepack(
+                l["w"], l["s"], l["x_scale"], 0, [1, 1], l["pad"], [1, 1], 1, list(q.shape))
+        f32 = l["out_scale"] is None
+        return torch.ops.onednn.qconv_pointwise(
+            q, l["x_scale"], 0, self.packed[key], l["s"], l["zp"], l["b"], [1, 1], l["pad"], [1, 1], 1,
+            1.0 if f32 else l["out_scale"], 0, torch.float32 if f32 else torch.uint8,
+            "none" if f32 else "relu", [], "")
+
+    def __call__(self, x):
+        q = torch.clamp(torch.round(x / self.input_scale), 0, 255).to(torch.uint8)
+        q = q.contiguous(memory_format=torch.channels_last)
+        for i, name in enumerate(GGUF_LAYERS[:8]):
+            q = self._conv(name, q)
+            if i in (1, 3, 5):
+                q = torch.ops.quantized.max_pool2d(q, [2, 2], [2, 2], [0, 0], [1, 1], False)
+        semi = self._conv("convPb", self._conv("convPa", q))
+        desc = self._conv("convDb", self._conv("convDa", q))
+        desc = desc / desc.norm(dim=1, keepdim=True).clamp_min(1e-12)
+        return semi, desc
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--weights", required=True)
@@ -201,6 +265,7 @@ def main():
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--precisions", default="f32,bf16")
     ap.add_argument("--images", required=True, help="comma-separated, one per size")
+    ap.add_argument("--int8-scales", help="scales file for precision int8")
     ap.add_argument("--save-state-dict", help="also torch.save the network's state dict here")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
@@ -211,14 +276,21 @@ def main():
     rows = []
     cases = [(p, cl) for p in a.precisions.split(",") for cl in (False, True)]
     for prec, channels_last in cases:
-        dtype = {"f32": torch.float32, "bf16": torch.bfloat16}.get(prec)
-        if dtype is None:
-            continue
-        m = SuperPointV1().eval()
-        m.load_state_dict(sd)
-        m = m.to(dtype)
+        if prec == "int8":
+            if not channels_last or not a.int8_scales:
+                continue
+            m = Int8SuperPointV1(net, a.int8_scales)
+            dtype = torch.float32
+        else:
+            dtype = {"f32": torch.float32, "bf16": torch.bfloat16}.get(prec)
+            if dtype is None:
+                continue
+            m = SuperPointV1().eval()
+            m.load_state_dict(sd)
+            m = m.to(dtype)
         fmt = torch.channels_last if channels_last else torch.contiguous_format
-        m = m.to(memory_format=fmt)
+        if prec != "int8":
+            m = m.to(memory_format=fmt)
         for (w, h), path in zip(SIZES, a.images.split(",")):
             img = pad8(load_grey(path, w, h))
             h8, w8 = img.shape

@@ -48,7 +48,8 @@ pub enum BenchCommand {
 pub struct BenchExtractArgs {
     #[command(flatten)]
     pub extractor: ExtractorArgs,
-    /// Precisions to time, comma-separated (f32, bf16, f16).
+    /// Precisions to time, comma-separated (f32, bf16, f16, int8; int8 with the channels-last
+    /// backend only).
     #[arg(long, value_delimiter = ',', default_value = "f32,bf16")]
     pub precisions: Vec<String>,
     /// Executors to time, comma-separated (channels-last, onednn, eager, auto).
@@ -212,6 +213,13 @@ fn extract(a: BenchExtractArgs) -> Result<()> {
         let mut reference: Vec<Option<Features>> = vec![None; SIZES.len()];
         for p in &a.precisions {
             let precision = Precision::parse(p)?;
+            // The int8 executor has one layout (uint8 channels-last); it is timed with the
+            // channels-last backend and agreement is against that backend's f32 run.
+            if precision == Precision::Int8
+                && !matches!(backend.as_str(), "channels-last" | "cl" | "auto")
+            {
+                continue;
+            }
             let mut args = a.extractor.clone();
             args.precision = p.clone();
             args.threads = Some(threads);
@@ -287,7 +295,12 @@ fn extract(a: BenchExtractArgs) -> Result<()> {
         None => None,
     };
     let load_after = load_average();
-    let peak = |p: &str| if p == "bf16" { mm16 } else { mm32 };
+    // No int8 matmul reference: its fraction of peak is left empty (NaN).
+    let peak = |p: &str| match p {
+        "bf16" => mm16,
+        "int8" => f64::NAN,
+        _ => mm32,
+    };
     let py_rows = python
         .as_mut()
         .and_then(|p| p.get_mut("rows"))
@@ -366,8 +379,18 @@ fn run_python(py: &Path, a: &BenchExtractArgs, threads: usize) -> Result<serde_j
     };
     let script =
         Path::new(env!("CARGO_MANIFEST_DIR")).join("../../benches/superpoint_torch_bench.py");
-    let out = Command::new(py)
-        .arg(&script)
+    let mut cmd = Command::new(py);
+    if a.precisions.iter().any(|p| p == "int8") {
+        let scales = a
+            .extractor
+            .int8_scales
+            .clone()
+            .unwrap_or_else(|| PathBuf::from(crate::extract::DEFAULT_SP_V1_INT8_SCALES));
+        cmd.arg(&script).arg("--int8-scales").arg(scales);
+    } else {
+        cmd.arg(&script);
+    }
+    let out = cmd
         .arg("--weights")
         .arg(&weights)
         .arg("--threads")

@@ -9,6 +9,7 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 use ssp_features::baselines::{OrbExtractor, SiftExtractor};
+use ssp_features::int8::Int8Scales;
 use ssp_features::postprocess::{
     GridSelection, PostConfig, Sampling, DEFAULT_BORDER, DEFAULT_NMS_RADIUS, DEFAULT_THRESHOLD,
 };
@@ -20,6 +21,10 @@ use ssp_features::{Arch, Descriptors, Extractor, Features, GrayImage};
 /// Magic Leap's SuperPoint v1 weights in the shared data (default for `--arch sp-v1`), relative
 /// to the project root.
 pub const DEFAULT_SP_V1_WEIGHTS: &str = "../shared/data/weights/superpoint_v1/superpoint.gguf";
+/// The int8 activation scales of Magic Leap's sp-v1 weights (default for `--arch sp-v1
+/// --precision int8`), relative to the project root; made by `ssp weights calibrate`
+/// (models/int8/README.md).
+pub const DEFAULT_SP_V1_INT8_SCALES: &str = "models/int8/sp-v1.scales.json";
 /// Radius of the circles drawn by `--draw`, in pixels.
 const DRAW_RADIUS: i32 = 3;
 /// Colour of the drawn keypoints (green).
@@ -75,9 +80,14 @@ pub struct ExtractorArgs {
     /// Device: cpu, cuda, cuda:N.
     #[arg(long, default_value = "cpu")]
     pub device: String,
-    /// Network precision: f32, bf16 (CPU AMX/AVX-512 or CUDA), f16 (CUDA).
+    /// Network precision: f32, bf16 (CPU AMX/AVX-512 or CUDA), f16 (CUDA), int8 (CPU, oneDNN;
+    /// needs --int8-scales except for sp-v1 with its default weights).
     #[arg(long, default_value = "f32")]
     pub precision: String,
+    /// Activation scales for --precision int8 (from `ssp weights calibrate`). Default for
+    /// sp-v1: models/int8/sp-v1.scales.json.
+    #[arg(long)]
+    pub int8_scales: Option<PathBuf>,
     /// libtorch intra-op threads.
     #[arg(long)]
     pub threads: Option<usize>,
@@ -140,10 +150,39 @@ impl ExtractorArgs {
             (None, Arch::SpV1) => PathBuf::from(DEFAULT_SP_V1_WEIGHTS),
             (None, a) => bail!("--arch {} needs --weights FILE.safetensors", a.name()),
         };
-        SuperPointExtractor::from_file(&path, Some(arch), self.sp_options()?).with_context(|| {
+        let options = self.sp_options()?;
+        let scales = if options.precision == Precision::Int8 {
+            let sp = match (&self.int8_scales, arch) {
+                (Some(p), _) => p.clone(),
+                (None, Arch::SpV1) => PathBuf::from(DEFAULT_SP_V1_INT8_SCALES),
+                (None, a) => bail!(
+                    "--precision int8 with --arch {} needs --int8-scales FILE (make one with `ssp weights calibrate`)",
+                    a.name()
+                ),
+            };
+            let s = Int8Scales::load(&sp, arch)
+                .with_context(|| format!("cannot use int8 scales {}", sp.display()))?;
+            Some((s, sp))
+        } else {
+            None
+        };
+        let w = ssp_features::weights::read_weights(&path, Some(arch)).with_context(|| {
             format!(
                 "cannot load {} weights from {}",
                 arch.name(),
+                path.display()
+            )
+        })?;
+        SuperPointExtractor::with_int8_scales(
+            &w,
+            options,
+            scales.as_ref().map(|(s, p)| (s, p.as_path())),
+        )
+        .with_context(|| {
+            format!(
+                "cannot build the {} {} extractor from {}",
+                arch.name(),
+                options.precision.name(),
                 path.display()
             )
         })
@@ -332,6 +371,79 @@ mod tests {
     }
 
     #[test]
+    fn int8_extract_and_its_errors() {
+        let Some(img) = shared("../shared/data/weights/superpoint_v1/dog_color.jpg") else {
+            return;
+        };
+        let Some(w) = shared(DEFAULT_SP_V1_WEIGHTS) else {
+            return;
+        };
+        let scales = shared(DEFAULT_SP_V1_INT8_SCALES).unwrap();
+        let args = |arch: ArchArg, backend: &str, int8_scales: Option<PathBuf>| ExtractorArgs {
+            arch,
+            weights: Some(w.clone()),
+            threshold: DEFAULT_THRESHOLD,
+            nms: DEFAULT_NMS_RADIUS,
+            border: 10,
+            top_k: Some(100),
+            bilinear: true,
+            subpixel: false,
+            grid: None,
+            device: "cpu".into(),
+            precision: "int8".into(),
+            int8_scales,
+            threads: None,
+            semantic: false,
+            backend: backend.into(),
+        };
+        let mut ex = args(ArchArg::SpV1, "auto", Some(scales.clone()))
+            .build()
+            .unwrap();
+        let f = ex.extract(&load_image(&img).unwrap()).unwrap();
+        assert_eq!(f.len(), 100);
+        // The f32 strongest point (547, 297) is among int8's strongest few.
+        assert!(f.keypoints[..5]
+            .iter()
+            .any(|k| (k.x - 547.0).hypot(k.y - 297.0) <= 1.0));
+        // Other architectures need a scales file; a file of another architecture is refused
+        // with its name; the blocked backend has no int8 executor.
+        let e = format!(
+            "{:#}",
+            args(ArchArg::Sp, "auto", None).build().err().unwrap()
+        );
+        assert!(e.contains("--int8-scales"), "{e}");
+        let e = format!(
+            "{:#}",
+            args(ArchArg::Sp, "auto", Some(scales.clone()))
+                .build()
+                .err()
+                .unwrap()
+        );
+        assert!(
+            e.contains("sp-v1.scales.json") && e.contains("not sp"),
+            "{e}"
+        );
+        let dir = tempfile::tempdir().unwrap();
+        let missing = dir.path().join("missing.json");
+        let e = format!(
+            "{:#}",
+            args(ArchArg::SpV1, "auto", Some(missing))
+                .build()
+                .err()
+                .unwrap()
+        );
+        assert!(e.contains("missing.json"), "{e}");
+        let e = format!(
+            "{:#}",
+            args(ArchArg::SpV1, "onednn", Some(scales))
+                .build()
+                .err()
+                .unwrap()
+        );
+        assert!(e.contains("int8") && e.contains("channels-last"), "{e}");
+    }
+
+    #[test]
     fn extract_sp_v1_and_orb_on_the_shared_photo() {
         let Some(img) = shared("../shared/data/weights/superpoint_v1/dog_color.jpg") else {
             return;
@@ -355,6 +467,7 @@ mod tests {
                 grid: None,
                 device: "cpu".into(),
                 precision: "f32".into(),
+                int8_scales: None,
                 threads: None,
                 semantic: false,
                 backend: "auto".into(),

@@ -639,6 +639,7 @@ fn build_extractor(
                 grid: None,
                 device: args.device.clone(),
                 precision: "f32".into(),
+                int8_scales: None,
                 threads: None,
                 semantic: semantic && arch == ArchArg::Ssp,
                 backend: "auto".into(),

@@ -1,7 +1,7 @@
 //! `ssp weights import|info`: convert network weights to the project's safetensors format (with
 //! metadata: architecture, classes, training recipe hash) and describe a weights file.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand, ValueEnum};
@@ -25,6 +25,37 @@ pub enum WeightsCommand {
     Import(ImportArgs),
     /// Describe a weights file (metadata, tensors, parameter count).
     Info(InfoArgs),
+    /// Calibrate the int8 activation scales of a SuperPoint network on a folder of images.
+    Calibrate(CalibrateArgs),
+}
+
+/// Arguments of `ssp weights calibrate`.
+#[derive(Debug, Args)]
+pub struct CalibrateArgs {
+    /// Architecture: sp-v1, sp, ssp.
+    #[arg(long)]
+    pub arch: String,
+    /// Weights file (default for sp-v1: ../shared/data/weights/superpoint_v1/superpoint.gguf).
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// Folder of calibration images (searched recursively; PNG, JPEG, PNM; sorted by path).
+    #[arg(long)]
+    pub images: PathBuf,
+    /// Output scales file (JSON).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Percentile of the post-ReLU outputs that maps to 255.
+    #[arg(long, default_value_t = ssp_features::int8::DEFAULT_PERCENTILE)]
+    pub percentile: f64,
+    /// Width the images are resized to (the extractor's benchmark size).
+    #[arg(long, default_value_t = 640)]
+    pub width: u32,
+    /// Height the images are resized to.
+    #[arg(long, default_value_t = 480)]
+    pub height: u32,
+    /// libtorch intra-op threads.
+    #[arg(long)]
+    pub threads: Option<usize>,
 }
 
 /// Arguments of `ssp weights import`.
@@ -67,6 +98,7 @@ pub fn run(cmd: WeightsCommand) -> Result<()> {
     match cmd {
         WeightsCommand::Import(a) => import(a),
         WeightsCommand::Info(a) => info(a),
+        WeightsCommand::Calibrate(a) => calibrate(a),
     }
 }
 
@@ -137,6 +169,86 @@ fn import(a: ImportArgs) -> Result<()> {
     Ok(())
 }
 
+/// Image files under `dir` (recursive), sorted by path.
+fn image_files(dir: &Path) -> Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        let entries =
+            std::fs::read_dir(&d).with_context(|| format!("cannot read folder {}", d.display()))?;
+        for e in entries {
+            let p = e
+                .with_context(|| format!("cannot read folder {}", d.display()))?
+                .path();
+            if p.is_dir() {
+                stack.push(p);
+            } else if p
+                .extension()
+                .and_then(|x| x.to_str())
+                .map(|x| x.to_ascii_lowercase())
+                .is_some_and(|x| ["png", "jpg", "jpeg", "pgm", "ppm", "pnm"].contains(&x.as_str()))
+            {
+                out.push(p);
+            }
+        }
+    }
+    out.sort();
+    Ok(out)
+}
+
+/// Calibrates int8 scales and writes them to `a.out`.
+pub fn calibrate(a: CalibrateArgs) -> Result<()> {
+    let arch = Arch::parse(&a.arch)?;
+    let path = match (&a.weights, arch) {
+        (Some(p), _) => p.clone(),
+        (None, Arch::SpV1) => PathBuf::from(crate::extract::DEFAULT_SP_V1_WEIGHTS),
+        (None, a) => bail!("--arch {} needs --weights FILE.safetensors", a.name()),
+    };
+    if let Some(t) = a.threads {
+        tch::set_num_threads(t.max(1) as i32);
+    }
+    let w = weights::read_weights(&path, Some(arch)).with_context(|| {
+        format!(
+            "cannot load {} weights from {}",
+            arch.name(),
+            path.display()
+        )
+    })?;
+    let files = image_files(&a.images)?;
+    if files.is_empty() {
+        bail!("{}: no images (png, jpg, pnm) found", a.images.display());
+    }
+    let mut images = Vec::with_capacity(files.len());
+    for f in &files {
+        let img = image::open(f).with_context(|| format!("cannot read image {}", f.display()))?;
+        let img = img.resize_exact(a.width, a.height, image::imageops::FilterType::Triangle);
+        let rgb = img.to_rgb8();
+        let g =
+            ssp_features::GrayImage::from_rgb8(a.width as usize, a.height as usize, rgb.as_raw())?;
+        let name = f.strip_prefix(&a.images).unwrap_or(f).display().to_string();
+        images.push((name, g));
+    }
+    let s = ssp_features::int8::calibrate(&w, &images, a.percentile)?;
+    let text = serde_json::to_string_pretty(&s)? + "\n";
+    std::fs::write(&a.out, text).with_context(|| format!("cannot write {}", a.out.display()))?;
+    println!(
+        "{}: int8 scales of {} from {} images ({}x{}), percentile {}",
+        a.out.display(),
+        arch.name(),
+        images.len(),
+        a.width,
+        a.height,
+        a.percentile
+    );
+    for l in &s.layers {
+        println!(
+            "  {:<12} scale {:.6} (max {:.3})",
+            l.name, l.out_scale, l.max
+        );
+    }
+    Ok(())
+}
+
 fn info(a: InfoArgs) -> Result<()> {
     let ctx = || format!("cannot read weights {}", a.file.display());
     let w = weights::read_weights(&a.file, None).with_context(ctx)?;
@@ -189,6 +301,62 @@ fn info(a: InfoArgs) -> Result<()> {
 mod tests {
     use super::*;
     use std::path::Path;
+
+    /// `ssp weights calibrate` on two small images (one in a sub-folder, one not an image
+    /// file next to them): the same file twice, loadable as sp-v1 scales.
+    #[test]
+    fn calibrate_writes_the_same_scales_twice() {
+        let shared = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/weights");
+        let gguf = shared.join("superpoint_v1/superpoint.gguf");
+        let dog = shared.join("superpoint_v1/dog_color.jpg");
+        if !gguf.exists() || !dog.exists() {
+            eprintln!("skipping: {} is missing", gguf.display());
+            return;
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let imgs = dir.path().join("imgs");
+        std::fs::create_dir_all(imgs.join("sub")).unwrap();
+        std::fs::copy(&dog, imgs.join("sub/dog.jpg")).unwrap();
+        let mut g = image::GrayImage::new(96, 64);
+        for (x, y, p) in g.enumerate_pixels_mut() {
+            *p = image::Luma([((x * 7 + y * 13) % 256) as u8]);
+        }
+        g.save(imgs.join("ramp.png")).unwrap();
+        std::fs::write(imgs.join("notes.txt"), "not an image").unwrap();
+        let args = |out: &Path| CalibrateArgs {
+            arch: "sp-v1".into(),
+            weights: Some(gguf.clone()),
+            images: imgs.clone(),
+            out: out.to_path_buf(),
+            percentile: ssp_features::int8::DEFAULT_PERCENTILE,
+            width: 160,
+            height: 120,
+            threads: Some(2),
+        };
+        let (a, b) = (dir.path().join("a.json"), dir.path().join("b.json"));
+        run(WeightsCommand::Calibrate(args(&a))).unwrap();
+        run(WeightsCommand::Calibrate(args(&b))).unwrap();
+        let (ta, tb) = (
+            std::fs::read_to_string(&a).unwrap(),
+            std::fs::read_to_string(&b).unwrap(),
+        );
+        assert_eq!(ta, tb);
+        let s = ssp_features::int8::Int8Scales::load(&a, Arch::SpV1).unwrap();
+        assert_eq!(
+            s.images,
+            vec!["ramp.png".to_string(), "sub/dog.jpg".to_string()]
+        );
+        assert_eq!(s.size, [160, 120]);
+        // No images, and an architecture without default weights, are refused.
+        let mut bad = args(&a);
+        bad.images = imgs.join("sub/none");
+        assert!(calibrate(bad).is_err());
+        let mut bad = args(&a);
+        bad.arch = "sp".into();
+        bad.weights = None;
+        let e = format!("{:#}", calibrate(bad).unwrap_err());
+        assert!(e.contains("--weights"), "{e}");
+    }
 
     #[test]
     fn import_gguf_then_info_and_errors() {

@@ -2,7 +2,7 @@
 # Idempotent set-up of everything ssp-slam needs on a fresh Debian machine that has only the
 # Rust toolchain and Python 3:
 #   * Debian packages: OpenCV (dev), clang/libclang (for the `opencv` crate's binding generator),
-#     pkg-config;
+#     pkg-config, g++ (torch-sys' and ssp-features' C++ shims, the latter the int8 operators);
 #   * libtorch 2.13.0 (what `tch` 0.26 expects), taken from the PyTorch wheel on PyPI without the
 #     multi-GB CUDA stack: we unpack only torch/lib/{libtorch_cpu,libtorch,libc10}.so, libgomp and the
 #     headers, plus the two small CUDA runtime libraries that libtorch_cpu.so links against
@@ -23,7 +23,7 @@ log() { printf '[setup] %s\n' "$*" >&2; }
 
 # ---- Debian packages -----------------------------------------------------------------------
 need_pkgs=()
-for p in libopencv-dev clang libclang-dev pkg-config unzip; do
+for p in libopencv-dev clang libclang-dev pkg-config unzip g++; do
     dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || need_pkgs+=("$p")
 done
 if ((${#need_pkgs[@]})); then

@@ -10,7 +10,9 @@
 //! machine's load average (`/proc/loadavg`) is recorded before and after, since the machine is
 //! shared and timings are only meaningful at low load.
 //!
-//! Figures are medians over `--iters` runs after `--warmup` runs.
+//! Figures are medians over `--iters` runs after `--warmup` runs; the precisions of one executor
+//! are interleaved (each iteration runs every precision once, in a rotating order), so that a
+//! change of load on the shared machine affects them alike.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -210,7 +212,9 @@ fn extract(a: BenchExtractArgs) -> Result<()> {
     let load_before = load_average();
     let mut rows = Vec::new();
     for backend in &a.backends {
-        let mut reference: Vec<Option<Features>> = vec![None; SIZES.len()];
+        // The precisions of one backend, interleaved: every iteration runs each of them once
+        // (in a rotating order), so a change of machine load affects them alike.
+        let mut cases = Vec::new();
         for p in &a.precisions {
             let precision = Precision::parse(p)?;
             // The int8 executor has one layout (uint8 channels-last); it is timed with the
@@ -230,37 +234,51 @@ fn extract(a: BenchExtractArgs) -> Result<()> {
                 top_k: Some(POST_TOP_K),
                 ..args.post()
             })?;
-            for (si, &(w, h)) in SIZES.iter().enumerate() {
-                let img = load_resized(Path::new(DEFAULT_IMAGES[si]), w, h)?;
+            cases.push((p.clone(), precision, ex, ex_post));
+        }
+        let reference_index = cases.iter().position(|c| c.1 == Precision::F32);
+        for (si, &(w, h)) in SIZES.iter().enumerate() {
+            let img = load_resized(Path::new(DEFAULT_IMAGES[si]), w, h)?;
+            for (_, _, ex, _) in &cases {
                 for _ in 0..a.warmup {
                     let raw = ex.forward_raw(&img)?;
                     ex.finish(raw, img.width(), img.height())?;
                 }
-                let (mut net_t, mut post_t, mut post1k_t) = (Vec::new(), Vec::new(), Vec::new());
-                let mut last = None;
-                let mut n1k = 0;
-                let mut net_cpu = 0.0;
-                for _ in 0..a.iters {
+            }
+            let n = cases.len();
+            let mut net_t = vec![Vec::new(); n];
+            let mut post_t = vec![Vec::new(); n];
+            let mut post1k_t = vec![Vec::new(); n];
+            let mut net_cpu = vec![0.0; n];
+            let mut n1k = vec![0; n];
+            let mut last: Vec<Option<Features>> = vec![None; n];
+            for it in 0..a.iters {
+                for k in 0..n {
+                    let c = (k + it) % n;
+                    let (_, _, ex, ex_post) = &cases[c];
                     let c0 = cpu_seconds();
                     let raw = ex.forward_raw(&img)?;
-                    net_cpu += cpu_seconds() - c0;
-                    net_t.push(raw.network_seconds);
+                    net_cpu[c] += cpu_seconds() - c0;
+                    net_t[c].push(raw.network_seconds);
                     let raw1k = raw.clone();
                     let t0 = Instant::now();
                     let f = ex.finish(raw, img.width(), img.height())?;
-                    post_t.push(t0.elapsed().as_secs_f64());
+                    post_t[c].push(t0.elapsed().as_secs_f64());
                     let t1 = Instant::now();
                     let f1k = ex_post.finish(raw1k, img.width(), img.height())?;
-                    post1k_t.push(t1.elapsed().as_secs_f64());
-                    n1k = f1k.len();
-                    last = Some(f);
+                    post1k_t[c].push(t1.elapsed().as_secs_f64());
+                    n1k[c] = f1k.len();
+                    last[c] = Some(f);
                 }
-                let Some(f) = last else { continue };
+            }
+            let reference = reference_index.and_then(|r| last[r].clone());
+            for (c, (p, precision, _, _)) in cases.iter().enumerate() {
+                let Some(f) = &last[c] else { continue };
                 let (w8, h8) = ssp_features::postprocess::padded_size(w as usize, h as usize);
                 let flops = network_flops(arch, w8, h8);
-                let net_ms = 1e3 * median(&mut net_t);
-                let (within, cosine) = match (&reference[si], precision) {
-                    (Some(r), p) if p != Precision::F32 => agreement(r, &f),
+                let net_ms = 1e3 * median(&mut net_t[c]);
+                let (within, cosine) = match (&reference, precision) {
+                    (Some(r), p) if *p != Precision::F32 => agreement(r, f),
                     _ => (1.0, 1.0),
                 };
                 rows.push(serde_json::json!({
@@ -271,20 +289,18 @@ fn extract(a: BenchExtractArgs) -> Result<()> {
                     "height": h,
                     "threads": threads,
                     "network_ms": net_ms,
-                    "network_cpu_ms": 1e3 * net_cpu / a.iters as f64,
-                    "post_ms": 1e3 * median(&mut post_t),
-                    "post_1000_ms": 1e3 * median(&mut post1k_t),
-                    "post_1000_max_ms": 1e3 * post1k_t.iter().cloned().fold(0.0, f64::max),
-                    "post_1000_keypoints": n1k,
+                    "network_min_ms": 1e3 * net_t[c].iter().cloned().fold(f64::INFINITY, f64::min),
+                    "network_cpu_ms": 1e3 * net_cpu[c] / a.iters as f64,
+                    "post_ms": 1e3 * median(&mut post_t[c]),
+                    "post_1000_ms": 1e3 * median(&mut post1k_t[c]),
+                    "post_1000_max_ms": 1e3 * post1k_t[c].iter().cloned().fold(0.0, f64::max),
+                    "post_1000_keypoints": n1k[c],
                     "keypoints": f.len(),
                     "gflop": flops / 1e9,
                     "gflops_per_s": flops / 1e9 / (net_ms / 1e3),
                     "within_1px_of_f32": within,
                     "median_cosine_to_f32": cosine,
                 }));
-                if precision == Precision::F32 {
-                    reference[si] = Some(f);
-                }
             }
         }
     }

@@ -613,24 +613,6 @@ impl Histogram {
     }
 }
 
-/// The network input of `image`: grey values padded on the right and bottom to a multiple of 8
-/// by replicating the last column and row, as `1 x 1 x H8 x W8`.
-pub(crate) fn padded_input(image: &GrayImage) -> Result<Tensor> {
-    let (w, h) = (image.width(), image.height());
-    let (w8, h8) = crate::postprocess::padded_size(w, h);
-    let mut padded = vec![0.0f32; w8 * h8];
-    let src = image.data();
-    for y in 0..h8 {
-        let sy = y.min(h.saturating_sub(1));
-        let row = &src[sy * w..(sy + 1) * w];
-        let dst = &mut padded[y * w8..(y + 1) * w8];
-        dst[..w].copy_from_slice(row);
-        let last = row.last().copied().unwrap_or(0.0);
-        dst[w..].fill(last);
-    }
-    Ok(Tensor::f_from_slice(&padded)?.f_view([1, 1, h8 as i64, w8 as i64])?)
-}
-
 /// Calibrates the activation scales of `w` on `images` (name, image; all of one size, e.g.
 /// resized to 640x480 by the caller): the `percentile`-th percentile of each ReLU
 /// convolution's outputs (see the module documentation). Runs the f32 network; call with the
@@ -682,7 +664,7 @@ pub fn calibrate(
                 let p = convs[i].pad();
                 Ok(h.f_conv2d(wt, Some(b), [1, 1], [p, p], [1, 1], 1)?)
             };
-            let mut h = padded_input(img)?;
+            let mut h = crate::superpoint::padded_input(img)?;
             for (i, hist) in hists.iter_mut().enumerate().take(ENCODER_CONVS) {
                 h = conv(&h, i)?.f_relu()?;
                 hist.add(&h)?;

@@ -160,6 +160,24 @@ impl DeviceChoice {
     }
 }
 
+/// The network input of `image`: grey values padded on the right and bottom to a multiple of 8
+/// by replicating the last column and row, as `1 x 1 x H8 x W8`.
+pub(crate) fn padded_input(image: &GrayImage) -> Result<Tensor> {
+    let (w, h) = (image.width(), image.height());
+    let (w8, h8) = padded_size(w, h);
+    let mut padded = vec![0.0f32; w8 * h8];
+    let src = image.data();
+    for y in 0..h8 {
+        let sy = y.min(h.saturating_sub(1));
+        let row = &src[sy * w..(sy + 1) * w];
+        let dst = &mut padded[y * w8..(y + 1) * w8];
+        dst[..w].copy_from_slice(row);
+        let last = row.last().copied().unwrap_or(0.0);
+        dst[w..].fill(last);
+    }
+    Ok(Tensor::f_from_slice(&padded)?.f_view([1, 1, h8 as i64, w8 as i64])?)
+}
+
 /// Options of the SuperPoint extractor.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SuperPointOptions {
@@ -378,20 +396,10 @@ impl SuperPointExtractor {
         }
         let t0 = Instant::now();
         let (w8, h8) = padded_size(w, h);
-        let mut padded = vec![0.0f32; w8 * h8];
-        let src = image.data();
-        for y in 0..h8 {
-            let sy = y.min(h - 1);
-            let row = &src[sy * w..(sy + 1) * w];
-            let dst = &mut padded[y * w8..(y + 1) * w8];
-            dst[..w].copy_from_slice(row);
-            let last = row[w - 1];
-            dst[w..].fill(last);
-        }
         let kind = self.options.precision.kind();
         let semantic = self.options.semantic;
         let out = tch::no_grad(|| -> Result<_> {
-            let x = Tensor::f_from_slice(&padded)?.f_view([1, 1, h8 as i64, w8 as i64])?;
+            let x = padded_input(image)?;
             let o = match (&self.int8, &self.fast) {
                 (Some(q), _) => q.forward(&x, semantic)?,
                 (None, Some(f)) => f.forward(&x, semantic)?,

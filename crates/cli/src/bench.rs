@@ -345,11 +345,12 @@ fn extract(a: BenchExtractArgs) -> Result<()> {
         arch.name()
     );
     println!(
-        "{:<18} {:<5} {:>10} {:>8} {:>8} {:>9} {:>6} {:>8} {:>6} {:>7} {:>7}",
+        "{:<18} {:<5} {:>10} {:>8} {:>8} {:>8} {:>9} {:>6} {:>8} {:>6} {:>7} {:>7}",
         "impl",
         "prec",
         "size",
         "net ms",
+        "cpu ms",
         "post ms",
         "post1k ms",
         "kps",

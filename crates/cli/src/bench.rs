@@ -161,6 +161,32 @@ fn matmul_gflops(kind: tch::Kind, iters: usize) -> f64 {
     2.0 * (MATMUL_N as f64).powi(3) / median(&mut t) / 1e9
 }
 
+/// Int8 × int8 → int32 matrix multiply (`aten::_int_mm`, oneDNN on the CPU: AMX-INT8 where the
+/// CPU has it) of the same size, in GOP/s (2 N³ multiply-adds per product); NaN if this
+/// libtorch has no CPU kernel for it.
+fn matmul_int8_gops(iters: usize) -> f64 {
+    let opts = (tch::Kind::Int8, tch::Device::Cpu);
+    let (Ok(a), Ok(b)) = (
+        tch::Tensor::f_randint_low(-128, 128, [MATMUL_N, MATMUL_N], opts),
+        tch::Tensor::f_randint_low(-128, 128, [MATMUL_N, MATMUL_N], opts),
+    ) else {
+        return f64::NAN;
+    };
+    if a.f_internal_int_mm(&b).is_err() {
+        return f64::NAN;
+    }
+    let mut t = Vec::new();
+    for _ in 0..iters.max(3) {
+        let t0 = Instant::now();
+        let Ok(c) = a.f_internal_int_mm(&b) else {
+            return f64::NAN;
+        };
+        let _ = c.sum(tch::Kind::Int64);
+        t.push(t0.elapsed().as_secs_f64());
+    }
+    2.0 * (MATMUL_N as f64).powi(3) / median(&mut t) / 1e9
+}
+
 /// (fraction of reference keypoints with a keypoint within 1 px, median descriptor cosine there).
 fn agreement(reference: &Features, other: &Features) -> (f64, f64) {
     let (Descriptors::Float { dim, data: dr }, Descriptors::Float { data: d2, .. }) =
@@ -306,15 +332,23 @@ fn extract(a: BenchExtractArgs) -> Result<()> {
     }
     let mm32 = matmul_gflops(tch::Kind::Float, a.iters);
     let mm16 = matmul_gflops(tch::Kind::BFloat16, a.iters);
+    let mm8 = if a.precisions.iter().any(|p| p == "int8") {
+        matmul_int8_gops(a.iters)
+    } else {
+        f64::NAN
+    };
     let mut python = match &a.python {
         Some(py) => Some(run_python(py, &a, threads)?),
         None => None,
     };
     let load_after = load_average();
-    // No int8 matmul reference: its fraction of peak is left empty (NaN).
+    // int8 against twice the bf16 matmul: an AMX tile multiply does twice as many int8 as bf16
+    // multiply-adds per cycle (Intel's AMX documentation: TDPBUSD 1024 vs TDPBF16PS 512 per
+    // tile instruction), and libtorch's `_int_mm` (`mm8`, reported beside it) reaches less than
+    // the bf16 matmul here, so it is no hardware reference.
     let peak = |p: &str| match p {
         "bf16" => mm16,
-        "int8" => f64::NAN,
+        "int8" => 2.0 * mm16,
         _ => mm32,
     };
     let py_rows = python
@@ -333,6 +367,7 @@ fn extract(a: BenchExtractArgs) -> Result<()> {
         "loadavg_after": load_after,
         "matmul_2048_gflops_f32": mm32,
         "matmul_2048_gflops_bf16": mm16,
+        "matmul_2048_gops_int8": mm8,
         "rust": rows,
         "python": python,
     });
@@ -341,7 +376,7 @@ fn extract(a: BenchExtractArgs) -> Result<()> {
         return Ok(());
     }
     println!(
-        "{} on {threads} threads; matmul {MATMUL_N}^3: {mm32:.1} GFLOP/s f32, {mm16:.1} GFLOP/s bf16; load average before {load_before:?}, after {load_after:?}",
+        "{} on {threads} threads; matmul {MATMUL_N}^3: {mm32:.1} GFLOP/s f32, {mm16:.1} GFLOP/s bf16, {mm8:.1} GOP/s int8; load average before {load_before:?}, after {load_after:?}",
         arch.name()
     );
     println!(

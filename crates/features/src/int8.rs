@@ -34,7 +34,7 @@
 //! pass over the images and no tuning. Measured on sp-v1 (keypoints of f32 found within 1 px at
 //! 640x480 / 1241x376): percentile 99.9: 88 / 89 %, 99.99: 95 / 95 %, 99.999: 96 / 97 %, the
 //! maximum: 94 / 93 %, the Python prototype's PT2E histogram-observer scales: 96.5 / 97 %
-//! (docs/int8_results.md).
+//! (docs/RESULTS.md, "Session 5, int8").
 //!
 //! # Operators
 //!

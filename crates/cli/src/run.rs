@@ -139,6 +139,14 @@ pub struct RunArgs {
     /// Device of the SuperPoint network: cpu, cuda, cuda:N.
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// Precision of the SuperPoint network: f32, bf16 (CPU AMX/AVX-512 or CUDA), f16 (CUDA),
+    /// int8 (CPU, oneDNN; needs --int8-scales except for sp-v1). ORB takes only f32.
+    #[arg(long, default_value = "f32")]
+    pub precision: String,
+    /// Activation scales for --precision int8 (from `ssp weights calibrate`). Default for
+    /// sp-v1: models/int8/sp-v1.scales.json.
+    #[arg(long)]
+    pub int8_scales: Option<PathBuf>,
     /// Keep at most K SuperPoint keypoints (default: the config's `n_features`).
     #[arg(long)]
     pub top_k: Option<usize>,
@@ -610,6 +618,10 @@ fn build_extractor(
 ) -> Result<(BoxedExtractor, ScalePyramid)> {
     let n_features = cfg.orb_value(|o| o.n_features, ORB_FEATURES);
     match model.arch {
+        ArchArg::Orb if args.precision != "f32" || args.int8_scales.is_some() => bail!(
+            "--precision {} / --int8-scales apply to the SuperPoint extractors, not to --arch orb",
+            args.precision
+        ),
         ArchArg::Orb => {
             let scale = cfg.orb_value(|o| o.scale_factor, ORB_SCALE);
             let levels = cfg.orb_value(|o| o.n_levels, ORB_LEVELS);
@@ -638,8 +650,8 @@ fn build_extractor(
                 subpixel: false,
                 grid: None,
                 device: args.device.clone(),
-                precision: "f32".into(),
-                int8_scales: None,
+                precision: args.precision.clone(),
+                int8_scales: args.int8_scales.clone(),
                 threads: None,
                 semantic: semantic && arch == ArchArg::Ssp,
                 backend: "auto".into(),

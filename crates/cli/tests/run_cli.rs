@@ -334,6 +334,30 @@ fn run_rejects_missing_sequence_and_bad_config() {
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("bad.toml"), "{err}");
+
+    // A network precision for ORB, and an unknown precision: clear errors before any frame.
+    let seq = root.join("sequences/00");
+    let out = ssp(&["run", s(&seq), "--arch", "orb", "--precision", "int8"]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--arch orb"), "{err}");
+    let weights = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../../shared/data/weights/superpoint_v1/superpoint.gguf");
+    if weights.exists() {
+        let out = ssp(&[
+            "run",
+            s(&seq),
+            "--arch",
+            "sp-v1",
+            "--weights",
+            s(&weights),
+            "--precision",
+            "int4",
+        ]);
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("int4"), "{err}");
+    }
 }
 
 /// Sim3-aligned ATE (translation RMSE) of `traj` against `gt` with `ssp eval ape`.

@@ -22,7 +22,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 use ssp_features::postprocess::PostConfig;
 use ssp_features::superpoint::{Precision, SuperPointExtractor};
-use ssp_features::{Arch, Descriptors, Features, GrayImage};
+use ssp_features::{Arch, Features, GrayImage};
 
 use crate::extract::ExtractorArgs;
 
@@ -187,42 +187,6 @@ fn matmul_int8_gops(iters: usize) -> f64 {
     2.0 * (MATMUL_N as f64).powi(3) / median(&mut t) / 1e9
 }
 
-/// (fraction of reference keypoints with a keypoint within 1 px, median descriptor cosine there).
-fn agreement(reference: &Features, other: &Features) -> (f64, f64) {
-    let (Descriptors::Float { dim, data: dr }, Descriptors::Float { data: d2, .. }) =
-        (&reference.descriptors, &other.descriptors)
-    else {
-        return (0.0, 0.0);
-    };
-    let mut found = 0usize;
-    let mut cos = Vec::new();
-    for (i, k) in reference.keypoints.iter().enumerate() {
-        let best = other
-            .keypoints
-            .iter()
-            .enumerate()
-            .map(|(j, o)| (j, (o.x - k.x).hypot(o.y - k.y)))
-            .min_by(|a, b| a.1.total_cmp(&b.1));
-        if let Some((j, d)) = best {
-            if d <= 1.0 {
-                found += 1;
-                let c: f32 = dr[i * dim..(i + 1) * dim]
-                    .iter()
-                    .zip(&d2[j * dim..(j + 1) * dim])
-                    .map(|(a, b)| a * b)
-                    .sum();
-                cos.push(f64::from(c));
-            }
-        }
-    }
-    let med = if cos.is_empty() {
-        0.0
-    } else {
-        median(&mut cos)
-    };
-    (found as f64 / reference.keypoints.len().max(1) as f64, med)
-}
-
 fn extract(a: BenchExtractArgs) -> Result<()> {
     if a.iters == 0 {
         bail!("--iters must be at least 1");
@@ -304,7 +268,7 @@ fn extract(a: BenchExtractArgs) -> Result<()> {
                 let flops = network_flops(arch, w8, h8);
                 let net_ms = 1e3 * median(&mut net_t[c]);
                 let (within, cosine) = match (&reference, precision) {
-                    (Some(r), p) if *p != Precision::F32 => agreement(r, f),
+                    (Some(r), p) if *p != Precision::F32 => r.agreement(f).unwrap_or((0.0, 0.0)),
                     _ => (1.0, 1.0),
                 };
                 rows.push(serde_json::json!({

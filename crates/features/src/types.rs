@@ -452,6 +452,41 @@ impl Features {
     pub fn is_empty(&self) -> bool {
         self.keypoints.is_empty()
     }
+
+    /// How well `other` (e.g. a reduced-precision run) reproduces these features: the fraction
+    /// of this set's keypoints with a keypoint of `other` within 1 px (the nearest one), and
+    /// the median cosine of the descriptor pairs so found (the upper median; 0 without pairs).
+    /// `None` unless both sets carry float descriptors.
+    pub fn agreement(&self, other: &Features) -> Option<(f64, f64)> {
+        let (Descriptors::Float { dim, data: dr }, Descriptors::Float { data: d2, .. }) =
+            (&self.descriptors, &other.descriptors)
+        else {
+            return None;
+        };
+        let dim = *dim;
+        let mut cos = Vec::new();
+        for (i, k) in self.keypoints.iter().enumerate() {
+            let best = other
+                .keypoints
+                .iter()
+                .enumerate()
+                .map(|(j, o)| (j, (o.x - k.x).hypot(o.y - k.y)))
+                .min_by(|a, b| a.1.total_cmp(&b.1));
+            if let Some((j, d)) = best {
+                if d <= 1.0 {
+                    let c: f32 = dr[i * dim..(i + 1) * dim]
+                        .iter()
+                        .zip(&d2[j * dim..(j + 1) * dim])
+                        .map(|(a, b)| a * b)
+                        .sum();
+                    cos.push(f64::from(c));
+                }
+            }
+        }
+        let within = cos.len() as f64 / self.keypoints.len().max(1) as f64;
+        cos.sort_by(f64::total_cmp);
+        Some((within, cos.get(cos.len() / 2).copied().unwrap_or(0.0)))
+    }
 }
 
 /// A feature extractor: keypoints and descriptors of a grey image.

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use ssp_features::int8::{self, Int8Scales};
 use ssp_features::superpoint::{Precision, SuperPointExtractor, SuperPointOptions};
-use ssp_features::{Arch, Descriptors, Extractor, FeatureError, Features, GrayImage, WeightSet};
+use ssp_features::{Arch, Extractor, FeatureError, GrayImage, WeightSet};
 
 fn shared() -> Option<PathBuf> {
     let p =
@@ -42,38 +42,6 @@ fn extractor(
     SuperPointExtractor::with_int8_scales(w, opts, scales.map(|s| (s, path.as_path()))).unwrap()
 }
 
-/// (fraction of reference keypoints with a keypoint within 1 px, median descriptor cosine of
-/// those pairs).
-fn agreement(reference: &Features, other: &Features) -> (f64, f64) {
-    let (Descriptors::Float { dim, data: dr }, Descriptors::Float { data: d2, .. }) =
-        (&reference.descriptors, &other.descriptors)
-    else {
-        panic!("float descriptors expected");
-    };
-    let mut cos = Vec::new();
-    for (i, k) in reference.keypoints.iter().enumerate() {
-        let best = other
-            .keypoints
-            .iter()
-            .enumerate()
-            .map(|(j, o)| (j, (o.x - k.x).hypot(o.y - k.y)))
-            .min_by(|a, b| a.1.total_cmp(&b.1));
-        if let Some((j, d)) = best {
-            if d <= 1.0 {
-                let c: f32 = dr[i * dim..(i + 1) * dim]
-                    .iter()
-                    .zip(&d2[j * dim..(j + 1) * dim])
-                    .map(|(a, b)| a * b)
-                    .sum();
-                cos.push(f64::from(c));
-            }
-        }
-    }
-    let frac = cos.len() as f64 / reference.keypoints.len().max(1) as f64;
-    cos.sort_by(f64::total_cmp);
-    (frac, cos.get(cos.len() / 2).copied().unwrap_or(0.0))
-}
-
 #[test]
 fn int8_agrees_with_f32_on_the_reference_photo() {
     let Some(dir) = shared() else { return };
@@ -83,7 +51,9 @@ fn int8_agrees_with_f32_on_the_reference_photo() {
     let f32_features = extractor(&w, Precision::F32, None).extract(&img).unwrap();
     let mut q = extractor(&w, Precision::Int8, Some(&scales));
     let int8_features = q.extract(&img).unwrap();
-    let (frac, cos) = agreement(&f32_features, &int8_features);
+    let (frac, cos) = f32_features
+        .agreement(&int8_features)
+        .expect("float descriptors");
     eprintln!(
         "int8 vs f32: {} vs {} keypoints, {:.1} % within 1 px, median cosine {cos:.5}",
         int8_features.len(),

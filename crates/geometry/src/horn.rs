@@ -178,7 +178,8 @@ pub struct Sim3Result {
     pub iterations: usize,
 }
 
-fn check_problem(p: &Sim3Problem) -> Result<()> {
+/// Every slice of the problem has the length of `p_c1`.
+pub(crate) fn check_problem(p: &Sim3Problem) -> Result<()> {
     let n = p.p_c1.len();
     for (what, len) in [
         ("Sim3 p_c2", p.p_c2.len()),

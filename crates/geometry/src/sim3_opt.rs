@@ -24,7 +24,7 @@
 //! errors ≤ χ² at the end. ORB-SLAM2 gives up (returns 0 inliers) when fewer than 10
 //! correspondences survive the first round; so does this.
 
-use crate::horn::Sim3Problem;
+use crate::horn::{check_problem, Sim3Problem};
 use crate::{GeometryError, PinholeCamera, Result, Sim3, Vec2, Vec3};
 use nalgebra::{SMatrix, SVector};
 
@@ -72,15 +72,24 @@ pub struct Sim3OptResult {
 type Vec7 = SVector<f64, 7>;
 type Mat7 = SMatrix<f64, 7, 7>;
 
-/// Normalised squared errors `(e₁, e₂)` of correspondence `i` under `S₁₂`; `None` when the
-/// point falls behind either camera.
-fn errors(p: &Sim3Problem, i: usize, S12: &Sim3, S21: &Sim3) -> Option<(f64, f64)> {
+/// The reprojection residuals `(r₁, r₂)` of correspondence `i` under `S₁₂` (and its inverse
+/// `S₂₁`); `None` when the point falls behind either camera.
+fn residuals(p: &Sim3Problem, i: usize, S12: &Sim3, S21: &Sim3) -> Option<(Vec2, Vec2)> {
     let r1 = residual(p.camera1, &p.uv1[i], &S12.transform_point(&p.p_c2[i]))?;
     let r2 = residual(p.camera2, &p.uv2[i], &S21.transform_point(&p.p_c1[i]))?;
-    Some((
+    Some((r1, r2))
+}
+
+/// Normalised squared errors `(e₁, e₂)` of correspondence `i` under `S₁₂`.
+fn errors(p: &Sim3Problem, i: usize, S12: &Sim3, S21: &Sim3) -> Option<(f64, f64)> {
+    residuals(p, i, S12, S21).map(|(r1, r2)| normalised(p, i, &r1, &r2))
+}
+
+fn normalised(p: &Sim3Problem, i: usize, r1: &Vec2, r2: &Vec2) -> (f64, f64) {
+    (
         r1.norm_squared() / p.sigma2_1[i],
         r2.norm_squared() / p.sigma2_2[i],
-    ))
+    )
 }
 
 fn residual(camera: &PinholeCamera, uv: &Vec2, p_c: &Vec3) -> Option<Vec2> {
@@ -106,17 +115,14 @@ fn huber_cost(e: f64, chi2: f64) -> f64 {
 }
 
 /// The stacked whitened residuals `[r₁/σ₁, r₂/σ₂]` of correspondence `i`.
-fn whitened(p: &Sim3Problem, i: usize, S12: &Sim3) -> Option<SVector<f64, 4>> {
-    let S21 = S12.inverse();
-    let r1 = residual(p.camera1, &p.uv1[i], &S12.transform_point(&p.p_c2[i]))?;
-    let r2 = residual(p.camera2, &p.uv2[i], &S21.transform_point(&p.p_c1[i]))?;
+fn whiten(p: &Sim3Problem, i: usize, r1: &Vec2, r2: &Vec2) -> SVector<f64, 4> {
     let (w1, w2) = (p.sigma2_1[i].sqrt().recip(), p.sigma2_2[i].sqrt().recip());
-    Some(SVector::<f64, 4>::new(
-        r1.x * w1,
-        r1.y * w1,
-        r2.x * w2,
-        r2.y * w2,
-    ))
+    SVector::<f64, 4>::new(r1.x * w1, r1.y * w1, r2.x * w2, r2.y * w2)
+}
+
+/// [`whiten`]ed residuals under `S₁₂`.
+fn whitened(p: &Sim3Problem, i: usize, S12: &Sim3) -> Option<SVector<f64, 4>> {
+    residuals(p, i, S12, &S12.inverse()).map(|(r1, r2)| whiten(p, i, &r1, &r2))
 }
 
 fn total_cost(p: &Sim3Problem, active: &[bool], S12: &Sim3, chi2: f64) -> f64 {
@@ -148,9 +154,11 @@ fn lm(
         let mut H = Mat7::zeros();
         let mut g = Vec7::zeros();
         for i in (0..active.len()).filter(|&i| active[i]) {
-            let (Some((e1, e2)), Some(r)) = (errors(p, i, S12, &S21), whitened(p, i, S12)) else {
+            let Some((r1, r2)) = residuals(p, i, S12, &S21) else {
                 continue;
             };
+            let (e1, e2) = normalised(p, i, &r1, &r2);
+            let r = whiten(p, i, &r1, &r2);
             let (w1, w2) = (huber_weight(e1, opts.chi2), huber_weight(e2, opts.chi2));
             let mut J = SMatrix::<f64, 4, 7>::zeros();
             let mut ok = true;
@@ -217,17 +225,7 @@ pub fn optimize_sim3(
     opts: &Sim3OptOptions,
 ) -> Result<Sim3OptResult> {
     let n = problem.p_c1.len();
-    for (what, len) in [
-        ("Sim3 optimisation p_c2", problem.p_c2.len()),
-        ("Sim3 optimisation uv1", problem.uv1.len()),
-        ("Sim3 optimisation uv2", problem.uv2.len()),
-        ("Sim3 optimisation sigma2_1", problem.sigma2_1.len()),
-        ("Sim3 optimisation sigma2_2", problem.sigma2_2.len()),
-    ] {
-        if len != n {
-            return Err(GeometryError::LengthMismatch { what, a: n, b: len });
-        }
-    }
+    check_problem(problem)?;
     if problem
         .sigma2_1
         .iter()

@@ -326,6 +326,7 @@ def main():
                 "height": h,
                 "threads": a.threads,
                 "network_ms": net_ms,
+                "network_min_ms": 1e3 * float(np.min(net_t)),
                 "network_cpu_ms": 1e3 * net_cpu / a.iters,
                 "post_ms": 1e3 * float(np.median(post_t)),
                 "post_1000_ms": 1e3 * float(np.median(post1k_t)),

@@ -344,11 +344,12 @@ fn extract(a: BenchExtractArgs) -> Result<()> {
         arch.name()
     );
     println!(
-        "{:<18} {:<5} {:>10} {:>8} {:>8} {:>8} {:>9} {:>6} {:>8} {:>6} {:>7} {:>7}",
+        "{:<18} {:<5} {:>10} {:>8} {:>8} {:>8} {:>8} {:>9} {:>6} {:>8} {:>6} {:>7} {:>7}",
         "impl",
         "prec",
         "size",
         "net ms",
+        "min ms",
         "cpu ms",
         "post ms",
         "post1k ms",
@@ -365,11 +366,12 @@ fn extract(a: BenchExtractArgs) -> Result<()> {
             None => r["impl"].as_str().unwrap_or("?").to_string(),
         };
         println!(
-            "{:<18} {:<5} {:>10} {:>8.1} {:>8.0} {:>8.2} {:>9.2} {:>6} {:>8.1} {:>6.2} {:>7.3} {:>7.4}",
+            "{:<18} {:<5} {:>10} {:>8.1} {:>8.1} {:>8.0} {:>8.2} {:>9.2} {:>6} {:>8.1} {:>6.2} {:>7.3} {:>7.4}",
             name,
             r["precision"].as_str().unwrap_or("?"),
             format!("{}x{}", r["width"], r["height"]),
             f("network_ms"),
+            f("network_min_ms"),
             f("network_cpu_ms"),
             f("post_ms"),
             f("post_1000_ms"),
@@ -396,6 +398,10 @@ fn run_python(py: &Path, a: &BenchExtractArgs, threads: usize) -> Result<serde_j
     let script =
         Path::new(env!("CARGO_MANIFEST_DIR")).join("../../benches/superpoint_torch_bench.py");
     let mut cmd = Command::new(py);
+    // The same heap policy on both sides (crate::heap): it changes int8 by ~25 %.
+    if crate::heap::applied() {
+        cmd.envs(crate::heap::GLIBC_VARS);
+    }
     if a.precisions.iter().any(|p| p == "int8") {
         let scales = a
             .extractor

@@ -11,6 +11,7 @@ mod demo;
 mod eval;
 mod experiment;
 mod extract;
+mod heap;
 mod hpatches;
 mod info;
 #[cfg(feature = "rerun")]
@@ -75,6 +76,7 @@ enum Command {
 }
 
 fn main() -> std::process::ExitCode {
+    heap::keep_large_blocks();
     let cli = Cli::parse();
     init_logging(cli.verbose, cli.quiet);
     let quiet = cli.quiet;

@@ -13,14 +13,14 @@
 //! * weights, symmetric per output channel `o`: `s_w[o] = max |W[o]| / 127`,
 //!   `Wq = clamp(round(W / s_w[o]), -127, 127)` (int8); biases stay f32;
 //! * one convolution: `y[o] = s_x s_w[o] sum(Wq xq) + b[o]`, then ReLU and requantisation to
-//!   the next scale (`onednn::qconv_pointwise` with `attr = "relu"`), or f32 output for the two
-//!   last 1x1 convolutions (the merged detector/descriptor head, `attr = "none"`), after which
-//!   the post-processing is the float one;
-//! * merged heads: `Pa` and `Da` read the same input and become one convolution with one
-//!   output scale. Their ranges differ (a factor ~6 for sp-v1), so before merging `Pa` is scaled
-//!   by `a = s_Da / s_Pa > 0` (`W_Pa, b_Pa *= a`) and `Pb`'s input weights by `1/a`: exact,
-//!   since `relu(a z) = a relu(z)`, and it gives `Pa`'s outputs the resolution `s_Pa` they would
-//!   have had alone.
+//!   the next scale (`onednn::qconv_pointwise` with `attr = "relu"`), or f32 output for the
+//!   last 1x1 convolution of each head (`convPb`, `convDb`, `convSb`, `attr = "none"`), after
+//!   which the post-processing is the float one;
+//! * the heads stay separate convolutions (`Pa → Pb`, `Da → Db`), each `a` layer with its own
+//!   output scale. The f32/bf16 executor merges them into one 3x3 and one block-diagonal 1x1;
+//!   in int8 that merged 1x1 (512 → 321) took 2.2 ms at 640x480 against 0.5 ms for `Pb` and
+//!   `Db` apart (twice the multiply-adds, and an f32 output of 321 channels), and the merged
+//!   3x3 gained nothing (oneDNN verbose timings, docs/RESULTS.md "Session 6: int8").
 //!
 //! # Calibration ([`calibrate`])
 //!
@@ -449,25 +449,12 @@ impl std::fmt::Debug for Int8Net {
     }
 }
 
-/// Position of the merged 3x3 head convolution.
-const MERGED_A: usize = ENCODER_CONVS;
+/// Position of the detector head's 3x3 convolution (`convPb` follows it).
+const DETECTOR_A: usize = ENCODER_CONVS;
+/// Position of the descriptor head's 3x3 convolution (`convDb` follows it).
+const DESCRIPTOR_A: usize = ENCODER_CONVS + 2;
 /// Position of the semantic head.
-const SEMANTIC_A: usize = ENCODER_CONVS + 2;
-
-/// `c` with its output channels multiplied by `a` (weights and biases).
-fn scale_outputs(c: &Conv, a: f32) -> Conv {
-    let mut c = c.clone();
-    c.w.iter_mut().for_each(|v| *v *= a);
-    c.b.iter_mut().for_each(|v| *v *= a);
-    c
-}
-
-/// `c` with its weights divided by `a` (an input scaled by `a`, same output).
-fn scale_inputs(c: &Conv, a: f32) -> Conv {
-    let mut c = c.clone();
-    c.w.iter_mut().for_each(|v| *v /= a);
-    c
-}
+const SEMANTIC_A: usize = ENCODER_CONVS + 4;
 
 impl Int8Net {
     /// Quantises the weights of `w` with the activation scales `s` (checked for `w`'s
@@ -477,18 +464,17 @@ impl Int8Net {
         s.check(path, w.meta.arch)?;
         let convs = folded_convs(w)?;
         let has_semantic = convs.len() > HEAD_S;
-        let mut q = Vec::with_capacity(ENCODER_CONVS + 4);
+        let mut q = Vec::with_capacity(ENCODER_CONVS + 6);
         let mut x_scale = s.input_scale;
         for (i, c) in convs[..ENCODER_CONVS].iter().enumerate() {
             q.push(QConv::new(c, x_scale, Some(s.out(i)), 1 << (i / 2))?);
             x_scale = s.out(i);
         }
         let (sp, sd) = (s.out(ENCODER_CONVS), s.out(ENCODER_CONVS + 1));
-        let a = (sd / sp) as f32;
-        let head_a = Conv::stack(&scale_outputs(&convs[HEAD_P], a), &convs[HEAD_D]);
-        let head_b = Conv::block_diagonal(&scale_inputs(&convs[HEAD_P + 1], a), &convs[HEAD_D + 1]);
-        q.push(QConv::new(&head_a, x_scale, Some(sd), 8)?);
-        q.push(QConv::new(&head_b, sd, None, 8)?);
+        q.push(QConv::new(&convs[HEAD_P], x_scale, Some(sp), 8)?);
+        q.push(QConv::new(&convs[HEAD_P + 1], sp, None, 8)?);
+        q.push(QConv::new(&convs[HEAD_D], x_scale, Some(sd), 8)?);
+        q.push(QConv::new(&convs[HEAD_D + 1], sd, None, 8)?);
         if has_semantic {
             let ss = s.out(ENCODER_CONVS + 2);
             q.push(QConv::new(&convs[HEAD_S], x_scale, Some(ss), 8)?);
@@ -505,7 +491,27 @@ impl Int8Net {
     /// Forward pass of a dense f32 `1 x 1 x H8 x W8` input in `[0, 1]`; call under
     /// `tch::no_grad`.
     pub fn forward(&self, x: &Tensor, semantic: bool) -> Result<NetOutput> {
-        let size = x.size();
+        // One input channel: NCHW and NHWC are the same memory.
+        let q = x
+            .f_mul_scalar(1.0 / self.input_scale)?
+            .f_round()?
+            .f_clamp(0.0, U8_LEVELS)?
+            .f_to_kind(Kind::Uint8)?;
+        self.forward_quantised(q, semantic)
+    }
+
+    /// Forward pass of an image (padded to a multiple of 8 as [`crate::superpoint`] pads);
+    /// the same as [`Self::forward`] of its padded float tensor, with the input quantised in
+    /// one pass ([`quantised_input`]). Call under `tch::no_grad`.
+    pub fn forward_image(&self, image: &GrayImage, semantic: bool) -> Result<NetOutput> {
+        let (q, w8, h8) = quantised_input(image, self.input_scale);
+        let q = Tensor::f_from_slice(&q)?.f_view([1, 1, h8 as i64, w8 as i64])?;
+        self.forward_quantised(q, semantic)
+    }
+
+    /// The network on a quantised `1 x 1 x H8 x W8` uint8 input.
+    fn forward_quantised(&self, q: Tensor, semantic: bool) -> Result<NetOutput> {
+        let size = q.size();
         let (h8, w8) = (size[2], size[3]);
         // The lock is held for the whole pass: the executor is used by one thread at a time.
         let mut cache = self
@@ -524,26 +530,45 @@ impl Int8Net {
             return Err(FeatureError::DeviceUnavailable("int8 weight cache".into()));
         };
         let conv = |h: &Tensor, i: usize| self.convs[i].run(h, &packed[i]);
-        // One input channel: NCHW and NHWC are the same memory.
-        let mut h = x
-            .f_mul_scalar(1.0 / self.input_scale)?
-            .f_round()?
-            .f_clamp(0.0, U8_LEVELS)?
-            .f_to_kind(Kind::Uint8)?;
+        let mut h = q;
         for i in 0..ENCODER_CONVS {
             h = conv(&h, i)?;
             if i % 2 == 1 && i < ENCODER_CONVS - 1 {
                 h = max_pool(&h)?;
             }
         }
-        let heads = conv(&conv(&h, MERGED_A)?, MERGED_A + 1)?;
+        let logits = conv(&conv(&h, DETECTOR_A)?, DETECTOR_A + 1)?;
+        let descriptors = conv(&conv(&h, DESCRIPTOR_A)?, DESCRIPTOR_A + 1)?;
         let sem = if semantic && self.has_semantic {
             Some(conv(&conv(&h, SEMANTIC_A)?, SEMANTIC_A + 1)?)
         } else {
             None
         };
-        OneDnnNet::split(heads, sem, x)
+        OneDnnNet::finish_heads(logits, descriptors, sem, (h8, w8))
     }
+}
+
+/// The image quantised to the input scale, `q = min(floor(v / scale + 1/2), 255)` (rounding
+/// half up: the grey values are non-negative), padded to `w8 x h8` by repeating the last column
+/// and row as [`crate::superpoint::padded_input`] does. One pass over the image, instead of the
+/// float tensor plus four element-wise passes (scale, round, clamp, cast).
+pub(crate) fn quantised_input(image: &GrayImage, scale: f64) -> (Vec<u8>, usize, usize) {
+    let (w, h) = (image.width(), image.height());
+    let (w8, h8) = crate::postprocess::padded_size(w, h);
+    let inv = (1.0 / scale) as f32;
+    let quant = |v: f32| (v * inv + 0.5).clamp(0.0, U8_LEVELS as f32) as u8;
+    let src = image.data();
+    let mut q = vec![0u8; w8 * h8];
+    for (y, dst) in q.chunks_exact_mut(w8).enumerate() {
+        let sy = y.min(h.saturating_sub(1));
+        let row = &src[sy * w..(sy + 1) * w];
+        for (d, &v) in dst.iter_mut().zip(row) {
+            *d = quant(v);
+        }
+        let last = row.last().map_or(0, |&v| quant(v));
+        dst[w..].fill(last);
+    }
+    (q, w8, h8)
 }
 
 /// Log-binned histogram of non-negative values.
@@ -771,6 +796,30 @@ mod tests {
                 _ => panic!("{arch:?}: semantic head presence differs"),
             }
         }
+    }
+
+    #[test]
+    fn the_image_path_quantises_and_pads_like_the_tensor_path() {
+        // 13 x 10: padded to 16 x 16 by repeating the last column and row.
+        let (w, h) = (13usize, 10usize);
+        let data: Vec<f32> = (0..w * h)
+            .map(|i| ((i * 7919 % 256) as f32) / 255.0)
+            .collect();
+        let image = GrayImage::new(w, h, data).unwrap();
+        let (q, w8, h8) = quantised_input(&image, INPUT_SCALE);
+        assert_eq!((w8, h8), (16, 16));
+        let x = crate::superpoint::padded_input(&image).unwrap();
+        let want = Vec::<u8>::try_from(
+            &(&x * 255.0)
+                .round()
+                .clamp(0.0, 255.0)
+                .to_kind(Kind::Uint8)
+                .flatten(0, -1),
+        )
+        .unwrap();
+        assert_eq!(q, want);
+        assert_eq!(q[15], q[12]);
+        assert_eq!(&q[15 * 16..16 * 16], &q[9 * 16..10 * 16]);
     }
 
     #[test]

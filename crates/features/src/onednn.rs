@@ -22,7 +22,7 @@
 //!   for comparison; it measured slower than channels-last in bf16 (see docs/RESULTS.md).
 //!
 //! Precision f32 or bf16 (`Kind::Float` / `Kind::BFloat16`). int8 is the separate executor of
-//! [`crate::int8`] (same folded convolutions and merged heads, oneDNN's quantised convolutions
+//! [`crate::int8`] (same folded convolutions, heads kept apart, oneDNN's quantised convolutions
 //! through a small C++ shim, since tch 0.26 does not bind the `onednn::` / `quantized::`
 //! operators).
 //!
@@ -261,8 +261,6 @@ pub struct OneDnnNet {
     first: (Tensor, Tensor),
     /// Channels-last weights and biases in `kind`, one per convolution.
     cl: Vec<(Tensor, Tensor)>,
-    /// The first convolution as a `k^2 x out` matrix and its bias, in `kind` (channels-last).
-    first_cl: (Tensor, Tensor),
     /// Blocked-layout weights per input size.
     prepared: Mutex<HashMap<(i64, i64), Prepared>>,
 }
@@ -308,16 +306,6 @@ impl OneDnnNet {
             merged.extend_from_slice(&convs[HEAD_S..HEAD_S + 2]);
         }
         let first = merged[0].dense()?;
-        let c1 = &merged[0];
-        let first_cl = (
-            first
-                .0
-                .f_reshape([c1.out as i64, (c1.inp * c1.k * c1.k) as i64])?
-                .f_tr()?
-                .f_contiguous()?
-                .f_to_kind(kind)?,
-            first.1.f_to_kind(kind)?,
-        );
         let cl = match layout {
             FastLayout::ChannelsLast => merged
                 .iter()
@@ -335,7 +323,6 @@ impl OneDnnNet {
             layout,
             first,
             cl,
-            first_cl,
             prepared: Mutex::new(HashMap::new()),
         })
     }
@@ -390,17 +377,26 @@ impl OneDnnNet {
         let total = heads.size().get(1).copied().unwrap_or(0);
         let logits = heads.f_narrow(1, 0, c)?;
         let d = heads.f_narrow(1, c, total - c)?;
+        let size = x.size();
+        Self::finish_heads(logits, d, sem, (size[2], size[3]))
+    }
+
+    /// The network output from the detector logits, the raw (not yet normalised) descriptor
+    /// map `d` and the semantic logits at `H/8` (upsampled to the input's size): `d / max(|d|,
+    /// eps)` over the channels, with one fused norm reduction (`norm`) instead of square, sum
+    /// and square root as three passes; `(h8, w8)` is the input's size.
+    pub(crate) fn finish_heads(
+        logits: Tensor,
+        d: Tensor,
+        sem: Option<Tensor>,
+        (h8, w8): (i64, i64),
+    ) -> Result<NetOutput> {
         let n = d
-            .f_square()?
-            .f_sum_dim_intlist(1, true, Kind::Float)?
-            .f_sqrt()?
+            .f_norm_scalaropt_dim(2.0, [1i64].as_slice(), true)?
             .f_clamp_min(NORM_EPS)?;
         let descriptors = d.f_div(&n)?;
         let semantic = match sem {
-            Some(s) => {
-                let size = x.size();
-                Some(s.f_upsample_bilinear2d([size[2], size[3]], false, None, None)?)
-            }
+            Some(s) => Some(s.f_upsample_bilinear2d([h8, w8], false, None, None)?),
             None => None,
         };
         Ok(NetOutput {
@@ -418,23 +414,17 @@ impl OneDnnNet {
         };
         let size = x.size();
         let (h8, w8) = (size[2], size[3]);
-        let c1 = &self.convs[0];
-        let (w1, b1) = &self.first_cl;
-        // conv1a as a matrix product: `im2col` lists each pixel's 3x3 neighbourhood (zero
-        // padded), `[H W x 9] x [9 x 64] + b` is the output already in NHWC order. (A direct
-        // convolution with one input channel gets an NCHW output from oneDNN, which the next
-        // convolution then reorders: measured several times slower, docs/RESULTS.md.)
-        let k = c1.k as i64;
-        let cols = x
-            .f_to_kind(self.kind)?
-            .f_im2col([k, k], [1, 1], [c1.pad(), c1.pad()], [1, 1])?
-            .f_squeeze_dim(0)?
-            .f_tr()?;
-        let mut h = b1
-            .f_addmm(&cols, w1)?
-            .f_relu_()?
-            .f_view([1, h8, w8, c1.out as i64])?
-            .f_permute([0, 3, 1, 2])?;
+        // conv1a reads a one-channel image, whose NCHW and NHWC memory are the same; seen with
+        // channels-last strides `(H W, 1, W, 1)` oneDNN runs its channels-last kernel and
+        // returns NHWC. With NCHW strides it picks a slow reference path and an NCHW output
+        // (49–66 ms against 2.2 ms at 640x480 in bf16, PyTorch 2.13, docs/RESULTS.md "Session
+        // 6"), and the `im2col` + matrix product used before cost 10.6 ms.
+        let mut h = x.f_to_kind(self.kind)?.f_as_strided(
+            [1, 1, h8, w8],
+            [h8 * w8, 1, w8, 1],
+            None::<i64>,
+        )?;
+        h = conv(&h, 0)?.f_relu_()?;
         for i in 1..ENCODER_CONVS {
             h = conv(&h, i)?;
             if i % 2 == 1 && i < ENCODER_CONVS - 1 {

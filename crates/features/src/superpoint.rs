@@ -399,12 +399,13 @@ impl SuperPointExtractor {
         let kind = self.options.precision.kind();
         let semantic = self.options.semantic;
         let out = tch::no_grad(|| -> Result<_> {
-            let x = padded_input(image)?;
             let o = match (&self.int8, &self.fast) {
-                (Some(q), _) => q.forward(&x, semantic)?,
-                (None, Some(f)) => f.forward(&x, semantic)?,
+                (Some(q), _) => q.forward_image(image, semantic)?,
+                (None, Some(f)) => f.forward(&padded_input(image)?, semantic)?,
                 (None, None) => {
-                    let x = x.f_to_device(self.device)?.f_to_kind(kind)?;
+                    let x = padded_input(image)?
+                        .f_to_device(self.device)?
+                        .f_to_kind(kind)?;
                     self.net.forward(&x, false, semantic)
                 }
             };

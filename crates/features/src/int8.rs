@@ -3,7 +3,7 @@
 //!
 //! # Maths
 //!
-//! Same network as [`crate::onednn`] (BatchNorm folded, heads merged), with activations and
+//! Same network as [`crate::onednn`] (BatchNorm folded, four head convolutions), with activations and
 //! weights in 8 bits:
 //! * activations, all post-ReLU (so zero points are 0): `q = clamp(round(x / s), 0, 255)`
 //!   (uint8), `x ~ s q`. The input image (values in `[0, 1]`) has `s = 1/255`; the output of
@@ -17,10 +17,10 @@
 //!   last 1x1 convolution of each head (`convPb`, `convDb`, `convSb`, `attr = "none"`), after
 //!   which the post-processing is the float one;
 //! * the heads stay separate convolutions (`Pa → Pb`, `Da → Db`), each `a` layer with its own
-//!   output scale. The f32/bf16 executor merges them into one 3x3 and one block-diagonal 1x1;
-//!   in int8 that merged 1x1 (512 → 321) took 2.2 ms at 640x480 against 0.5 ms for `Pb` and
-//!   `Db` apart (twice the multiply-adds, and an f32 output of 321 channels), and the merged
-//!   3x3 gained nothing (oneDNN verbose timings, docs/RESULTS.md "Session 6: int8").
+//!   output scale. Merged into one 3x3 and one block-diagonal 1x1 (as the executors did up to
+//!   session 5), the 1x1 (512 → 321) took 2.2 ms at 640x480 against 0.5 ms for `Pb` and `Db`
+//!   apart (twice the multiply-adds, and an f32 output of 321 channels), and the merged 3x3
+//!   gained nothing (oneDNN verbose timings, docs/RESULTS.md "Session 6").
 //!
 //! # Calibration ([`calibrate`])
 //!
@@ -432,8 +432,7 @@ type Packed = Vec<Tensor>;
 
 /// The int8 executor.
 pub struct Int8Net {
-    /// Encoder convolutions, the merged heads (`[a Pa; Da]`, `[Pb/a 0; 0 Db]`), then for `ssp`
-    /// `Sa`, `Sb`.
+    /// Encoder convolutions, `Pa`, `Pb`, `Da`, `Db`, then for `ssp` `Sa`, `Sb`.
     convs: Vec<QConv>,
     has_semantic: bool,
     input_scale: f64,
@@ -755,7 +754,7 @@ mod tests {
         available().unwrap();
     }
 
-    /// Quantised executor (merged heads with the `Pa` rescaling, semantic head) against the f32
+    /// Quantised executor (all heads, the semantic one included) against the f32
     /// executor on random weights of every architecture, calibrated on the input itself.
     #[test]
     fn int8_tracks_f32_on_every_architecture() {

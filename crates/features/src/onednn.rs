@@ -3,10 +3,11 @@
 //! Same maths as [`crate::net`], arranged for speed:
 //! * BatchNorm folded into the preceding convolution (inference, running statistics):
 //!   `s = gamma / sqrt(var + eps)`, `W' = s W` (per output channel), `b' = s (b - mean) + beta`;
-//! * the detector and descriptor heads merged: their two 3x3 convolutions on the same input
-//!   become one `128 -> 512` convolution, and their 1x1 convolutions one `512 -> 321`
-//!   convolution with a block-diagonal weight (`[Wp 0; 0 Wd]`), so the heads cost two
-//!   convolutions instead of four (exactly the same sums: the off-diagonal blocks are zeros);
+//! * the heads as separate convolutions (`Pa → Pb`, `Da → Db`, and `Sa → Sb` for `ssp`). Merged
+//!   into one `128 -> 512` 3x3 and one block-diagonal `512 -> 321` 1x1 they cost more, not less:
+//!   the block-diagonal 1x1 does twice the multiply-adds and oneDNN's merged 3x3 was no faster
+//!   than the two apart (bf16 at 640x480: 2.98 + 1.68 ms against 2 x 1.32 + 0.54 + 0.35 ms in
+//!   PyTorch's four convolutions, oneDNN verbose timings, docs/RESULTS.md "Session 6");
 //! * ReLU applied in place, under `tch::no_grad` (set by the caller).
 //!
 //! Two activation layouts ([`FastLayout`]):
@@ -36,7 +37,6 @@ use tch::{Kind, Tensor};
 
 use crate::error::{FeatureError, Result};
 use crate::net::NetOutput;
-use crate::postprocess::DETECTOR_CHANNELS;
 use crate::weights::{Arch, NamedTensor, WeightSet};
 
 /// PyTorch's default BatchNorm epsilon.
@@ -146,38 +146,6 @@ impl Conv {
         })
     }
 
-    /// `[a; b]`: two convolutions of the same input stacked along the output channels.
-    pub(crate) fn stack(a: &Self, b: &Self) -> Self {
-        Self {
-            w: [a.w.as_slice(), b.w.as_slice()].concat(),
-            b: [a.b.as_slice(), b.b.as_slice()].concat(),
-            out: a.out + b.out,
-            inp: a.inp,
-            k: a.k,
-        }
-    }
-
-    /// `[a 0; 0 b]`: two convolutions of the two halves of a stacked input, as one.
-    pub(crate) fn block_diagonal(a: &Self, b: &Self) -> Self {
-        let (inp, kk) = (a.inp + b.inp, a.k * a.k);
-        let mut w = vec![0.0f32; (a.out + b.out) * inp * kk];
-        for o in 0..a.out {
-            let dst = o * inp * kk;
-            w[dst..dst + a.inp * kk].copy_from_slice(&a.w[o * a.inp * kk..(o + 1) * a.inp * kk]);
-        }
-        for o in 0..b.out {
-            let dst = (a.out + o) * inp * kk + a.inp * kk;
-            w[dst..dst + b.inp * kk].copy_from_slice(&b.w[o * b.inp * kk..(o + 1) * b.inp * kk]);
-        }
-        Self {
-            w,
-            b: [a.b.as_slice(), b.b.as_slice()].concat(),
-            out: a.out + b.out,
-            inp,
-            k: a.k,
-        }
-    }
-
     pub(crate) fn dims(&self) -> [i64; 4] {
         [self.out, self.inp, self.k, self.k].map(|d| d as i64)
     }
@@ -245,13 +213,16 @@ fn channels_last(t: &Tensor) -> Result<Tensor> {
         .f_permute([0, 3, 1, 2])?)
 }
 
+/// Detector logits, raw descriptors and semantic logits at `H/8` (f32).
+type Heads = (Tensor, Tensor, Option<Tensor>);
+
 /// Weights reordered for one input size (blocked layout).
 type Prepared = Vec<(Tensor, Tensor)>;
 
 /// The fast executor.
 pub struct OneDnnNet {
-    /// Encoder convolutions, then the merged heads (`[Pa; Da]`, `[Pb 0; 0 Db]`), then, for
-    /// `ssp`, the semantic head `Sa`, `Sb`.
+    /// The folded convolutions of [`folded_convs`]: encoder, `Pa`, `Pb`, `Da`, `Db`, and for
+    /// `ssp` `Sa`, `Sb`.
     convs: Vec<Conv>,
     /// Whether the semantic head is present.
     has_semantic: bool,
@@ -275,13 +246,6 @@ impl std::fmt::Debug for OneDnnNet {
     }
 }
 
-/// Position of the merged heads in [`OneDnnNet::convs`].
-const MERGED_A: usize = ENCODER_CONVS;
-/// Position of the merged 1x1 head convolution.
-const MERGED_B: usize = ENCODER_CONVS + 1;
-/// Position of the semantic head in [`OneDnnNet::convs`].
-const SEMANTIC_A: usize = ENCODER_CONVS + 2;
-
 impl OneDnnNet {
     /// Builds the executor from checked weights; `kind` is `Float` or `BFloat16`.
     pub fn new(w: &WeightSet, kind: Kind, layout: FastLayout) -> Result<Self> {
@@ -299,15 +263,9 @@ impl OneDnnNet {
         }
         let convs = folded_convs(w)?;
         let has_semantic = convs.len() > HEAD_S;
-        let mut merged: Vec<Conv> = convs[..ENCODER_CONVS].to_vec();
-        merged.push(Conv::stack(&convs[HEAD_P], &convs[HEAD_D]));
-        merged.push(Conv::block_diagonal(&convs[HEAD_P + 1], &convs[HEAD_D + 1]));
-        if has_semantic {
-            merged.extend_from_slice(&convs[HEAD_S..HEAD_S + 2]);
-        }
-        let first = merged[0].dense()?;
+        let first = convs[0].dense()?;
         let cl = match layout {
-            FastLayout::ChannelsLast => merged
+            FastLayout::ChannelsLast => convs
                 .iter()
                 .map(|c| -> Result<(Tensor, Tensor)> {
                     let (wt, b) = c.dense()?;
@@ -317,7 +275,7 @@ impl OneDnnNet {
             FastLayout::Blocked => Vec::new(),
         };
         Ok(Self {
-            convs: merged,
+            convs,
             has_semantic,
             kind,
             layout,
@@ -364,19 +322,10 @@ impl OneDnnNet {
 
     /// Forward pass of a dense f32 `1 x 1 x H8 x W8` input; call under `tch::no_grad`.
     pub fn forward(&self, x: &Tensor, semantic: bool) -> Result<NetOutput> {
-        let (heads, sem) = match self.layout {
+        let (logits, d, sem) = match self.layout {
             FastLayout::ChannelsLast => self.forward_cl(x, semantic)?,
             FastLayout::Blocked => self.forward_blocked(x, semantic)?,
         };
-        Self::split(heads, sem, x)
-    }
-
-    /// Splits the merged head output `1 x 321 x Hc x Wc` (f32) into logits and unit descriptors.
-    pub(crate) fn split(heads: Tensor, sem: Option<Tensor>, x: &Tensor) -> Result<NetOutput> {
-        let c = DETECTOR_CHANNELS as i64;
-        let total = heads.size().get(1).copied().unwrap_or(0);
-        let logits = heads.f_narrow(1, 0, c)?;
-        let d = heads.f_narrow(1, c, total - c)?;
         let size = x.size();
         Self::finish_heads(logits, d, sem, (size[2], size[3]))
     }
@@ -406,7 +355,7 @@ impl OneDnnNet {
         })
     }
 
-    fn forward_cl(&self, x: &Tensor, semantic: bool) -> Result<(Tensor, Option<Tensor>)> {
+    fn forward_cl(&self, x: &Tensor, semantic: bool) -> Result<Heads> {
         let conv = |h: &Tensor, i: usize| -> Result<Tensor> {
             let (w, b) = &self.cl[i];
             let p = self.convs[i].pad();
@@ -434,18 +383,19 @@ impl OneDnnNet {
             }
             h = h.f_relu_()?;
         }
-        let a = conv(&h, MERGED_A)?.f_relu_()?;
-        let heads = conv(&a, MERGED_B)?.f_to_kind(Kind::Float)?;
+        let head = |a: usize| -> Result<Tensor> {
+            let t = conv(&h, a)?.f_relu_()?;
+            Ok(conv(&t, a + 1)?.f_to_kind(Kind::Float)?)
+        };
         let sem = if semantic && self.has_semantic {
-            let s = conv(&h, SEMANTIC_A)?.f_relu_()?;
-            Some(conv(&s, SEMANTIC_A + 1)?.f_to_kind(Kind::Float)?)
+            Some(head(HEAD_S)?)
         } else {
             None
         };
-        Ok((heads, sem))
+        Ok((head(HEAD_P)?, head(HEAD_D)?, sem))
     }
 
-    fn forward_blocked(&self, x: &Tensor, semantic: bool) -> Result<(Tensor, Option<Tensor>)> {
+    fn forward_blocked(&self, x: &Tensor, semantic: bool) -> Result<Heads> {
         let size = x.size();
         let (h8, w8) = (size[2], size[3]);
         // The lock is held for the whole pass: the executor is used by one thread at a time.
@@ -488,13 +438,12 @@ impl OneDnnNet {
             let t = conv(&conv(&h, a)?.f_relu()?, a + 1)?;
             Ok(t.f_to_dense(Kind::Float, false)?)
         };
-        let heads = head(MERGED_A)?;
         let sem = if semantic && self.has_semantic {
-            Some(head(SEMANTIC_A)?)
+            Some(head(HEAD_S)?)
         } else {
             None
         };
-        Ok((heads, sem))
+        Ok((head(HEAD_P)?, head(HEAD_D)?, sem))
     }
 }
 
@@ -550,8 +499,8 @@ pub(crate) mod tests {
             .double_value(&[])
     }
 
-    /// Both layouts (folded BatchNorm, merged heads, conv1a as im2col + matmul, ReLU after the
-    /// pools) compute what the eager tch modules compute, for every architecture.
+    /// Both layouts (folded BatchNorm, conv1a on channels-last strides, ReLU after the pools)
+    /// compute what the eager tch modules compute, for every architecture.
     #[test]
     fn fast_executors_match_eager_modules() {
         // A deterministic image-like input in [0, 1].

@@ -10,9 +10,11 @@
 //! machine's load average (`/proc/loadavg`) is recorded before and after, since the machine is
 //! shared and timings are only meaningful at low load.
 //!
-//! Figures are medians over `--iters` runs after `--warmup` runs; the precisions of one executor
-//! are interleaved (each iteration runs every precision once, in a rotating order), so that a
-//! change of load on the shared machine affects them alike.
+//! Figures are medians over `--iters` runs after `--warmup` runs (and the minimum, `min ms`);
+//! with `--order interleaved` (the default) the precisions of one executor are interleaved (each
+//! iteration runs every precision once, in a rotating order), so that a change of load on the
+//! shared machine affects them alike; `--order blocks` times each precision's runs back to back,
+//! as the Python script does (its caches and heap then hold one network's activations only).
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -66,12 +68,26 @@ pub struct BenchExtractArgs {
     /// Python interpreter with torch: also run benches/superpoint_torch_bench.py.
     #[arg(long)]
     pub python: Option<PathBuf>,
+    /// `interleaved`: every iteration runs each precision once (rotating order); `blocks`: the
+    /// iterations of one precision back to back (the Python script's order).
+    #[arg(long, value_enum, default_value = "interleaved")]
+    pub order: BenchOrder,
     /// Print one JSON object.
     #[arg(long)]
     pub json: bool,
 }
 
 /// Runs `ssp bench`.
+/// Order of the timed runs of `ssp bench extract`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum BenchOrder {
+    /// Each iteration runs every precision once, in a rotating order.
+    Interleaved,
+    /// All iterations of one precision, then the next.
+    Blocks,
+}
+
 pub fn run(cmd: BenchCommand) -> Result<()> {
     match cmd {
         BenchCommand::Extract(a) => extract(a),
@@ -229,37 +245,43 @@ fn extract(a: BenchExtractArgs) -> Result<()> {
         let reference_index = cases.iter().position(|c| c.1 == Precision::F32);
         for (si, &(w, h)) in SIZES.iter().enumerate() {
             let img = load_resized(Path::new(DEFAULT_IMAGES[si]), w, h)?;
-            for (_, _, ex, _) in &cases {
-                for _ in 0..a.warmup {
-                    let raw = ex.forward_raw(&img)?;
-                    ex.finish(raw, img.width(), img.height())?;
-                }
-            }
             let n = cases.len();
+            // (case, timed) in the order of the runs; warm-up runs are untimed.
+            let schedule: Vec<(usize, bool)> = match a.order {
+                BenchOrder::Interleaved => (0..n)
+                    .flat_map(|c| (0..a.warmup).map(move |_| (c, false)))
+                    .chain((0..a.iters).flat_map(|it| (0..n).map(move |k| ((k + it) % n, true))))
+                    .collect(),
+                BenchOrder::Blocks => (0..n)
+                    .flat_map(|c| (0..a.warmup + a.iters).map(move |i| (c, i >= a.warmup)))
+                    .collect(),
+            };
             let mut net_t = vec![Vec::new(); n];
             let mut post_t = vec![Vec::new(); n];
             let mut post1k_t = vec![Vec::new(); n];
             let mut net_cpu = vec![0.0; n];
             let mut n1k = vec![0; n];
             let mut last: Vec<Option<Features>> = vec![None; n];
-            for it in 0..a.iters {
-                for k in 0..n {
-                    let c = (k + it) % n;
-                    let (_, _, ex, ex_post) = &cases[c];
-                    let c0 = cpu_seconds();
+            for (c, timed) in schedule {
+                let (_, _, ex, ex_post) = &cases[c];
+                if !timed {
                     let raw = ex.forward_raw(&img)?;
-                    net_cpu[c] += cpu_seconds() - c0;
-                    net_t[c].push(raw.network_seconds);
-                    let raw1k = raw.clone();
-                    let t0 = Instant::now();
-                    let f = ex.finish(raw, img.width(), img.height())?;
-                    post_t[c].push(t0.elapsed().as_secs_f64());
-                    let t1 = Instant::now();
-                    let f1k = ex_post.finish(raw1k, img.width(), img.height())?;
-                    post1k_t[c].push(t1.elapsed().as_secs_f64());
-                    n1k[c] = f1k.len();
-                    last[c] = Some(f);
+                    ex.finish(raw, img.width(), img.height())?;
+                    continue;
                 }
+                let c0 = cpu_seconds();
+                let raw = ex.forward_raw(&img)?;
+                net_cpu[c] += cpu_seconds() - c0;
+                net_t[c].push(raw.network_seconds);
+                let raw1k = raw.clone();
+                let t0 = Instant::now();
+                let f = ex.finish(raw, img.width(), img.height())?;
+                post_t[c].push(t0.elapsed().as_secs_f64());
+                let t1 = Instant::now();
+                let f1k = ex_post.finish(raw1k, img.width(), img.height())?;
+                post1k_t[c].push(t1.elapsed().as_secs_f64());
+                n1k[c] = f1k.len();
+                last[c] = Some(f);
             }
             let reference = reference_index.and_then(|r| last[r].clone());
             for (c, (p, precision, _, _)) in cases.iter().enumerate() {
@@ -327,6 +349,7 @@ fn extract(a: BenchExtractArgs) -> Result<()> {
     let out = serde_json::json!({
         "arch": arch.name(),
         "threads": threads,
+        "order": a.order,
         "loadavg_before": load_before,
         "loadavg_after": load_after,
         "matmul_2048_gflops_f32": mm32,
@@ -340,8 +363,9 @@ fn extract(a: BenchExtractArgs) -> Result<()> {
         return Ok(());
     }
     println!(
-        "{} on {threads} threads; matmul {MATMUL_N}^3: {mm32:.1} GFLOP/s f32, {mm16:.1} GFLOP/s bf16, {mm8:.1} GOP/s int8; load average before {load_before:?}, after {load_after:?}",
-        arch.name()
+        "{} on {threads} threads, {:?} order; matmul {MATMUL_N}^3: {mm32:.1} GFLOP/s f32, {mm16:.1} GFLOP/s bf16, {mm8:.1} GOP/s int8; load average before {load_before:?}, after {load_after:?}",
+        arch.name(),
+        a.order
     );
     println!(
         "{:<18} {:<5} {:>10} {:>8} {:>8} {:>8} {:>8} {:>9} {:>6} {:>8} {:>6} {:>7} {:>7}",

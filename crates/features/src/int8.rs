@@ -55,7 +55,9 @@ use torch_sys::C_tensor;
 
 use crate::error::{FeatureError, Result};
 use crate::net::NetOutput;
-use crate::onednn::{folded_convs, Conv, OneDnnNet, ENCODER_CONVS, HEAD_D, HEAD_P, HEAD_S};
+use crate::onednn::{
+    folded_convs, Conv, OneDnnNet, RawHeads, ENCODER_CONVS, HEAD_D, HEAD_P, HEAD_S,
+};
 use crate::types::GrayImage;
 use crate::weights::{Arch, WeightSet};
 
@@ -496,20 +498,21 @@ impl Int8Net {
             .f_round()?
             .f_clamp(0.0, U8_LEVELS)?
             .f_to_kind(Kind::Uint8)?;
-        self.forward_quantised(q, semantic)
+        self.forward_quantised(q, semantic)?.normalised()
     }
 
     /// Forward pass of an image (padded to a multiple of 8 as [`crate::superpoint`] pads);
     /// the same as [`Self::forward`] of its padded float tensor, with the input quantised in
-    /// one pass ([`quantised_input`]). Call under `tch::no_grad`.
-    pub fn forward_image(&self, image: &GrayImage, semantic: bool) -> Result<NetOutput> {
+    /// one pass ([`quantised_input`]) and the descriptors not yet normalised. Call under
+    /// `tch::no_grad`.
+    pub fn forward_image(&self, image: &GrayImage, semantic: bool) -> Result<RawHeads> {
         let (q, w8, h8) = quantised_input(image, self.input_scale);
         let q = Tensor::f_from_slice(&q)?.f_view([1, 1, h8 as i64, w8 as i64])?;
         self.forward_quantised(q, semantic)
     }
 
     /// The network on a quantised `1 x 1 x H8 x W8` uint8 input.
-    fn forward_quantised(&self, q: Tensor, semantic: bool) -> Result<NetOutput> {
+    fn forward_quantised(&self, q: Tensor, semantic: bool) -> Result<RawHeads> {
         let size = q.size();
         let (h8, w8) = (size[2], size[3]);
         // The lock is held for the whole pass: the executor is used by one thread at a time.
@@ -543,7 +546,7 @@ impl Int8Net {
         } else {
             None
         };
-        OneDnnNet::finish_heads(logits, descriptors, sem, (h8, w8))
+        OneDnnNet::raw_heads(logits, descriptors, sem, (h8, w8))
     }
 }
 

@@ -216,6 +216,60 @@ fn channels_last(t: &Tensor) -> Result<Tensor> {
 /// Detector logits, raw descriptors and semantic logits at `H/8` (f32).
 type Heads = (Tensor, Tensor, Option<Tensor>);
 
+/// The outputs of a fast executor before the descriptor normalisation.
+#[derive(Debug)]
+pub struct RawHeads {
+    /// Detector logits `1 x 65 x H/8 x W/8`.
+    pub logits: Tensor,
+    /// Descriptors `1 x D x H/8 x W/8`, unit length only when `descriptors_normalised`.
+    pub descriptors: Tensor,
+    /// Whether `descriptors` are already unit vectors.
+    pub descriptors_normalised: bool,
+    /// Semantic logits `1 x C x H x W` when asked for.
+    pub semantic: Option<Tensor>,
+}
+
+impl RawHeads {
+    /// The network output with unit descriptors, `d / max(|d|, eps)` over the channels (one
+    /// fused `norm` reduction and a division).
+    pub fn normalised(self) -> Result<NetOutput> {
+        let descriptors = if self.descriptors_normalised {
+            self.descriptors
+        } else {
+            let n = self
+                .descriptors
+                .f_norm_scalaropt_dim(2.0, [1i64].as_slice(), true)?
+                .f_clamp_min(NORM_EPS)?;
+            self.descriptors.f_div(&n)?
+        };
+        Ok(NetOutput {
+            logits: self.logits,
+            descriptors,
+            semantic: self.semantic,
+        })
+    }
+}
+
+/// Scales every `dim`-long row of `v` (one cell's descriptor) to unit length,
+/// `d / max(|d|, eps)`, in place: the normalisation of [`OneDnnNet::finish_heads`] done in the
+/// copy to the host instead of two more passes over the map in libtorch
+/// ([`RawHeads::normalised`]).
+pub fn unit_cells(v: &mut [f32], dim: usize) {
+    if dim == 0 {
+        return;
+    }
+    for cell in v.chunks_exact_mut(dim) {
+        let n = cell
+            .iter()
+            .map(|x| x * x)
+            .sum::<f32>()
+            .sqrt()
+            .max(NORM_EPS as f32);
+        let inv = 1.0 / n;
+        cell.iter_mut().for_each(|x| *x *= inv);
+    }
+}
+
 /// Weights reordered for one input size (blocked layout).
 type Prepared = Vec<(Tensor, Tensor)>;
 
@@ -322,37 +376,37 @@ impl OneDnnNet {
 
     /// Forward pass of a dense f32 `1 x 1 x H8 x W8` input; call under `tch::no_grad`.
     pub fn forward(&self, x: &Tensor, semantic: bool) -> Result<NetOutput> {
+        self.forward_heads(x, semantic)?.normalised()
+    }
+
+    /// The heads as computed, descriptors not normalised (the extractor normalises them in
+    /// its copy to the host, [`unit_cells`]); the semantic logits upsampled to `(h8, w8)`.
+    pub(crate) fn raw_heads(
+        logits: Tensor,
+        descriptors: Tensor,
+        sem: Option<Tensor>,
+        (h8, w8): (i64, i64),
+    ) -> Result<RawHeads> {
+        let semantic = match sem {
+            Some(s) => Some(s.f_upsample_bilinear2d([h8, w8], false, None, None)?),
+            None => None,
+        };
+        Ok(RawHeads {
+            logits,
+            descriptors,
+            descriptors_normalised: false,
+            semantic,
+        })
+    }
+
+    /// [`Self::forward`] without the descriptor normalisation.
+    pub fn forward_heads(&self, x: &Tensor, semantic: bool) -> Result<RawHeads> {
         let (logits, d, sem) = match self.layout {
             FastLayout::ChannelsLast => self.forward_cl(x, semantic)?,
             FastLayout::Blocked => self.forward_blocked(x, semantic)?,
         };
         let size = x.size();
-        Self::finish_heads(logits, d, sem, (size[2], size[3]))
-    }
-
-    /// The network output from the detector logits, the raw (not yet normalised) descriptor
-    /// map `d` and the semantic logits at `H/8` (upsampled to the input's size): `d / max(|d|,
-    /// eps)` over the channels, with one fused norm reduction (`norm`) instead of square, sum
-    /// and square root as three passes; `(h8, w8)` is the input's size.
-    pub(crate) fn finish_heads(
-        logits: Tensor,
-        d: Tensor,
-        sem: Option<Tensor>,
-        (h8, w8): (i64, i64),
-    ) -> Result<NetOutput> {
-        let n = d
-            .f_norm_scalaropt_dim(2.0, [1i64].as_slice(), true)?
-            .f_clamp_min(NORM_EPS)?;
-        let descriptors = d.f_div(&n)?;
-        let semantic = match sem {
-            Some(s) => Some(s.f_upsample_bilinear2d([h8, w8], false, None, None)?),
-            None => None,
-        };
-        Ok(NetOutput {
-            logits,
-            descriptors,
-            semantic,
-        })
+        Self::raw_heads(logits, d, sem, (size[2], size[3]))
     }
 
     fn forward_cl(&self, x: &Tensor, semantic: bool) -> Result<Heads> {
@@ -540,6 +594,13 @@ pub(crate) mod tests {
             assert!(cos > 0.98, "{arch:?} bf16 worst descriptor cosine {cos}");
             assert!(got.semantic.is_none());
         }
+    }
+
+    #[test]
+    fn unit_cells_normalises_each_descriptor() {
+        let mut v = vec![3.0, 4.0, 0.0, 0.0, -1.0, 0.0];
+        unit_cells(&mut v, 2);
+        assert_eq!(v, vec![0.6, 0.8, 0.0, 0.0, -1.0, 0.0]);
     }
 
     #[test]

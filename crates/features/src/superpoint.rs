@@ -24,7 +24,7 @@ use tch::{nn, Device, Kind, Tensor};
 use crate::error::{FeatureError, Result};
 use crate::int8::{Int8Net, Int8Scales};
 use crate::net::{self, SuperPointNet};
-use crate::onednn::{FastLayout, OneDnnNet};
+use crate::onednn::{unit_cells, FastLayout, OneDnnNet, RawHeads};
 use crate::postprocess::{self, padded_size, PostConfig, RawMaps, CELL};
 use crate::types::{DescriptorKind, Descriptors, Extractor, Features, GrayImage, LabelMap};
 use crate::weights::{self, Arch, WeightMeta, WeightSet};
@@ -399,14 +399,22 @@ impl SuperPointExtractor {
         let kind = self.options.precision.kind();
         let semantic = self.options.semantic;
         let out = tch::no_grad(|| -> Result<_> {
+            // The fast executors leave the descriptors unnormalised: that is done below, in
+            // the copy to the host (`unit_cells`).
             let o = match (&self.int8, &self.fast) {
                 (Some(q), _) => q.forward_image(image, semantic)?,
-                (None, Some(f)) => f.forward(&padded_input(image)?, semantic)?,
+                (None, Some(f)) => f.forward_heads(&padded_input(image)?, semantic)?,
                 (None, None) => {
                     let x = padded_input(image)?
                         .f_to_device(self.device)?
                         .f_to_kind(kind)?;
-                    self.net.forward(&x, false, semantic)
+                    let o = self.net.forward(&x, false, semantic);
+                    RawHeads {
+                        logits: o.logits,
+                        descriptors: o.descriptors,
+                        descriptors_normalised: true,
+                        semantic: o.semantic,
+                    }
                 }
             };
             let logits = o
@@ -437,11 +445,11 @@ impl SuperPointExtractor {
                 }
                 None => None,
             };
-            Ok((
-                Vec::<f32>::try_from(&logits)?,
-                Vec::<f32>::try_from(&desc)?,
-                labels,
-            ))
+            let mut desc = Vec::<f32>::try_from(&desc)?;
+            if !o.descriptors_normalised {
+                unit_cells(&mut desc, weights::DESCRIPTOR_DIM);
+            }
+            Ok((Vec::<f32>::try_from(&logits)?, desc, labels))
         })?;
         let (logits, descriptors, labels) = out;
         let maps = RawMaps {

@@ -11,8 +11,9 @@
 //! * `ssp hpatches synth --photos DIR --out DIR --seed S` writes `v_<photo>` and `i_<photo>`.
 //!
 //! Learned extractors run as the paper's evaluation configures them: threshold 0.015, NMS 4,
-//! border 4, bilinear descriptors (Magic Leap's `align_corners=True` convention) sampled at the
-//! integer detections, then optional soft-argmax sub-pixel refinement of the positions (on by
+//! border 4, descriptors sampled at the integer detections (`--sampling auto`: Magic Leap's
+//! bilinear `align_corners=True` convention for sp-v1, the SSp paper's cell-centred bicubic for
+//! sp/ssp, the convention they are trained with), then optional soft-argmax sub-pixel refinement of the positions (on by
 //! default). ORB (ORB-SLAM2 KITTI settings) and SIFT (OpenCV defaults) run unchanged.
 
 use std::path::PathBuf;
@@ -58,6 +59,17 @@ pub enum OnOff {
     Off,
 }
 
+/// `--sampling` of the HPatches commands.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum SamplingArg {
+    /// Bilinear for sp-v1, bicubic for sp/ssp.
+    Auto,
+    /// Magic Leap's bilinear, `align_corners=True`.
+    Bilinear,
+    /// Cell-centred bicubic (the SSp paper).
+    Bicubic,
+}
+
 /// Options shared by `eval` and `table`.
 #[derive(Debug, Clone, Args)]
 pub struct CommonArgs {
@@ -71,6 +83,11 @@ pub struct CommonArgs {
     /// Soft-argmax sub-pixel refinement of learned keypoints (the paper's config: on).
     #[arg(long, value_enum, default_value = "on")]
     pub subpixel: OnOff,
+    /// Descriptor sampling of learned extractors: `auto` is Magic Leap's bilinear
+    /// (`align_corners=True`) for sp-v1 and the cell-centred bicubic of the SSp paper for sp/ssp
+    /// (the convention `ssp train joint` trains with: cell `j` belongs to pixel `8 j + 3.5`).
+    #[arg(long, value_enum, default_value = "auto")]
+    pub sampling: SamplingArg,
     /// Grey as the reference code computes it from BGR data (0.299 B + 0.587 G + 0.114 R).
     #[arg(long)]
     pub repo_grey: bool,
@@ -252,7 +269,10 @@ fn build_extractor(
             top_k,
             // Descriptors at the integer detections; positions refined below.
             subpixel: false,
-            sampling: Sampling::Bilinear,
+            sampling: match (common.sampling, sp_arch) {
+                (SamplingArg::Bilinear, _) | (SamplingArg::Auto, Arch::SpV1) => Sampling::Bilinear,
+                (SamplingArg::Bicubic, _) | (SamplingArg::Auto, _) => Sampling::Bicubic,
+            },
             grid: None,
         },
         semantic: false,

@@ -485,6 +485,7 @@ mod tests {
             root: root.to_path_buf(),
             protocol: "paper".into(),
             subpixel: OnOff::On,
+            sampling: SamplingArg::Auto,
             repo_grey: false,
             repo_ms_denominator: false,
             resize: "240x320".into(),

@@ -551,26 +551,15 @@ impl Int8Net {
 }
 
 /// The image quantised to the input scale, `q = min(floor(v / scale + 1/2), 255)` (rounding
-/// half up: the grey values are non-negative), padded to `w8 x h8` by repeating the last column
-/// and row as [`crate::superpoint::padded_input`] does. One pass over the image, instead of the
-/// float tensor plus four element-wise passes (scale, round, clamp, cast).
+/// half up: the grey values are non-negative), padded to `w8 x h8` as
+/// [`crate::superpoint::padded_input`] pads ([`crate::superpoint::padded_map`]). One pass over
+/// the image, instead of the float tensor plus four element-wise passes (scale, round, clamp,
+/// cast).
 pub(crate) fn quantised_input(image: &GrayImage, scale: f64) -> (Vec<u8>, usize, usize) {
-    let (w, h) = (image.width(), image.height());
-    let (w8, h8) = crate::postprocess::padded_size(w, h);
     let inv = (1.0 / scale) as f32;
-    let quant = |v: f32| (v * inv + 0.5).clamp(0.0, U8_LEVELS as f32) as u8;
-    let src = image.data();
-    let mut q = vec![0u8; w8 * h8];
-    for (y, dst) in q.chunks_exact_mut(w8).enumerate() {
-        let sy = y.min(h.saturating_sub(1));
-        let row = &src[sy * w..(sy + 1) * w];
-        for (d, &v) in dst.iter_mut().zip(row) {
-            *d = quant(v);
-        }
-        let last = row.last().map_or(0, |&v| quant(v));
-        dst[w..].fill(last);
-    }
-    (q, w8, h8)
+    crate::superpoint::padded_map(image, |v| {
+        (v * inv + 0.5).clamp(0.0, U8_LEVELS as f32) as u8
+    })
 }
 
 /// Log-binned histogram of non-negative values.

@@ -251,9 +251,8 @@ impl RawHeads {
 }
 
 /// Scales every `dim`-long row of `v` (one cell's descriptor) to unit length,
-/// `d / max(|d|, eps)`, in place: the normalisation of [`OneDnnNet::finish_heads`] done in the
-/// copy to the host instead of two more passes over the map in libtorch
-/// ([`RawHeads::normalised`]).
+/// `d / max(|d|, eps)`, in place: the normalisation of [`RawHeads::normalised`] done in the copy
+/// to the host instead of two more passes over the map in libtorch.
 pub fn unit_cells(v: &mut [f32], dim: usize) {
     if dim == 0 {
         return;

@@ -163,19 +163,31 @@ impl DeviceChoice {
 /// The network input of `image`: grey values padded on the right and bottom to a multiple of 8
 /// by replicating the last column and row, as `1 x 1 x H8 x W8`.
 pub(crate) fn padded_input(image: &GrayImage) -> Result<Tensor> {
+    let (padded, w8, h8) = padded_map(image, |v| v);
+    Ok(Tensor::f_from_slice(&padded)?.f_view([1, 1, h8 as i64, w8 as i64])?)
+}
+
+/// `f` of every grey value of `image`, padded on the right and bottom to a multiple of 8 by
+/// replicating the last column and row (row-major `w8 x h8`, with `(w8, h8)`): the padding of
+/// [`padded_input`], in one pass, for any element type (the int8 executor's quantised input).
+pub(crate) fn padded_map<T: Copy + Default>(
+    image: &GrayImage,
+    f: impl Fn(f32) -> T,
+) -> (Vec<T>, usize, usize) {
     let (w, h) = (image.width(), image.height());
     let (w8, h8) = padded_size(w, h);
-    let mut padded = vec![0.0f32; w8 * h8];
+    let mut padded = vec![T::default(); w8 * h8];
     let src = image.data();
-    for y in 0..h8 {
+    for (y, dst) in padded.chunks_exact_mut(w8).enumerate() {
         let sy = y.min(h.saturating_sub(1));
         let row = &src[sy * w..(sy + 1) * w];
-        let dst = &mut padded[y * w8..(y + 1) * w8];
-        dst[..w].copy_from_slice(row);
-        let last = row.last().copied().unwrap_or(0.0);
+        for (d, &v) in dst.iter_mut().zip(row) {
+            *d = f(v);
+        }
+        let last = row.last().map_or_else(T::default, |&v| f(v));
         dst[w..].fill(last);
     }
-    Ok(Tensor::f_from_slice(&padded)?.f_view([1, 1, h8 as i64, w8 as i64])?)
+    (padded, w8, h8)
 }
 
 /// Options of the SuperPoint extractor.

@@ -19,6 +19,10 @@
 //!   ground truth (protocol `gt` of `ssp hpatches`), score `max(d) − d`, average precision
 //!   (0 without positive).
 //!
+//! * cell accuracy: the dense cell nearest-neighbour accuracy of the descriptor maps
+//!   ([`crate::losses::cell_nn_accuracy`]), a detector-free view of what the descriptor loss
+//!   trains.
+//!
 //! Every figure is the plain mean over pairs. Difference to `ssp hpatches`: its RANSAC is
 //! OpenCV's `findHomography`, ours a plain seeded RANSAC (no OpenCV in `ssp-train`), and the set
 //! is synthetic at the training size, so the in-loop numbers track training, they are not the
@@ -34,8 +38,10 @@ use ssp_geometry::homography::{homography_dlt, warp_point};
 use ssp_geometry::{Mat3, Vec2};
 use tch::{Device, Kind, Tensor};
 
+use crate::augment::cell_valid;
 use crate::dataset::{list_images, load_gray};
 use crate::error::{Result, TrainError};
+use crate::losses::cell_nn_accuracy;
 use crate::rng::stream_rng;
 use crate::runner::Model;
 use crate::warp::{invert, sample_homography, warp_image, HomographyParams};
@@ -50,19 +56,23 @@ pub const EPS_PX: f64 = metrics::CORRECT_DISTANCE_PX;
 pub const RANSAC_THRESHOLD_PX: f64 = 3.0;
 /// RANSAC iterations (fixed, seeded).
 pub const RANSAC_ITERATIONS: usize = 1000;
+/// Correspondence radius of the cell accuracy (one cell, the descriptor loss's default).
+const CELL_RADIUS_PX: f64 = 8.0;
 /// Images per forward pass during evaluation.
 const EVAL_CHUNK: usize = 8;
 /// Threshold of the cross-checked matching used for the homography (unit descriptors are at
 /// most 2 apart, so this keeps every mutual nearest neighbour).
 const NO_THRESHOLD: f64 = 4.0;
 /// Log column names of the evaluation.
-pub const COLUMNS: [&str; 4] = ["eval_rep", "eval_h3", "eval_mAP", "eval_kps"];
+pub const COLUMNS: [&str; 5] = ["eval_rep", "eval_h3", "eval_mAP", "eval_kps", "eval_cell"];
 
 /// One held-out pair.
 #[derive(Debug, Clone)]
 struct EvalPair {
     img: [Vec<f32>; 2],
     H_2_1: Mat3,
+    /// Cells of image 2 wholly inside the warped image 1 (1.0) or not (0.0).
+    valid2: Vec<f32>,
 }
 
 /// The held-out set.
@@ -84,6 +94,10 @@ pub struct EvalMetrics {
     pub nn_map: f64,
     /// Mean keypoints per image.
     pub keypoints: f64,
+    /// Dense cell nearest-neighbour accuracy of the descriptor maps
+    /// ([`crate::losses::cell_nn_accuracy`], radius one cell), mean over the pairs where it is
+    /// defined (NaN when none).
+    pub cell_accuracy: f64,
 }
 
 impl EvalMetrics {
@@ -94,6 +108,7 @@ impl EvalMetrics {
             self.homography_3,
             self.nn_map,
             self.keypoints,
+            self.cell_accuracy,
         ]
     }
 }
@@ -128,10 +143,11 @@ impl HeldOut {
                 let mut rng = stream_rng(seed ^ EVAL_SALT, i as u64);
                 let img1 = images[i % images.len()].clone();
                 let H_in_out = sample_homography(&mut rng, homography, w, h)?;
-                let (img2, _) = warp_image(&img1, w, h, &H_in_out);
+                let (img2, valid2px) = warp_image(&img1, w, h, &H_in_out);
                 Ok(EvalPair {
                     img: [img1, img2],
                     H_2_1: invert(&H_in_out)?,
+                    valid2: cell_valid(&valid2px, w, h),
                 })
             })
             .collect::<Result<Vec<_>>>()?;
@@ -211,6 +227,15 @@ impl HeldOut {
                 (rep.repeatability, if correct { 1.0 } else { 0.0 }, ap)
             })
             .collect();
+        let cells: Vec<f64> = self
+            .pairs
+            .iter()
+            .enumerate()
+            .map(|(i, p)| cell_accuracy(&raws[2 * i], &raws[2 * i + 1], p))
+            .collect::<Result<Vec<Option<f64>>>>()?
+            .into_iter()
+            .flatten()
+            .collect();
         let n = per_pair.len().max(1) as f64;
         let kps =
             feats.iter().map(|(k, _)| k.len() as f64).sum::<f64>() / feats.len().max(1) as f64;
@@ -219,8 +244,35 @@ impl HeldOut {
             homography_3: per_pair.iter().map(|x| x.1).sum::<f64>() / n,
             nn_map: per_pair.iter().map(|x| x.2).sum::<f64>() / n,
             keypoints: kps,
+            cell_accuracy: if cells.is_empty() {
+                f64::NAN
+            } else {
+                cells.iter().sum::<f64>() / cells.len() as f64
+            },
         })
     }
+}
+
+/// [`cell_nn_accuracy`] of one pair's raw descriptor maps (`hc x wc x D` each).
+fn cell_accuracy(r1: &RawMaps, r2: &RawMaps, p: &EvalPair) -> Result<Option<f64>> {
+    let (hc, wc, dim) = (r1.hc as i64, r1.wc as i64, r1.dim as i64);
+    let map = |r: &RawMaps| {
+        Tensor::from_slice(&r.descriptors)
+            .view([1, hc, wc, dim])
+            .permute([0, 3, 1, 2])
+    };
+    let H = &p.H_2_1;
+    let h: Vec<f32> = (0..9).map(|k| H[(k / 3, k % 3)] as f32).collect();
+    let valid1 = Tensor::ones([1, hc, wc], (Kind::Float, Device::Cpu));
+    let valid2 = Tensor::from_slice(&p.valid2).view([1, hc, wc]);
+    cell_nn_accuracy(
+        &map(r1),
+        &map(r2),
+        &Tensor::from_slice(&h).view([1, 3, 3]),
+        &valid1,
+        &valid2,
+        CELL_RADIUS_PX,
+    )
 }
 
 fn xy(p: &Point) -> Vec2 {

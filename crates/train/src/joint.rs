@@ -11,7 +11,7 @@
 //! Loop: [`crate::runner::run_loop`] (batches prefetched on a second thread). Every
 //! `eval_every` steps, when the recipe names `joint.eval_images`, the HPatches-style held-out
 //! evaluation of [`crate::evalhook`] (repeatability, homography estimation at ε = 3, NN mAP,
-//! keypoint count) is logged next to every loss and the task weights (CSV, PNG plot per column,
+//! keypoint count, dense cell accuracy) is logged next to every loss and the task weights (CSV, PNG plot per column,
 //! refreshed at every checkpoint).
 
 use std::path::{Path, PathBuf};
@@ -60,11 +60,22 @@ const TRAIN_COLUMNS: [&str; 11] = [
     "step", "lr", "loss", "det", "desc", "desc_pos", "desc_neg", "sem", "w_det", "w_desc", "w_sem",
 ];
 /// Log columns of the in-loop evaluation ([`crate::evalhook`]).
-const EVAL_COLUMNS: [&str; 4] = crate::evalhook::COLUMNS;
+const EVAL_COLUMNS: [&str; 5] = crate::evalhook::COLUMNS;
 /// Plotted log columns (one PNG each).
-const PLOTTED: [&str; 12] = [
-    "loss", "det", "desc", "sem", "w_det", "w_desc", "w_sem", "lr", "eval_rep", "eval_h3",
-    "eval_mAP", "eval_kps",
+const PLOTTED: [&str; 13] = [
+    "loss",
+    "det",
+    "desc",
+    "sem",
+    "w_det",
+    "w_desc",
+    "w_sem",
+    "lr",
+    "eval_rep",
+    "eval_h3",
+    "eval_mAP",
+    "eval_kps",
+    "eval_cell",
 ];
 
 /// One training batch of pairs.

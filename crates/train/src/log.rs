@@ -19,9 +19,31 @@ pub struct CsvLog {
     columns: Vec<String>,
 }
 
+/// Copies `path` to the first free `<name>.<n>.old` beside it.
+fn keep_aside(path: &Path) -> Result<()> {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let aside = (1..)
+        .map(|n| path.with_file_name(format!("{name}.{n}.old")))
+        .find(|p| !p.exists())
+        .unwrap_or_else(|| path.with_extension("old"));
+    std::fs::copy(path, &aside).map_err(io_err(&aside))?;
+    tracing::warn!(
+        "{}: written with other columns; the old log is kept as {}",
+        path.display(),
+        aside.display()
+    );
+    Ok(())
+}
+
 impl CsvLog {
     /// Opens `path` with `columns` (first column `step`). Fresh runs truncate the file; resumed
-    /// runs keep the rows with `step ≤ keep_until`.
+    /// runs keep the rows with `step ≤ keep_until`. A resumed log written with other columns (an
+    /// older version of the loop) is carried over by column name, empty where a column is new;
+    /// when that would drop one of its columns, the old file is first kept beside it as
+    /// `<name>.<n>.old` (warned), so no logged value is lost.
     pub fn open(path: &Path, columns: &[&str], keep_until: Option<u64>) -> Result<Self> {
         let columns: Vec<String> = columns.iter().map(|s| (*s).to_string()).collect();
         let header = columns.join(",");
@@ -29,14 +51,33 @@ impl CsvLog {
         if let Some(limit) = keep_until {
             if let Ok(old) = std::fs::read_to_string(path) {
                 let mut lines = old.lines();
-                if lines.next() == Some(header.as_str()) {
-                    for l in lines {
-                        let step = l.split(',').next().and_then(|s| s.parse::<u64>().ok());
-                        if step.is_some_and(|s| s <= limit) {
-                            text.push_str(l);
-                            text.push('\n');
-                        }
+                let old_header = lines.next().unwrap_or_default();
+                let old_cols: Vec<&str> = old_header.split(',').collect();
+                // Position in the old row of each new column.
+                let from: Vec<Option<usize>> = columns
+                    .iter()
+                    .map(|c| old_cols.iter().position(|o| o == c))
+                    .collect();
+                if old_header != header && old_cols.iter().any(|o| !columns.iter().any(|c| c == o))
+                {
+                    keep_aside(path)?;
+                }
+                for l in lines {
+                    let cells: Vec<&str> = l.split(',').collect();
+                    let step = cells.first().and_then(|s| s.parse::<u64>().ok());
+                    if step.is_none_or(|s| s > limit) {
+                        continue;
                     }
+                    if old_header == header {
+                        text.push_str(l);
+                    } else {
+                        let row: Vec<&str> = from
+                            .iter()
+                            .map(|i| i.and_then(|i| cells.get(i).copied()).unwrap_or(""))
+                            .collect();
+                        text.push_str(&row.join(","));
+                    }
+                    text.push('\n');
                 }
             }
         }
@@ -157,4 +198,39 @@ fn plot_series(
     chart.draw_series(LineSeries::new(pts.iter().copied(), &BLUE))?;
     root.present()?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn resumed_logs_keep_their_rows_by_column_name_and_never_lose_values() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("log.csv");
+        let mut log = CsvLog::open(&p, &["step", "a", "b"], None).unwrap();
+        for s in 1..=3 {
+            log.row(&[s as f64, 10.0 * s as f64, f64::NAN]).unwrap();
+        }
+        // Same columns: rows after the checkpoint (step 2) are dropped.
+        CsvLog::open(&p, &["step", "a", "b"], Some(2)).unwrap();
+        assert_eq!(
+            std::fs::read_to_string(&p).unwrap(),
+            "step,a,b\n1,10,\n2,20,\n"
+        );
+        // A new column: the old values follow their names, the new column is empty.
+        CsvLog::open(&p, &["step", "a", "b", "c"], Some(2)).unwrap();
+        assert_eq!(
+            std::fs::read_to_string(&p).unwrap(),
+            "step,a,b,c\n1,10,,\n2,20,,\n"
+        );
+        assert!(!dir.path().join("log.csv.1.old").exists());
+        // A column gone: the old file is kept aside first.
+        CsvLog::open(&p, &["step", "c"], Some(2)).unwrap();
+        assert_eq!(std::fs::read_to_string(&p).unwrap(), "step,c\n1,\n2,\n");
+        assert_eq!(
+            std::fs::read_to_string(dir.path().join("log.csv.1.old")).unwrap(),
+            "step,a,b,c\n1,10,,\n2,20,,\n"
+        );
+    }
 }

@@ -16,6 +16,8 @@
 //!   positive; with the two terms normalised separately as here, 250 weights the positives 250x
 //!   and collapsed the descriptors in our first CamVid run (positive term → 0, negative term →
 //!   0.8, NN mAP → 0.01), so the recipes use λ_d = 1.
+//! * **Cell accuracy** (a diagnostic, not a loss): [`cell_nn_accuracy`], the fraction of cells
+//!   whose nearest neighbour in the other image by `d_hwᵀ d'_h'w'` is one of their positives `s`.
 //! * **Semantic**: pixel-wise cross-entropy with an ignore index (11 = CamVid void) and optional
 //!   class weights `w_c`: `L_s = Σ w_{y} ce / Σ w_{y}` over non-ignored pixels (PyTorch's
 //!   weighted mean); an image with no labelled pixel contributes 0.
@@ -202,6 +204,63 @@ pub fn descriptor_loss(
     })
 }
 
+/// Dense cell nearest-neighbour accuracy of descriptor maps `d1`, `d2` (`B x D x Hc x Wc`, unit
+/// columns) under the warp `H_2_1`: over the valid cells of image 1 that have at least one valid
+/// positive in image 2 ([`correspondences`] within `radius`), the fraction whose nearest valid
+/// image-2 cell by dot product is a positive. A detector-free measure of what the descriptor
+/// loss trains (1 for identical maps under the identity; about one positive cell in `Hc Wc`
+/// for unrelated maps). `None` when no cell qualifies.
+pub fn cell_nn_accuracy(
+    d1: &Tensor,
+    d2: &Tensor,
+    H_2_1: &Tensor,
+    valid1: &Tensor,
+    valid2: &Tensor,
+    radius: f64,
+) -> Result<Option<f64>> {
+    let s1 = d1.size();
+    if s1.len() != 4 || d2.size() != s1 {
+        return Err(shape_err(
+            "cell accuracy",
+            format!("d1 {s1:?}, d2 {:?}", d2.size()),
+        ));
+    }
+    let (b, dim, hc, wc) = (s1[0], s1[1], s1[2], s1[3]);
+    if valid1.size() != [b, hc, wc] || valid2.size() != [b, hc, wc] {
+        return Err(shape_err(
+            "cell accuracy",
+            format!(
+                "valid1 {:?}, valid2 {:?} for descriptors {s1:?}",
+                valid1.size(),
+                valid2.size()
+            ),
+        ));
+    }
+    let n = hc * wc;
+    let s = correspondences(H_2_1, hc, wc, radius)?;
+    let a = d1.to_kind(Kind::Float).reshape([b, dim, n]).transpose(1, 2);
+    let bb = d2.to_kind(Kind::Float).reshape([b, dim, n]);
+    let v2 = valid2.reshape([b, 1, n]).gt(0.5);
+    let dot = a.bmm(&bb);
+    // Unit vectors: dot products are ≥ −1, so −2 never wins against a valid cell.
+    let dot = dot.where_self(&v2, &Tensor::full_like(&dot, -2.0));
+    let best = dot.argmax(2, false).unsqueeze(2);
+    let hit = s.gather(2, &best, false).squeeze_dim(2);
+    let has = (&s * v2.to_kind(Kind::Float))
+        .sum_dim_intlist(2, false, Kind::Float)
+        .gt(0.5);
+    let counted = has
+        .logical_and(&valid1.reshape([b, n]).gt(0.5))
+        .to_kind(Kind::Float);
+    let total = counted.sum(Kind::Float).double_value(&[]);
+    if total == 0.0 {
+        return Ok(None);
+    }
+    Ok(Some(
+        (hit * counted).sum(Kind::Float).double_value(&[]) / total,
+    ))
+}
+
 /// Semantic cross-entropy: `logits` `B x C x H x W`, `labels` `B x H x W` (int64), pixels with
 /// `ignore` skipped, optional class weights (`C`).
 pub fn semantic_loss(
@@ -309,6 +368,37 @@ mod tests {
         let s = correspondences(&id, 2, 2, 8.0).unwrap();
         let want = Tensor::eye(4, (Kind::Float, Device::Cpu)).unsqueeze(0);
         assert_eq!(s, want);
+    }
+
+    #[test]
+    fn cell_nn_accuracy_is_one_for_identical_maps_and_zero_for_shifted_ones() {
+        tch::manual_seed(4);
+        let d = Tensor::randn([1, 16, 6, 8], (Kind::Float, Device::Cpu));
+        let d = &d / d.square().sum_dim_intlist(1, true, Kind::Float).sqrt();
+        let id = Tensor::eye(3, (Kind::Float, Device::Cpu)).unsqueeze(0);
+        let v = Tensor::ones([1, 6, 8], (Kind::Float, Device::Cpu));
+        let acc = cell_nn_accuracy(&d, &d, &id, &v, &v, 8.0).unwrap().unwrap();
+        assert!((acc - 1.0).abs() < 1e-9, "{acc}");
+        // Image 2's descriptors shifted by two cells: every nearest neighbour is 16 px from the
+        // cell's warp (beyond the 8 px radius), so no cell is right.
+        let shifted = d.roll([2], [3]);
+        let acc = cell_nn_accuracy(&d, &shifted, &id, &v, &v, 8.0)
+            .unwrap()
+            .unwrap();
+        assert_eq!(acc, 0.0);
+        // The same shift described by the warp (x' = x + 16): all right again, except the
+        // cells warped out of the image, which do not count.
+        let h =
+            Tensor::from_slice(&[1.0f32, 0.0, 16.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]).view([1, 3, 3]);
+        let acc = cell_nn_accuracy(&d, &shifted, &h, &v, &v, 8.0)
+            .unwrap()
+            .unwrap();
+        assert!((acc - 1.0).abs() < 1e-9, "{acc}");
+        // No valid cell: no figure.
+        let none = v.zeros_like();
+        assert!(cell_nn_accuracy(&d, &d, &id, &none, &v, 8.0)
+            .unwrap()
+            .is_none());
     }
 
     #[test]

@@ -143,18 +143,18 @@ fn held_out_evaluation_is_perfect_on_identical_pairs_and_logged_by_joint_trainin
     let m = held.evaluate(&model, 0).unwrap();
     assert!(m.keypoints >= 4.0, "{m:?}");
     assert_eq!(
-        (m.repeatability, m.homography_3, m.nn_map),
-        (1.0, 1.0, 1.0),
+        (m.repeatability, m.homography_3, m.nn_map, m.cell_accuracy),
+        (1.0, 1.0, 1.0, 1.0),
         "{m:?}"
     );
     // Real warps: the figures are fractions, and a random net is far from perfect.
     let warped =
         ssp_train::evalhook::HeldOut::build(&img, 64, 48, 3, &Default::default(), 0).unwrap();
     let r = warped.evaluate(&model, 0).unwrap();
-    for v in [r.repeatability, r.homography_3, r.nn_map] {
+    for v in [r.repeatability, r.homography_3, r.nn_map, r.cell_accuracy] {
         assert!((0.0..=1.0).contains(&v), "{r:?}");
     }
-    // Joint training logs the four evaluation columns at the evaluation steps only.
+    // Joint training logs the five evaluation columns at the evaluation steps only.
     let text = format!(
         "stage = \"joint\"\n[run]\nseed = 1\nsteps = 4\nbatch_size = 2\ncheckpoint_every = 2\nlog_every = 1\n\
          eval_every = 2\nthreads = 1\n[joint]\narch = \"sp\"\nbalance = \"uniform\"\nimages = {:?}\nkeypoints = {:?}\n\
@@ -173,8 +173,8 @@ fn held_out_evaluation_is_perfect_on_identical_pairs_and_logged_by_joint_trainin
     let (cols, rows) = ssp_train::log::read_csv(&out.join("log.csv")).unwrap();
     let c = cols.iter().position(|n| n == "eval_rep").unwrap();
     assert_eq!(
-        cols[c..c + 4],
-        ["eval_rep", "eval_h3", "eval_mAP", "eval_kps"]
+        cols[c..c + 5],
+        ["eval_rep", "eval_h3", "eval_mAP", "eval_kps", "eval_cell"]
     );
     assert_eq!(rows.len(), 4);
     assert!(
@@ -183,6 +183,7 @@ fn held_out_evaluation_is_perfect_on_identical_pairs_and_logged_by_joint_trainin
     );
     for r in [&rows[1], &rows[3]] {
         assert!((0.0..=1.0).contains(&r[c]) && r[c + 3] > 0.0, "{r:?}");
+        assert!((0.0..=1.0).contains(&r[c + 4]), "{r:?}");
     }
     assert!(out.join("eval_h3.png").exists() && out.join("w_desc.png").exists());
 }

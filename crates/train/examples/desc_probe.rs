@@ -19,7 +19,8 @@
 //! `PROBE_THREADS` sets libtorch's threads (default 2); `PROBE_BN_BATCH=1` measures with
 //! BatchNorm on batch statistics instead of the running ones (a check of the running
 //! statistics). `eval` also prints the median L2 distance from a held-out cell to its nearest
-//! positive and its nearest negative cell, and over all negative pairs.
+//! positive and its nearest negative cell (and, with `PROBE_ALL_NEGATIVES=1`, over all negative
+//! pairs); training runs print the first two at every report.
 use std::error::Error;
 use std::path::Path;
 
@@ -133,12 +134,14 @@ fn distances(model: &Model, b: &PairBatch, n: i64) -> Res<(f64, f64)> {
         let dist = (-(t * 2.0) + 2.0).clamp_min(0.0).sqrt();
         Ok(dist.to_kind(Kind::Double).median().double_value(&[]))
     };
-    let all = dot.masked_select(&((-&s + 1.0) * &v2).gt(0.5));
-    let all = (-(all * 2.0) + 2.0).clamp_min(0.0).sqrt();
-    println!(
-        "held: median L2 distance over all negative pairs {:.3}",
-        all.to_kind(Kind::Double).median().double_value(&[])
-    );
+    if std::env::var_os("PROBE_ALL_NEGATIVES").is_some() {
+        let all = dot.masked_select(&((-&s + 1.0) * &v2).gt(0.5));
+        let all = (-(all * 2.0) + 2.0).clamp_min(0.0).sqrt();
+        println!(
+            "held: median L2 distance over all negative pairs {:.3}",
+            all.to_kind(Kind::Double).median().double_value(&[])
+        );
+    }
     Ok((l2(&pos)?, l2(&neg)?))
 }
 
@@ -179,8 +182,9 @@ fn train(recipe: &Recipe, j: &JointParams, args: &[String]) -> Res<()> {
     }
     let mut adam = Adam::new(model.trainable());
     let report = |model: &Model| -> Res<String> {
+        let (p, q) = distances(model, &held, HELD_PAIRS as i64)?;
         Ok(format!(
-            "train_acc {:.3} held_acc {:.3} other_acc {:.3}",
+            "train_acc {:.3} held_acc {:.3} other_acc {:.3} held_pos_l2 {p:.3} held_neg_l2 {q:.3}",
             accuracy(model, &fixed, n)?,
             accuracy(model, &held, HELD_PAIRS as i64)?,
             other_accuracy(model, &other)?

@@ -11,11 +11,19 @@
 //!   `δ = d_hwᵀ d'_h'w'` the hinge terms are `ℓ⁺ = max(0, m_p − δ)` and `ℓ⁻ = max(0, δ − m_n)`
 //!   (m_p = 1, m_n = 0.2), each normalised by its own count over valid pairs:
 //!   `L_d = λ_d Σ s v ℓ⁺ / Σ s v + Σ (1−s) v ℓ⁻ / Σ (1−s) v`, `v = v¹_hw v²_h'w'`
-//!   (configurable, see [`DescriptorParams`]; default λ_d = 1). SuperPoint's λ_d = 250 belongs to
-//!   its single normalisation over all `(Hc Wc)²` pairs, where only ≈ 1/(Hc Wc) of them are
+//!   (configurable, see [`DescriptorParams`]; default λ_d = 1). SuperPoint's λ_d = 250 belongs
+//!   to its single normalisation over all `(Hc Wc)²` pairs, where only ≈ 1/(Hc Wc) of them are
 //!   positive; with the two terms normalised separately as here, 250 weights the positives 250x
 //!   and collapsed the descriptors in our first CamVid run (positive term → 0, negative term →
 //!   0.8, NN mAP → 0.01), so the recipes use λ_d = 1.
+//!   Optional, off by default (`near_negative_weight = 0`): a third term over the *near*
+//!   negatives `n`, the pairs with `r ≤ ‖H_2_1 p_hw − p_h'w'‖ < r_near` (default 24 px: cells one
+//!   to two cells away), `+ λ_near Σ n v ℓ⁻ / Σ n v`. In the separately normalised `L⁻` these
+//!   few pairs weigh nothing against the ≈ (Hc Wc)² far ones, and short runs learnt a field
+//!   whose neighbouring cells stay within L2 ≈ 0.26 of each other. Measured once (300 steps
+//!   fine-tuning `sp` at λ_near = 1, 24 px): it spreads the field (nearest positive / negative
+//!   at L2 0.50 / 0.44 against 0.30 / 0.25 without it) but barely changes the ranking (cell
+//!   accuracy 0.361 against 0.353), so the recipes leave it off (docs/RESULTS.md, "Session 7").
 //! * **Cell accuracy** (a diagnostic, not a loss): [`cell_nn_accuracy`], the fraction of cells
 //!   whose nearest neighbour in the other image by `d_hwᵀ d'_h'w'` is one of their positives `s`.
 //! * **Semantic**: pixel-wise cross-entropy with an ignore index (11 = CamVid void) and optional
@@ -50,6 +58,10 @@ pub struct DescriptorParams {
     pub lambda_d: f64,
     /// Correspondence radius (pixels).
     pub radius: f64,
+    /// Weight `λ_near` of the near-negative term (0 = off, the loss).
+    pub near_negative_weight: f64,
+    /// Outer radius (pixels) of the near negatives: pairs with `r ≤ ‖H p − p'‖ < near_radius`.
+    pub near_negative_radius: f64,
 }
 
 impl Default for DescriptorParams {
@@ -60,6 +72,8 @@ impl Default for DescriptorParams {
             neg_margin: 0.2,
             lambda_d: LAMBDA_D_DEFAULT,
             radius: 8.0,
+            near_negative_weight: 0.0,
+            near_negative_radius: 24.0,
         }
     }
 }
@@ -101,6 +115,8 @@ pub struct DescriptorLoss {
     pub positive: Tensor,
     /// Normalised negative hinge `L⁻`.
     pub negative: Tensor,
+    /// Normalised hinge over the near negatives `L⁻_near` (without `λ_near`; 0 when off).
+    pub near_negative: Tensor,
 }
 
 /// Cell centres of an `hc x wc` grid as homogeneous `3 x N` (row-major cell order).
@@ -123,9 +139,9 @@ fn cell_centres(hc: i64, wc: i64, kind: Kind, device: tch::Device) -> Tensor {
         .to_device(device)
 }
 
-/// Correspondence matrix `s` (`B x N x N`, 1.0 for positives) of cells of image 1 warped by
-/// `H_2_1` (`B x 3 x 3`) against cells of image 2.
-pub fn correspondences(H_2_1: &Tensor, hc: i64, wc: i64, radius: f64) -> Result<Tensor> {
+/// Squared distances `B x N x N` between the cells of image 1 warped by `H_2_1` (`B x 3 x 3`)
+/// and the cells of image 2 (cell centres warped to infinity are [`FAR`] from everything).
+fn warped_sq_distances(H_2_1: &Tensor, hc: i64, wc: i64) -> Result<Tensor> {
     let hs = H_2_1.size();
     if hs.len() != 3 || hs[1] != 3 || hs[2] != 3 {
         return Err(shape_err(
@@ -142,13 +158,19 @@ pub fn correspondences(H_2_1: &Tensor, hc: i64, wc: i64, radius: f64) -> Result<
     let w_safe = w.where_self(&ok, &w.ones_like());
     let xy = q.narrow(1, 0, 2) / &w_safe; // B x 2 x N
     let c2 = c.narrow(0, 0, 2).unsqueeze(0); // 1 x 2 N
-                                             // Squared distances B x N x M.
     let d2 = (xy.unsqueeze(3) - c2.unsqueeze(2))
         .square()
         .sum_dim_intlist(1, false, Kind::Double);
     let far = Tensor::full_like(&d2, FAR);
-    let d2 = d2.where_self(&ok.squeeze_dim(1).unsqueeze(2).expand_as(&d2), &far);
-    Ok(d2.lt(radius * radius).to_kind(Kind::Float))
+    Ok(d2.where_self(&ok.squeeze_dim(1).unsqueeze(2).expand_as(&d2), &far))
+}
+
+/// Correspondence matrix `s` (`B x N x N`, 1.0 for positives) of cells of image 1 warped by
+/// `H_2_1` (`B x 3 x 3`) against cells of image 2.
+pub fn correspondences(H_2_1: &Tensor, hc: i64, wc: i64, radius: f64) -> Result<Tensor> {
+    Ok(warped_sq_distances(H_2_1, hc, wc)?
+        .lt(radius * radius)
+        .to_kind(Kind::Float))
 }
 
 /// Descriptor hinge loss of `d1`, `d2` (`B x D x Hc x Wc`, unit columns), warp `H_2_1`
@@ -185,7 +207,8 @@ pub fn descriptor_loss(
     }
     let n = hc * wc;
     let kind = d1.kind();
-    let s = correspondences(H_2_1, hc, wc, p.radius)?.to_kind(kind);
+    let dist2 = warped_sq_distances(H_2_1, hc, wc)?;
+    let s = dist2.lt(p.radius * p.radius).to_kind(kind);
     let a = d1.reshape([b, dim, n]).transpose(1, 2);
     let bb = d2.reshape([b, dim, n]);
     let dot = a.bmm(&bb); // B x N x M
@@ -195,12 +218,24 @@ pub fn descriptor_loss(
     let sv = &s * &v;
     let nv = (-&s + 1.0) * &v;
     let positive = (&sv * pos).sum(kind) / sv.sum(kind).clamp_min(1.0);
-    let negative = (&nv * neg).sum(kind) / nv.sum(kind).clamp_min(1.0);
-    let total = &positive * p.lambda_d + &negative;
+    let negative = (&nv * &neg).sum(kind) / nv.sum(kind).clamp_min(1.0);
+    let mut total = &positive * p.lambda_d + &negative;
+    let near_negative = if p.near_negative_weight > 0.0 {
+        let near = dist2
+            .lt(p.near_negative_radius * p.near_negative_radius)
+            .to_kind(kind)
+            * &nv;
+        let l = (&near * &neg).sum(kind) / near.sum(kind).clamp_min(1.0);
+        total += &l * p.near_negative_weight;
+        l
+    } else {
+        total.zeros_like()
+    };
     Ok(DescriptorLoss {
         total,
         positive,
         negative,
+        near_negative,
     })
 }
 
@@ -325,9 +360,9 @@ mod tests {
     }
 
     fn unit(v: &[[f32; 2]]) -> Tensor {
-        // 2-D descriptors of a 1x2 cell grid: B x 2 x 1 x 2.
+        // 2-D descriptors of a 1 x n cell grid: B x 2 x 1 x n.
         let d: Vec<f32> = (0..2).flat_map(|c| v.iter().map(move |x| x[c])).collect();
-        Tensor::from_slice(&d).view([1, 2, 1, 2])
+        Tensor::from_slice(&d).view([1, 2, 1, v.len() as i64])
     }
 
     #[test]
@@ -360,6 +395,33 @@ mod tests {
         let l = descriptor_loss(&d1, &d2, &t, &ones, &v2, &p).unwrap();
         close(&l.positive, 0.0);
         close(&l.negative, 0.8 / 2.0);
+    }
+
+    #[test]
+    fn near_negative_term_averages_the_ring_of_near_negatives_only() {
+        // Three cells in a row (x = 3.5, 11.5, 19.5), identity warp: cell pairs one cell apart
+        // (8 px) and two apart (16 px) are near negatives under r_near = 24; with r_near = 12
+        // only the four pairs one cell apart are.
+        let ones = Tensor::ones([1, 1, 3], (Kind::Float, Device::Cpu));
+        let id = Tensor::eye(3, (Kind::Float, Device::Cpu)).unsqueeze(0);
+        let d = unit(&[[1.0, 0.0], [1.0, 0.0], [0.0, 1.0]]);
+        let off = descriptor_loss(&d, &d, &id, &ones, &ones, &DescriptorParams::default()).unwrap();
+        close(&off.near_negative, 0.0);
+        let p = DescriptorParams {
+            near_negative_weight: 2.0,
+            ..DescriptorParams::default()
+        };
+        // Negatives: (0,1), (1,0) with δ = 1 (ℓ⁻ = 0.8); (0,2), (2,0), (1,2), (2,1) with δ = 0.
+        let l = descriptor_loss(&d, &d, &id, &ones, &ones, &p).unwrap();
+        close(&l.negative, 1.6 / 6.0);
+        close(&l.near_negative, 1.6 / 6.0);
+        close(&l.total, 0.0 + 1.6 / 6.0 + 2.0 * 1.6 / 6.0);
+        let ring = DescriptorParams {
+            near_negative_radius: 12.0,
+            ..p
+        };
+        let l = descriptor_loss(&d, &d, &id, &ones, &ones, &ring).unwrap();
+        close(&l.near_negative, 1.6 / 4.0);
     }
 
     #[test]

@@ -11,8 +11,8 @@
 //! Loop: [`crate::runner::run_loop`] (batches prefetched on a second thread). Every
 //! `eval_every` steps, when the recipe names `joint.eval_images`, the HPatches-style held-out
 //! evaluation of [`crate::evalhook`] (repeatability, homography estimation at ε = 3, NN mAP,
-//! keypoint count, dense cell accuracy) is logged next to every loss and the task weights (CSV, PNG plot per column,
-//! refreshed at every checkpoint).
+//! keypoint count, dense cell accuracy) is logged next to every loss and the task weights (CSV,
+//! PNG plot per column, refreshed at every checkpoint).
 
 use std::path::{Path, PathBuf};
 

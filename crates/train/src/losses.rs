@@ -24,6 +24,10 @@
 //!   fine-tuning `sp` at λ_near = 1, 24 px): it spreads the field (nearest positive / negative
 //!   at L2 0.50 / 0.44 against 0.30 / 0.25 without it) but barely changes the ranking (cell
 //!   accuracy 0.361 against 0.353), so the recipes leave it off (docs/RESULTS.md, "Session 7").
+//!   Optional, off by default (`hardest_negative_weight = 0`): a HardNet-style triplet term per
+//!   image-1 cell with a positive, `+ λ_hard mean_i max(0, m + ‖d_i − d'_p(i)‖ − ‖d_i − d'_n(i)‖)`
+//!   with the closest positive `p(i)` and the closest negative `n(i)` (m = 1, HardNet's margin;
+//!   Mishchuk et al. 2017), which asks directly for the ordering the smooth field lacks.
 //! * **Cell accuracy** (a diagnostic, not a loss): [`cell_nn_accuracy`], the fraction of cells
 //!   whose nearest neighbour in the other image by `d_hwᵀ d'_h'w'` is one of their positives `s`.
 //! * **Semantic**: pixel-wise cross-entropy with an ignore index (11 = CamVid void) and optional
@@ -62,6 +66,10 @@ pub struct DescriptorParams {
     pub near_negative_weight: f64,
     /// Outer radius (pixels) of the near negatives: pairs with `r ≤ ‖H p − p'‖ < near_radius`.
     pub near_negative_radius: f64,
+    /// Weight `λ_hard` of the hardest-negative triplet term (0 = off).
+    pub hardest_negative_weight: f64,
+    /// Margin of the hardest-negative triplet term (L2 distance of unit vectors).
+    pub hardest_negative_margin: f64,
 }
 
 impl Default for DescriptorParams {
@@ -74,6 +82,9 @@ impl Default for DescriptorParams {
             radius: 8.0,
             near_negative_weight: 0.0,
             near_negative_radius: 24.0,
+            hardest_negative_weight: 0.0,
+            // HardNet's margin (Mishchuk et al. 2017).
+            hardest_negative_margin: 1.0,
         }
     }
 }
@@ -117,6 +128,8 @@ pub struct DescriptorLoss {
     pub negative: Tensor,
     /// Normalised hinge over the near negatives `L⁻_near` (without `λ_near`; 0 when off).
     pub near_negative: Tensor,
+    /// Hardest-negative triplet term `L_hard` (without `λ_hard`; 0 when off).
+    pub hardest_negative: Tensor,
 }
 
 /// Cell centres of an `hc x wc` grid as homogeneous `3 x N` (row-major cell order).
@@ -231,12 +244,36 @@ pub fn descriptor_loss(
     } else {
         total.zeros_like()
     };
+    let hardest_negative = if p.hardest_negative_weight > 0.0 {
+        let l = hardest_negative_term(&dot, &sv, &nv, p.hardest_negative_margin);
+        total += &l * p.hardest_negative_weight;
+        l
+    } else {
+        total.zeros_like()
+    };
     Ok(DescriptorLoss {
         total,
         positive,
         negative,
         near_negative,
+        hardest_negative,
     })
+}
+
+/// Hardest-negative triplet term (HardNet-style, per image-1 cell with a positive):
+/// `mean_i max(0, m + ‖d_i − d'_{p(i)}‖ − ‖d_i − d'_{n(i)}‖)` with `p(i)` the closest positive and
+/// `n(i)` the closest negative by dot product (`pos`, `neg`: the masked `s v`, `(1 − s) v`).
+fn hardest_negative_term(dot: &Tensor, pos: &Tensor, neg: &Tensor, margin: f64) -> Tensor {
+    let kind = dot.kind();
+    let low = Tensor::full_like(dot, -2.0);
+    let best = |m: &Tensor| dot.where_self(&m.gt(0.5), &low).amax([2], false);
+    // ‖a − b‖ = √(2 − 2 aᵀb) for unit vectors; the floor keeps the gradient finite at 0.
+    let dist = |d: Tensor| (-(d * 2.0) + 2.0).clamp_min(1e-8).sqrt();
+    let has_pos = pos.sum_dim_intlist(2, false, kind).gt(0.5);
+    let has_neg = neg.sum_dim_intlist(2, false, kind).gt(0.5);
+    let counted = has_pos.logical_and(&has_neg).to_kind(kind);
+    let l = (dist(best(pos)) - dist(best(neg)) + margin).relu();
+    (l * &counted).sum(kind) / counted.sum(kind).clamp_min(1.0)
 }
 
 /// Dense cell nearest-neighbour accuracy of descriptor maps `d1`, `d2` (`B x D x Hc x Wc`, unit
@@ -422,6 +459,39 @@ mod tests {
         };
         let l = descriptor_loss(&d, &d, &id, &ones, &ones, &ring).unwrap();
         close(&l.near_negative, 1.6 / 4.0);
+    }
+
+    #[test]
+    fn hardest_negative_term_compares_the_closest_positive_and_negative() {
+        // Two cells, identity warp: cell 0's positive is cell 0, its only negative cell 1.
+        let ones = Tensor::ones([1, 1, 2], (Kind::Float, Device::Cpu));
+        let id = Tensor::eye(3, (Kind::Float, Device::Cpu)).unsqueeze(0);
+        let p = DescriptorParams {
+            hardest_negative_weight: 1.0,
+            ..DescriptorParams::default()
+        };
+        // Orthogonal and matching: d_pos = 0, d_neg = √2 -> max(0, 1 + 0 − √2) = 0.
+        let d = unit(&[[1.0, 0.0], [0.0, 1.0]]);
+        let l = descriptor_loss(&d, &d, &id, &ones, &ones, &p).unwrap();
+        close(&l.hardest_negative, 0.0);
+        // All equal: d_pos = d_neg = 0 -> the margin, 1, for both cells.
+        let same = unit(&[[1.0, 0.0], [1.0, 0.0]]);
+        let l = descriptor_loss(&same, &same, &id, &ones, &ones, &p).unwrap();
+        close(&l.hardest_negative, 1.0);
+        // Swapped: d_pos = √2, d_neg = 0 -> 1 + √2.
+        let swapped = unit(&[[0.0, 1.0], [1.0, 0.0]]);
+        let l = descriptor_loss(&d, &swapped, &id, &ones, &ones, &p).unwrap();
+        // (the distance floor √1e-8 = 1e-4 stands in for 0)
+        close(&l.hardest_negative, 1.0 + 2f64.sqrt() - 1e-4);
+        let off = descriptor_loss(
+            &d,
+            &swapped,
+            &id,
+            &ones,
+            &ones,
+            &DescriptorParams::default(),
+        );
+        close(&off.unwrap().hardest_negative, 0.0);
     }
 
     #[test]

@@ -1,0 +1,22 @@
+#!/usr/bin/env bash
+# Continues (or starts) the joint run of models/NAME from configs/train/joint-NAME-cpu.toml at the
+# lowest priority, with --resume; run from the project root after the label exports
+# (models/labels/README.md). It first rebuilds the training set's folder of symlinks
+# (scripts/street-set.sh: idempotent, renders only what is missing).
+#   bash scripts/train-joint.sh NAME [SSP_BINARY] [THREADS]
+# Use a copy of the binary (cp target/release/ssp /tmp/ssp-train) so rebuilds don't disturb it.
+# Progress: models/NAME/log.csv (CSV, plots *.png), models/NAME/train.log (stdout/stderr).
+# Stop it with SIGTERM: the checkpoint (every 25 steps) is written atomically, a resume loses
+# at most the steps since the last one.
+set -euo pipefail
+NAME="${1:?usage: scripts/train-joint.sh NAME [SSP_BINARY] [THREADS]}"
+SSP="${2:-target/debug/ssp}"
+THREADS="${3:-2}"
+RECIPE="configs/train/joint-$NAME-cpu.toml"
+[ -f "$RECIPE" ] || { echo "no recipe $RECIPE" >&2; exit 2; }
+source ~/.cache/ssp-slam/env.sh
+# glibc: no mmap for the large activations and no trimming (see docs/RESULTS.md, Training).
+export RAYON_NUM_THREADS="$THREADS" OMP_NUM_THREADS="$THREADS" MALLOC_MMAP_MAX_=0 MALLOC_TRIM_THRESHOLD_=68719476736
+bash scripts/street-set.sh "$SSP" >/dev/null
+exec nice -n 19 "$SSP" -q train joint --recipe "$RECIPE" \
+  --out "models/$NAME" --resume --threads "$THREADS" >>"models/$NAME/train.log" 2>&1

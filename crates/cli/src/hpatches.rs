@@ -13,8 +13,8 @@
 //! Learned extractors run as the paper's evaluation configures them: threshold 0.015, NMS 4,
 //! border 4, descriptors sampled at the integer detections (`--sampling auto`: Magic Leap's
 //! bilinear `align_corners=True` convention for sp-v1, the SSp paper's cell-centred bicubic for
-//! sp/ssp, the convention they are trained with), then optional soft-argmax sub-pixel refinement of the positions (on by
-//! default). ORB (ORB-SLAM2 KITTI settings) and SIFT (OpenCV defaults) run unchanged.
+//! sp/ssp, the convention they are trained with), then optional soft-argmax sub-pixel
+//! refinement of the positions (on by default). ORB (ORB-SLAM2 KITTI settings) and SIFT (OpenCV defaults) run unchanged.
 
 use std::path::PathBuf;
 

@@ -26,11 +26,13 @@ use std::path::Path;
 
 use ssp_features::weights::Arch;
 use ssp_train::joint::{pair_batch, PairBatch};
-use ssp_train::losses::{cell_nn_accuracy, descriptor_loss, detector_loss};
+use ssp_train::losses::{
+    cell_nn_accuracy, closest_positive_negative, correspondences, descriptor_loss, detector_loss,
+};
 use ssp_train::optim::Adam;
 use ssp_train::recipe::{JointParams, Recipe};
 use ssp_train::runner::Model;
-use tch::Device;
+use tch::{Device, Kind, Tensor};
 
 type Res<T> = Result<T, Box<dyn Error>>;
 
@@ -44,13 +46,44 @@ fn bn_batch() -> bool {
     std::env::var_os("PROBE_BN_BATCH").is_some()
 }
 
-/// Cell accuracy of `model` (evaluation mode) on a batch of `n` pairs; NaN when undefined.
-fn accuracy(model: &Model, b: &PairBatch, n: i64) -> Res<f64> {
+/// What the probe reports of one batch of `n` pairs, from one forward pass (evaluation mode
+/// unless `PROBE_BN_BATCH`).
+struct Measures {
+    /// Cell accuracy; NaN when undefined.
+    accuracy: f64,
+    /// Median L2 distance from a cell to its closest positive / negative cell (unit descriptors:
+    /// `‖a − b‖ = √(2 − 2 aᵀb)`): where a matching threshold such as the SLAM matcher's
+    /// 0.7 / 0.9 falls for these descriptors.
+    closest: (f64, f64),
+}
+
+fn measure(model: &Model, b: &PairBatch, n: i64, label: &str) -> Res<Measures> {
     let o = tch::no_grad(|| model.net.forward(&b.images, bn_batch(), false));
     let d = &o.descriptors;
-    let v = |k: i64| b.valid.narrow(0, k * n, n);
     let (d1, d2) = (d.narrow(0, 0, n), d.narrow(0, n, n));
-    Ok(cell_nn_accuracy(&d1, &d2, &b.H_2_1, &v(0), &v(1), 8.0)?.unwrap_or(f64::NAN))
+    let (v1, v2) = (b.valid.narrow(0, 0, n), b.valid.narrow(0, n, n));
+    let accuracy = cell_nn_accuracy(&d1, &d2, &b.H_2_1, &v1, &v2, 8.0)?.unwrap_or(f64::NAN);
+    let (pos, neg) = closest_positive_negative(&d1, &d2, &b.H_2_1, &v1, &v2, 8.0)?;
+    let median = |t: &Tensor| t.to_kind(Kind::Double).median().double_value(&[]);
+    if std::env::var_os("PROBE_ALL_NEGATIVES").is_some() {
+        let s = d1.size();
+        let cells = s[2] * s[3];
+        let dot = d1
+            .reshape([n, s[1], cells])
+            .transpose(1, 2)
+            .bmm(&d2.reshape([n, s[1], cells]));
+        let neg_pairs =
+            (-correspondences(&b.H_2_1, s[2], s[3], 8.0)? + 1.0) * v2.reshape([n, 1, cells]);
+        let all = dot.masked_select(&neg_pairs.gt(0.5));
+        println!(
+            "{label}: median L2 distance over all negative pairs {:.3}",
+            median(&(-(all * 2.0) + 2.0).clamp_min(0.0).sqrt())
+        );
+    }
+    Ok(Measures {
+        accuracy,
+        closest: (median(&pos), median(&neg)),
+    })
 }
 
 /// The recipe's images with their labels, and its held-out batch.
@@ -106,43 +139,9 @@ fn other_set(j: &JointParams) -> Res<Option<PairBatch>> {
 
 fn other_accuracy(model: &Model, other: &Option<PairBatch>) -> Res<f64> {
     match other {
-        Some(b) => accuracy(model, b, HELD_PAIRS as i64),
+        Some(b) => Ok(measure(model, b, HELD_PAIRS as i64, "other")?.accuracy),
         None => Ok(f64::NAN),
     }
-}
-
-/// Medians over the counted image-1 cells of the L2 distance to the nearest positive and to the
-/// nearest negative image-2 cell (unit descriptors: `‖a − b‖ = √(2 − 2 aᵀb)`): where a matching
-/// threshold such as the SLAM matcher's 0.7 / 0.9 falls for these descriptors.
-fn distances(model: &Model, b: &PairBatch, n: i64) -> Res<(f64, f64)> {
-    use tch::{Kind, Tensor};
-    let o = tch::no_grad(|| model.net.forward(&b.images, bn_batch(), false));
-    let s1 = o.descriptors.size();
-    let cells = s1[2] * s1[3];
-    let d = o.descriptors.reshape([2 * n, s1[1], cells]);
-    let dot = d.narrow(0, 0, n).transpose(1, 2).bmm(&d.narrow(0, n, n));
-    let s = ssp_train::losses::correspondences(&b.H_2_1, s1[2], s1[3], 8.0)?;
-    let v2 = b.valid.narrow(0, n, n).reshape([n, 1, cells]);
-    let low = Tensor::full_like(&dot, -2.0);
-    let pos = dot.where_self(&(&s * &v2).gt(0.5), &low).amax([2], false);
-    let neg = dot
-        .where_self(&((-&s + 1.0) * &v2).gt(0.5), &low)
-        .amax([2], false);
-    let keep = pos.gt(-1.5).flatten(0, -1);
-    let l2 = |t: &Tensor| -> Res<f64> {
-        let t = t.flatten(0, -1).masked_select(&keep);
-        let dist = (-(t * 2.0) + 2.0).clamp_min(0.0).sqrt();
-        Ok(dist.to_kind(Kind::Double).median().double_value(&[]))
-    };
-    if std::env::var_os("PROBE_ALL_NEGATIVES").is_some() {
-        let all = dot.masked_select(&((-&s + 1.0) * &v2).gt(0.5));
-        let all = (-(all * 2.0) + 2.0).clamp_min(0.0).sqrt();
-        println!(
-            "held: median L2 distance over all negative pairs {:.3}",
-            all.to_kind(Kind::Double).median().double_value(&[])
-        );
-    }
-    Ok((l2(&pos)?, l2(&neg)?))
 }
 
 fn eval_only(j: &JointParams, arch: &str, weights: &str) -> Res<()> {
@@ -152,14 +151,15 @@ fn eval_only(j: &JointParams, arch: &str, weights: &str) -> Res<()> {
     let mut model = Model::new(arch, j.num_classes, Device::Cpu);
     let w = ssp_features::weights::read_weights(Path::new(weights), Some(arch))?;
     ssp_features::net::load_into(&mut model.vs, &w)?;
+    let m = measure(&model, &held, HELD_PAIRS as i64, "held")?;
     println!(
         "{weights}: held_acc {:.3} other_acc {:.3}",
-        accuracy(&model, &held, HELD_PAIRS as i64)?,
+        m.accuracy,
         other_accuracy(&model, &other)?
     );
-    let (p, q) = distances(&model, &held, HELD_PAIRS as i64)?;
     println!(
-        "held: median L2 distance to the nearest positive {p:.3}, to the nearest negative {q:.3}"
+        "held: median L2 distance to the nearest positive {:.3}, to the nearest negative {:.3}",
+        m.closest.0, m.closest.1
     );
     Ok(())
 }
@@ -182,12 +182,14 @@ fn train(recipe: &Recipe, j: &JointParams, args: &[String]) -> Res<()> {
     }
     let mut adam = Adam::new(model.trainable());
     let report = |model: &Model| -> Res<String> {
-        let (p, q) = distances(model, &held, HELD_PAIRS as i64)?;
+        let h = measure(model, &held, HELD_PAIRS as i64, "held")?;
         Ok(format!(
-            "train_acc {:.3} held_acc {:.3} other_acc {:.3} held_pos_l2 {p:.3} held_neg_l2 {q:.3}",
-            accuracy(model, &fixed, n)?,
-            accuracy(model, &held, HELD_PAIRS as i64)?,
-            other_accuracy(model, &other)?
+            "train_acc {:.3} held_acc {:.3} other_acc {:.3} held_pos_l2 {:.3} held_neg_l2 {:.3}",
+            measure(model, &fixed, n, "train")?.accuracy,
+            h.accuracy,
+            other_accuracy(model, &other)?,
+            h.closest.0,
+            h.closest.1
         ))
     };
     println!("step 0 {}", report(&model)?);

@@ -60,7 +60,7 @@ const TRAIN_COLUMNS: [&str; 11] = [
     "step", "lr", "loss", "det", "desc", "desc_pos", "desc_neg", "sem", "w_det", "w_desc", "w_sem",
 ];
 /// Log columns of the in-loop evaluation ([`crate::evalhook`]).
-const EVAL_COLUMNS: [&str; 5] = crate::evalhook::COLUMNS;
+const EVAL_COLUMNS: [&str; crate::evalhook::COLUMNS.len()] = crate::evalhook::COLUMNS;
 /// Plotted log columns (one PNG each).
 const PLOTTED: [&str; 13] = [
     "loss",

@@ -186,6 +186,46 @@ pub fn correspondences(H_2_1: &Tensor, hc: i64, wc: i64, radius: f64) -> Result<
         .to_kind(Kind::Float))
 }
 
+/// Sizes `(B, D, Hc, Wc)` of two descriptor maps (`B x D x Hc x Wc`) after checking them
+/// against each other, against the cell validity (`B x Hc x Wc` each) and the warps' batch.
+fn map_sizes(
+    what: &'static str,
+    d1: &Tensor,
+    d2: &Tensor,
+    H_2_1: &Tensor,
+    valid1: &Tensor,
+    valid2: &Tensor,
+) -> Result<(i64, i64, i64, i64)> {
+    let s1 = d1.size();
+    if s1.len() != 4 || d2.size() != s1 {
+        return Err(shape_err(what, format!("d1 {s1:?}, d2 {:?}", d2.size())));
+    }
+    let (b, dim, hc, wc) = (s1[0], s1[1], s1[2], s1[3]);
+    if valid1.size() != [b, hc, wc]
+        || valid2.size() != [b, hc, wc]
+        || H_2_1.size().first() != Some(&b)
+    {
+        return Err(shape_err(
+            what,
+            format!(
+                "valid1 {:?}, valid2 {:?}, H {:?} for descriptors {s1:?}",
+                valid1.size(),
+                valid2.size(),
+                H_2_1.size()
+            ),
+        ));
+    }
+    Ok((b, dim, hc, wc))
+}
+
+/// Dot products `B x N x M` of every cell of `d1` with every cell of `d2` (`B x D x Hc x Wc`,
+/// `N = M = Hc Wc` cells in row-major order).
+fn cell_dots(d1: &Tensor, d2: &Tensor, b: i64, dim: i64, n: i64) -> Tensor {
+    d1.reshape([b, dim, n])
+        .transpose(1, 2)
+        .bmm(&d2.reshape([b, dim, n]))
+}
+
 /// Descriptor hinge loss of `d1`, `d2` (`B x D x Hc x Wc`, unit columns), warp `H_2_1`
 /// (`B x 3 x 3`), cell validity `valid1`, `valid2` (`B x Hc x Wc`).
 pub fn descriptor_loss(
@@ -196,35 +236,12 @@ pub fn descriptor_loss(
     valid2: &Tensor,
     p: &DescriptorParams,
 ) -> Result<DescriptorLoss> {
-    let s1 = d1.size();
-    if s1.len() != 4 || d2.size() != s1 {
-        return Err(shape_err(
-            "descriptor loss",
-            format!("d1 {s1:?}, d2 {:?}", d2.size()),
-        ));
-    }
-    let (b, dim, hc, wc) = (s1[0], s1[1], s1[2], s1[3]);
-    if valid1.size() != [b, hc, wc]
-        || valid2.size() != [b, hc, wc]
-        || H_2_1.size().first() != Some(&b)
-    {
-        return Err(shape_err(
-            "descriptor loss",
-            format!(
-                "valid1 {:?}, valid2 {:?}, H {:?} for descriptors {s1:?}",
-                valid1.size(),
-                valid2.size(),
-                H_2_1.size()
-            ),
-        ));
-    }
+    let (b, dim, hc, wc) = map_sizes("descriptor loss", d1, d2, H_2_1, valid1, valid2)?;
     let n = hc * wc;
     let kind = d1.kind();
     let dist2 = warped_sq_distances(H_2_1, hc, wc)?;
     let s = dist2.lt(p.radius * p.radius).to_kind(kind);
-    let a = d1.reshape([b, dim, n]).transpose(1, 2);
-    let bb = d2.reshape([b, dim, n]);
-    let dot = a.bmm(&bb); // B x N x M
+    let dot = cell_dots(d1, d2, b, dim, n); // B x N x M
     let v = valid1.reshape([b, n, 1]).to_kind(kind) * valid2.reshape([b, 1, n]).to_kind(kind);
     let pos = (-&dot + p.pos_margin).relu();
     let neg = (&dot - p.neg_margin).relu();
@@ -260,20 +277,59 @@ pub fn descriptor_loss(
     })
 }
 
-/// Hardest-negative triplet term (HardNet-style, per image-1 cell with a positive):
-/// `mean_i max(0, m + ‖d_i − d'_{p(i)}‖ − ‖d_i − d'_{n(i)}‖)` with `p(i)` the closest positive and
-/// `n(i)` the closest negative by dot product (`pos`, `neg`: the masked `s v`, `(1 − s) v`).
-fn hardest_negative_term(dot: &Tensor, pos: &Tensor, neg: &Tensor, margin: f64) -> Tensor {
+/// Per image-1 cell (`B x N`): the L2 distance `√(2 − 2 δ)` of unit descriptors to its closest
+/// image-2 cell among `pos` and among `neg` (`B x N x M` masks, 1 = candidate) by the dot
+/// products `dot`, and the cells having both (1.0). The floor `√1e-8` keeps the gradient finite
+/// at distance 0.
+fn closest_distances(dot: &Tensor, pos: &Tensor, neg: &Tensor) -> (Tensor, Tensor, Tensor) {
     let kind = dot.kind();
     let low = Tensor::full_like(dot, -2.0);
-    let best = |m: &Tensor| dot.where_self(&m.gt(0.5), &low).amax([2], false);
-    // ‖a − b‖ = √(2 − 2 aᵀb) for unit vectors; the floor keeps the gradient finite at 0.
-    let dist = |d: Tensor| (-(d * 2.0) + 2.0).clamp_min(1e-8).sqrt();
-    let has_pos = pos.sum_dim_intlist(2, false, kind).gt(0.5);
-    let has_neg = neg.sum_dim_intlist(2, false, kind).gt(0.5);
-    let counted = has_pos.logical_and(&has_neg).to_kind(kind);
-    let l = (dist(best(pos)) - dist(best(neg)) + margin).relu();
+    let closest = |m: &Tensor| {
+        let best = dot.where_self(&m.gt(0.5), &low).amax([2], false);
+        (-(best * 2.0) + 2.0).clamp_min(1e-8).sqrt()
+    };
+    let has = |m: &Tensor| m.sum_dim_intlist(2, false, kind).gt(0.5);
+    let counted = has(pos).logical_and(&has(neg)).to_kind(kind);
+    (closest(pos), closest(neg), counted)
+}
+
+/// Hardest-negative triplet term (HardNet-style, per image-1 cell with a positive):
+/// `mean_i max(0, m + ‖d_i − d'_{p(i)}‖ − ‖d_i − d'_{n(i)}‖)` with `p(i)` the closest positive and
+/// `n(i)` the closest negative ([`closest_distances`] of the masked `s v`, `(1 − s) v`).
+fn hardest_negative_term(dot: &Tensor, pos: &Tensor, neg: &Tensor, margin: f64) -> Tensor {
+    let kind = dot.kind();
+    let (d_pos, d_neg, counted) = closest_distances(dot, pos, neg);
+    let l = (d_pos - d_neg + margin).relu();
     (l * &counted).sum(kind) / counted.sum(kind).clamp_min(1.0)
+}
+
+/// The L2 distances from each valid image-1 cell of `d1` to its closest positive and to its
+/// closest negative valid cell of `d2` (maps `B x D x Hc x Wc`, unit columns; positives within
+/// `radius` of the cell's warp by `H_2_1`), as two 1-D tensors over the cells that have both: a
+/// diagnostic of how far apart the descriptors are (what [`hardest_negative_term`] compares).
+pub fn closest_positive_negative(
+    d1: &Tensor,
+    d2: &Tensor,
+    H_2_1: &Tensor,
+    valid1: &Tensor,
+    valid2: &Tensor,
+    radius: f64,
+) -> Result<(Tensor, Tensor)> {
+    let (b, dim, hc, wc) = map_sizes("closest distances", d1, d2, H_2_1, valid1, valid2)?;
+    let n = hc * wc;
+    let s = correspondences(H_2_1, hc, wc, radius)?;
+    let dot = cell_dots(
+        &d1.to_kind(Kind::Float),
+        &d2.to_kind(Kind::Float),
+        b,
+        dim,
+        n,
+    );
+    let v = valid1.reshape([b, n, 1]).to_kind(Kind::Float)
+        * valid2.reshape([b, 1, n]).to_kind(Kind::Float);
+    let (d_pos, d_neg, counted) = closest_distances(&dot, &(&s * &v), &((-&s + 1.0) * &v));
+    let keep = counted.gt(0.5);
+    Ok((d_pos.masked_select(&keep), d_neg.masked_select(&keep)))
 }
 
 /// Dense cell nearest-neighbour accuracy of descriptor maps `d1`, `d2` (`B x D x Hc x Wc`, unit
@@ -290,30 +346,17 @@ pub fn cell_nn_accuracy(
     valid2: &Tensor,
     radius: f64,
 ) -> Result<Option<f64>> {
-    let s1 = d1.size();
-    if s1.len() != 4 || d2.size() != s1 {
-        return Err(shape_err(
-            "cell accuracy",
-            format!("d1 {s1:?}, d2 {:?}", d2.size()),
-        ));
-    }
-    let (b, dim, hc, wc) = (s1[0], s1[1], s1[2], s1[3]);
-    if valid1.size() != [b, hc, wc] || valid2.size() != [b, hc, wc] {
-        return Err(shape_err(
-            "cell accuracy",
-            format!(
-                "valid1 {:?}, valid2 {:?} for descriptors {s1:?}",
-                valid1.size(),
-                valid2.size()
-            ),
-        ));
-    }
+    let (b, dim, hc, wc) = map_sizes("cell accuracy", d1, d2, H_2_1, valid1, valid2)?;
     let n = hc * wc;
     let s = correspondences(H_2_1, hc, wc, radius)?;
-    let a = d1.to_kind(Kind::Float).reshape([b, dim, n]).transpose(1, 2);
-    let bb = d2.to_kind(Kind::Float).reshape([b, dim, n]);
     let v2 = valid2.reshape([b, 1, n]).gt(0.5);
-    let dot = a.bmm(&bb);
+    let dot = cell_dots(
+        &d1.to_kind(Kind::Float),
+        &d2.to_kind(Kind::Float),
+        b,
+        dim,
+        n,
+    );
     // Unit vectors: dot products are ≥ −1, so −2 never wins against a valid cell.
     let dot = dot.where_self(&v2, &Tensor::full_like(&dot, -2.0));
     let best = dot.argmax(2, false).unsqueeze(2);

@@ -4,6 +4,9 @@
 # (models/labels/README.md). It first rebuilds the training set's folder of symlinks
 # (scripts/street-set.sh: idempotent, renders only what is missing).
 #   bash scripts/train-joint.sh NAME [SSP_BINARY] [THREADS]
+# STEPS=N in the environment trains to N steps in total instead of the recipe's `steps`, and
+# PRECISION=bf16 runs the forward pass in CPU mixed precision (docs/RESULTS.md, "Session 8");
+# the recipe, and so its hash in the checkpoint, stays the same: `--resume` accepts both.
 # Use a copy of the binary (cp target/release/ssp /tmp/ssp-train) so rebuilds don't disturb it.
 # Progress: models/NAME/log.csv (CSV, plots *.png), models/NAME/train.log (stdout/stderr).
 # Stop it with SIGTERM: the checkpoint (every 25 steps) is written atomically, a resume loses
@@ -19,4 +22,6 @@ source ~/.cache/ssp-slam/env.sh
 export RAYON_NUM_THREADS="$THREADS" OMP_NUM_THREADS="$THREADS" MALLOC_MMAP_MAX_=0 MALLOC_TRIM_THRESHOLD_=68719476736
 bash scripts/street-set.sh "$SSP" >/dev/null
 exec nice -n 19 "$SSP" -q train joint --recipe "$RECIPE" \
-  --out "models/$NAME" --resume --threads "$THREADS" >>"models/$NAME/train.log" 2>&1
+  --out "models/$NAME" --resume --threads "$THREADS" ${STEPS:+--steps "$STEPS"} \
+  ${PRECISION:+--precision "$PRECISION"} \
+  >>"models/$NAME/train.log" 2>&1

@@ -56,7 +56,8 @@ pub struct BenchExtractArgs {
     /// backend only).
     #[arg(long, value_delimiter = ',', default_value = "f32,bf16")]
     pub precisions: Vec<String>,
-    /// Executors to time, comma-separated (channels-last, onednn, eager, auto).
+    /// Executors to time, comma-separated (channels-last, channels-last-unfused, onednn, eager,
+    /// auto).
     #[arg(long, value_delimiter = ',', default_value = "channels-last,onednn")]
     pub backends: Vec<String>,
     /// Timed runs per case.

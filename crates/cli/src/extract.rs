@@ -94,8 +94,9 @@ pub struct ExtractorArgs {
     /// Run the semantic head (ssp): per-keypoint classes and the label map.
     #[arg(long)]
     pub semantic: bool,
-    /// Network executor: auto (channels-last oneDNN on the CPU), channels-last, onednn
-    /// (oneDNN blocked layout), eager (tch nn).
+    /// Network executor: auto (channels-last oneDNN on the CPU), channels-last (ReLU fused
+    /// into the convolutions), channels-last-unfused (ReLU as its own pass), onednn (oneDNN
+    /// blocked layout), eager (tch nn).
     #[arg(long, default_value = "auto")]
     pub backend: String,
 }

@@ -35,7 +35,9 @@
 //! another extractor (name and weights file) or vocabulary is refused.
 //!
 //! Relocalisation and loop closing need a bag-of-words vocabulary: `--vocab FILE`, by default
-//! `vocab/<arch>.bin` when the project ships one (`orb`, `sp-v1`); `--no-loop-closing` keeps
+//! `vocab/<arch>.bin` when the project ships one (`orb`, `sp-v1`) and, for a trained `sp`/`ssp`
+//! model, the `vocab.bin` beside its weights (built with them; [`default_vocabulary`]);
+//! `--no-loop-closing` keeps
 //! relocalisation only. `stats.json` then lists `loops` (keyframe id pairs `[current, loop]`),
 //! `loop_frames` (the same as frame indices), `relocalisations` and `recoveries` (frames
 //! tracked again by bag of words / by the motion-model prediction after an outage).
@@ -169,8 +171,9 @@ pub struct RunArgs {
     /// Start from a saved map (made with the same extractor, weights and vocabulary).
     #[arg(long, value_name = "FILE")]
     pub load_map: Option<PathBuf>,
-    /// Bag-of-words vocabulary for relocalisation and loop closing (default:
-    /// `vocab/<arch>.bin` of the project when it exists; without one, neither runs).
+    /// Bag-of-words vocabulary for relocalisation and loop closing (default: `vocab/<arch>.bin`
+    /// of the project for orb and sp-v1, the `vocab.bin` beside the weights for sp and ssp,
+    /// when it exists; without one, neither runs).
     #[arg(long, value_name = "FILE")]
     pub vocab: Option<PathBuf>,
     /// Keep relocalisation but do not detect or close loops.
@@ -280,6 +283,23 @@ pub fn shipped_weights(models_dir: &Path, arch: &str) -> Option<PathBuf> {
         files.sort();
         files.into_iter().next()
     })
+}
+
+/// File name of a trained model's own vocabulary, beside its weights.
+pub const MODEL_VOCABULARY: &str = "vocab.bin";
+
+/// The default vocabulary of a run: for `sp`/`ssp`, whose descriptors depend on the weights,
+/// the model folder's [`MODEL_VOCABULARY`] (built with those weights); for `orb` and `sp-v1`
+/// the project's `vocab/<arch>.bin`. `None` when that file does not exist.
+pub fn default_vocabulary(model: &ModelChoice) -> Option<PathBuf> {
+    let p = match (model.arch, &model.weights) {
+        (ArchArg::Sp | ArchArg::Ssp, Some(w)) => w.parent()?.join(MODEL_VOCABULARY),
+        (ArchArg::Sp | ArchArg::Ssp, None) => return None,
+        (a, _) => Path::new(PROJECT_ROOT)
+            .join("vocab")
+            .join(format!("{}.bin", arch_str(a))),
+    };
+    p.is_file().then_some(p)
 }
 
 /// The one place that decides the model of a run (and of the demo): `--arch`/`--weights` when
@@ -863,12 +883,7 @@ pub fn run(args: RunArgs, quiet: bool) -> Result<()> {
     extractor.record = target.is_some();
     extractor.images_per_frame = if mono { 1 } else { 2 };
     let arch = extractor.name().to_string();
-    let vocab_path = args.vocab.clone().or_else(|| {
-        let p = Path::new(PROJECT_ROOT)
-            .join("vocab")
-            .join(format!("{}.bin", arch_str(model.arch)));
-        p.is_file().then_some(p)
-    });
+    let vocab_path = args.vocab.clone().or_else(|| default_vocabulary(&model));
     let header = map_header(
         &arch,
         extractor.descriptor_kind(),
@@ -1188,6 +1203,38 @@ pub fn run(args: RunArgs, quiet: bool) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn trained_models_use_the_vocabulary_beside_their_weights() {
+        let dir = tempfile::tempdir().unwrap();
+        let w = dir.path().join("ssp-x/ssp.safetensors");
+        std::fs::create_dir_all(w.parent().unwrap()).unwrap();
+        std::fs::write(&w, b"x").unwrap();
+        let model = |arch, weights: Option<PathBuf>| ModelChoice {
+            arch,
+            weights,
+            source: String::new(),
+        };
+        // No vocab.bin beside the weights: none, not the project's vocab/ssp.bin.
+        assert_eq!(
+            default_vocabulary(&model(ArchArg::Ssp, Some(w.clone()))),
+            None
+        );
+        std::fs::write(dir.path().join("ssp-x/vocab.bin"), b"x").unwrap();
+        assert_eq!(
+            default_vocabulary(&model(ArchArg::Ssp, Some(w.clone()))),
+            Some(dir.path().join("ssp-x/vocab.bin"))
+        );
+        assert_eq!(
+            default_vocabulary(&model(ArchArg::Sp, Some(w))),
+            Some(dir.path().join("ssp-x/vocab.bin"))
+        );
+        // sp-v1 and ORB: the project's shipped vocabularies.
+        let v1 = default_vocabulary(&model(ArchArg::SpV1, Some(dir.path().join("any.gguf"))));
+        assert_eq!(v1, Some(Path::new(PROJECT_ROOT).join("vocab/sp-v1.bin")));
+        let orb = default_vocabulary(&model(ArchArg::Orb, None));
+        assert_eq!(orb, Some(Path::new(PROJECT_ROOT).join("vocab/orb.bin")));
+    }
 
     #[test]
     fn default_model_falls_back_to_sp_v1_and_prefers_a_shipped_ssp() {

@@ -65,6 +65,10 @@ pub struct RunArgs {
     /// libtorch threads (overrides the recipe).
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Forward-pass arithmetic: f32, or bf16 (CPU mixed precision, ≈ 2x faster on AMX;
+    /// overrides the recipe's `[run] precision`; magicpoint and joint).
+    #[arg(long)]
+    pub precision: Option<String>,
 }
 
 fn load(args: &RunArgs, want: Stage) -> Result<(Recipe, String)> {
@@ -92,6 +96,7 @@ fn options(args: &RunArgs, quiet: bool, needs_out: bool) -> Result<RunOptions> {
         device: args.device.clone(),
         steps: args.steps,
         threads: args.threads,
+        precision: args.precision.clone(),
         quiet,
     })
 }

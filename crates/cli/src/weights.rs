@@ -27,6 +27,47 @@ pub enum WeightsCommand {
     Info(InfoArgs),
     /// Calibrate the int8 activation scales of a SuperPoint network on a folder of images.
     Calibrate(CalibrateArgs),
+    /// Carry sp-v1's weights into `sp` or `ssp` (BatchNorms calibrated to the identity on a
+    /// folder of images): the starting point of a fine-tuning run (`[joint] init`). The output
+    /// is a derivative of Magic Leap's weights: non-commercial research use under their
+    /// licence, not for distribution.
+    FromV1(FromV1Args),
+}
+
+/// Arguments of `ssp weights from-v1`.
+#[derive(Debug, Args)]
+pub struct FromV1Args {
+    /// Target architecture: sp or ssp.
+    #[arg(long)]
+    pub arch: String,
+    /// sp-v1 weights (GGUF or safetensors; default
+    /// ../shared/data/weights/superpoint_v1/superpoint.gguf).
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// Folder of calibration images (searched recursively, sorted by path).
+    #[arg(long)]
+    pub images: PathBuf,
+    /// At most this many calibration images (one batch), evenly spaced over the sorted listing.
+    #[arg(long, default_value_t = 64)]
+    pub max_images: usize,
+    /// Width the calibration images are resized to (use the training size).
+    #[arg(long, default_value_t = 160)]
+    pub width: u32,
+    /// Height the calibration images are resized to.
+    #[arg(long, default_value_t = 120)]
+    pub height: u32,
+    /// Number of semantic classes (ssp; default 11, CamVid).
+    #[arg(long)]
+    pub classes: Option<usize>,
+    /// Class names, comma-separated.
+    #[arg(long, value_delimiter = ',')]
+    pub class_names: Vec<String>,
+    /// Seed of the semantic head's initialisation.
+    #[arg(long, default_value_t = 0)]
+    pub seed: i64,
+    /// Output safetensors file.
+    #[arg(long)]
+    pub out: PathBuf,
 }
 
 /// Arguments of `ssp weights calibrate`.
@@ -99,24 +140,98 @@ pub fn run(cmd: WeightsCommand) -> Result<()> {
         WeightsCommand::Import(a) => import(a),
         WeightsCommand::Info(a) => info(a),
         WeightsCommand::Calibrate(a) => calibrate(a),
+        WeightsCommand::FromV1(a) => from_v1(a),
     }
 }
 
-fn import(a: ImportArgs) -> Result<()> {
-    let arch = Arch::parse(&a.arch)?;
-    let num_classes = match (arch, a.classes) {
+/// The classes of `ssp` from `--classes` / `--class-names` (0 for the other architectures).
+fn class_count(arch: Arch, classes: Option<usize>, names: &[String]) -> Result<usize> {
+    let n = match (arch, classes) {
         (Arch::Ssp, Some(c)) => c,
-        (Arch::Ssp, None) if !a.class_names.is_empty() => a.class_names.len(),
+        (Arch::Ssp, None) if !names.is_empty() => names.len(),
         (Arch::Ssp, None) => DEFAULT_NUM_CLASSES,
         (_, Some(c)) if c > 0 => bail!("--classes is only for --arch ssp"),
         _ => 0,
     };
-    if !a.class_names.is_empty() && a.class_names.len() != num_classes {
+    if !names.is_empty() && names.len() != n {
         bail!(
-            "--class-names lists {} names but there are {num_classes} classes",
-            a.class_names.len()
+            "--class-names lists {} names but there are {n} classes",
+            names.len()
         );
     }
+    Ok(n)
+}
+
+/// At most `max` images under `dir` (evenly spaced over the sorted listing), resized to `width x height`, grey.
+fn load_resized(
+    dir: &Path,
+    max: usize,
+    width: u32,
+    height: u32,
+) -> Result<Vec<(String, ssp_features::GrayImage)>> {
+    let files = image_files(dir)?;
+    if files.is_empty() {
+        bail!("{}: no images (png, jpg, pnm) found", dir.display());
+    }
+    // Evenly spaced over the sorted listing when there are more than `max`.
+    let n = files.len().min(max);
+    let mut images = Vec::with_capacity(n);
+    for f in (0..n).map(|k| &files[k * files.len() / n]) {
+        let img = image::open(f).with_context(|| format!("cannot read image {}", f.display()))?;
+        let img = img.resize_exact(width, height, image::imageops::FilterType::Triangle);
+        let rgb = img.to_rgb8();
+        let g = ssp_features::GrayImage::from_rgb8(width as usize, height as usize, rgb.as_raw())?;
+        let name = f.strip_prefix(dir).unwrap_or(f).display().to_string();
+        images.push((name, g));
+    }
+    Ok(images)
+}
+
+fn from_v1(a: FromV1Args) -> Result<()> {
+    let arch = Arch::parse(&a.arch)?;
+    if arch == Arch::SpV1 {
+        bail!("--arch must be sp or ssp (the target of sp-v1's weights)");
+    }
+    if a.max_images == 0 {
+        bail!("--max-images must be at least 1");
+    }
+    let num_classes = class_count(arch, a.classes, &a.class_names)?;
+    let path = a
+        .weights
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(crate::extract::DEFAULT_SP_V1_WEIGHTS));
+    let v1 = weights::read_weights(&path, Some(Arch::SpV1))
+        .with_context(|| format!("cannot load sp-v1 weights from {}", path.display()))?;
+    let images = load_resized(&a.images, a.max_images, a.width, a.height)?;
+    let grey: Vec<_> = images.into_iter().map(|(_, g)| g).collect();
+    let w = ssp_features::transplant::sp_from_v1(
+        &v1,
+        arch,
+        num_classes,
+        a.class_names.clone(),
+        &grey,
+        a.seed,
+    )?;
+    weights::write_safetensors(&a.out, &w)
+        .with_context(|| format!("cannot write {}", a.out.display()))?;
+    println!(
+        "wrote {} ({} from sp-v1 {}, BatchNorms calibrated on {} images of {}x{} from {}); \
+         a derivative of Magic Leap's weights: their licence applies (non-commercial research, \
+         no distribution)",
+        a.out.display(),
+        arch.name(),
+        path.display(),
+        grey.len(),
+        a.width,
+        a.height,
+        a.images.display()
+    );
+    Ok(())
+}
+
+fn import(a: ImportArgs) -> Result<()> {
+    let arch = Arch::parse(&a.arch)?;
+    let num_classes = class_count(arch, a.classes, &a.class_names)?;
     let ctx = || format!("cannot import {}", a.input.display());
     let mut w = match a.from {
         FromFormat::Gguf => {
@@ -214,20 +329,7 @@ pub fn calibrate(a: CalibrateArgs) -> Result<()> {
             path.display()
         )
     })?;
-    let files = image_files(&a.images)?;
-    if files.is_empty() {
-        bail!("{}: no images (png, jpg, pnm) found", a.images.display());
-    }
-    let mut images = Vec::with_capacity(files.len());
-    for f in &files {
-        let img = image::open(f).with_context(|| format!("cannot read image {}", f.display()))?;
-        let img = img.resize_exact(a.width, a.height, image::imageops::FilterType::Triangle);
-        let rgb = img.to_rgb8();
-        let g =
-            ssp_features::GrayImage::from_rgb8(a.width as usize, a.height as usize, rgb.as_raw())?;
-        let name = f.strip_prefix(&a.images).unwrap_or(f).display().to_string();
-        images.push((name, g));
-    }
+    let images = load_resized(&a.images, usize::MAX, a.width, a.height)?;
     let s = ssp_features::int8::calibrate(&w, &images, a.percentile)?;
     let text = serde_json::to_string_pretty(&s)? + "\n";
     std::fs::write(&a.out, text).with_context(|| format!("cannot write {}", a.out.display()))?;

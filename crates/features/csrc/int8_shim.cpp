@@ -1,5 +1,6 @@
 // int8_shim.cpp: the three libtorch operators of the int8 SuperPoint executor
-// (crates/features/src/int8.rs), reachable from Rust.
+// (crates/features/src/int8.rs), and the fused convolution + ReLU of the f32/bf16 executor
+// (crates/features/src/onednn.rs), reachable from Rust.
 //
 // Why a shim: tch 0.26 binds the `aten::` operators only. The quantised convolution of
 // oneDNN is registered as `onednn::qconv_prepack` / `onednn::qconv_pointwise` and the uint8
@@ -15,6 +16,7 @@
 // Errors: no C++ exception crosses into Rust. Every function returns null on failure and sets
 // `*err` to a `malloc`ed message that the caller frees with `ssp_int8_free_error`.
 
+#include <ATen/autocast_mode.h>
 #include <ATen/core/dispatch/Dispatcher.h>
 #include <ATen/core/ivalue.h>
 #include <ATen/core/Tensor.h>
@@ -161,6 +163,66 @@ at::Tensor* ssp_qconv_pointwise(const at::Tensor* qx, double x_scale, int64_t x_
     s.emplace_back(std::string());
     return run(h, s);
   });
+}
+
+// 1 if libtorch registers mkldnn::_convolution_pointwise (the fused convolution of
+// ssp_conv_pointwise), else 0 with `*err` set.
+int ssp_conv_pointwise_available(char** err) {
+  *err = nullptr;
+  try {
+    if (c10::Dispatcher::singleton().findSchema({"mkldnn::_convolution_pointwise", ""}).has_value()) {
+      return 1;
+    }
+    *err = copy_message("libtorch has no operator mkldnn::_convolution_pointwise");
+  } catch (...) {
+    *err = copy_message("cannot look up operator mkldnn::_convolution_pointwise");
+  }
+  return 0;
+}
+
+// mkldnn::_convolution_pointwise: oneDNN's convolution with a fused post-op, on dense f32 or
+// bf16 tensors (channels-last in and out when the input is channels-last). `attr` is "relu" or
+// "none"; bias may be null. This is the operator PyTorch's inductor emits for conv + ReLU on
+// CPU; eager PyTorch runs the ReLU as a separate pass over the activation.
+at::Tensor* ssp_conv_pointwise(const at::Tensor* x, const at::Tensor* weight,
+                               const at::Tensor* bias, const int64_t* padding,
+                               const int64_t* stride, const int64_t* dilation, size_t nd,
+                               int64_t groups, const char* attr, char** err) {
+  return guarded(err, "mkldnn::_convolution_pointwise", [&]() {
+    auto h = op("mkldnn::_convolution_pointwise", "");
+    torch::jit::Stack s;
+    s.emplace_back(*x);
+    s.emplace_back(*weight);
+    if (bias != nullptr) {
+      s.emplace_back(*bias);
+    } else {
+      s.emplace_back(c10::IValue());
+    }
+    s.emplace_back(ints(padding, nd));
+    s.emplace_back(ints(stride, nd));
+    s.emplace_back(ints(dilation, nd));
+    s.emplace_back(groups);
+    s.emplace_back(std::string(attr));
+    s.emplace_back(c10::List<std::optional<at::Scalar>>());
+    s.emplace_back(std::string());
+    return run(h, s);
+  });
+}
+
+// CPU autocast to bfloat16 on this thread (what Python's `torch.autocast("cpu",
+// dtype=torch.bfloat16)` sets): `enabled` != 0 enters the region, 0 leaves it and clears the
+// cache of cast weights, as the Python context manager does when its outermost region ends.
+void ssp_cpu_autocast_bf16(int enabled) {
+  if (enabled != 0) {
+    at::autocast::set_autocast_dtype(at::kCPU, at::kBFloat16);
+    at::autocast::set_autocast_enabled(at::kCPU, true);
+    at::autocast::increment_nesting();
+  } else {
+    at::autocast::set_autocast_enabled(at::kCPU, false);
+    if (at::autocast::decrement_nesting() == 0) {
+      at::autocast::clear_cache();
+    }
+  }
 }
 
 // quantized::max_pool2d on a plain uint8 channels-last tensor.

@@ -138,7 +138,7 @@ pub enum FeatureError {
         reason: String,
     },
     /// An error of one of the int8 operators (oneDNN, through the C++ shim).
-    #[error("int8 operator: {0}")]
+    #[error("oneDNN operator (shim): {0}")]
     Int8Op(String),
     /// An error reported by libtorch.
     #[cfg(feature = "nn")]

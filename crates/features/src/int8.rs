@@ -88,6 +88,21 @@ mod ffi {
     extern "C" {
         pub fn ssp_int8_free_error(err: *mut c_char);
         pub fn ssp_int8_available(err: *mut *mut c_char) -> c_int;
+        pub fn ssp_conv_pointwise_available(err: *mut *mut c_char) -> c_int;
+        pub fn ssp_cpu_autocast_bf16(enabled: c_int);
+        #[allow(clippy::too_many_arguments)]
+        pub fn ssp_conv_pointwise(
+            x: *const C_tensor,
+            weight: *const C_tensor,
+            bias: *const C_tensor,
+            padding: *const i64,
+            stride: *const i64,
+            dilation: *const i64,
+            nd: usize,
+            groups: i64,
+            attr: *const c_char,
+            err: *mut *mut c_char,
+        ) -> *mut C_tensor;
         pub fn ssp_qconv_prepack(
             weight: *const C_tensor,
             w_scales: *const C_tensor,
@@ -175,6 +190,76 @@ pub fn available() -> Result<()> {
 }
 
 const ONES: [i64; 2] = [1, 1];
+
+/// CPU autocast to bfloat16 on the calling thread while this guard lives (mixed-precision
+/// training: convolutions and matrix products run in bf16 on AMX/AVX-512, the variables and
+/// their gradients stay f32, reductions and losses stay f32 as libtorch's autocast lists say).
+/// Dropping it leaves the region and clears the cache of cast weights. Backward passes run
+/// after the guard is dropped, as with Python's `torch.autocast`.
+#[derive(Debug)]
+pub struct CpuAutocastBf16 {
+    _not_send: std::marker::PhantomData<*const ()>,
+}
+
+impl CpuAutocastBf16 {
+    /// Enters the autocast region (thread-local, as libtorch's autocast state).
+    pub fn enter() -> Self {
+        // SAFETY: sets libtorch's thread-local autocast state; no pointers involved.
+        unsafe { ffi::ssp_cpu_autocast_bf16(1) };
+        Self {
+            _not_send: std::marker::PhantomData,
+        }
+    }
+}
+
+impl Drop for CpuAutocastBf16 {
+    fn drop(&mut self) {
+        // SAFETY: as in `enter`; the guard is not `Send`, so this runs on the entering thread.
+        unsafe { ffi::ssp_cpu_autocast_bf16(0) };
+    }
+}
+
+/// Whether this libtorch has oneDNN's fused convolution (`mkldnn::_convolution_pointwise`).
+pub(crate) fn fused_conv_available() -> bool {
+    let mut err = std::ptr::null_mut();
+    // SAFETY: `err` is a valid out-pointer.
+    let ok = unsafe { ffi::ssp_conv_pointwise_available(&mut err) } == 1;
+    if !ok {
+        tracing::debug!("no fused convolution: {}", shim_error(err));
+    }
+    ok
+}
+
+/// oneDNN's stride-1 convolution `relu?(x * w + b)` with the ReLU fused as a post-op
+/// (`mkldnn::_convolution_pointwise`), f32 or bf16, same padding on both axes.
+pub(crate) fn conv_pointwise(
+    x: &Tensor,
+    w: &Tensor,
+    b: &Tensor,
+    padding: i64,
+    relu: bool,
+) -> Result<Tensor> {
+    let pad = [padding, padding];
+    let attr: &[u8] = if relu { b"relu\0" } else { b"none\0" };
+    let mut err = std::ptr::null_mut();
+    // SAFETY: the tensors are live for the call; the arrays hold `nd` = 2 values; `attr` is
+    // NUL-terminated; the result is owned by the caller (`take`).
+    let ptr = unsafe {
+        ffi::ssp_conv_pointwise(
+            x.as_ptr(),
+            w.as_ptr(),
+            b.as_ptr(),
+            pad.as_ptr(),
+            ONES.as_ptr(),
+            ONES.as_ptr(),
+            2,
+            1,
+            attr.as_ptr().cast(),
+            &mut err,
+        )
+    };
+    take(ptr, err)
+}
 
 fn qconv_prepack(
     w: &Tensor,

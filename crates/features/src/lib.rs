@@ -35,6 +35,8 @@ pub mod net;
 pub mod onednn;
 #[cfg(feature = "nn")]
 pub mod superpoint;
+#[cfg(feature = "nn")]
+pub mod transplant;
 
 #[cfg(feature = "opencv")]
 pub mod baselines;

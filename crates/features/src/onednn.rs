@@ -8,7 +8,12 @@
 //!   the block-diagonal 1x1 does twice the multiply-adds and oneDNN's merged 3x3 was no faster
 //!   than the two apart (bf16 at 640x480: 2.98 + 1.68 ms against 2 x 1.32 + 0.54 + 0.35 ms in
 //!   PyTorch's four convolutions, oneDNN verbose timings, docs/RESULTS.md "Session 6");
-//! * ReLU applied in place, under `tch::no_grad` (set by the caller).
+//! * ReLU fused into the convolution as a oneDNN post-op (`mkldnn::_convolution_pointwise`
+//!   through the C++ shim of [`crate::int8`], the operator PyTorch's inductor uses), which saves
+//!   a read and a write of every activation; without that operator, and in
+//!   [`FastLayout::ChannelsLastUnfused`], ReLU runs in place after the convolution (on the pooled
+//!   map where a max-pool follows: ReLU and max-pool commute), under `tch::no_grad` (set by the
+//!   caller).
 //!
 //! Two activation layouts ([`FastLayout`]):
 //! * [`FastLayout::ChannelsLast`] (the default): activations and weights in PyTorch's
@@ -58,9 +63,14 @@ const POOL: i64 = 2;
 /// Activation layout of the fast executor.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum FastLayout {
-    /// PyTorch channels-last strides, oneDNN NHWC kernels.
+    /// PyTorch channels-last strides, oneDNN NHWC kernels, ReLU fused into the convolutions
+    /// (oneDNN post-op, `mkldnn::_convolution_pointwise`) where libtorch registers that operator,
+    /// else as [`FastLayout::ChannelsLastUnfused`].
     #[default]
     ChannelsLast,
+    /// Channels-last with the ReLU as its own in-place pass (`aten::conv2d` then `relu_`), as
+    /// eager PyTorch runs it; kept for comparison.
+    ChannelsLastUnfused,
     /// oneDNN's blocked layout with weights reordered per input size.
     Blocked,
 }
@@ -285,6 +295,8 @@ pub struct OneDnnNet {
     first: (Tensor, Tensor),
     /// Channels-last weights and biases in `kind`, one per convolution.
     cl: Vec<(Tensor, Tensor)>,
+    /// ReLU fused into the channels-last convolutions.
+    fused: bool,
     /// Blocked-layout weights per input size.
     prepared: Mutex<HashMap<(i64, i64), Prepared>>,
 }
@@ -318,7 +330,7 @@ impl OneDnnNet {
         let has_semantic = convs.len() > HEAD_S;
         let first = convs[0].dense()?;
         let cl = match layout {
-            FastLayout::ChannelsLast => convs
+            FastLayout::ChannelsLast | FastLayout::ChannelsLastUnfused => convs
                 .iter()
                 .map(|c| -> Result<(Tensor, Tensor)> {
                     let (wt, b) = c.dense()?;
@@ -334,6 +346,7 @@ impl OneDnnNet {
             layout,
             first,
             cl,
+            fused: layout == FastLayout::ChannelsLast && crate::int8::fused_conv_available(),
             prepared: Mutex::new(HashMap::new()),
         })
     }
@@ -341,6 +354,11 @@ impl OneDnnNet {
     /// The layout.
     pub fn layout(&self) -> FastLayout {
         self.layout
+    }
+
+    /// Whether ReLU runs fused into the convolutions.
+    pub fn is_fused(&self) -> bool {
+        self.fused
     }
 
     /// Resolution divisor of convolution `i`.
@@ -401,7 +419,9 @@ impl OneDnnNet {
     /// [`Self::forward`] without the descriptor normalisation.
     pub fn forward_heads(&self, x: &Tensor, semantic: bool) -> Result<RawHeads> {
         let (logits, d, sem) = match self.layout {
-            FastLayout::ChannelsLast => self.forward_cl(x, semantic)?,
+            FastLayout::ChannelsLast | FastLayout::ChannelsLastUnfused => {
+                self.forward_cl(x, semantic)?
+            }
             FastLayout::Blocked => self.forward_blocked(x, semantic)?,
         };
         let size = x.size();
@@ -413,6 +433,15 @@ impl OneDnnNet {
             let (w, b) = &self.cl[i];
             let p = self.convs[i].pad();
             Ok(h.f_conv2d(w, Some(b), [1, 1], [p, p], [1, 1], 1)?)
+        };
+        // relu(conv(h)): one fused oneDNN primitive, or the convolution then an in-place ReLU.
+        let conv_relu = |h: &Tensor, i: usize| -> Result<Tensor> {
+            if self.fused {
+                let (w, b) = &self.cl[i];
+                crate::int8::conv_pointwise(h, w, b, self.convs[i].pad(), true)
+            } else {
+                Ok(conv(h, i)?.f_relu_()?)
+            }
         };
         let size = x.size();
         let (h8, w8) = (size[2], size[3]);
@@ -426,18 +455,24 @@ impl OneDnnNet {
             [h8 * w8, 1, w8, 1],
             None::<i64>,
         )?;
-        h = conv(&h, 0)?.f_relu_()?;
+        h = conv_relu(&h, 0)?;
         for i in 1..ENCODER_CONVS {
-            h = conv(&h, i)?;
-            if i % 2 == 1 && i < ENCODER_CONVS - 1 {
+            let pool = i % 2 == 1 && i < ENCODER_CONVS - 1;
+            if self.fused || !pool {
+                h = conv_relu(&h, i)?;
+                if pool {
+                    h = h.f_max_pool2d([POOL, POOL], [POOL, POOL], [0, 0], [1, 1], false)?;
+                }
+            } else {
                 // max-pool and ReLU commute (ReLU is monotone): ReLU on the pooled map is a
                 // quarter of the work.
-                h = h.f_max_pool2d([POOL, POOL], [POOL, POOL], [0, 0], [1, 1], false)?;
+                h = conv(&h, i)?
+                    .f_max_pool2d([POOL, POOL], [POOL, POOL], [0, 0], [1, 1], false)?
+                    .f_relu_()?;
             }
-            h = h.f_relu_()?;
         }
         let head = |a: usize| -> Result<Tensor> {
-            let t = conv(&h, a)?.f_relu_()?;
+            let t = conv_relu(&h, a)?;
             Ok(conv(&t, a + 1)?.f_to_kind(Kind::Float)?)
         };
         let sem = if semantic && self.has_semantic {
@@ -552,10 +587,13 @@ pub(crate) mod tests {
             .double_value(&[])
     }
 
-    /// Both layouts (folded BatchNorm, conv1a on channels-last strides, ReLU after the pools)
-    /// compute what the eager tch modules compute, for every architecture.
+    /// Every layout (folded BatchNorm, conv1a on channels-last strides, ReLU fused or after the
+    /// pools) computes what the eager tch modules compute, for every architecture.
     #[test]
     fn fast_executors_match_eager_modules() {
+        // The libtorch of this project registers oneDNN's fused convolution: the default
+        // layout must use it (else the fused path would go untested).
+        assert!(crate::int8::fused_conv_available());
         // A deterministic image-like input in [0, 1].
         let x = ((Tensor::arange(40 * 56, (Kind::Float, tch::Device::Cpu)) * 0.37).sin() * 0.5
             + 0.5)
@@ -566,8 +604,13 @@ pub(crate) mod tests {
             let eager = net::build(&vs, arch, classes);
             net::load_into(&mut vs, &w).unwrap();
             let want = tch::no_grad(|| eager.forward(&x, false, true));
-            for layout in [FastLayout::ChannelsLast, FastLayout::Blocked] {
+            for layout in [
+                FastLayout::ChannelsLast,
+                FastLayout::ChannelsLastUnfused,
+                FastLayout::Blocked,
+            ] {
                 let fast = OneDnnNet::new(&w, Kind::Float, layout).unwrap();
+                assert_eq!(fast.is_fused(), layout == FastLayout::ChannelsLast);
                 let got = tch::no_grad(|| fast.forward(&x, true)).unwrap();
                 assert_eq!(got.logits.size(), want.logits.size());
                 assert_eq!(got.descriptors.size(), want.descriptors.size());
@@ -584,14 +627,19 @@ pub(crate) mod tests {
                 }
             }
             // bf16: same maths with an 8-bit mantissa.
-            let fast = OneDnnNet::new(&w, Kind::BFloat16, FastLayout::ChannelsLast).unwrap();
-            let got = tch::no_grad(|| fast.forward(&x, false)).unwrap();
-            let cos = (&got.descriptors * &want.descriptors)
-                .sum_dim_intlist(1, false, Kind::Float)
-                .min()
-                .double_value(&[]);
-            assert!(cos > 0.98, "{arch:?} bf16 worst descriptor cosine {cos}");
-            assert!(got.semantic.is_none());
+            for layout in [FastLayout::ChannelsLast, FastLayout::ChannelsLastUnfused] {
+                let fast = OneDnnNet::new(&w, Kind::BFloat16, layout).unwrap();
+                let got = tch::no_grad(|| fast.forward(&x, false)).unwrap();
+                let cos = (&got.descriptors * &want.descriptors)
+                    .sum_dim_intlist(1, false, Kind::Float)
+                    .min()
+                    .double_value(&[]);
+                assert!(
+                    cos > 0.98,
+                    "{arch:?} {layout:?} bf16 worst descriptor cosine {cos}"
+                );
+                assert!(got.semantic.is_none());
+            }
         }
     }
 

@@ -92,22 +92,28 @@ pub enum Backend {
     Eager,
     /// The oneDNN executor of [`crate::onednn`] with oneDNN's blocked layout (CPU only).
     OneDnn,
-    /// The oneDNN executor of [`crate::onednn`] with channels-last tensors (CPU only).
+    /// The oneDNN executor of [`crate::onednn`] with channels-last tensors (CPU only), ReLU
+    /// fused into the convolutions.
     ChannelsLast,
+    /// As [`Backend::ChannelsLast`] with the ReLU as its own pass (for comparison).
+    ChannelsLastUnfused,
 }
 
 impl Backend {
-    /// Parses `auto`, `eager`, `onednn` (alias `blocked`), `channels-last` (alias `cl`).
+    /// Parses `auto`, `eager`, `onednn` (alias `blocked`), `channels-last` (alias `cl`),
+    /// `channels-last-unfused` (alias `cl-unfused`).
     pub fn parse(s: &str) -> Result<Self> {
         match s {
             "auto" => Ok(Self::Auto),
             "eager" => Ok(Self::Eager),
             "onednn" | "mkldnn" | "blocked" => Ok(Self::OneDnn),
             "channels-last" | "cl" => Ok(Self::ChannelsLast),
+            "channels-last-unfused" | "cl-unfused" => Ok(Self::ChannelsLastUnfused),
             other => Err(FeatureError::InvalidConfig {
                 name: "backend",
                 value: other.into(),
-                reason: "expected auto, eager, onednn or channels-last".into(),
+                reason: "expected auto, eager, onednn, channels-last or channels-last-unfused"
+                    .into(),
             }),
         }
     }
@@ -341,7 +347,7 @@ impl SuperPointExtractor {
             Backend::Eager => None,
             Backend::Auto => (device == Device::Cpu && tch::utils::has_mkldnn())
                 .then_some(FastLayout::ChannelsLast),
-            Backend::OneDnn | Backend::ChannelsLast => {
+            Backend::OneDnn | Backend::ChannelsLast | Backend::ChannelsLastUnfused => {
                 if device != Device::Cpu {
                     return Err(FeatureError::InvalidConfig {
                         name: "backend",
@@ -349,10 +355,10 @@ impl SuperPointExtractor {
                         reason: "the oneDNN executors run on the CPU only".into(),
                     });
                 }
-                Some(if options.backend == Backend::OneDnn {
-                    FastLayout::Blocked
-                } else {
-                    FastLayout::ChannelsLast
+                Some(match options.backend {
+                    Backend::OneDnn => FastLayout::Blocked,
+                    Backend::ChannelsLastUnfused => FastLayout::ChannelsLastUnfused,
+                    _ => FastLayout::ChannelsLast,
                 })
             }
         };

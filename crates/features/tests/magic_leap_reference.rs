@@ -81,6 +81,20 @@ fn run(
     backend: Backend,
 ) -> Option<(f64, f64, f64, usize)> {
     let dir = shared()?;
+    let mut ex = SuperPointExtractor::from_file(
+        &dir.join("superpoint.gguf"),
+        None,
+        options(sampling, precision, backend),
+    )
+    .unwrap();
+    reference_figures(
+        &dir,
+        &mut ex,
+        &format!("{sampling:?} {precision:?} {backend:?}"),
+    )
+}
+
+fn options(sampling: Sampling, precision: Precision, backend: Backend) -> SuperPointOptions {
     let post = PostConfig {
         threshold: 0.015,
         nms_radius: 4,
@@ -88,13 +102,20 @@ fn run(
         sampling,
         ..PostConfig::default()
     };
-    let opts = SuperPointOptions {
+    SuperPointOptions {
         post,
         precision,
         backend,
         ..SuperPointOptions::default()
-    };
-    let mut ex = SuperPointExtractor::from_file(&dir.join("superpoint.gguf"), None, opts).unwrap();
+    }
+}
+
+/// The reference comparison of `ex` on `dog_color.jpg`.
+fn reference_figures(
+    dir: &Path,
+    ex: &mut SuperPointExtractor,
+    what: &str,
+) -> Option<(f64, f64, f64, usize)> {
     let img = GrayImage::load(&dir.join("dog_color.jpg")).unwrap();
     assert_eq!((img.width(), img.height()), (640, 480));
     let f = ex.extract(&img).unwrap();
@@ -105,7 +126,7 @@ fn run(
     assert!(descs.iter().all(|d| d.len() == 256));
     let (frac, corr, cos) = compare(&f, &pts, &descs);
     eprintln!(
-        "{sampling:?} {precision:?} {backend:?}: {} keypoints (reference 630), {:.1} % within 1 px, score r = {corr:.5}, median cosine = {cos:.5}",
+        "{what}: {} keypoints (reference 630), {:.1} % within 1 px, score r = {corr:.5}, median cosine = {cos:.5}",
         f.len(),
         100.0 * frac
     );
@@ -184,4 +205,60 @@ fn bf16_path_stays_close_to_the_reference() {
     assert!(frac >= 0.93, "{frac}");
     assert!(corr >= 0.99, "{corr}");
     assert!(cos >= 0.99, "{cos}");
+}
+
+/// `ssp weights from-v1`: sp-v1's weights carried into `ssp` with identity BatchNorms still
+/// reproduce the reference (inference uses the running statistics, which the calibration makes
+/// an exact identity), and in training mode (batch statistics) the network stays close to it on
+/// the calibration images.
+#[test]
+fn sp_v1_carried_into_ssp_reproduces_reference() {
+    use ssp_features::net;
+    use ssp_features::transplant::sp_from_v1;
+    use ssp_features::weights::{self, Arch};
+    let Some(dir) = shared() else { return };
+    let v1 = weights::read_weights(&dir.join("superpoint.gguf"), Some(Arch::SpV1)).unwrap();
+    // Calibration on other photos than the test image, at the joint training size.
+    let photos = dir.join("../../photos/skimage");
+    let calib: Vec<GrayImage> = ["astronaut.png", "coffee.png", "chelsea.png", "rocket.jpg"]
+        .iter()
+        .map(|f| {
+            let img = image::open(photos.join(f)).unwrap();
+            let img = img.resize_exact(160, 120, image::imageops::FilterType::Triangle);
+            GrayImage::from_rgb8(160, 120, img.to_rgb8().as_raw()).unwrap()
+        })
+        .collect();
+    let w = sp_from_v1(&v1, Arch::Ssp, 11, vec![], &calib, 0).unwrap();
+    assert_eq!(w.meta.arch, Arch::Ssp);
+    assert_eq!(w.meta.num_classes, 11);
+    let opts = options(Sampling::Bilinear, Precision::F32, Backend::OneDnn);
+    let mut ex = SuperPointExtractor::new(&w, opts).unwrap();
+    let (frac, corr, cos, n) = reference_figures(&dir, &mut ex, "sp-v1 → ssp").unwrap();
+    assert!(frac >= 0.95, "{:.1} % found", 100.0 * frac);
+    assert!(corr >= 0.99, "score correlation {corr}");
+    assert!(cos >= 0.99, "median descriptor cosine {cos}");
+    assert!((600..=660).contains(&n), "{n} keypoints");
+
+    // Training mode on the calibration batch: batch statistics = the calibrated ones.
+    let mut vs = tch::nn::VarStore::new(tch::Device::Cpu);
+    let model = net::build(&vs, Arch::Ssp, 11);
+    net::load_into(&mut vs, &w).unwrap();
+    let data: Vec<f32> = calib.iter().flat_map(|g| g.data().to_vec()).collect();
+    let x = tch::Tensor::from_slice(&data).view([4, 1, 120, 160]);
+    let (eval, train) = tch::no_grad(|| {
+        (
+            model.forward(&x, false, false),
+            model.forward(&x, true, false),
+        )
+    });
+    let rel = |a: &tch::Tensor, b: &tch::Tensor| {
+        let d: f64 = (a - b).abs().max().double_value(&[]);
+        let s: f64 = a.abs().max().double_value(&[]);
+        d / s
+    };
+    let r_logits = rel(&eval.logits, &train.logits);
+    let r_desc = rel(&eval.descriptors, &train.descriptors);
+    eprintln!("train vs eval mode on the calibration batch: logits {r_logits:.2e}, descriptors {r_desc:.2e}");
+    assert!(r_logits < 1e-3, "logits differ by {r_logits} (relative)");
+    assert!(r_desc < 1e-3, "descriptors differ by {r_desc} (relative)");
 }

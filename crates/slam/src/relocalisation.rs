@@ -114,6 +114,57 @@ pub fn optimize_frame_pose(frame: &mut Frame, map: &Map, rig: &StereoRig) -> usi
     res.num_inliers
 }
 
+/// RANSAC parameters of [`pose_from_matches`] in tracking's reference-keyframe fallback:
+/// ORB-SLAM2's relocalisation values except the assumed inlier ratio, 0.2 instead of 0.5, so
+/// that the iteration count (≤ 300) suffices for the low inlier ratios of unguided descriptor
+/// matching (with 0.5 a 40 % inlier ratio fails one time in six).
+pub fn tracking_pnp_params() -> PnpRansacParams {
+    PnpRansacParams {
+        epsilon: 0.2,
+        ..PnpRansacParams::default()
+    }
+}
+
+/// EPnP inside RANSAC ([`pnp_ransac`] with `params`) on the frame's current keypoint →
+/// map-point matches, then the pose-only optimisation from the RANSAC pose: the frame keeps
+/// the pose and the inlier matches and the inlier count is returned. `None` (the frame's
+/// matches cleared, its pose untouched) when RANSAC finds no consensus of
+/// [`PnpRansacParams::min_inliers`]. Unlike the optimisation alone it needs no initial guess
+/// and tolerates a majority of wrong matches.
+pub fn pose_from_matches<R: Rng>(
+    frame: &mut Frame,
+    map: &Map,
+    rig: &StereoRig,
+    params: &PnpRansacParams,
+    rng: &mut R,
+) -> Result<Option<usize>> {
+    let mut matches = Vec::new();
+    let mut p_w = Vec::new();
+    let mut uv = Vec::new();
+    let mut sigma2 = Vec::new();
+    for (i, m) in frame.map_points.iter().enumerate() {
+        let Some(m) = *m else { continue };
+        let Ok(mp) = map.map_point(m) else { continue };
+        let k = &frame.features.keypoints[i];
+        matches.push((i, m));
+        p_w.push(mp.p_w);
+        uv.push(Vec2::new(f64::from(k.x), f64::from(k.y)));
+        sigma2.push(1.0 / map.pyramid.inv_sigma2(u32::from(k.octave)));
+    }
+    frame.map_points.iter_mut().for_each(|m| *m = None);
+    // Too few matches or no consensus: `pnp_ransac` says which; either way no pose.
+    let Ok(pnp) = pnp_ransac(&rig.left, &p_w, &uv, &sigma2, params, rng) else {
+        return Ok(None);
+    };
+    for (&(i, m), &inl) in matches.iter().zip(&pnp.inliers) {
+        if inl {
+            frame.map_points[i] = Some(m);
+        }
+    }
+    frame.T_c_w = Some(pnp.T_c_w);
+    Ok(Some(optimize_frame_pose(frame, map, rig)))
+}
+
 /// Projects the map points of `kf` not yet matched into the frame (window `th` × scale) and
 /// matches the free keypoints (ORB-SLAM2's `SearchByProjection(F, KF, found, th, ORBdist)`).
 fn search_keyframe_points(
@@ -197,33 +248,14 @@ pub fn relocalise<R: Rng>(
         if matches.len() < options.min_bow_matches {
             continue;
         }
-        let mut p_w = Vec::with_capacity(matches.len());
-        let mut uv = Vec::with_capacity(matches.len());
-        let mut sigma2 = Vec::with_capacity(matches.len());
+        frame.map_points.iter_mut().for_each(|m| *m = None);
         for &(i, m) in &matches {
-            let k = &frame.features.keypoints[i];
-            p_w.push(map.map_point(m)?.p_w);
-            uv.push(Vec2::new(f64::from(k.x), f64::from(k.y)));
-            sigma2.push(1.0 / map.pyramid.inv_sigma2(u32::from(k.octave)));
+            frame.map_points[i] = Some(m);
         }
-        let Ok(pnp) = pnp_ransac(
-            &rig.left,
-            &p_w,
-            &uv,
-            &sigma2,
-            &PnpRansacParams::default(),
-            rng,
-        ) else {
+        let pnp = PnpRansacParams::default();
+        let Some(mut n) = pose_from_matches(frame, map, rig, &pnp, rng)? else {
             continue;
         };
-        frame.map_points.iter_mut().for_each(|m| *m = None);
-        for (&(i, m), &inl) in matches.iter().zip(&pnp.inliers) {
-            if inl {
-                frame.map_points[i] = Some(m);
-            }
-        }
-        frame.T_c_w = Some(pnp.T_c_w);
-        let mut n = optimize_frame_pose(frame, map, rig);
         if n < options.min_pnp_inliers {
             continue;
         }
@@ -288,4 +320,113 @@ pub fn track_from_prediction(
     frame.map_points.iter_mut().for_each(|m| *m = None);
     frame.T_c_w = None;
     Ok(None)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::descriptor::{Descriptors, Keypoint};
+    use crate::map::{FrameFeatures, ScalePyramid};
+    use crate::optim::synthetic::kitti_rig;
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+    use ssp_geometry::so3;
+
+    fn features(uv: &[Vec2]) -> FrameFeatures {
+        FrameFeatures {
+            keypoints: uv
+                .iter()
+                .map(|p| Keypoint {
+                    x: p.x as f32,
+                    y: p.y as f32,
+                    score: 1.0,
+                    octave: 0,
+                    class: None,
+                })
+                .collect(),
+            descriptors: Descriptors::Float {
+                dim: 1,
+                data: vec![0.0; uv.len()],
+            },
+            stereo: vec![None; uv.len()],
+        }
+    }
+
+    /// A keyframe at the origin seeing 120 points, and a frame 1 m ahead and turned by 10°
+    /// (a pose the optimisation from the keyframe's pose does not reach) whose matches are
+    /// right for 40 % of its keypoints and wrong for the rest.
+    #[test]
+    fn pnp_recovers_the_pose_from_mostly_wrong_matches() {
+        let rig = kitti_rig();
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let mut map = Map::new(ScalePyramid::new(1.2, 8).unwrap());
+        let T_c_w = Se3::new(
+            so3::exp(&Vec3::new(0.0, 10f64.to_radians(), 0.0)),
+            Vec3::new(0.3, 0.0, -1.0),
+        );
+        let mut points = Vec::new();
+        while points.len() < 120 {
+            let p = Vec3::new(
+                rng.random_range(-8.0..8.0),
+                rng.random_range(-2.0..2.0),
+                rng.random_range(6.0..40.0),
+            );
+            if let (Some(a), Some(b)) = (
+                rig.left.project(&p),
+                rig.left.project(&T_c_w.transform_point(&p)),
+            ) {
+                if rig.left.contains(&a, 2.0) && rig.left.contains(&b, 2.0) {
+                    points.push((p, a, b));
+                }
+            }
+        }
+        let kf_uv: Vec<Vec2> = points.iter().map(|t| t.1).collect();
+        let kf = map
+            .add_keyframe(0, 0.0, Se3::identity(), features(&kf_uv))
+            .unwrap();
+        let ids: Vec<MapPointId> = points
+            .iter()
+            .enumerate()
+            .map(|(i, t)| map.add_map_point(t.0, kf, i).unwrap())
+            .collect();
+        let frame_uv: Vec<Vec2> = points.iter().map(|t| t.2).collect();
+        let (w, h) = (rig.left.width as usize, rig.left.height as usize);
+        let mut frame = Frame::new(1, 0.1, w, h, features(&frame_uv)).unwrap();
+        let n = ids.len();
+        for (i, m) in frame.map_points.iter_mut().enumerate() {
+            // Keypoints 0, 5, 10, …: right, one in 2.5; the others another point's id.
+            let right = (i * 2) % 5 == 0;
+            *m = Some(if right { ids[i] } else { ids[(i + 37) % n] });
+        }
+        let right = (0..n).filter(|i| (i * 2) % 5 == 0).count();
+        frame.T_c_w = Some(Se3::identity());
+        let params = tracking_pnp_params();
+        let inliers = pose_from_matches(&mut frame, &map, &rig, &params, &mut rng)
+            .unwrap()
+            .expect("a pose");
+        assert!(
+            inliers >= right * 9 / 10,
+            "{inliers} of {right} right matches"
+        );
+        let T = frame.T_c_w.unwrap();
+        let dt = (T.translation - T_c_w.translation).norm();
+        let dr = T.compose(&T_c_w.inverse()).rotation_angle();
+        assert!(dt < 0.02 && dr < 1e-3, "pose off by {dt} m, {dr} rad");
+        for (i, m) in frame.map_points.iter().enumerate() {
+            if let Some(m) = m {
+                assert_eq!(*m, ids[i], "a wrong match kept at keypoint {i}");
+            }
+        }
+
+        // Only wrong matches: no pose, no matches left, the pose untouched.
+        let mut frame = Frame::new(2, 0.2, w, h, features(&frame_uv)).unwrap();
+        for (i, m) in frame.map_points.iter_mut().enumerate() {
+            *m = Some(ids[(i + 37) % n]);
+        }
+        frame.T_c_w = Some(Se3::identity());
+        let r = pose_from_matches(&mut frame, &map, &rig, &params, &mut rng).unwrap();
+        assert_eq!(r, None, "a pose from wrong matches");
+        assert_eq!(frame.T_c_w, Some(Se3::identity()));
+        assert!(frame.map_points.iter().all(Option::is_none));
+    }
 }

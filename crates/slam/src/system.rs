@@ -9,7 +9,9 @@
 //!    `V = T_c_w,last · T_w_c,last−1`, by projection-guided matching (window 7 px, doubled when
 //!    fewer than 20 matches) and pose-only optimisation; if that fails (or without a velocity),
 //!    fall back on the **reference keyframe** (descriptor matching, pose of the last frame as
-//!    the initial guess);
+//!    the initial guess; when that optimisation keeps fewer than 10 inliers, EPnP inside
+//!    RANSAC on the same matches, an extension of ORB-SLAM2 for descriptors whose unguided
+//!    matches are mostly wrong, [`crate::relocalisation::pose_from_matches`]);
 //! 3. **track the local map**: local keyframes = the keyframes observing the frame's points
 //!    plus their 10 best covisibles (at most 80), local points = their map points; project,
 //!    match, optimise again; tracking succeeds with ≥ 30 inliers (ORB-SLAM2);
@@ -82,6 +84,7 @@ use crate::matcher::{
 };
 use crate::optim::{optimize_pose, Measurement, PoseObservation, PoseOptOptions};
 use crate::{Result, SlamError};
+use rand::SeedableRng;
 use ssp_features::{Extractor, Features, GrayImage};
 use ssp_geometry::{Se3, StereoRig, Vec2, Vec3};
 use std::collections::{BTreeMap, BTreeSet};
@@ -937,9 +940,13 @@ impl<E> System<E> {
                         &self.thresholds,
                     );
                 }
-                if n >= MIN_MOTION_MATCHES
-                    && self.optimize_frame(&st.map, frame, true)? >= MIN_POSE_INLIERS
-                {
+                let inliers = if n >= MIN_MOTION_MATCHES {
+                    self.optimize_frame(&st.map, frame, true)?
+                } else {
+                    0
+                };
+                tracing::debug!(frame = frame.index, matches = n, inliers, "motion model");
+                if inliers >= MIN_POSE_INLIERS {
                     return Ok(true);
                 }
             }
@@ -955,6 +962,11 @@ impl<E> System<E> {
         let kf = st.map.keyframe(r)?;
         let n = search_by_descriptor(frame, kf, &st.map, &self.thresholds);
         if n < MIN_REFERENCE_MATCHES {
+            tracing::debug!(
+                frame = frame.index,
+                matches = n,
+                "reference keyframe: too few"
+            );
             return Ok(false);
         }
         frame.T_c_w = Some(
@@ -963,7 +975,40 @@ impl<E> System<E> {
                 .and_then(|l| l.T_c_w)
                 .unwrap_or(kf.T_c_w),
         );
-        Ok(self.optimize_frame(&st.map, frame, true)? >= MIN_POSE_INLIERS)
+        let matches = frame.map_points.clone();
+        let inliers = self.optimize_frame(&st.map, frame, true)?;
+        tracing::debug!(
+            frame = frame.index,
+            matches = n,
+            inliers,
+            "reference keyframe"
+        );
+        if inliers >= MIN_POSE_INLIERS {
+            return Ok(true);
+        }
+        // An extension of ORB-SLAM2: the optimisation from the last pose did not converge
+        // (mostly wrong matches, or a pose far from the last one): EPnP inside RANSAC on the
+        // same matches, seeded by the frame index so that runs repeat.
+        frame.map_points = matches;
+        let guess = frame.T_c_w;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(frame.index as u64);
+        let rig = self.config.rig;
+        let params = crate::relocalisation::tracking_pnp_params();
+        let pnp =
+            crate::relocalisation::pose_from_matches(frame, &st.map, &rig, &params, &mut rng)?;
+        tracing::debug!(
+            frame = frame.index,
+            inliers = pnp,
+            "reference keyframe, PnP"
+        );
+        match pnp {
+            Some(inliers) if inliers >= MIN_POSE_INLIERS => Ok(true),
+            _ => {
+                frame.T_c_w = guess;
+                frame.map_points.iter_mut().for_each(|m| *m = None);
+                Ok(false)
+            }
+        }
     }
 
     /// Pose-only optimisation of `frame` against its matched points; with `discard` the
@@ -1080,6 +1125,12 @@ impl<E> System<E> {
                 }
             }
         }
+        tracing::debug!(
+            frame = frame.index,
+            candidates = candidates.len(),
+            inliers,
+            "local map"
+        );
         Ok((inliers >= MIN_LOCAL_MAP_INLIERS).then_some(inliers))
     }
 

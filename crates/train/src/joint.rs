@@ -37,7 +37,7 @@ use crate::recipe::{JointParams, Recipe};
 use crate::rng::{sample_stream, stream_rng};
 use crate::runner::{
     maybe_resume, run_loop, save_checkpoint, setup, BatchSource, LoopPlan, Model, RunOptions,
-    RunSummary, StepScalars, Trainer, CHECKPOINT_FILE, LOG_FILE,
+    RunSummary, StepScalars, TrainPrecision, Trainer, CHECKPOINT_FILE, LOG_FILE,
 };
 use crate::warp::{invert, sample_homography, warp_image, warp_keypoints, warp_labels};
 
@@ -224,6 +224,7 @@ struct StepLog {
 /// The joint trainer's state.
 struct Joint<'a> {
     j: &'a JointParams,
+    precision: TrainPrecision,
     model: Model,
     adam: Adam,
     eta: Option<Tensor>,
@@ -234,7 +235,11 @@ struct Joint<'a> {
 impl Joint<'_> {
     fn losses(&self, b: &PairBatch, n: i64) -> Result<(TaskLosses, f64, f64, f64)> {
         let ssp = self.model.arch == Arch::Ssp;
-        let o = self.model.net.forward(&b.images, true, ssp);
+        let x = self.precision.input(&b.images)?;
+        // Mixed precision (bf16): autocast over the forward pass and the losses only; the
+        // guard is dropped on return, before any backward pass.
+        let _autocast = self.precision.autocast();
+        let o = self.model.net.forward(&x, true, ssp);
         let lg = |k: i64| o.logits.narrow(0, k * n, n);
         let lb = |k: i64| b.labels.narrow(0, k * n, n);
         let vb = |k: i64| b.valid.narrow(0, k * n, n);
@@ -503,10 +508,15 @@ pub fn train(recipe: &Recipe, hash: &str, opts: &RunOptions) -> Result<RunSummar
         )?),
         None => None,
     };
+    let precision =
+        TrainPrecision::parse(opts.precision.as_deref().unwrap_or(&run.precision), device)?;
     let mut model = Model::new(arch, j.num_classes, device);
     if let Some(init) = &j.init {
         let n = model.init_from(init)?;
         tracing::info!("initialised {n} tensors from {}", init.display());
+    }
+    if precision == TrainPrecision::Bf16 {
+        model.to_channels_last()?;
     }
     let mut params = model.trainable();
     let eta = (j.balance == BalanceKind::Uncertainty).then(|| {
@@ -527,6 +537,7 @@ pub fn train(recipe: &Recipe, hash: &str, opts: &RunOptions) -> Result<RunSummar
     });
     let mut st = Joint {
         j,
+        precision,
         model,
         adam,
         eta,

@@ -23,7 +23,7 @@ use crate::optim::Adam;
 use crate::recipe::Recipe;
 use crate::runner::{
     maybe_resume, run_loop, save_checkpoint, setup, BatchSource, LoopPlan, Model, RunOptions,
-    RunSummary, StepScalars, Trainer, CHECKPOINT_FILE, LOG_FILE,
+    RunSummary, StepScalars, TrainPrecision, Trainer, CHECKPOINT_FILE, LOG_FILE,
 };
 
 /// Salt of the held-out evaluation seed.
@@ -98,6 +98,7 @@ impl BatchSource for ShapesSource<'_> {
 struct MagicPoint<'a> {
     recipe: &'a Recipe,
     hash: &'a str,
+    precision: TrainPrecision,
     model: Model,
     adam: Adam,
     out: &'a Path,
@@ -108,8 +109,13 @@ impl Trainer for MagicPoint<'_> {
     type Batch = DetectorBatch;
 
     fn train_step(&mut self, batch: DetectorBatch, lr: f64) -> Result<StepScalars> {
-        let o = self.model.net.forward(&batch.images, true, false);
-        let loss = detector_loss(&o.logits, &batch.labels, &batch.valid)?;
+        let x = self.precision.input(&batch.images)?;
+        let loss = {
+            // Mixed precision (bf16): autocast over the forward pass and the loss only.
+            let _autocast = self.precision.autocast();
+            let o = self.model.net.forward(&x, true, false);
+            detector_loss(&o.logits, &batch.labels, &batch.valid)?
+        };
         self.adam.zero_grad();
         loss.f_backward()?;
         self.adam.step(lr)?;
@@ -165,7 +171,12 @@ pub fn train(recipe: &Recipe, hash: &str, opts: &RunOptions) -> Result<RunSummar
     )?;
     std::fs::create_dir_all(&opts.out).map_err(crate::error::io_err(&opts.out))?;
     let total = opts.steps.unwrap_or(run.steps);
-    let model = Model::new(Arch::Sp, 0, device);
+    let precision =
+        TrainPrecision::parse(opts.precision.as_deref().unwrap_or(&run.precision), device)?;
+    let mut model = Model::new(Arch::Sp, 0, device);
+    if precision == TrainPrecision::Bf16 {
+        model.to_channels_last()?;
+    }
     let mut adam = Adam::new(model.trainable());
     let ckpt = opts.out.join(CHECKPOINT_FILE);
     let start =
@@ -181,6 +192,7 @@ pub fn train(recipe: &Recipe, hash: &str, opts: &RunOptions) -> Result<RunSummar
     let mut mp = MagicPoint {
         recipe,
         hash,
+        precision,
         model,
         adam,
         out: &opts.out,

@@ -58,6 +58,10 @@ pub struct RunParams {
     pub device: String,
     /// libtorch intra-op threads (`None`: libtorch's default).
     pub threads: Option<usize>,
+    /// Arithmetic of the forward pass: `f32`, or `bf16` (CPU mixed precision: autocast to
+    /// bfloat16 with channels-last activations, f32 variables, gradients and optimiser state;
+    /// [`crate::runner::TrainPrecision`]).
+    pub precision: String,
 }
 
 impl Default for RunParams {
@@ -72,6 +76,7 @@ impl Default for RunParams {
             eval_batches: 4,
             device: "cpu".into(),
             threads: None,
+            precision: "f32".into(),
         }
     }
 }

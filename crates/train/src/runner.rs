@@ -44,6 +44,9 @@ pub struct RunOptions {
     pub steps: Option<u64>,
     /// Threads override.
     pub threads: Option<usize>,
+    /// Precision override (`f32`, `bf16`): like the device and the threads, how a recipe is
+    /// computed, not what it is, so its hash (and `--resume`) is unaffected.
+    pub precision: Option<String>,
     /// No progress bar.
     pub quiet: bool,
 }
@@ -124,6 +127,64 @@ pub fn setup(device: &str, threads: Option<usize>, seed: u64) -> Result<Device> 
     Ok(DeviceChoice::parse(device)?.to_tch()?)
 }
 
+/// Arithmetic of the training forward pass (`[run] precision`).
+///
+/// `Bf16` is CPU mixed precision as PyTorch's `torch.autocast("cpu", dtype=torch.bfloat16)`:
+/// inside the forward pass and the losses, libtorch's autocast runs convolutions and matrix
+/// products in bfloat16 (oneDNN's AMX / AVX-512 kernels) and keeps reductions, softmax and losses
+/// in f32; the variables, their gradients and Adam's moments stay f32 (the backward pass of each
+/// cast returns f32 gradients). Weights and inputs are held channels-last (NHWC memory), the
+/// layout of oneDNN's fast bf16 kernels. bfloat16 has f32's exponent range, so no loss scaling
+/// is needed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TrainPrecision {
+    /// f32 everywhere.
+    F32,
+    /// bf16 autocast on the CPU.
+    Bf16,
+}
+
+impl TrainPrecision {
+    /// Parses `f32` / `bf16`; bf16 needs the CPU (`device`).
+    pub fn parse(s: &str, device: Device) -> Result<Self> {
+        match s {
+            "f32" => Ok(Self::F32),
+            "bf16" if device == Device::Cpu => Ok(Self::Bf16),
+            "bf16" => Err(TrainError::InvalidConfig {
+                name: "run.precision",
+                value: s.into(),
+                reason: "bf16 mixed precision is implemented for the CPU only".into(),
+            }),
+            other => Err(TrainError::InvalidConfig {
+                name: "run.precision",
+                value: other.into(),
+                reason: "expected f32 or bf16".into(),
+            }),
+        }
+    }
+
+    /// The autocast region of a forward pass (none for f32); drop it before the backward pass.
+    pub fn autocast(self) -> Option<ssp_features::int8::CpuAutocastBf16> {
+        (self == Self::Bf16).then(ssp_features::int8::CpuAutocastBf16::enter)
+    }
+
+    /// A network input in the layout of this precision (channels-last strides for bf16).
+    pub fn input(self, x: &Tensor) -> Result<Tensor> {
+        Ok(match self {
+            Self::F32 => x.shallow_clone(),
+            Self::Bf16 => channels_last(x)?,
+        })
+    }
+}
+
+/// `x` (4-D) with channels-last strides: `permute(0,2,3,1).contiguous().permute(0,3,1,2)`, an
+/// NCHW-indexed tensor whose memory is NHWC (tch has no `memory_format` argument).
+fn channels_last(x: &Tensor) -> Result<Tensor> {
+    Ok(x.f_permute([0, 2, 3, 1])?
+        .f_contiguous()?
+        .f_permute([0, 3, 1, 2])?)
+}
+
 /// A network with its variables.
 pub struct Model {
     /// Variables.
@@ -156,6 +217,21 @@ impl Model {
             arch,
             num_classes,
         }
+    }
+
+    /// Re-lays every 4-D variable (the convolution weights) out channels-last in place (same
+    /// values, same variables; for [`TrainPrecision::Bf16`]). Call before the optimiser takes
+    /// the variables, so that its moment buffers get the same layout.
+    pub fn to_channels_last(&mut self) -> Result<()> {
+        tch::no_grad(|| -> Result<()> {
+            for (_, mut v) in self.vs.variables() {
+                if v.dim() == 4 {
+                    let cl = channels_last(&v)?;
+                    v.f_set_data(&cl)?;
+                }
+            }
+            Ok(())
+        })
     }
 
     /// Trainable variables, sorted by name.

@@ -40,6 +40,74 @@ fn twenty_steps_lower_the_detector_loss_on_a_fixed_batch() {
     assert!(losses.windows(2).all(|w| w[1] < w[0]), "{losses:?}");
 }
 
+/// CPU mixed precision (`[run] precision = "bf16"`): on the same fixed batch from the same
+/// initialisation, the bf16 run follows the f32 losses step by step, and its variables stay
+/// f32 (channels-last) with f32 gradients.
+#[test]
+fn bf16_mixed_precision_follows_the_f32_losses() {
+    use ssp_train::runner::TrainPrecision;
+    tch::set_num_threads(1);
+    let p = ShapesParams {
+        height: 48,
+        width: 64,
+        ..Default::default()
+    };
+    let batch = shapes_batch(&p, 3, 0, 4, Device::Cpu).unwrap();
+    let run = |precision: TrainPrecision| -> (Vec<f64>, Model) {
+        tch::manual_seed(0);
+        let mut model = Model::new(Arch::Sp, 0, Device::Cpu);
+        if precision == TrainPrecision::Bf16 {
+            model.to_channels_last().unwrap();
+        }
+        let mut adam = Adam::new(model.trainable());
+        let x = precision.input(&batch.images).unwrap();
+        let mut losses = Vec::new();
+        for _ in 0..10 {
+            let l = {
+                let _autocast = precision.autocast();
+                let o = model.net.forward(&x, true, false);
+                detector_loss(&o.logits, &batch.labels, &batch.valid).unwrap()
+            };
+            adam.zero_grad();
+            l.backward();
+            adam.step(1e-3).unwrap();
+            losses.push(l.double_value(&[]));
+        }
+        (losses, model)
+    };
+    let (f32_losses, _) = run(TrainPrecision::F32);
+    let (bf16_losses, model) = run(TrainPrecision::Bf16);
+    // Measured: 4.322 → 3.227 in f32, 4.317 → 3.332 in bf16 (bf16 rounding of the gradients
+    // slows this tiny problem a little; the joint runs of the street set agree to 0.3 %).
+    for (a, b) in f32_losses.iter().zip(&bf16_losses) {
+        assert!(
+            (a - b).abs() < 0.05 * a,
+            "f32 {f32_losses:?}\nbf16 {bf16_losses:?}"
+        );
+    }
+    assert!(
+        bf16_losses.windows(2).all(|w| w[1] < w[0]),
+        "{bf16_losses:?}"
+    );
+    assert!(bf16_losses[9] < 0.8 * bf16_losses[0], "{bf16_losses:?}");
+    for (name, v) in model.trainable() {
+        assert_eq!(v.kind(), tch::Kind::Float, "{name}");
+        // (The descriptor head gets no gradient from the detector loss.)
+        let g = v.grad();
+        if g.defined() {
+            assert_eq!(g.kind(), tch::Kind::Float, "{name} gradient");
+        }
+        if v.dim() == 4 && v.size()[1] > 1 {
+            let s = v.size();
+            // Channels-last strides: the channel index moves fastest (one input channel, as
+            // conv1a, has no layout to speak of).
+            assert_eq!(v.stride()[1], 1, "{name} {s:?} strides {:?}", v.stride());
+        }
+    }
+    assert!(TrainPrecision::parse("bf16", Device::Cuda(0)).is_err());
+    assert!(TrainPrecision::parse("f16", Device::Cpu).is_err());
+}
+
 fn write_pair_dataset(dir: &Path) -> (std::path::PathBuf, std::path::PathBuf, std::path::PathBuf) {
     let (img, kp, sem) = (dir.join("img"), dir.join("kp"), dir.join("sem"));
     for d in [&img, &kp, &sem] {
@@ -91,10 +159,13 @@ fn joint_ssp_runs_with_each_balancing_and_resumes() {
         );
         let recipe = ssp_train::recipe::Recipe::parse(&text, Path::new("t.toml")).unwrap();
         let out = dir.path().join(format!("run{k}"));
+        // The central-tensioner run (per-task gradients on the encoder) in bf16.
+        let precision = (*bal == "central-tensioner").then(|| "bf16".to_string());
         let opts = ssp_train::runner::RunOptions {
             out: out.clone(),
             quiet: true,
             steps: Some(2),
+            precision,
             ..Default::default()
         };
         let s = ssp_train::joint::train(&recipe, "h", &opts).unwrap();

@@ -3,8 +3,9 @@
 //! * When the `nn` feature is on, give test binaries of this crate an rpath to libtorch
 //!   (exported by `torch-sys` as `DEP_TCH_LIBTORCH_LIB`), so they run without
 //!   `LD_LIBRARY_PATH`.
-//! * Also with `nn`: compile `csrc/int8_shim.cpp` (C++17), the C entry points of the three
-//!   libtorch operators of the int8 executor that tch does not bind (see that file). The
+//! * Also with `nn`: compile `csrc/shim.cpp` (C++17), the C entry points of the libtorch
+//!   operators that tch does not bind (int8 and fused convolutions, CPU autocast; see that
+//!   file and `src/shim.rs`). The
 //!   libtorch headers are found the way torch-sys finds them: `LIBTORCH_INCLUDE` or `LIBTORCH`
 //!   (`<dir>/include` and `<dir>/include/torch/csrc/api/include`), else next to the library
 //!   directory torch-sys reports; the C++11 ABI flag is `LIBTORCH_CXX11_ABI` (default 1, as in
@@ -13,7 +14,7 @@ use std::path::PathBuf;
 
 fn main() {
     println!("cargo:rerun-if-changed=build.rs");
-    println!("cargo:rerun-if-changed=csrc/int8_shim.cpp");
+    println!("cargo:rerun-if-changed=csrc/shim.cpp");
     for v in ["LIBTORCH", "LIBTORCH_INCLUDE", "LIBTORCH_CXX11_ABI"] {
         println!("cargo:rerun-if-env-changed={v}");
     }
@@ -41,7 +42,7 @@ fn main() {
         .cpp(true)
         .pic(true)
         .std("c++17")
-        .file("csrc/int8_shim.cpp")
+        .file("csrc/shim.cpp")
         .include(root.join("include"))
         .include(root.join("include/torch/csrc/api/include"))
         .flag(format!("-D_GLIBCXX_USE_CXX11_ABI={abi}"))
@@ -50,5 +51,5 @@ fn main() {
         .flag_if_supported("-Wno-unused-parameter")
         .flag_if_supported("-Wno-deprecated-declarations")
         .warnings(false)
-        .compile("ssp_int8_shim");
+        .compile("ssp_shim");
 }

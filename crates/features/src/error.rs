@@ -137,7 +137,8 @@ pub enum FeatureError {
         /// What was wrong (names the value).
         reason: String,
     },
-    /// An error of one of the int8 operators (oneDNN, through the C++ shim).
+    /// An error of an operator called through the C++ shim (oneDNN's int8 and fused
+    /// convolutions).
     #[error("oneDNN operator (shim): {0}")]
     Int8Op(String),
     /// An error reported by libtorch.

@@ -40,24 +40,24 @@
 //!
 //! `onednn::qconv_prepack` (once per layer and input size: the prepacked weight depends on the
 //! input shape), `onednn::qconv_pointwise`, `quantized::max_pool2d`, through the C++ shim
-//! `csrc/int8_shim.cpp` (tch 0.26 binds only `aten::` operators). Activations are plain uint8
+//! `csrc/shim.cpp` (tch 0.26 binds only `aten::` operators). Activations are plain uint8
 //! channels-last tensors.
 
 use std::collections::HashMap;
 use std::ffi::CStr;
-use std::os::raw::{c_char, c_int};
+use std::os::raw::c_int;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Tensor};
-use torch_sys::C_tensor;
 
 use crate::error::{FeatureError, Result};
 use crate::net::NetOutput;
 use crate::onednn::{
     folded_convs, Conv, OneDnnNet, RawHeads, ENCODER_CONVS, HEAD_D, HEAD_P, HEAD_S,
 };
+use crate::shim::{ffi, shim_error, take};
 use crate::types::GrayImage;
 use crate::weights::{Arch, WeightSet};
 
@@ -82,99 +82,6 @@ const OCTAVES: f64 = 40.0;
 /// Max-pool window and stride.
 const POOL: i64 = 2;
 
-mod ffi {
-    use super::{c_char, c_int, C_tensor};
-
-    extern "C" {
-        pub fn ssp_int8_free_error(err: *mut c_char);
-        pub fn ssp_int8_available(err: *mut *mut c_char) -> c_int;
-        pub fn ssp_conv_pointwise_available(err: *mut *mut c_char) -> c_int;
-        pub fn ssp_cpu_autocast_bf16(enabled: c_int);
-        #[allow(clippy::too_many_arguments)]
-        pub fn ssp_conv_pointwise(
-            x: *const C_tensor,
-            weight: *const C_tensor,
-            bias: *const C_tensor,
-            padding: *const i64,
-            stride: *const i64,
-            dilation: *const i64,
-            nd: usize,
-            groups: i64,
-            attr: *const c_char,
-            err: *mut *mut c_char,
-        ) -> *mut C_tensor;
-        pub fn ssp_qconv_prepack(
-            weight: *const C_tensor,
-            w_scales: *const C_tensor,
-            x_scale: f64,
-            x_zp: i64,
-            stride: *const i64,
-            padding: *const i64,
-            dilation: *const i64,
-            nd: usize,
-            groups: i64,
-            x_shape: *const i64,
-            x_shape_len: usize,
-            err: *mut *mut c_char,
-        ) -> *mut C_tensor;
-        #[allow(clippy::too_many_arguments)]
-        pub fn ssp_qconv_pointwise(
-            qx: *const C_tensor,
-            x_scale: f64,
-            x_zp: i64,
-            packed: *const C_tensor,
-            w_scales: *const C_tensor,
-            w_zps: *const C_tensor,
-            bias: *const C_tensor,
-            stride: *const i64,
-            padding: *const i64,
-            dilation: *const i64,
-            nd: usize,
-            groups: i64,
-            out_scale: f64,
-            out_zp: i64,
-            out_float: c_int,
-            attr: *const c_char,
-            err: *mut *mut c_char,
-        ) -> *mut C_tensor;
-        pub fn ssp_quantized_max_pool2d(
-            qx: *const C_tensor,
-            kernel: *const i64,
-            stride: *const i64,
-            padding: *const i64,
-            dilation: *const i64,
-            nd: usize,
-            ceil_mode: c_int,
-            err: *mut *mut c_char,
-        ) -> *mut C_tensor;
-    }
-}
-
-/// Takes the message of the shim (and frees it).
-fn shim_error(err: *mut c_char) -> FeatureError {
-    let msg = if err.is_null() {
-        "unknown error".to_string()
-    } else {
-        // SAFETY: the shim sets `err` to a NUL-terminated malloc'ed string or leaves it null.
-        let m = unsafe { CStr::from_ptr(err) }
-            .to_string_lossy()
-            .into_owned();
-        // SAFETY: freed once, with the shim's own `free`.
-        unsafe { ffi::ssp_int8_free_error(err) };
-        m
-    };
-    FeatureError::Int8Op(msg)
-}
-
-/// Wraps a tensor returned by the shim (owned, `new at::Tensor`), or its error.
-fn take(ptr: *mut C_tensor, err: *mut c_char) -> Result<Tensor> {
-    if ptr.is_null() {
-        return Err(shim_error(err));
-    }
-    // SAFETY: a non-null result is a heap `at::Tensor*` that nobody else owns.
-    Ok(unsafe { Tensor::from_ptr(ptr) })
-}
-
 /// Checks that this libtorch registers the three operators.
 pub fn available() -> Result<()> {
     let mut err = std::ptr::null_mut();
@@ -190,76 +97,6 @@ pub fn available() -> Result<()> {
 }
 
 const ONES: [i64; 2] = [1, 1];
-
-/// CPU autocast to bfloat16 on the calling thread while this guard lives (mixed-precision
-/// training: convolutions and matrix products run in bf16 on AMX/AVX-512, the variables and
-/// their gradients stay f32, reductions and losses stay f32 as libtorch's autocast lists say).
-/// Dropping it leaves the region and clears the cache of cast weights. Backward passes run
-/// after the guard is dropped, as with Python's `torch.autocast`.
-#[derive(Debug)]
-pub struct CpuAutocastBf16 {
-    _not_send: std::marker::PhantomData<*const ()>,
-}
-
-impl CpuAutocastBf16 {
-    /// Enters the autocast region (thread-local, as libtorch's autocast state).
-    pub fn enter() -> Self {
-        // SAFETY: sets libtorch's thread-local autocast state; no pointers involved.
-        unsafe { ffi::ssp_cpu_autocast_bf16(1) };
-        Self {
-            _not_send: std::marker::PhantomData,
-        }
-    }
-}
-
-impl Drop for CpuAutocastBf16 {
-    fn drop(&mut self) {
-        // SAFETY: as in `enter`; the guard is not `Send`, so this runs on the entering thread.
-        unsafe { ffi::ssp_cpu_autocast_bf16(0) };
-    }
-}
-
-/// Whether this libtorch has oneDNN's fused convolution (`mkldnn::_convolution_pointwise`).
-pub(crate) fn fused_conv_available() -> bool {
-    let mut err = std::ptr::null_mut();
-    // SAFETY: `err` is a valid out-pointer.
-    let ok = unsafe { ffi::ssp_conv_pointwise_available(&mut err) } == 1;
-    if !ok {
-        tracing::debug!("no fused convolution: {}", shim_error(err));
-    }
-    ok
-}
-
-/// oneDNN's stride-1 convolution `relu?(x * w + b)` with the ReLU fused as a post-op
-/// (`mkldnn::_convolution_pointwise`), f32 or bf16, same padding on both axes.
-pub(crate) fn conv_pointwise(
-    x: &Tensor,
-    w: &Tensor,
-    b: &Tensor,
-    padding: i64,
-    relu: bool,
-) -> Result<Tensor> {
-    let pad = [padding, padding];
-    let attr: &[u8] = if relu { b"relu\0" } else { b"none\0" };
-    let mut err = std::ptr::null_mut();
-    // SAFETY: the tensors are live for the call; the arrays hold `nd` = 2 values; `attr` is
-    // NUL-terminated; the result is owned by the caller (`take`).
-    let ptr = unsafe {
-        ffi::ssp_conv_pointwise(
-            x.as_ptr(),
-            w.as_ptr(),
-            b.as_ptr(),
-            pad.as_ptr(),
-            ONES.as_ptr(),
-            ONES.as_ptr(),
-            2,
-            1,
-            attr.as_ptr().cast(),
-            &mut err,
-        )
-    };
-    take(ptr, err)
-}
 
 fn qconv_prepack(
     w: &Tensor,

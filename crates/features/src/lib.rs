@@ -34,6 +34,8 @@ pub mod net;
 #[cfg(feature = "nn")]
 pub mod onednn;
 #[cfg(feature = "nn")]
+pub mod shim;
+#[cfg(feature = "nn")]
 pub mod superpoint;
 #[cfg(feature = "nn")]
 pub mod transplant;

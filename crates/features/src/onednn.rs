@@ -9,7 +9,7 @@
 //!   than the two apart (bf16 at 640x480: 2.98 + 1.68 ms against 2 x 1.32 + 0.54 + 0.35 ms in
 //!   PyTorch's four convolutions, oneDNN verbose timings, docs/RESULTS.md "Session 6");
 //! * ReLU fused into the convolution as a oneDNN post-op (`mkldnn::_convolution_pointwise`
-//!   through the C++ shim of [`crate::int8`], the operator PyTorch's inductor uses), which saves
+//!   through the C++ shim, [`crate::shim`], the operator PyTorch's inductor uses), which saves
 //!   a read and a write of every activation; without that operator, and in
 //!   [`FastLayout::ChannelsLastUnfused`], ReLU runs in place after the convolution (on the pooled
 //!   map where a max-pool follows: ReLU and max-pool commute), under `tch::no_grad` (set by the
@@ -346,7 +346,7 @@ impl OneDnnNet {
             layout,
             first,
             cl,
-            fused: layout == FastLayout::ChannelsLast && crate::int8::fused_conv_available(),
+            fused: layout == FastLayout::ChannelsLast && crate::shim::fused_conv_available(),
             prepared: Mutex::new(HashMap::new()),
         })
     }
@@ -438,7 +438,7 @@ impl OneDnnNet {
         let conv_relu = |h: &Tensor, i: usize| -> Result<Tensor> {
             if self.fused {
                 let (w, b) = &self.cl[i];
-                crate::int8::conv_pointwise(h, w, b, self.convs[i].pad(), true)
+                crate::shim::conv_pointwise(h, w, b, self.convs[i].pad(), true)
             } else {
                 Ok(conv(h, i)?.f_relu_()?)
             }
@@ -593,7 +593,7 @@ pub(crate) mod tests {
     fn fast_executors_match_eager_modules() {
         // The libtorch of this project registers oneDNN's fused convolution: the default
         // layout must use it (else the fused path would go untested).
-        assert!(crate::int8::fused_conv_available());
+        assert!(crate::shim::fused_conv_available());
         // A deterministic image-like input in [0, 1].
         let x = ((Tensor::arange(40 * 56, (Kind::Float, tch::Device::Cpu)) * 0.37).sin() * 0.5
             + 0.5)

@@ -164,8 +164,8 @@ impl TrainPrecision {
     }
 
     /// The autocast region of a forward pass (none for f32); drop it before the backward pass.
-    pub fn autocast(self) -> Option<ssp_features::int8::CpuAutocastBf16> {
-        (self == Self::Bf16).then(ssp_features::int8::CpuAutocastBf16::enter)
+    pub fn autocast(self) -> Option<ssp_features::shim::CpuAutocastBf16> {
+        (self == Self::Bf16).then(ssp_features::shim::CpuAutocastBf16::enter)
     }
 
     /// A network input in the layout of this precision (channels-last strides for bf16).

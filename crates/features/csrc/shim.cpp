@@ -1,6 +1,7 @@
-// int8_shim.cpp: the three libtorch operators of the int8 SuperPoint executor
-// (crates/features/src/int8.rs), and the fused convolution + ReLU of the f32/bf16 executor
-// (crates/features/src/onednn.rs), reachable from Rust.
+// shim.cpp: libtorch operators and state that tch 0.26 does not bind, reachable from Rust
+// (crates/features/src/shim.rs): the three operators of the int8 SuperPoint executor
+// (crates/features/src/int8.rs), the fused convolution + ReLU of the f32/bf16 executor
+// (crates/features/src/onednn.rs) and CPU autocast for mixed-precision training.
 //
 // Why a shim: tch 0.26 binds the `aten::` operators only. The quantised convolution of
 // oneDNN is registered as `onednn::qconv_prepack` / `onednn::qconv_pointwise` and the uint8

@@ -66,7 +66,7 @@ pub struct RunArgs {
     #[arg(long)]
     pub threads: Option<usize>,
     /// Forward-pass arithmetic: f32, or bf16 (CPU mixed precision, ≈ 2x faster on AMX;
-    /// overrides the recipe's `[run] precision`; magicpoint and joint).
+    /// overrides the recipe's `[run] precision`; magicpoint, joint and export-labels).
     #[arg(long)]
     pub precision: Option<String>,
 }

@@ -21,7 +21,7 @@ use crate::dataset::{list_images, load_gray, write_keypoints};
 use crate::error::{io_err, Result, TrainError};
 use crate::recipe::{ExportParams, Recipe};
 use crate::rng::stream_rng;
-use crate::runner::{progress, setup, Model, RunOptions};
+use crate::runner::{progress, setup, Model, RunOptions, TrainPrecision};
 use crate::warp::{invert, sample_homography, warp_image};
 
 /// Summary of an export.
@@ -70,9 +70,13 @@ pub fn nms(
     out
 }
 
-/// Aggregated heatmap of one image under `n` homographies.
+/// Aggregated heatmap of one image under `n` homographies; the network runs in `precision`
+/// (bf16: CPU autocast with channels-last inputs, the model laid out by
+/// [`Model::to_channels_last`]).
+#[allow(clippy::too_many_arguments)]
 pub fn adapted_heatmap(
     model: &Model,
+    precision: TrainPrecision,
     img: &[f32],
     w: usize,
     h: usize,
@@ -97,6 +101,8 @@ pub fn adapted_heatmap(
             let x = Tensor::from_slice(&flat)
                 .view([chunk.len() as i64, 1, h as i64, w as i64])
                 .to_device(dev);
+            let x = precision.input(&x)?;
+            let _autocast = precision.autocast();
             let o = model.net.forward(&x, false, false);
             Ok(Vec::<f32>::try_from(
                 o.logits
@@ -162,8 +168,13 @@ pub fn export(recipe: &Recipe, opts: &RunOptions) -> Result<ExportSummary> {
     };
     std::fs::create_dir_all(&out).map_err(io_err(&out))?;
     let meta = weights::read_safetensors(&p.weights, None)?.meta;
+    let precision =
+        TrainPrecision::parse(opts.precision.as_deref().unwrap_or(&run.precision), device)?;
     let mut model = Model::new(meta.arch, meta.num_classes, device);
     model.init_from(&p.weights)?;
+    if precision == TrainPrecision::Bf16 {
+        model.to_channels_last()?;
+    }
     if p.stride == 0 {
         return Err(TrainError::InvalidConfig {
             name: "export.stride",
@@ -200,7 +211,9 @@ pub fn export(recipe: &Recipe, opts: &RunOptions) -> Result<ExportSummary> {
             s.skipped += 1;
             continue;
         };
-        let heat = adapted_heatmap(&model, &img, p.width, p.height, p, run.seed, i as u64)?;
+        let heat = adapted_heatmap(
+            &model, precision, &img, p.width, p.height, p, run.seed, i as u64,
+        )?;
         let kps = nms(
             &heat,
             p.width,

@@ -64,6 +64,15 @@ std::vector<int64_t> ints(const int64_t* p, size_t n) {
   return std::vector<int64_t>(p, p + n);
 }
 
+// An optional tensor argument: the tensor, or None for a null pointer.
+void push_optional(torch::jit::Stack& s, const at::Tensor* t) {
+  if (t != nullptr) {
+    s.emplace_back(*t);
+  } else {
+    s.emplace_back(c10::IValue());
+  }
+}
+
 at::Tensor run(const c10::OperatorHandle& h, torch::jit::Stack& stack) {
   h.callBoxed(&stack);
   if (stack.size() != 1 || !stack[0].isTensor()) {
@@ -147,11 +156,7 @@ at::Tensor* ssp_qconv_pointwise(const at::Tensor* qx, double x_scale, int64_t x_
     s.emplace_back(*packed);
     s.emplace_back(*w_scales);
     s.emplace_back(*w_zps);
-    if (bias != nullptr) {
-      s.emplace_back(*bias);
-    } else {
-      s.emplace_back(c10::IValue());
-    }
+    push_optional(s, bias);
     s.emplace_back(ints(stride, nd));
     s.emplace_back(ints(padding, nd));
     s.emplace_back(ints(dilation, nd));
@@ -194,11 +199,7 @@ at::Tensor* ssp_conv_pointwise(const at::Tensor* x, const at::Tensor* weight,
     torch::jit::Stack s;
     s.emplace_back(*x);
     s.emplace_back(*weight);
-    if (bias != nullptr) {
-      s.emplace_back(*bias);
-    } else {
-      s.emplace_back(c10::IValue());
-    }
+    push_optional(s, bias);
     s.emplace_back(ints(padding, nd));
     s.emplace_back(ints(stride, nd));
     s.emplace_back(ints(dilation, nd));

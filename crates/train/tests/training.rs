@@ -12,16 +12,21 @@ use ssp_train::optim::Adam;
 use ssp_train::runner::Model;
 use tch::Device;
 
-#[test]
-fn twenty_steps_lower_the_detector_loss_on_a_fixed_batch() {
-    tch::manual_seed(0);
-    tch::set_num_threads(1);
+/// A fixed batch of four 48x64 Synthetic Shapes with their labels (seed 3).
+fn fixed_shapes_batch() -> ssp_train::data::DetectorBatch {
     let p = ShapesParams {
         height: 48,
         width: 64,
         ..Default::default()
     };
-    let batch = shapes_batch(&p, 3, 0, 4, Device::Cpu).unwrap();
+    shapes_batch(&p, 3, 0, 4, Device::Cpu).unwrap()
+}
+
+#[test]
+fn twenty_steps_lower_the_detector_loss_on_a_fixed_batch() {
+    tch::manual_seed(0);
+    tch::set_num_threads(1);
+    let batch = fixed_shapes_batch();
     let model = Model::new(Arch::Sp, 0, Device::Cpu);
     let mut adam = Adam::new(model.trainable());
     let mut losses = Vec::new();
@@ -47,12 +52,7 @@ fn twenty_steps_lower_the_detector_loss_on_a_fixed_batch() {
 fn bf16_mixed_precision_follows_the_f32_losses() {
     use ssp_train::runner::TrainPrecision;
     tch::set_num_threads(1);
-    let p = ShapesParams {
-        height: 48,
-        width: 64,
-        ..Default::default()
-    };
-    let batch = shapes_batch(&p, 3, 0, 4, Device::Cpu).unwrap();
+    let batch = fixed_shapes_batch();
     let run = |precision: TrainPrecision| -> (Vec<f64>, Model) {
         tch::manual_seed(0);
         let mut model = Model::new(Arch::Sp, 0, Device::Cpu);

@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Continues (or starts) the joint run of models/NAME from configs/train/joint-NAME-cpu.toml at the
 # lowest priority, with --resume; run from the project root after the label exports
-# (models/labels/README.md). It first rebuilds the training set's folder of symlinks
-# (scripts/street-set.sh: idempotent, renders only what is missing).
+# (models/labels/README.md). It first rebuilds the training set's folder of symlinks at the
+# recipe's size (scripts/street-set.sh: idempotent, renders only what is missing).
 #   bash scripts/train-joint.sh NAME [SSP_BINARY] [THREADS]
 # STEPS=N in the environment trains to N steps in total instead of the recipe's `steps`, and
 # PRECISION=bf16 runs the forward pass in CPU mixed precision (docs/RESULTS.md, "Session 8");
@@ -20,7 +20,10 @@ RECIPE="configs/train/joint-$NAME-cpu.toml"
 source ~/.cache/ssp-slam/env.sh
 # glibc: no mmap for the large activations and no trimming (see docs/RESULTS.md, Training).
 export RAYON_NUM_THREADS="$THREADS" OMP_NUM_THREADS="$THREADS" MALLOC_MMAP_MAX_=0 MALLOC_TRIM_THRESHOLD_=68719476736
-bash scripts/street-set.sh "$SSP" >/dev/null
+# The set at the recipe's training size (`width` / `height` of its [joint] table).
+W=$(sed -n 's/^width *= *\([0-9][0-9]*\).*/\1/p' "$RECIPE" | head -n 1)
+H=$(sed -n 's/^height *= *\([0-9][0-9]*\).*/\1/p' "$RECIPE" | head -n 1)
+bash scripts/street-set.sh "$SSP" "${W:-160}x${H:-120}" >/dev/null
 exec nice -n 19 "$SSP" -q train joint --recipe "$RECIPE" \
   --out "models/$NAME" --resume --threads "$THREADS" ${STEPS:+--steps "$STEPS"} \
   ${PRECISION:+--precision "$PRECISION"} \

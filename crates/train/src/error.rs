@@ -6,12 +6,12 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
     /// An I/O error on `path`.
-    #[error("{path}: {source}")]
+    #[error("{path}: {err}")]
     Io {
         /// The file or folder.
         path: PathBuf,
-        /// The underlying error.
-        source: std::io::Error,
+        /// The underlying error (in the message, not a `source`: `{:#}` would print it twice).
+        err: std::io::Error,
     },
     /// An image could not be decoded or encoded.
     #[error("{path}: image error: {reason}")]
@@ -106,5 +106,5 @@ pub type Result<T> = std::result::Result<T, TrainError>;
 /// Wraps an I/O error with its path.
 pub(crate) fn io_err(path: impl Into<PathBuf>) -> impl FnOnce(std::io::Error) -> TrainError {
     let path = path.into();
-    move |source| TrainError::Io { path, source }
+    move |err| TrainError::Io { path, err }
 }

@@ -990,7 +990,7 @@ impl<E> System<E> {
         // (mostly wrong matches, or a pose far from the last one): EPnP inside RANSAC on the
         // same matches, seeded by the frame index so that runs repeat.
         frame.map_points = matches;
-        let guess = frame.T_c_w;
+        let before_pnp = frame.T_c_w;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(frame.index as u64);
         let rig = self.config.rig;
         let params = crate::relocalisation::tracking_pnp_params();
@@ -1004,7 +1004,7 @@ impl<E> System<E> {
         match pnp {
             Some(inliers) if inliers >= MIN_POSE_INLIERS => Ok(true),
             _ => {
-                frame.T_c_w = guess;
+                frame.T_c_w = before_pnp;
                 frame.map_points.iter_mut().for_each(|m| *m = None);
                 Ok(false)
             }

@@ -235,11 +235,10 @@ struct Joint<'a> {
 impl Joint<'_> {
     fn losses(&self, b: &PairBatch, n: i64) -> Result<(TaskLosses, f64, f64, f64)> {
         let ssp = self.model.arch == Arch::Ssp;
-        let x = self.precision.input(&b.images)?;
-        // Mixed precision (bf16): autocast over the forward pass and the losses only; the
-        // guard is dropped on return, before any backward pass.
-        let _autocast = self.precision.autocast();
-        let o = self.model.net.forward(&x, true, ssp);
+        // bf16: the network under autocast, its outputs back in f32 for the losses.
+        let o = self
+            .precision
+            .forward(self.model.net.as_ref(), &b.images, ssp)?;
         let lg = |k: i64| o.logits.narrow(0, k * n, n);
         let lb = |k: i64| b.labels.narrow(0, k * n, n);
         let vb = |k: i64| b.valid.narrow(0, k * n, n);

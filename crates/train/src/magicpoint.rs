@@ -109,13 +109,11 @@ impl Trainer for MagicPoint<'_> {
     type Batch = DetectorBatch;
 
     fn train_step(&mut self, batch: DetectorBatch, lr: f64) -> Result<StepScalars> {
-        let x = self.precision.input(&batch.images)?;
-        let loss = {
-            // Mixed precision (bf16): autocast over the forward pass and the loss only.
-            let _autocast = self.precision.autocast();
-            let o = self.model.net.forward(&x, true, false);
-            detector_loss(&o.logits, &batch.labels, &batch.valid)?
-        };
+        // bf16: the network under autocast, its logits back in f32 for the loss.
+        let o = self
+            .precision
+            .forward(self.model.net.as_ref(), &batch.images, false)?;
+        let loss = detector_loss(&o.logits, &batch.labels, &batch.valid)?;
         self.adam.zero_grad();
         loss.f_backward()?;
         self.adam.step(lr)?;

@@ -130,10 +130,11 @@ pub fn setup(device: &str, threads: Option<usize>, seed: u64) -> Result<Device> 
 /// Arithmetic of the training forward pass (`[run] precision`).
 ///
 /// `Bf16` is CPU mixed precision as PyTorch's `torch.autocast("cpu", dtype=torch.bfloat16)`:
-/// inside the forward pass and the losses, libtorch's autocast runs convolutions and matrix
-/// products in bfloat16 (oneDNN's AMX / AVX-512 kernels) and keeps reductions, softmax and losses
-/// in f32; the variables, their gradients and Adam's moments stay f32 (the backward pass of each
-/// cast returns f32 gradients). Weights and inputs are held channels-last (NHWC memory), the
+/// inside the network's forward pass, libtorch's autocast runs convolutions in bfloat16
+/// (oneDNN's AMX / AVX-512 kernels); the outputs are cast back to f32 and the losses computed
+/// in f32 outside the autocast region ([`TrainPrecision::forward`]); the variables, their
+/// gradients and Adam's moments stay f32 (the backward pass of each cast returns f32
+/// gradients). Weights and inputs are held channels-last (NHWC memory), the
 /// layout of oneDNN's fast bf16 kernels. bfloat16 has f32's exponent range, so no loss scaling
 /// is needed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -163,9 +164,36 @@ impl TrainPrecision {
         }
     }
 
-    /// The autocast region of a forward pass (none for f32); drop it before the backward pass.
+    /// The autocast region of a forward pass (none for f32); drop it before the losses and the
+    /// backward pass.
     pub fn autocast(self) -> Option<ssp_features::shim::CpuAutocastBf16> {
         (self == Self::Bf16).then(ssp_features::shim::CpuAutocastBf16::enter)
+    }
+
+    /// The training forward pass of `net` on `x` in this precision: for bf16 under autocast,
+    /// its outputs cast back to f32, so that the losses (and their matrix products, e.g. the
+    /// descriptor loss's cell-to-cell dot products) are computed in f32 outside the autocast
+    /// region. The casts are part of the graph: gradients flow back through them in bf16.
+    pub fn forward(
+        self,
+        net: &dyn SuperPointNet,
+        x: &Tensor,
+        semantic: bool,
+    ) -> Result<ssp_features::net::NetOutput> {
+        let x = self.input(x)?;
+        let o = {
+            let _autocast = self.autocast();
+            net.forward(&x, true, semantic)
+        };
+        if self == Self::F32 {
+            return Ok(o);
+        }
+        let f32 = |t: &Tensor| t.f_to_kind(tch::Kind::Float);
+        Ok(ssp_features::net::NetOutput {
+            logits: f32(&o.logits)?,
+            descriptors: f32(&o.descriptors)?,
+            semantic: o.semantic.as_ref().map(f32).transpose()?,
+        })
     }
 
     /// A network input in the layout of this precision (channels-last strides for bf16).

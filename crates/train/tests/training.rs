@@ -60,14 +60,13 @@ fn bf16_mixed_precision_follows_the_f32_losses() {
             model.to_channels_last().unwrap();
         }
         let mut adam = Adam::new(model.trainable());
-        let x = precision.input(&batch.images).unwrap();
         let mut losses = Vec::new();
         for _ in 0..10 {
-            let l = {
-                let _autocast = precision.autocast();
-                let o = model.net.forward(&x, true, false);
-                detector_loss(&o.logits, &batch.labels, &batch.valid).unwrap()
-            };
+            let o = precision
+                .forward(model.net.as_ref(), &batch.images, false)
+                .unwrap();
+            assert_eq!(o.logits.kind(), tch::Kind::Float);
+            let l = detector_loss(&o.logits, &batch.labels, &batch.valid).unwrap();
             adam.zero_grad();
             l.backward();
             adam.step(1e-3).unwrap();

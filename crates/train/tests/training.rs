@@ -53,9 +53,13 @@ fn bf16_mixed_precision_follows_the_f32_losses() {
     use ssp_train::runner::TrainPrecision;
     tch::set_num_threads(1);
     let batch = fixed_shapes_batch();
+    // One initialisation for both runs, copied (libtorch's seed is process-wide and other
+    // tests of this binary run in parallel threads, so re-seeding would not repeat it).
+    tch::manual_seed(0);
+    let initial = Model::new(Arch::Sp, 0, Device::Cpu);
     let run = |precision: TrainPrecision| -> (Vec<f64>, Model) {
-        tch::manual_seed(0);
         let mut model = Model::new(Arch::Sp, 0, Device::Cpu);
+        model.vs.copy(&initial.vs).unwrap();
         if precision == TrainPrecision::Bf16 {
             model.to_channels_last().unwrap();
         }
@@ -76,8 +80,10 @@ fn bf16_mixed_precision_follows_the_f32_losses() {
     };
     let (f32_losses, _) = run(TrainPrecision::F32);
     let (bf16_losses, model) = run(TrainPrecision::Bf16);
-    // Measured: 4.322 → 3.227 in f32, 4.317 → 3.332 in bf16 (bf16 rounding of the gradients
-    // slows this tiny problem a little; the joint runs of the street set agree to 0.3 %).
+    // Measured once: 4.322 → 3.227 in f32, 4.317 → 3.332 in bf16 (bf16 rounding of the
+    // gradients slows this tiny problem a little; the joint runs of the street set agree to
+    // 0.3 %). The initialisation may differ between runs of the test binary, not between the
+    // two runs here.
     for (a, b) in f32_losses.iter().zip(&bf16_losses) {
         assert!(
             (a - b).abs() < 0.05 * a,

@@ -70,6 +70,7 @@ use ssp_features::baselines::OrbExtractor;
 use ssp_features::{DescriptorKind, Extractor, Features, GrayImage, Keypoint};
 use ssp_geometry::{PinholeCamera, Se3, StereoRig};
 use ssp_slam::map_io::{self, MapHeader};
+use ssp_slam::matcher::MatchThresholds;
 use ssp_slam::{
     FrameTiming, LoadedMapMode, Map, MapPointId, ScalePyramid, SlamConfig, SlamError, System,
     TrackState,
@@ -388,6 +389,36 @@ pub struct SlamTable {
     pub th_depth: Option<f64>,
     /// Stereo keypoints needed to initialise (ORB-SLAM2: 500).
     pub min_init_points: Option<usize>,
+    /// Loose descriptor threshold of the projection-guided searches (ORB-SLAM2 `TH_HIGH`;
+    /// default: ORB 100 bits, SuperPoint 0.9 in L2).
+    pub match_high: Option<f32>,
+    /// Strict descriptor threshold of the unguided searches (ORB-SLAM2 `TH_LOW`; default: ORB
+    /// 50 bits, SuperPoint 0.7 in L2).
+    pub match_low: Option<f32>,
+}
+
+impl SlamTable {
+    /// The descriptor thresholds `match_high` / `match_low` over the defaults of `kind`
+    /// ([`MatchThresholds::for_kind`]); `None` when neither is set. Errors unless
+    /// `0 < low ≤ high`.
+    pub fn thresholds(&self, kind: DescriptorKind) -> Result<Option<MatchThresholds>> {
+        if self.match_high.is_none() && self.match_low.is_none() {
+            return Ok(None);
+        }
+        let default = MatchThresholds::for_kind(kind);
+        let th = MatchThresholds {
+            high: self.match_high.unwrap_or(default.high),
+            low: self.match_low.unwrap_or(default.low),
+        };
+        if !(th.low > 0.0 && th.low <= th.high) {
+            bail!(
+                "[slam] match_low = {} and match_high = {}: need 0 < match_low <= match_high",
+                th.low,
+                th.high
+            );
+        }
+        Ok(Some(th))
+    }
 }
 
 /// `[orb]` table of the TOML config (ORB-SLAM2's `ORBextractor.*`).
@@ -445,6 +476,8 @@ impl RunConfig {
                     fps: Some(s.fps),
                     th_depth: s.th_depth,
                     min_init_points: None,
+                    match_high: None,
+                    match_low: None,
                 }),
                 orb: Some(OrbTable {
                     n_features: s.n_features,
@@ -911,6 +944,7 @@ pub fn run(args: RunArgs, quiet: bool) -> Result<()> {
         if let Some(v) = s.min_init_points {
             config.min_init_points = v;
         }
+        config.thresholds = s.thresholds(extractor.descriptor_kind())?;
     }
     let mut system = build_system(
         config,
@@ -1203,6 +1237,28 @@ pub fn run(args: RunArgs, quiet: bool) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn slam_table_thresholds_override_the_defaults_and_reject_bad_pairs() {
+        let t: SlamTable = toml::from_str("match_low = 0.8").unwrap();
+        let th = t.thresholds(DescriptorKind::Float).unwrap().unwrap();
+        assert_eq!((th.high, th.low), (0.9, 0.8));
+        let t: SlamTable = toml::from_str("match_high = 120").unwrap();
+        let th = t.thresholds(DescriptorKind::Binary).unwrap().unwrap();
+        assert_eq!((th.high, th.low), (120.0, 50.0));
+        let none: SlamTable = toml::from_str("fps = 10.0").unwrap();
+        assert_eq!(none.thresholds(DescriptorKind::Float).unwrap(), None);
+        // low above the default high (0.9)
+        let bad: SlamTable = toml::from_str("match_low = 1.2").unwrap();
+        let e = bad
+            .thresholds(DescriptorKind::Float)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("match_low = 1.2") && e.contains("match_high = 0.9"),
+            "{e}"
+        );
+    }
 
     #[test]
     fn trained_models_use_the_vocabulary_beside_their_weights() {

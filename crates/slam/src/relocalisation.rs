@@ -81,6 +81,20 @@ pub struct Relocalised {
 /// Pose-only optimisation of the frame against its matches; outliers lose their match.
 /// Returns the inlier count.
 pub fn optimize_frame_pose(frame: &mut Frame, map: &Map, rig: &StereoRig) -> usize {
+    optimize_frame_pose_with(frame, map, rig, true)
+}
+
+/// Pose-only optimisation ([`optimize_pose`]) of the frame from its current pose against its
+/// keypoint → map-point matches (stereo measurements where the keypoint has a right match,
+/// information `1/σ²` of its octave). The frame's outlier flags are reset; with `discard` an
+/// outlier loses its match, otherwise it keeps it flagged in `frame.outliers` (ORB-SLAM2's
+/// `mvbOutlier`, for tracking's later stages). Returns the inlier count; 0 without a pose.
+pub fn optimize_frame_pose_with(
+    frame: &mut Frame,
+    map: &Map,
+    rig: &StereoRig,
+    discard: bool,
+) -> usize {
     let Some(T) = frame.T_c_w else { return 0 };
     let mut idx = Vec::new();
     let mut obs = Vec::new();
@@ -108,7 +122,11 @@ pub fn optimize_frame_pose(frame: &mut Frame, map: &Map, rig: &StereoRig) -> usi
     frame.outliers.iter_mut().for_each(|o| *o = false);
     for (&i, &inl) in idx.iter().zip(&res.inliers) {
         if !inl {
-            frame.map_points[i] = None;
+            if discard {
+                frame.map_points[i] = None;
+            } else {
+                frame.outliers[i] = true;
+            }
         }
     }
     res.num_inliers

@@ -82,11 +82,11 @@ use crate::matcher::{
     project_in_frustum, search_by_descriptor, search_by_projection_last, search_local_points,
     MatchThresholds, Projection,
 };
-use crate::optim::{optimize_pose, Measurement, PoseObservation, PoseOptOptions};
+use crate::optim::Measurement;
 use crate::{Result, SlamError};
 use rand::SeedableRng;
 use ssp_features::{Extractor, Features, GrayImage};
-use ssp_geometry::{Se3, StereoRig, Vec2, Vec3};
+use ssp_geometry::{Se3, StereoRig, Vec2};
 use std::collections::{BTreeMap, BTreeSet};
 use std::ops::{Deref, DerefMut};
 use std::sync::atomic::Ordering;
@@ -1014,40 +1014,12 @@ impl<E> System<E> {
     /// Pose-only optimisation of `frame` against its matched points; with `discard` the
     /// outliers lose their match. Returns the inlier count.
     fn optimize_frame(&self, map: &Map, frame: &mut Frame, discard: bool) -> Result<usize> {
-        let Some(T) = frame.T_c_w else { return Ok(0) };
-        let mut idx = Vec::new();
-        let mut obs = Vec::new();
-        for (i, m) in frame.map_points.iter().enumerate() {
-            let Some(m) = m else { continue };
-            let Ok(mp) = map.map_point(*m) else {
-                continue;
-            };
-            let k = &frame.features.keypoints[i];
-            let uv = Vec2::new(f64::from(k.x), f64::from(k.y));
-            let measurement = match frame.features.stereo[i] {
-                Some(s) => Measurement::Stereo(Vec3::new(uv.x, uv.y, s.u_right)),
-                None => Measurement::Mono(uv),
-            };
-            idx.push(i);
-            obs.push(PoseObservation {
-                p_w: mp.p_w,
-                measurement,
-                information: map.pyramid.inv_sigma2(u32::from(k.octave)),
-            });
-        }
-        let res = optimize_pose(&self.config.rig, &T, &obs, &PoseOptOptions::default());
-        frame.T_c_w = Some(orthonormal(res.T_c_w));
-        frame.outliers.iter_mut().for_each(|o| *o = false);
-        for (&i, &inl) in idx.iter().zip(&res.inliers) {
-            if !inl {
-                if discard {
-                    frame.map_points[i] = None;
-                } else {
-                    frame.outliers[i] = true;
-                }
-            }
-        }
-        Ok(res.num_inliers)
+        Ok(crate::relocalisation::optimize_frame_pose_with(
+            frame,
+            map,
+            &self.config.rig,
+            discard,
+        ))
     }
 
     /// Step 3; returns the inlier count on success.

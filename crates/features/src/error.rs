@@ -144,12 +144,41 @@ pub enum FeatureError {
     /// An error reported by libtorch.
     #[cfg(feature = "nn")]
     #[error("libtorch: {0}")]
-    Torch(#[from] tch::TchError),
+    Torch(tch::TchError),
     /// An error reported by OpenCV.
     #[cfg(feature = "opencv")]
     #[error("OpenCV: {0}")]
-    OpenCv(#[from] opencv::Error),
+    OpenCv(opencv::Error),
 }
 
 /// The crate's `Result` alias.
 pub type Result<T> = std::result::Result<T, FeatureError>;
+
+// `From` by hand rather than `#[from]`: `#[from]` also makes the inner error the `source`, and
+// the message already prints it, so a chain printer (anyhow's `{:#}`) printed it twice.
+#[cfg(feature = "nn")]
+impl From<tch::TchError> for FeatureError {
+    fn from(e: tch::TchError) -> Self {
+        Self::Torch(e)
+    }
+}
+
+#[cfg(feature = "opencv")]
+impl From<opencv::Error> for FeatureError {
+    fn from(e: opencv::Error) -> Self {
+        Self::OpenCv(e)
+    }
+}
+
+#[cfg(all(test, feature = "nn"))]
+mod tests {
+    use super::*;
+    use std::error::Error as _;
+
+    #[test]
+    fn wrapped_libtorch_errors_print_their_message_once() {
+        let e = FeatureError::from(tch::TchError::Torch("shape mismatch".into()));
+        assert_eq!(e.to_string(), "libtorch: Internal torch error: shape mismatch");
+        assert!(e.source().is_none());
+    }
+}

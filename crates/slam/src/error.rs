@@ -7,7 +7,7 @@ use crate::map::{KeyFrameId, MapPointId};
 pub enum SlamError {
     /// A geometric computation failed (camera, pose, alignment).
     #[error("geometry: {0}")]
-    Geometry(#[from] ssp_geometry::GeometryError),
+    Geometry(ssp_geometry::GeometryError),
     /// An optimisation problem is malformed (index out of range, non-finite input...).
     #[error("optimisation problem: {0}")]
     InvalidProblem(String),
@@ -62,3 +62,11 @@ pub enum SlamError {
 
 /// Result alias of the SLAM crate.
 pub type Result<T> = std::result::Result<T, SlamError>;
+
+// `From` by hand rather than `#[from]`, which would also make the inner error the `source`:
+// the message already prints it, and a chain printer (anyhow's `{:#}`) printed it twice.
+impl From<ssp_geometry::GeometryError> for SlamError {
+    fn from(e: ssp_geometry::GeometryError) -> Self {
+        Self::Geometry(e)
+    }
+}

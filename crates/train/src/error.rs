@@ -97,7 +97,7 @@ pub enum TrainError {
     Features(#[from] ssp_features::FeatureError),
     /// An error reported by libtorch.
     #[error("libtorch: {0}")]
-    Torch(#[from] tch::TchError),
+    Torch(tch::TchError),
 }
 
 /// The crate's `Result` alias.
@@ -107,4 +107,12 @@ pub type Result<T> = std::result::Result<T, TrainError>;
 pub(crate) fn io_err(path: impl Into<PathBuf>) -> impl FnOnce(std::io::Error) -> TrainError {
     let path = path.into();
     move |err| TrainError::Io { path, err }
+}
+
+// `From` by hand rather than `#[from]`, which would also make the inner error the `source`:
+// the message already prints it, and a chain printer (anyhow's `{:#}`) printed it twice.
+impl From<tch::TchError> for TrainError {
+    fn from(e: tch::TchError) -> Self {
+        Self::Torch(e)
+    }
 }

@@ -178,7 +178,10 @@ mod tests {
     #[test]
     fn wrapped_libtorch_errors_print_their_message_once() {
         let e = FeatureError::from(tch::TchError::Torch("shape mismatch".into()));
-        assert_eq!(e.to_string(), "libtorch: Internal torch error: shape mismatch");
+        assert_eq!(
+            e.to_string(),
+            "libtorch: Internal torch error: shape mismatch"
+        );
         assert!(e.source().is_none());
     }
 }

@@ -15,6 +15,13 @@
 //!   keypoints among the frame's keypoints (distance ≤ `low`, ratio 0.7). It replaces
 //!   ORB-SLAM2's bag-of-words `SearchByBoW` for the reference-keyframe fallback (no vocabulary
 //!   yet).
+//! - [`search_by_mutual_nearest`]: the keyframe's map-point keypoints and the frame's keypoints
+//!   that are each other's nearest descriptor, at distance ≤ `low` (the cross-checked matcher
+//!   of Magic Leap's SuperPoint demo, `nn_match_two_way`, with its `nn_thresh` = 0.7 for
+//!   SuperPoint). No ratio test: on repeated structure (facades of equal windows) the second
+//!   nearest is often as close as the first and Lowe's test rejects right matches, which this
+//!   keeps; the wrong ones it lets through are for a robust estimator (tracking runs PnP
+//!   inside RANSAC on them).
 
 use crate::descriptor::{DescriptorKind, DescriptorRef, Descriptors};
 use crate::frame::Frame;
@@ -310,6 +317,47 @@ pub fn search_by_descriptor(
     pairs.len()
 }
 
+/// Cross-checked matching of the keyframe's map points into the frame: keyframe keypoint `i`
+/// (with a live map point) and frame keypoint `j` are matched when each is the other's nearest
+/// descriptor and their distance is ≤ `low`. Sets `frame.map_points[j]` and returns the number
+/// of matches (one-to-one by construction).
+pub fn search_by_mutual_nearest(frame: &mut Frame, kf: &KeyFrame, map: &Map, low: f32) -> usize {
+    let rows: Vec<usize> = kf
+        .map_points()
+        .iter()
+        .enumerate()
+        .filter(|(_, m)| m.is_some_and(|m| map.contains_point(m)))
+        .map(|(i, _)| i)
+        .collect();
+    let kf_table = &kf.features.descriptors;
+    let frame_table = &frame.features.descriptors;
+    // Nearest frame keypoint of each keyframe point, and nearest keyframe point of each frame
+    // keypoint (among the keyframe's map-point keypoints only).
+    let mut forward = Vec::with_capacity(rows.len());
+    for &i in &rows {
+        let best = kf_table
+            .row(i)
+            .and_then(|d| nearest_two(&d, frame_table, 0..frame.len()).0);
+        forward.push(best);
+    }
+    let mut n = 0;
+    for (&i, best) in rows.iter().zip(forward) {
+        let Some((j, d)) = best else { continue };
+        if d > low {
+            continue;
+        }
+        let Some(dj) = frame_table.row(j) else {
+            continue;
+        };
+        let back = nearest_two(&dj, kf_table, rows.iter().copied()).0;
+        if back.map(|b| b.0) == Some(i) {
+            frame.map_points[j] = kf.map_points()[i];
+            n += 1;
+        }
+    }
+    n
+}
+
 /// The row of `table` among `candidates` whose descriptor is nearest to `d1`, with its
 /// distance, if that distance is at most `low` and at most `ratio` times the second nearest
 /// (Lowe's ratio test, as in ORB-SLAM2's `SearchByBoW` and `SearchForTriangulation`).
@@ -374,5 +422,79 @@ impl Claims {
             .enumerate()
             .filter_map(|(j, b)| b.map(|(_, i)| (i, j)))
             .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::descriptor::Keypoint;
+    use crate::map::{FrameFeatures, ScalePyramid};
+
+    /// Unit-norm 3-D descriptors at pixels along a row.
+    fn features(descriptors: &[[f32; 3]]) -> FrameFeatures {
+        let n = descriptors.len();
+        FrameFeatures {
+            keypoints: (0..n)
+                .map(|i| Keypoint {
+                    x: 50.0 + 100.0 * i as f32,
+                    y: 100.0,
+                    score: 1.0,
+                    octave: 0,
+                    class: None,
+                })
+                .collect(),
+            descriptors: Descriptors::Float {
+                dim: 3,
+                data: descriptors
+                    .iter()
+                    .flat_map(|d| {
+                        let norm = d.iter().map(|x| x * x).sum::<f32>().sqrt();
+                        d.map(|x| x / norm)
+                    })
+                    .collect(),
+            },
+            stereo: vec![None; n],
+        }
+    }
+
+    /// A repeated structure: the frame holds two near-copies of keyframe point A's descriptor.
+    /// Lowe's ratio test drops A; the cross-check keeps A with its nearer copy, keeps B, and
+    /// drops C, whose nearest descriptor is farther than `low`.
+    #[test]
+    fn mutual_nearest_keeps_matches_that_the_ratio_test_drops_on_repeated_structure() {
+        let mut map = Map::new(ScalePyramid::new(1.2, 8).unwrap());
+        let kf_desc = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+        let kf = map
+            .add_keyframe(0, 0.0, Se3::identity(), features(&kf_desc))
+            .unwrap();
+        let ids: Vec<MapPointId> = (0..3)
+            .map(|i| {
+                map.add_map_point(Vec3::new(i as f64, 0.0, 10.0), kf, i)
+                    .unwrap()
+            })
+            .collect();
+        // A' (0.05 from A), A'' (0.06: ratio 0.83 > 0.7), B' (0.1 from B), and one far from C.
+        let frame_desc = [
+            [1.0, 0.05, 0.0],
+            [1.0, -0.06, 0.0],
+            [0.0, 1.0, 0.1],
+            [0.6, 0.6, -0.3],
+        ];
+        let th = MatchThresholds::for_kind(DescriptorKind::Float);
+        let key = map.keyframe(kf).unwrap().clone();
+
+        let mut frame = Frame::new(1, 0.1, 640, 480, features(&frame_desc)).unwrap();
+        let ratio = search_by_descriptor(&mut frame, &key, &map, &th);
+        assert_eq!(ratio, 1, "the ratio test keeps only B");
+        assert_eq!(frame.map_points[2], Some(ids[1]));
+
+        let mut frame = Frame::new(1, 0.1, 640, 480, features(&frame_desc)).unwrap();
+        let n = search_by_mutual_nearest(&mut frame, &key, &map, th.low);
+        assert_eq!(n, 2);
+        assert_eq!(
+            frame.map_points,
+            vec![Some(ids[0]), None, Some(ids[1]), None]
+        );
     }
 }

@@ -79,8 +79,8 @@ use crate::loop_closing::{BackEnd, LoopClosingThread};
 use crate::map::{FrameFeatures, KeyFrameId, Map};
 use crate::map::{MapPointId, ScalePyramid};
 use crate::matcher::{
-    project_in_frustum, search_by_descriptor, search_by_projection_last, search_local_points,
-    MatchThresholds, Projection,
+    project_in_frustum, search_by_descriptor, search_by_mutual_nearest, search_by_projection_last,
+    search_local_points, MatchThresholds, Projection,
 };
 use crate::optim::Measurement;
 use crate::{Result, SlamError};
@@ -961,35 +961,47 @@ impl<E> System<E> {
         frame.map_points.iter_mut().for_each(|m| *m = None);
         let kf = st.map.keyframe(r)?;
         let n = search_by_descriptor(frame, kf, &st.map, &self.thresholds);
-        if n < MIN_REFERENCE_MATCHES {
+        if n >= MIN_REFERENCE_MATCHES {
+            frame.T_c_w = Some(
+                self.last_frame
+                    .as_ref()
+                    .and_then(|l| l.T_c_w)
+                    .unwrap_or(kf.T_c_w),
+            );
+            let matches = frame.map_points.clone();
+            let inliers = self.optimize_frame(&st.map, frame, true)?;
             tracing::debug!(
                 frame = frame.index,
                 matches = n,
-                "reference keyframe: too few"
+                inliers,
+                "reference keyframe"
             );
-            return Ok(false);
-        }
-        frame.T_c_w = Some(
-            self.last_frame
-                .as_ref()
-                .and_then(|l| l.T_c_w)
-                .unwrap_or(kf.T_c_w),
-        );
-        let matches = frame.map_points.clone();
-        let inliers = self.optimize_frame(&st.map, frame, true)?;
-        tracing::debug!(
-            frame = frame.index,
-            matches = n,
-            inliers,
-            "reference keyframe"
-        );
-        if inliers >= MIN_POSE_INLIERS {
-            return Ok(true);
+            if inliers >= MIN_POSE_INLIERS {
+                return Ok(true);
+            }
+            frame.map_points = matches;
+        } else {
+            // An extension of ORB-SLAM2: Lowe's ratio test left too few matches (repeated
+            // structure, or descriptors weaker than ORB-SLAM2's): cross-checked nearest
+            // neighbours instead, which keep more right matches and more wrong ones, so they
+            // go to PnP inside RANSAC directly rather than to the optimisation from the last pose.
+            frame.map_points.iter_mut().for_each(|m| *m = None);
+            let mutual = search_by_mutual_nearest(frame, kf, &st.map, self.thresholds.low);
+            tracing::debug!(
+                frame = frame.index,
+                ratio_matches = n,
+                mutual_matches = mutual,
+                "reference keyframe: too few ratio-test matches"
+            );
+            if mutual < MIN_REFERENCE_MATCHES {
+                frame.map_points.iter_mut().for_each(|m| *m = None);
+                return Ok(false);
+            }
         }
         // An extension of ORB-SLAM2: the optimisation from the last pose did not converge
-        // (mostly wrong matches, or a pose far from the last one): EPnP inside RANSAC on the
-        // same matches, seeded by the frame index so that runs repeat.
-        frame.map_points = matches;
+        // (mostly wrong matches, or a pose far from the last one), or the matches are the
+        // cross-checked ones: EPnP inside RANSAC on them, seeded by the frame index so that
+        // runs repeat.
         let before_pnp = frame.T_c_w;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(frame.index as u64);
         let rig = self.config.rig;

@@ -317,41 +317,54 @@ pub fn search_by_descriptor(
     pairs.len()
 }
 
-/// Cross-checked matching of the keyframe's map points into the frame: keyframe keypoint `i`
-/// (with a live map point) and frame keypoint `j` are matched when each is the other's nearest
-/// descriptor and their distance is ≤ `low`. Sets `frame.map_points[j]` and returns the number
-/// of matches (one-to-one by construction).
-pub fn search_by_mutual_nearest(frame: &mut Frame, kf: &KeyFrame, map: &Map, low: f32) -> usize {
-    let rows: Vec<usize> = kf
-        .map_points()
-        .iter()
-        .enumerate()
-        .filter(|(_, m)| m.is_some_and(|m| map.contains_point(m)))
-        .map(|(i, _)| i)
-        .collect();
-    let kf_table = &kf.features.descriptors;
+/// Cross-checked matching of map points into the frame. The candidates are the keypoints of
+/// the `sources` (each a descriptor table and its per-row map points: a keyframe, the last
+/// frame) that observe a live map point, each map point once (its first row). Candidate `c`
+/// and frame keypoint `j` are matched when each is the other's nearest descriptor and their
+/// distance is ≤ `low`. Sets `frame.map_points[j]` and returns the number of matches
+/// (one-to-one by construction).
+pub fn search_by_mutual_nearest(
+    frame: &mut Frame,
+    sources: &[(&Descriptors, &[Option<MapPointId>])],
+    map: &Map,
+    low: f32,
+) -> usize {
+    let mut seen = std::collections::BTreeSet::new();
+    let mut candidates = Vec::new();
+    for (table, points) in sources {
+        for (i, m) in points.iter().enumerate() {
+            let Some(m) = *m else { continue };
+            if !map.contains_point(m) || !seen.insert(m) {
+                continue;
+            }
+            if let Some(d) = table.row(i) {
+                candidates.push((d, m));
+            }
+        }
+    }
     let frame_table = &frame.features.descriptors;
-    // Nearest frame keypoint of each keyframe point, and nearest keyframe point of each frame
-    // keypoint (among the keyframe's map-point keypoints only).
-    let mut forward = Vec::with_capacity(rows.len());
-    for &i in &rows {
-        let best = kf_table
-            .row(i)
-            .and_then(|d| nearest_two(&d, frame_table, 0..frame.len()).0);
+    let frame_rows: Vec<_> = (0..frame.len()).map(|j| frame_table.row(j)).collect();
+    // d(c, j) for every pair, once: the nearest of each candidate and of each keypoint.
+    let mut back = vec![(usize::MAX, f32::INFINITY); frame_rows.len()];
+    let mut forward = Vec::with_capacity(candidates.len());
+    for (c, (dc, _)) in candidates.iter().enumerate() {
+        let mut best = (usize::MAX, f32::INFINITY);
+        for (j, dj) in frame_rows.iter().enumerate() {
+            let Some(dj) = dj else { continue };
+            let d = dc.distance(dj).unwrap_or(f32::INFINITY);
+            if d < best.1 {
+                best = (j, d);
+            }
+            if d < back[j].1 {
+                back[j] = (c, d);
+            }
+        }
         forward.push(best);
     }
     let mut n = 0;
-    for (&i, best) in rows.iter().zip(forward) {
-        let Some((j, d)) = best else { continue };
-        if d > low {
-            continue;
-        }
-        let Some(dj) = frame_table.row(j) else {
-            continue;
-        };
-        let back = nearest_two(&dj, kf_table, rows.iter().copied()).0;
-        if back.map(|b| b.0) == Some(i) {
-            frame.map_points[j] = kf.map_points()[i];
+    for (c, &(j, d)) in forward.iter().enumerate() {
+        if j != usize::MAX && d <= low && back[j].0 == c {
+            frame.map_points[j] = Some(candidates[c].1);
             n += 1;
         }
     }
@@ -490,7 +503,8 @@ mod tests {
         assert_eq!(frame.map_points[2], Some(ids[1]));
 
         let mut frame = Frame::new(1, 0.1, 640, 480, features(&frame_desc)).unwrap();
-        let n = search_by_mutual_nearest(&mut frame, &key, &map, th.low);
+        let sources = [(&key.features.descriptors, key.map_points())];
+        let n = search_by_mutual_nearest(&mut frame, &sources, &map, th.low);
         assert_eq!(n, 2);
         assert_eq!(
             frame.map_points,

@@ -979,44 +979,53 @@ impl<E> System<E> {
             if inliers >= MIN_POSE_INLIERS {
                 return Ok(true);
             }
+            // An extension of ORB-SLAM2: the optimisation from the last pose did not converge
+            // (mostly wrong matches, or a pose far from the last one): PnP on the same matches.
             frame.map_points = matches;
-        } else {
-            // An extension of ORB-SLAM2: Lowe's ratio test left too few matches (repeated
-            // structure, or descriptors weaker than ORB-SLAM2's): cross-checked nearest
-            // neighbours instead, which keep more right matches and more wrong ones, so they
-            // go to PnP inside RANSAC directly rather than to the optimisation from the last pose.
-            frame.map_points.iter_mut().for_each(|m| *m = None);
-            let mutual = search_by_mutual_nearest(frame, kf, &st.map, self.thresholds.low);
-            tracing::debug!(
-                frame = frame.index,
-                ratio_matches = n,
-                mutual_matches = mutual,
-                "reference keyframe: too few ratio-test matches"
-            );
-            if mutual < MIN_REFERENCE_MATCHES {
-                frame.map_points.iter_mut().for_each(|m| *m = None);
-                return Ok(false);
+            if self.pose_by_pnp(st, frame, "reference keyframe, PnP")? {
+                return Ok(true);
             }
         }
-        // An extension of ORB-SLAM2: the optimisation from the last pose did not converge
-        // (mostly wrong matches, or a pose far from the last one), or the matches are the
-        // cross-checked ones: EPnP inside RANSAC on them, seeded by the frame index so that
-        // runs repeat.
-        let before_pnp = frame.T_c_w;
+        // An extension of ORB-SLAM2: Lowe's ratio test left too few right matches (repeated
+        // structure, descriptors weaker than ORB's, a fast turn): cross-checked nearest
+        // neighbours of the reference keyframe's and the last frame's map points instead. They
+        // keep more right matches and more wrong ones, so they go to PnP directly rather than
+        // to the optimisation from the last pose.
+        frame.map_points.iter_mut().for_each(|m| *m = None);
+        let mut sources = vec![(&kf.features.descriptors, kf.map_points())];
+        if let Some(last) = self.last_frame.as_ref().filter(|l| l.T_c_w.is_some()) {
+            sources.push((&last.features.descriptors, &last.map_points[..]));
+        }
+        let mutual = search_by_mutual_nearest(frame, &sources, &st.map, self.thresholds.low);
+        tracing::debug!(
+            frame = frame.index,
+            ratio_matches = n,
+            mutual_matches = mutual,
+            "reference keyframe: cross-checked matches"
+        );
+        if mutual < MIN_REFERENCE_MATCHES {
+            frame.map_points.iter_mut().for_each(|m| *m = None);
+            return Ok(false);
+        }
+        self.pose_by_pnp(st, frame, "reference keyframe, cross-checked, PnP")
+    }
+
+    /// EPnP inside RANSAC on the frame's current matches, then the pose-only optimisation
+    /// ([`crate::relocalisation::pose_from_matches`], seeded by the frame index so that runs
+    /// repeat). On success (≥ `MIN_POSE_INLIERS`) the frame keeps the pose and the inliers; on
+    /// failure its pose is restored and its matches cleared.
+    fn pose_by_pnp(&self, st: &MapState, frame: &mut Frame, stage: &'static str) -> Result<bool> {
+        let before = frame.T_c_w;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(frame.index as u64);
         let rig = self.config.rig;
         let params = crate::relocalisation::tracking_pnp_params();
         let pnp =
             crate::relocalisation::pose_from_matches(frame, &st.map, &rig, &params, &mut rng)?;
-        tracing::debug!(
-            frame = frame.index,
-            inliers = pnp,
-            "reference keyframe, PnP"
-        );
+        tracing::debug!(frame = frame.index, inliers = pnp, "{stage}");
         match pnp {
             Some(inliers) if inliers >= MIN_POSE_INLIERS => Ok(true),
             _ => {
-                frame.T_c_w = before_pnp;
+                frame.T_c_w = before;
                 frame.map_points.iter_mut().for_each(|m| *m = None);
                 Ok(false)
             }

@@ -153,8 +153,9 @@ pub struct RunArgs {
     /// Keep at most K SuperPoint keypoints (default: the config's `n_features`).
     #[arg(long)]
     pub top_k: Option<usize>,
-    /// SuperPoint keypoint confidence threshold (default: Magic Leap's 0.015; small images such
-    /// as the 416x128 KITTI raw sample give fewer than ORB-SLAM2's 100 keypoints with it).
+    /// SuperPoint keypoint confidence threshold (default: a trained model's own, from the
+    /// `extractor.toml` beside its weights, else Magic Leap's 0.015; small images such as the
+    /// 416x128 KITTI raw sample give fewer than ORB-SLAM2's 100 keypoints with 0.015).
     #[arg(long)]
     pub detection_threshold: Option<f32>,
     /// Save a Rerun recording to this .rrd file (needs the `rerun` feature).
@@ -301,6 +302,53 @@ pub fn default_vocabulary(model: &ModelChoice) -> Option<PathBuf> {
             .join(format!("{}.bin", arch_str(a))),
     };
     p.is_file().then_some(p)
+}
+
+/// File name of a trained model's SLAM operating point, beside its weights.
+pub const MODEL_EXTRACTOR_SETTINGS: &str = "extractor.toml";
+
+/// A trained model's `extractor.toml`: the keypoint settings its SLAM runs use unless the
+/// command line overrides them. Why a file per model: a network's confidence scale depends on
+/// its training (our short CPU runs give flatter heatmaps than Magic Leap's sp-v1, so its
+/// 0.015 keeps too few points on weakly textured frames), as ORB-SLAM2's FAST thresholds are
+/// per detector.
+#[derive(Debug, Clone, Default, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ModelExtractorSettings {
+    /// Keypoint confidence threshold (the `--detection-threshold` default).
+    pub detection_threshold: Option<f32>,
+    /// Why these values (free text, for the reader).
+    pub note: Option<String>,
+}
+
+impl ModelExtractorSettings {
+    /// The settings beside a trained `sp`/`ssp` model's weights; default (none) when the
+    /// model has no such file, and for `orb` / `sp-v1`. Errors name the file and the value.
+    pub fn for_model(model: &ModelChoice) -> Result<Self> {
+        let path = match (model.arch, &model.weights) {
+            (ArchArg::Sp | ArchArg::Ssp, Some(w)) => match w.parent() {
+                Some(d) => d.join(MODEL_EXTRACTOR_SETTINGS),
+                None => return Ok(Self::default()),
+            },
+            _ => return Ok(Self::default()),
+        };
+        if !path.is_file() {
+            return Ok(Self::default());
+        }
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("cannot read {}", path.display()))?;
+        let s: Self =
+            toml::from_str(&text).with_context(|| format!("invalid {}", path.display()))?;
+        if let Some(t) = s.detection_threshold {
+            if !(t > 0.0 && t < 1.0) {
+                bail!(
+                    "{}: detection_threshold = {t}: must be in (0, 1)",
+                    path.display()
+                );
+            }
+        }
+        Ok(s)
+    }
 }
 
 /// The one place that decides the model of a run (and of the demo): `--arch`/`--weights` when
@@ -695,6 +743,7 @@ fn build_extractor(
                 weights: model.weights.clone(),
                 threshold: args
                     .detection_threshold
+                    .or(ModelExtractorSettings::for_model(model)?.detection_threshold)
                     .unwrap_or(ssp_features::postprocess::DEFAULT_THRESHOLD),
                 nms: ssp_features::postprocess::DEFAULT_NMS_RADIUS,
                 border: ssp_features::postprocess::DEFAULT_BORDER,
@@ -912,6 +961,14 @@ pub fn run(args: RunArgs, quiet: bool) -> Result<()> {
         );
     }
     let target = args.viz_target();
+    if let (None, Some(t)) = (
+        args.detection_threshold,
+        ModelExtractorSettings::for_model(&model)?.detection_threshold,
+    ) {
+        if !quiet && !args.json {
+            eprintln!("detection threshold: {t} (the model's {MODEL_EXTRACTOR_SETTINGS})");
+        }
+    }
     let (mut extractor, pyramid) = build_extractor(&args, &model, &cfg, target.is_some())?;
     extractor.record = target.is_some();
     extractor.images_per_frame = if mono { 1 } else { 2 };
@@ -1256,6 +1313,43 @@ mod tests {
             .to_string();
         assert!(
             e.contains("match_low = 1.2") && e.contains("match_high = 0.9"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn trained_models_read_the_extractor_settings_beside_their_weights() {
+        let dir = tempfile::tempdir().unwrap();
+        let w = dir.path().join("ssp-x/ssp.safetensors");
+        std::fs::create_dir_all(w.parent().unwrap()).unwrap();
+        let model = |arch| ModelChoice {
+            arch,
+            weights: Some(w.clone()),
+            source: String::new(),
+        };
+        // No file: no settings.
+        let none = ModelExtractorSettings::for_model(&model(ArchArg::Ssp)).unwrap();
+        assert_eq!(none.detection_threshold, None);
+        let settings = w.with_file_name(MODEL_EXTRACTOR_SETTINGS);
+        std::fs::write(&settings, "detection_threshold = 0.002\nnote = \"x\"\n").unwrap();
+        let s = ModelExtractorSettings::for_model(&model(ArchArg::Ssp)).unwrap();
+        assert_eq!(s.detection_threshold, Some(0.002));
+        // sp-v1 ignores a folder's file: its threshold is Magic Leap's.
+        let v1 = ModelExtractorSettings::for_model(&model(ArchArg::SpV1)).unwrap();
+        assert_eq!(v1.detection_threshold, None);
+        std::fs::write(&settings, "detection_threshold = 1.5\n").unwrap();
+        let e = format!(
+            "{:#}",
+            ModelExtractorSettings::for_model(&model(ArchArg::Ssp)).unwrap_err()
+        );
+        assert!(e.contains("extractor.toml") && e.contains("1.5"), "{e}");
+        std::fs::write(&settings, "threshold = 0.002\n").unwrap();
+        let e = format!(
+            "{:#}",
+            ModelExtractorSettings::for_model(&model(ArchArg::Ssp)).unwrap_err()
+        );
+        assert!(
+            e.contains("extractor.toml") && e.contains("threshold"),
             "{e}"
         );
     }

@@ -8,10 +8,15 @@
 //! 2. **track** with the constant-velocity model `T_c_w ≈ V · T_c_w,last`,
 //!    `V = T_c_w,last · T_w_c,last−1`, by projection-guided matching (window 7 px, doubled when
 //!    fewer than 20 matches) and pose-only optimisation; if that fails (or without a velocity),
-//!    fall back on the **reference keyframe** (descriptor matching, pose of the last frame as
-//!    the initial guess; when that optimisation keeps fewer than 10 inliers, EPnP inside
-//!    RANSAC on the same matches, an extension of ORB-SLAM2 for descriptors whose unguided
-//!    matches are mostly wrong, [`crate::relocalisation::pose_from_matches`]);
+//!    fall back on the **reference keyframe** (descriptor matching with Lowe's ratio 0.7, pose
+//!    of the last frame as the initial guess; when that optimisation keeps fewer than 10
+//!    inliers, EPnP inside RANSAC on the same matches, an extension of ORB-SLAM2 for
+//!    descriptors whose unguided matches are mostly wrong,
+//!    [`crate::relocalisation::pose_from_matches`]; when the ratio test leaves fewer than 15
+//!    matches or that fails too, the map points of the reference keyframe and of the last
+//!    frame that are mutual nearest neighbours of the frame's keypoints within `TH_LOW`,
+//!    [`crate::matcher::search_by_mutual_nearest`], go to EPnP inside RANSAC: another
+//!    extension, for repeated structure where the ratio test drops right matches);
 //! 3. **track the local map**: local keyframes = the keyframes observing the frame's points
 //!    plus their 10 best covisibles (at most 80), local points = their map points; project,
 //!    match, optimise again; tracking succeeds with ≥ 30 inliers (ORB-SLAM2);

@@ -149,6 +149,11 @@ pub fn run(args: DemoArgs, quiet: bool, dispatch: &dyn Fn(&[String]) -> Result<(
     let model_arch = crate::run::arch_str(model.arch);
     if let Some(w) = model.weights.as_ref().filter(|w| w.is_file()) {
         let png = args.out.join(format!("keypoints_{model_arch}.png"));
+        // The threshold the SLAM run uses: a trained model's own (its extractor.toml).
+        let threshold = crate::run::ModelExtractorSettings::for_model(&model)?
+            .detection_threshold
+            .unwrap_or(ssp_features::postprocess::DEFAULT_THRESHOLD)
+            .to_string();
         dispatch(&cmd(&[
             "extract",
             "--arch",
@@ -158,6 +163,8 @@ pub fn run(args: DemoArgs, quiet: bool, dispatch: &dyn Fn(&[String]) -> Result<(
             &s(&frame),
             "--top-k",
             "1000",
+            "--threshold",
+            &threshold,
             "--draw",
             &s(&png),
         ]))?;

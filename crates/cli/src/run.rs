@@ -710,10 +710,12 @@ struct LoopDetail {
     essential_iterations: usize,
 }
 
-/// Builds the extractor and the scale pyramid it detects on.
+/// Builds the extractor and the scale pyramid it detects on; `model_threshold` is the
+/// model's own detection threshold ([`ModelExtractorSettings`]), below `--detection-threshold`.
 fn build_extractor(
     args: &RunArgs,
     model: &ModelChoice,
+    model_threshold: Option<f32>,
     cfg: &RunConfig,
     semantic: bool,
 ) -> Result<(BoxedExtractor, ScalePyramid)> {
@@ -743,7 +745,7 @@ fn build_extractor(
                 weights: model.weights.clone(),
                 threshold: args
                     .detection_threshold
-                    .or(ModelExtractorSettings::for_model(model)?.detection_threshold)
+                    .or(model_threshold)
                     .unwrap_or(ssp_features::postprocess::DEFAULT_THRESHOLD),
                 nms: ssp_features::postprocess::DEFAULT_NMS_RADIUS,
                 border: ssp_features::postprocess::DEFAULT_BORDER,
@@ -961,15 +963,14 @@ pub fn run(args: RunArgs, quiet: bool) -> Result<()> {
         );
     }
     let target = args.viz_target();
-    if let (None, Some(t)) = (
-        args.detection_threshold,
-        ModelExtractorSettings::for_model(&model)?.detection_threshold,
-    ) {
+    let model_threshold = ModelExtractorSettings::for_model(&model)?.detection_threshold;
+    if let (None, Some(t)) = (args.detection_threshold, model_threshold) {
         if !quiet && !args.json {
             eprintln!("detection threshold: {t} (the model's {MODEL_EXTRACTOR_SETTINGS})");
         }
     }
-    let (mut extractor, pyramid) = build_extractor(&args, &model, &cfg, target.is_some())?;
+    let (mut extractor, pyramid) =
+        build_extractor(&args, &model, model_threshold, &cfg, target.is_some())?;
     extractor.record = target.is_some();
     extractor.images_per_frame = if mono { 1 } else { 2 };
     let arch = extractor.name().to_string();

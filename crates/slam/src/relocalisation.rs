@@ -115,10 +115,7 @@ pub fn optimize_frame_pose_with(
         });
     }
     let res = optimize_pose(rig, &T, &obs, &PoseOptOptions::default());
-    frame.T_c_w = Some(Se3::new(
-        ssp_geometry::so3::orthonormalize(&res.T_c_w.rotation),
-        res.T_c_w.translation,
-    ));
+    frame.T_c_w = Some(crate::local_mapping::orthonormal(res.T_c_w));
     frame.outliers.iter_mut().for_each(|o| *o = false);
     for (&i, &inl) in idx.iter().zip(&res.inliers) {
         if !inl {

@@ -418,7 +418,7 @@ fn extract(a: BenchExtractArgs) -> Result<()> {
 fn run_python(py: &Path, a: &BenchExtractArgs, threads: usize) -> Result<serde_json::Value> {
     let weights = match &a.extractor.weights {
         Some(p) => p.clone(),
-        None => PathBuf::from(crate::extract::DEFAULT_SP_V1_WEIGHTS),
+        None => crate::extract::default_sp_v1_weights(),
     };
     let script =
         Path::new(env!("CARGO_MANIFEST_DIR")).join("../../benches/superpoint_torch_bench.py");
@@ -428,11 +428,10 @@ fn run_python(py: &Path, a: &BenchExtractArgs, threads: usize) -> Result<serde_j
         cmd.envs(crate::heap::GLIBC_VARS);
     }
     if a.precisions.iter().any(|p| p == "int8") {
-        let scales = a
-            .extractor
-            .int8_scales
-            .clone()
-            .unwrap_or_else(|| PathBuf::from(crate::extract::DEFAULT_SP_V1_INT8_SCALES));
+        let scales = match a.extractor.int8_scales.clone() {
+            Some(s) => s,
+            None => ssp_app::extractor::default_sp_v1_int8_scales()?,
+        };
         cmd.arg(&script).arg("--int8-scales").arg(scales);
     } else {
         cmd.arg(&script);

@@ -18,16 +18,19 @@
 //! `{"NAME": {"runs": [per-run statistic...], "mean", "std", "p_value"}, ...}` where `p_value`
 //! is the Kruskal–Wallis p-value between all groups (null with a single group).
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
 use serde_json::json;
+use ssp_app::evaluation::{
+    compare_globs, comparison_json, comparison_text, plot_comparison, relation_name,
+};
 use ssp_datasets::trajectory::{TrajectoryFormat, DEFAULT_MAX_TIME_DIFF};
-use ssp_eval::compare::{compare, CompareOptions, RunMetric, RunStat};
+use ssp_eval::compare::{CompareOptions, RunMetric, RunStat};
 use ssp_eval::input::{load_ground_truth, pair_with, LoadOptions, Paired};
 use ssp_eval::kitti::kitti_odometry;
 use ssp_eval::metrics::{parse_alignment, DeltaUnit, PoseErrors, Relation, RpeOptions};
 use ssp_eval::{ape, plot, rpe, AlignmentKind};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 /// `ssp eval` subcommands.
 #[derive(Debug, Subcommand)]
@@ -221,15 +224,6 @@ fn load(p: &PairArgs) -> Result<Paired> {
         .with_context(|| format!("pairing {} with {}", p.est.display(), p.gt.display()))
 }
 
-fn relation_name(r: Relation) -> &'static str {
-    match r {
-        Relation::Trans => "translation [m]",
-        Relation::AngleDeg => "rotation angle [deg]",
-        Relation::Rot => "‖R−I‖_F",
-        Relation::Full => "‖E−I‖_F",
-    }
-}
-
 fn print_errors(kind: &str, p: &PairArgs, r: &PoseErrors, json: bool) {
     let s = &r.stats;
     if json {
@@ -362,131 +356,25 @@ fn run_kitti(a: KittiArgs) -> Result<()> {
     Ok(())
 }
 
-/// Sort key that orders `2.txt` before `10.txt` (runs are usually numbered).
-fn natural_key(p: &Path) -> Vec<(String, u64)> {
-    let s = p.to_string_lossy();
-    let mut out = Vec::new();
-    let mut text = String::new();
-    let mut num: Option<u64> = None;
-    for ch in s.chars() {
-        if let Some(d) = ch.to_digit(10) {
-            num = Some(
-                num.unwrap_or(0)
-                    .saturating_mul(10)
-                    .saturating_add(u64::from(d)),
-            );
-        } else {
-            if let Some(n) = num.take() {
-                out.push((std::mem::take(&mut text), n));
-            }
-            text.push(ch);
-        }
-    }
-    out.push((text, num.unwrap_or(0)));
-    out
-}
-
-fn expand_glob(name: &str, pattern: &str) -> Result<Vec<PathBuf>> {
-    let mut files: Vec<PathBuf> = glob::glob(pattern)
-        .with_context(|| format!("group '{name}': invalid glob '{pattern}'"))?
-        .collect::<std::result::Result<Vec<_>, _>>()
-        .with_context(|| format!("group '{name}': reading '{pattern}'"))?;
-    files.retain(|f| f.is_file());
-    if files.is_empty() {
-        bail!("group '{name}': the glob '{pattern}' matches no files");
-    }
-    files.sort_by_cached_key(|f| natural_key(f));
-    Ok(files)
-}
-
 fn run_compare(a: CompareArgs) -> Result<()> {
     let load = a
         .formats
         .load_options(a.gt_times.clone(), a.t_max_diff, 0.0);
-    let gt = load_ground_truth(&a.gt, &load)
-        .with_context(|| format!("reading ground truth {}", a.gt.display()))?;
-    let mut groups = Vec::with_capacity(a.groups.len());
-    for (name, pattern) in &a.groups {
-        if groups
-            .iter()
-            .any(|(n, _): &(String, Vec<PathBuf>)| n == name)
-        {
-            bail!("group '{name}' is given twice");
-        }
-        groups.push((name.clone(), expand_glob(name, pattern)?));
-    }
     let opts = CompareOptions {
         metric: a.metric,
         align: a.align,
         stat: a.stat,
         relation: a.relation,
     };
-    let c = compare(&gt, &groups, &load, &opts)?;
-    let p_value = c.test.map(|t| t.p_value);
-    let metric = match a.metric {
-        RunMetric::Ape => "APE",
-        RunMetric::Rpe => "RPE",
-    };
-    let stat = match a.stat {
-        RunStat::Mean => "mean",
-        RunStat::Rmse => "rmse",
-    };
+    let c = compare_globs(&a.gt, &a.groups, &load, &opts)?;
     if a.output.json {
-        // Built by hand to keep the groups in the order given (serde_json's map sorts keys).
-        let entries: Vec<String> = c
-            .groups
-            .iter()
-            .map(|g| {
-                let v = json!({ "runs": g.runs, "mean": g.mean, "std": g.std, "p_value": p_value });
-                format!("{}:{}", serde_json::Value::String(g.name.clone()), v)
-            })
-            .collect();
-        println!("{{{}}}", entries.join(","));
+        println!("{}", comparison_json(&c));
     } else {
-        println!(
-            "{metric} {stat} of each run ({:?} alignment, {}), mean ± population std over runs",
-            a.align,
-            relation_name(a.relation)
-        );
-        println!(
-            "  {:<10} {:>5} {:>12} {:>12}",
-            "group", "runs", "mean", "std"
-        );
-        for g in &c.groups {
-            println!(
-                "  {:<10} {:>5} {:>12.6} {:>12.6}",
-                g.name,
-                g.runs.len(),
-                g.mean,
-                g.std
-            );
-        }
-        match c.test {
-            Some(t) => println!(
-                "  Kruskal-Wallis H = {:.6} (dof {}), p = {:.6e}",
-                t.h, t.dof, t.p_value
-            ),
-            None => println!("  (one group: no test)"),
-        }
+        print!("{}", comparison_text(&c, &opts));
     }
-    if !a.output.plot.is_empty() {
-        let data: Vec<(String, Vec<f64>)> = c
-            .groups
-            .iter()
-            .map(|g| (g.name.clone(), g.runs.clone()))
-            .collect();
-        let title = match p_value {
-            Some(p) => format!(
-                "per-run {metric} {stat} ({:?} aligned), Kruskal-Wallis p = {p:.3e}",
-                a.align
-            ),
-            None => format!("per-run {metric} {stat} ({:?} aligned)", a.align),
-        };
-        let y = format!("{metric} {stat} [{}]", a.relation.unit());
-        for path in &a.output.plot {
-            plot::plot_box(path, &data, &y, &title)?;
-            eprintln!("wrote {}", path.display());
-        }
+    for path in &a.output.plot {
+        plot_comparison(path, &c, &opts)?;
+        eprintln!("wrote {}", path.display());
     }
     Ok(())
 }

@@ -30,7 +30,7 @@ use ssp_features::postprocess::{self, PostConfig, Sampling, CELL};
 use ssp_features::superpoint::{DeviceChoice, Precision, SuperPointExtractor, SuperPointOptions};
 use ssp_features::{Arch, Descriptors, Extractor, Features, GrayImage};
 
-use crate::extract::{ArchArg, DEFAULT_SP_V1_WEIGHTS};
+use crate::extract::ArchArg;
 
 /// Detection threshold of the paper's evaluation (pytorch-superpoint `detection_threshold`).
 const EVAL_THRESHOLD: f32 = 0.015;
@@ -255,7 +255,7 @@ fn build_extractor(
     };
     let path = match (weights, sp_arch) {
         (Some(p), _) => p,
-        (None, Arch::SpV1) => PathBuf::from(DEFAULT_SP_V1_WEIGHTS),
+        (None, Arch::SpV1) => crate::extract::default_sp_v1_weights(),
         (None, a) => bail!("--arch {} needs weights (--weights FILE)", a.name()),
     };
     let options = SuperPointOptions {

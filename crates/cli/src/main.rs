@@ -1,6 +1,7 @@
 //! `ssp`: the command-line tool of ssp-slam.
 //!
-//! Each subcommand lives in its own module; `main` only parses arguments, sets up logging and
+//! Each subcommand lives in its own module, a clap layer over the application library
+//! (`ssp-app`) and the crates below it; `main` only parses arguments, sets up logging and
 //! dispatches.
 
 use anyhow::Result;
@@ -14,6 +15,7 @@ mod extract;
 mod heap;
 mod hpatches;
 mod info;
+mod recorder;
 #[cfg(feature = "rerun")]
 mod rerun_log;
 mod run;
@@ -92,28 +94,20 @@ fn main() -> std::process::ExitCode {
 
 /// Runs one parsed command.
 fn dispatch(command: Command, quiet: bool) -> Result<()> {
-    let cli = Cli {
-        verbose: 0,
-        quiet,
-        command,
-    };
-    match cli.command {
-        Command::Demo(args) => demo::run(args, quiet, &|argv: &[String]| {
-            let parsed = Cli::try_parse_from(argv)?;
-            dispatch(parsed.command, quiet)
-        }),
+    match command {
+        Command::Demo(args) => demo::run(args, quiet),
         Command::Info(args) => info::run(args),
         Command::Eval(cmd) => eval::run(cmd),
-        Command::Synth(args) => synth::run(args, cli.quiet),
+        Command::Synth(args) => synth::run(args, quiet),
         Command::Extract(args) => extract::run(args),
         Command::Weights(cmd) => weights::run(cmd),
         Command::Bench(cmd) => bench::run(cmd),
         Command::Hpatches(cmd) => hpatches::run(cmd),
-        Command::Vocab(cmd) => vocab::run(cmd, cli.quiet),
-        Command::Train(cmd) => train::run(cmd, cli.quiet),
-        Command::Run(args) => run::run(args, cli.quiet),
-        Command::Experiment(args) => experiment::run(args, cli.quiet),
-        Command::View(args) => view::run(args, cli.quiet),
+        Command::Vocab(cmd) => vocab::run(cmd, quiet),
+        Command::Train(cmd) => train::run(cmd, quiet),
+        Command::Run(args) => run::run(args, quiet),
+        Command::Experiment(args) => experiment::run(args, quiet),
+        Command::View(args) => view::run(args, quiet),
     }
 }
 

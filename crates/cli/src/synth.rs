@@ -139,9 +139,10 @@ fn print_bench(r: &synth::BenchReport, load_before: &str) {
     println!("load average after: {}", load_average());
 }
 
-/// The shared data folder: `<project root>/../shared/data`.
+/// The shared data folder ([`ssp_app::registry::data_dir`]: `$SSP_DATA_DIR`, else
+/// `../shared/data` here or beside the source tree).
 fn shared_data() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data")
+    ssp_app::registry::data_dir()
 }
 
 /// Runs `ssp synth`.

@@ -159,7 +159,7 @@ pub fn run(args: ViewArgs, quiet: bool) -> Result<()> {
         dir.display(),
         stats.get("arch").and_then(|a| a.as_str()).unwrap_or("")
     );
-    let mut v = viz::open(&target, &name)?;
+    let mut v = crate::recorder::open(&target, &name)?;
     let Some(seq) = seq else {
         bail!(
             "{}: the sequence folder {} is needed for the camera model; pass --sequence DIR",

@@ -2,8 +2,8 @@
 //!
 //! The SLAM crates know nothing of a viewer; the CLI builds plain snapshots here and hands them
 //! to a [`Visualizer`]. The only implementation is the Rerun recorder (`rerun_log`, behind the
-//! `rerun` cargo feature); without the feature [`open`] is a clear error that says how to
-//! rebuild.
+//! `rerun` cargo feature), opened by `recorder::open`; without the feature that is a clear
+//! error that says how to rebuild.
 //!
 //! Conventions of the snapshots:
 //! - the world frame is the SLAM map's: the left camera at the first (initialising) frame, with
@@ -149,33 +149,8 @@ pub trait Visualizer {
     fn finish(&mut self) -> Result<()>;
 }
 
-/// Opens a sink.
-#[cfg(feature = "rerun")]
-pub fn open(target: &Target, name: &str) -> Result<Box<dyn Visualizer>> {
-    Ok(Box::new(crate::rerun_log::RerunRecorder::open(
-        target, name,
-    )?))
-}
-
-/// Without the `rerun` feature there is no sink: a clear error.
-#[cfg(not(feature = "rerun"))]
-pub fn open(target: &Target, _name: &str) -> Result<Box<dyn Visualizer>> {
-    anyhow::bail!(
-        "{target:?}: this ssp was built without the `rerun` feature; rebuild with \
-         `cargo build --release -p ssp-cli --features rerun` (scripts/demo.sh does)"
-    )
-}
-
 /// Re-expresses ground-truth poses in the frame of the first one (the map's world frame).
-pub fn relative_to_first(poses: &[Se3]) -> Vec<Se3> {
-    match poses.first() {
-        Some(first) => {
-            let T_0_w = first.inverse();
-            poses.iter().map(|p| T_0_w.compose(p)).collect()
-        }
-        None => Vec::new(),
-    }
-}
+pub use ssp_app::run::relative_to_first;
 
 #[cfg(test)]
 mod tests {

@@ -341,9 +341,7 @@ fn run_rejects_missing_sequence_and_bad_config() {
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("--arch orb"), "{err}");
-    let weights = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../../shared/data/weights/superpoint_v1/superpoint.gguf");
-    if weights.exists() {
+    if let Some(weights) = ssp_testdata::shared("weights/superpoint_v1/superpoint.gguf") {
         let out = ssp(&[
             "run",
             s(&seq),
@@ -427,12 +425,9 @@ fn run_mono_tiny_synthetic() {
 #[test]
 #[ignore]
 fn run_mono_real_kitti_raw() {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../../shared/data/kitti/raw_2011_09_26_drive_0001_sync_02");
-    if !dir.is_dir() {
-        eprintln!("skipped: {} is missing", dir.display());
+    let Some(dir) = ssp_testdata::shared("kitti/raw_2011_09_26_drive_0001_sync_02") else {
         return;
-    }
+    };
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("raw");
     ok(&[

@@ -18,17 +18,7 @@ const MAX_ATE_M: f64 = 0.12;
 
 /// Magic Leap's weights in the shared data (the default model while no ssp model is shipped).
 fn shared_weights() -> Option<PathBuf> {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../../shared/data/weights/superpoint_v1/superpoint.gguf");
-    if p.is_file() {
-        Some(p)
-    } else {
-        eprintln!(
-            "skipping the learned-model part: {} is missing",
-            p.display()
-        );
-        None
-    }
+    ssp_testdata::shared("weights/superpoint_v1/superpoint.gguf")
 }
 
 /// `configs/synthetic.toml` with another `[slam]` / `[orb]` value, written to `dir/name`.

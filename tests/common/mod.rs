@@ -56,7 +56,7 @@ pub fn read_stats(out: &Path) -> Value {
 
 /// The project's configuration of the synthetic sequences.
 pub fn synthetic_config() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/synthetic.toml")
+    ssp_testdata::repo_root().join("configs/synthetic.toml")
 }
 
 /// Renders the `tiny` preset (procedural textures) as ROOT/sequences/SEQ with the extra

@@ -1,6 +1,6 @@
 //! End-to-end tests of `ssp info` and `ssp --version`.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::Command;
 
 fn ssp() -> Command {
@@ -8,15 +8,7 @@ fn ssp() -> Command {
 }
 
 fn shared(rel: &str) -> Option<PathBuf> {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../../shared/data")
-        .join(rel);
-    if p.exists() {
-        Some(p)
-    } else {
-        eprintln!("skipping: shared data not found at {}", p.display());
-        None
-    }
+    ssp_testdata::shared(rel)
 }
 
 #[test]

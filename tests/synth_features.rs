@@ -12,7 +12,6 @@ use ssp_features::baselines::OrbExtractor;
 use ssp_features::matching::{match_descriptors, MatchOptions, ORB_HAMMING_LOW};
 use ssp_features::{Extractor, GrayImage};
 use ssp_geometry::{so3, Vec3};
-use std::path::Path;
 
 /// ORB-SLAM2's KITTI tracking asks for 2000 ORB features; at least this many must be found.
 const MIN_KEYPOINTS: usize = 500;
@@ -22,14 +21,9 @@ const INLIER_PX: f64 = 2.0;
 
 #[test]
 fn orb_finds_and_matches_features_consistent_with_ground_truth() {
-    let photos = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/photos");
-    if !photos.is_dir() {
-        eprintln!(
-            "skipping: shared photos folder {} is missing",
-            photos.display()
-        );
+    let Some(photos) = ssp_testdata::shared("photos") else {
         return;
-    }
+    };
     let dir = tempfile::tempdir().unwrap();
     let mut opt = SynthOptions::new(
         PathSource::Preset(Preset::Loop),

@@ -1,0 +1,254 @@
+//! Run configuration files: the project's TOML (`configs/*.toml`: `[camera]`, `[slam]`,
+//! `[orb]`) or an ORB-SLAM2 settings YAML (`Camera.fx` … `Camera.bf`, `ThDepth`,
+//! `ORBextractor.*`), read into [`RunConfig`] and mapped onto [`SlamConfig`]
+//! ([`RunConfig::apply`]).
+//!
+//! Without a `[camera]` table the rig is the sequence's `calib.txt` (P0 and the baseline from
+//! P1). Unknown keys are errors naming the file and the key.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+use ssp_datasets::kitti::KittiSequence;
+use ssp_datasets::settings::read_orbslam_settings;
+use ssp_features::DescriptorKind;
+use ssp_geometry::{PinholeCamera, StereoRig};
+use ssp_slam::matcher::MatchThresholds;
+use ssp_slam::SlamConfig;
+
+use crate::{bail, Context, Result};
+
+/// ORB-SLAM2's KITTI extractor settings (`KITTI00-02.yaml`: nFeatures 2000, scaleFactor 1.2,
+/// nLevels 8), the defaults of the `[orb]` table.
+pub const ORB_FEATURES: u32 = 2000;
+/// See [`ORB_FEATURES`].
+pub const ORB_SCALE: f64 = 1.2;
+/// See [`ORB_FEATURES`].
+pub const ORB_LEVELS: u32 = 8;
+
+/// `[camera]` table of the TOML config (ORB-SLAM2's `Camera.*` entries).
+#[derive(Debug, Clone, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraConfig {
+    /// Focal length x (pixels).
+    pub fx: f64,
+    /// Focal length y (pixels).
+    pub fy: f64,
+    /// Principal point x.
+    pub cx: f64,
+    /// Principal point y.
+    pub cy: f64,
+    /// Baseline × fx (ORB-SLAM2 `Camera.bf`, pixel · metres).
+    pub bf: f64,
+    /// Image width (default: the sequence's).
+    pub width: Option<u32>,
+    /// Image height (default: the sequence's).
+    pub height: Option<u32>,
+}
+
+/// `[slam]` table of the TOML config.
+#[derive(Debug, Clone, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct SlamTable {
+    /// Frame rate (ORB-SLAM2 `Camera.fps`, the maximum frames between keyframes).
+    pub fps: Option<f64>,
+    /// Close/far threshold in baselines (ORB-SLAM2 `ThDepth`).
+    pub th_depth: Option<f64>,
+    /// Stereo keypoints needed to initialise (ORB-SLAM2: 500).
+    pub min_init_points: Option<usize>,
+    /// Loose descriptor threshold of the projection-guided searches (ORB-SLAM2 `TH_HIGH`;
+    /// default: ORB 100 bits, SuperPoint 0.9 in L2).
+    pub match_high: Option<f32>,
+    /// Strict descriptor threshold of the unguided searches (ORB-SLAM2 `TH_LOW`; default: ORB
+    /// 50 bits, SuperPoint 0.7 in L2).
+    pub match_low: Option<f32>,
+}
+
+impl SlamTable {
+    /// The descriptor thresholds `match_high` / `match_low` over the defaults of `kind`
+    /// ([`MatchThresholds::for_kind`]); `None` when neither is set. Errors unless
+    /// `0 < low ≤ high`.
+    pub fn thresholds(&self, kind: DescriptorKind) -> Result<Option<MatchThresholds>> {
+        if self.match_high.is_none() && self.match_low.is_none() {
+            return Ok(None);
+        }
+        let default = MatchThresholds::for_kind(kind);
+        let th = MatchThresholds {
+            high: self.match_high.unwrap_or(default.high),
+            low: self.match_low.unwrap_or(default.low),
+        };
+        if !(th.low > 0.0 && th.low <= th.high) {
+            bail!(
+                "[slam] match_low = {} and match_high = {}: need 0 < match_low <= match_high",
+                th.low,
+                th.high
+            );
+        }
+        Ok(Some(th))
+    }
+}
+
+/// `[orb]` table of the TOML config (ORB-SLAM2's `ORBextractor.*`).
+#[derive(Debug, Clone, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct OrbTable {
+    /// Features per image (also the SuperPoint top-k when `--top-k` is not given).
+    pub n_features: Option<u32>,
+    /// Pyramid scale factor.
+    pub scale_factor: Option<f64>,
+    /// Pyramid levels.
+    pub n_levels: Option<u32>,
+}
+
+/// The project's TOML run configuration (`configs/KITTI00-02.toml` and friends).
+#[derive(Debug, Clone, Default, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    /// Camera; absent = the sequence's calib.txt.
+    pub camera: Option<CameraConfig>,
+    /// SLAM parameters.
+    pub slam: Option<SlamTable>,
+    /// ORB extractor parameters.
+    pub orb: Option<OrbTable>,
+}
+
+impl RunConfig {
+    /// Reads a TOML config or an ORB-SLAM2 settings YAML (by extension `.yaml` / `.yml`).
+    pub fn read(path: &Path) -> Result<Self> {
+        let ext = path
+            .extension()
+            .and_then(|e| e.to_str())
+            .map(str::to_ascii_lowercase);
+        if matches!(ext.as_deref(), Some("yaml") | Some("yml")) {
+            let s = read_orbslam_settings(path)
+                .with_context(|| format!("cannot read ORB-SLAM2 settings {}", path.display()))?;
+            let Some(bf) = s.bf else {
+                bail!(
+                    "{}: no Camera.bf: a stereo run needs the baseline",
+                    path.display()
+                );
+            };
+            let nonzero = |v: u32| (v > 0).then_some(v);
+            return Ok(Self {
+                camera: Some(CameraConfig {
+                    fx: s.fx,
+                    fy: s.fy,
+                    cx: s.cx,
+                    cy: s.cy,
+                    bf,
+                    width: nonzero(s.width),
+                    height: nonzero(s.height),
+                }),
+                slam: Some(SlamTable {
+                    fps: Some(s.fps),
+                    th_depth: s.th_depth,
+                    min_init_points: None,
+                    match_high: None,
+                    match_low: None,
+                }),
+                orb: Some(OrbTable {
+                    n_features: s.n_features,
+                    scale_factor: s.scale_factor,
+                    n_levels: s.n_levels,
+                }),
+            });
+        }
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read config {}", path.display()))?;
+        toml::from_str(&text).with_context(|| format!("invalid config {}", path.display()))
+    }
+
+    /// A value of the `[orb]` table, or `default`.
+    pub fn orb_value<T: Copy>(&self, f: impl Fn(&OrbTable) -> Option<T>, default: T) -> T {
+        self.orb.as_ref().and_then(f).unwrap_or(default)
+    }
+
+    /// The rig: the `[camera]` table (image size from the sequence if absent) or the sequence's.
+    pub fn rig(&self, seq: &KittiSequence) -> Result<StereoRig> {
+        match &self.camera {
+            Some(c) => {
+                let cam = PinholeCamera::new(
+                    c.fx,
+                    c.fy,
+                    c.cx,
+                    c.cy,
+                    c.width.unwrap_or(seq.camera.width),
+                    c.height.unwrap_or(seq.camera.height),
+                )?;
+                Ok(StereoRig::new(cam, c.bf / c.fx)?)
+            }
+            None => match &seq.rig {
+                Some(r) => Ok(*r),
+                None => bail!(
+                    "{}: calib.txt has no right camera (P1) and the config no [camera]: cannot \
+                     run stereo",
+                    seq.dir.display()
+                ),
+            },
+        }
+    }
+
+    /// Maps the `[slam]` table onto `config` (frame rate, close-point depth, initialisation
+    /// points, descriptor thresholds for descriptors of `kind`).
+    pub fn apply(&self, config: &mut SlamConfig, kind: DescriptorKind) -> Result<()> {
+        if let Some(s) = &self.slam {
+            if let Some(v) = s.fps {
+                config.fps = v;
+            }
+            if let Some(v) = s.th_depth {
+                config.th_depth_baselines = v;
+            }
+            if let Some(v) = s.min_init_points {
+                config.min_init_points = v;
+            }
+            config.thresholds = s.thresholds(kind)?;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn slam_table_thresholds_override_the_defaults_and_reject_bad_pairs() {
+        let t: SlamTable = toml::from_str("match_low = 0.8").unwrap();
+        let th = t.thresholds(DescriptorKind::Float).unwrap().unwrap();
+        assert_eq!((th.high, th.low), (0.9, 0.8));
+        let t: SlamTable = toml::from_str("match_high = 120").unwrap();
+        let th = t.thresholds(DescriptorKind::Binary).unwrap().unwrap();
+        assert_eq!((th.high, th.low), (120.0, 50.0));
+        let none: SlamTable = toml::from_str("fps = 10.0").unwrap();
+        assert_eq!(none.thresholds(DescriptorKind::Float).unwrap(), None);
+        // low above the default high (0.9)
+        let bad: SlamTable = toml::from_str("match_low = 1.2").unwrap();
+        let e = bad
+            .thresholds(DescriptorKind::Float)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("match_low = 1.2") && e.contains("match_high = 0.9"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn the_shipped_configs_parse_and_unknown_keys_are_refused() {
+        let dir = ssp_testdata::repo_root().join("configs");
+        let mut n = 0;
+        for e in std::fs::read_dir(&dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.extension().is_some_and(|x| x == "toml") {
+                RunConfig::read(&p).unwrap();
+                n += 1;
+            }
+        }
+        assert!(n >= 3, "{n} configs in {}", dir.display());
+        let tmp = tempfile::tempdir().unwrap();
+        let bad = tmp.path().join("bad.toml");
+        std::fs::write(&bad, "[slam]\nfsp = 10.0\n").unwrap();
+        let e = crate::error_chain(&RunConfig::read(&bad).unwrap_err());
+        assert!(e.contains("bad.toml") && e.contains("fsp"), "{e}");
+    }
+}

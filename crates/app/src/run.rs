@@ -1,0 +1,963 @@
+//! `run_sequence`: SLAM ([`ssp_slam::System`]) over a KITTI-format sequence folder, as `ssp run`,
+//! `ssp demo` and `ssp experiment` run it.
+//!
+//! A [`RunSpec`] says what to run (sequence, mode, extractor, config, outputs); a
+//! [`RunObserver`] sees the run as it goes (progress, a visualiser); [`run_sequence`] returns
+//! [`RunOutputs`] after writing, in `spec.out`:
+//! - `trajectory.txt`: KITTI format, one pose per input frame, `T_w_c` of the left camera (the
+//!   row-major top 3×4 of the 4×4 camera → world matrix). A frame that could not be tracked
+//!   (lost, not initialised, unusable input) repeats the last known pose and is listed in
+//!   `stats.json`;
+//! - `keyframes.txt`: TUM format (`t tx ty tz qx qy qz qw`) of the keyframes left in the map,
+//!   with the sequence's `times.txt` timestamps;
+//! - `frames.csv`: per input frame its state, inliers, whether it made a keyframe and the
+//!   milliseconds per component (what `ssp view` plots);
+//! - `stats.json` (written last and atomically, so its presence marks a finished run): frames,
+//!   keyframes, map points, lost frames, per component the mean and median milliseconds per
+//!   frame, the model used (`model`) and where it was found (`registry`), the ground-truth file
+//!   (`gt_poses`), the recording and the saved map when asked for, loops and relocalisations.
+//!
+//! The model: without an architecture the project's default learned model
+//! ([`crate::extractor::default_model`]). The camera comes from the config
+//! ([`crate::config::RunConfig`]) or the sequence's `calib.txt`. Relocalisation and loop closing
+//! need a bag-of-words vocabulary ([`crate::extractor::default_vocabulary`] unless given).
+//!
+//! Monocular mode runs [`ssp_slam::System::track_mono`] on the left images; its trajectory has
+//! an arbitrary scale (evaluate with Sim(3) alignment) and the frames before initialisation
+//! repeat the identity.
+//!
+//! **Partial**: the seed seeds libtorch (the extractors are deterministic on the CPU; in the
+//! threaded mode runs differ through thread timing).
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use serde::Serialize;
+use ssp_datasets::kitti::KittiSequence;
+use ssp_datasets::trajectory::{write_kitti, write_tum};
+use ssp_features::baselines::OrbExtractor;
+use ssp_features::{DescriptorKind, Extractor, Features, GrayImage, Keypoint};
+use ssp_geometry::{Se3, StereoRig};
+use ssp_slam::map_io::{self, MapHeader};
+use ssp_slam::{
+    FrameTiming, LoadedMapMode, Map, ScalePyramid, SlamConfig, SlamError, System, TrackResult,
+    TrackState,
+};
+
+use crate::config::{RunConfig, ORB_FEATURES, ORB_LEVELS, ORB_SCALE};
+use crate::extractor::{
+    default_model, default_vocabulary, ExtractorArch, ExtractorSpec, ModelChoice,
+    ModelExtractorSettings, MODEL_EXTRACTOR_SETTINGS, SP_V1_INT8_SCALES,
+};
+use crate::registry::{ModelRegistry, RegistryRequest};
+use crate::{bail, Context, Result};
+
+/// SuperPoint detects at one scale: a one-level pyramid.
+const SINGLE_SCALE: f64 = 1.0;
+/// Baseline given to the rig of a monocular run without a stereo calibration: only the left
+/// camera is used, the value only has to be valid (positive).
+const MONO_NOMINAL_BASELINE: f64 = 1.0;
+
+/// Tracking mode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Mode {
+    /// Rectified stereo (KITTI image_0 / image_1).
+    #[default]
+    Stereo,
+    /// Monocular (the left images only; ORB-SLAM2's two-view initialisation).
+    Mono,
+}
+
+impl Mode {
+    /// The command-line name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Stereo => "stereo",
+            Self::Mono => "mono",
+        }
+    }
+}
+
+/// What to run: everything `ssp run` takes, as plain data.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunSpec {
+    /// Sequence folder (KITTI odometry `sequences/NN` or raw layout).
+    pub sequence: PathBuf,
+    /// The project's TOML or an ORB-SLAM2 settings YAML.
+    pub config: Option<PathBuf>,
+    /// Stereo or monocular.
+    pub mode: Mode,
+    /// Extractor (default: the project's default learned model).
+    pub arch: Option<ExtractorArch>,
+    /// Weights file (default: the shipped model of the architecture, sp-v1's shared weights).
+    pub weights: Option<PathBuf>,
+    /// Where the models and vocabularies are found.
+    pub models: RegistryRequest,
+    /// Output folder.
+    pub out: PathBuf,
+    /// Local mapping and loop closing inline, in a fixed order (identical trajectories).
+    pub deterministic: bool,
+    /// Seed of libtorch's random generators (and of the back end's RANSAC).
+    pub seed: u64,
+    /// Process only the first N frames.
+    pub max_frames: Option<usize>,
+    /// Ground-truth poses file (default: the layout's).
+    pub gt: Option<PathBuf>,
+    /// Device of the SuperPoint network: cpu, cuda, cuda:N.
+    pub device: String,
+    /// Precision of the SuperPoint network: f32, bf16, f16, int8.
+    pub precision: String,
+    /// Activation scales for int8.
+    pub int8_scales: Option<PathBuf>,
+    /// Keep at most K SuperPoint keypoints (default: the config's `n_features`).
+    pub top_k: Option<usize>,
+    /// SuperPoint confidence threshold (default: the model's `extractor.toml`, else 0.015).
+    pub detection_threshold: Option<f32>,
+    /// Save the final map to this file.
+    pub save_map: Option<PathBuf>,
+    /// Start from a saved map.
+    pub load_map: Option<PathBuf>,
+    /// Bag-of-words vocabulary (default: the model's).
+    pub vocab: Option<PathBuf>,
+    /// Relocalisation only, no loop closing.
+    pub no_loop_closing: bool,
+    /// With `load_map`: track without adding keyframes.
+    pub localization_only: bool,
+    /// The recording the observer writes, if any (recorded in `stats.json`).
+    pub recording: Option<PathBuf>,
+}
+
+impl RunSpec {
+    /// A run of `sequence` into `out` with every other setting at `ssp run`'s default.
+    pub fn new(sequence: impl Into<PathBuf>, out: impl Into<PathBuf>) -> Self {
+        Self {
+            sequence: sequence.into(),
+            config: None,
+            mode: Mode::Stereo,
+            arch: None,
+            weights: None,
+            models: RegistryRequest::Search,
+            out: out.into(),
+            deterministic: false,
+            seed: 0,
+            max_frames: None,
+            gt: None,
+            device: "cpu".into(),
+            precision: "f32".into(),
+            int8_scales: None,
+            top_k: None,
+            detection_threshold: None,
+            save_map: None,
+            load_map: None,
+            vocab: None,
+            no_loop_closing: false,
+            localization_only: false,
+            recording: None,
+        }
+    }
+
+    /// The `ssp run` command line (without the program name) that runs this spec: what
+    /// `ssp experiment --emit slurm` writes, one line per run.
+    pub fn to_args(&self) -> Vec<String> {
+        let mut v: Vec<String> = vec!["run".into(), self.sequence.display().to_string()];
+        let mut opt = |flag: &str, value: Option<String>| {
+            if let Some(value) = value {
+                v.push(flag.into());
+                v.push(value);
+            }
+        };
+        let path = |p: &Option<PathBuf>| p.as_ref().map(|p| p.display().to_string());
+        opt("--config", path(&self.config));
+        if self.mode != Mode::Stereo {
+            opt("--mode", Some(self.mode.name().into()));
+        }
+        opt("--arch", self.arch.map(|a| a.name().to_string()));
+        opt("--weights", path(&self.weights));
+        if let RegistryRequest::Explicit(d) = &self.models {
+            opt("--models", Some(d.display().to_string()));
+        }
+        opt("--seed", Some(self.seed.to_string()));
+        opt("--out", Some(self.out.display().to_string()));
+        opt("--max-frames", self.max_frames.map(|n| n.to_string()));
+        opt("--gt", path(&self.gt));
+        if self.device != "cpu" {
+            opt("--device", Some(self.device.clone()));
+        }
+        if self.precision != "f32" {
+            opt("--precision", Some(self.precision.clone()));
+        }
+        opt("--int8-scales", path(&self.int8_scales));
+        opt("--top-k", self.top_k.map(|k| k.to_string()));
+        opt(
+            "--detection-threshold",
+            self.detection_threshold.map(|t| t.to_string()),
+        );
+        opt("--save-map", path(&self.save_map));
+        opt("--load-map", path(&self.load_map));
+        opt("--vocab", path(&self.vocab));
+        if self.deterministic {
+            v.push("--deterministic".into());
+        }
+        if self.no_loop_closing {
+            v.push("--no-loop-closing".into());
+        }
+        if self.localization_only {
+            v.push("--localization-only".into());
+        }
+        v
+    }
+}
+
+/// `Box<dyn Extractor>` as an [`Extractor`] (the system is generic over its extractor). With
+/// `record` it keeps the keypoints of the last left image (the first of each left/right pair)
+/// for the visualisation.
+pub struct RecordingExtractor {
+    inner: Box<dyn Extractor>,
+    record: bool,
+    calls: usize,
+    /// Images extracted per frame: 2 (stereo: left, then right) or 1 (mono).
+    images_per_frame: usize,
+    last_left: Vec<Keypoint>,
+}
+
+impl RecordingExtractor {
+    fn new(inner: Box<dyn Extractor>) -> Self {
+        Self {
+            inner,
+            record: false,
+            calls: 0,
+            images_per_frame: 2,
+            last_left: Vec::new(),
+        }
+    }
+
+    /// The keypoints of the last left image (empty unless the observer asked for frames).
+    pub fn last_left(&self) -> &[Keypoint] {
+        &self.last_left
+    }
+}
+
+impl Extractor for RecordingExtractor {
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
+    fn descriptor_kind(&self) -> DescriptorKind {
+        self.inner.descriptor_kind()
+    }
+    fn extract(&mut self, image: &GrayImage) -> ssp_features::Result<Features> {
+        let f = self.inner.extract(image)?;
+        // `System::track_stereo` extracts the left image, then the right one.
+        if self.record && self.calls.is_multiple_of(self.images_per_frame.max(1)) {
+            self.last_left = f.keypoints.clone();
+        }
+        self.calls += 1;
+        Ok(f)
+    }
+}
+
+/// The SLAM system of a run.
+pub type RunSystem = System<RecordingExtractor>;
+
+/// What an observer is told when the run starts.
+pub struct RunStart<'a> {
+    /// A name for the run: the sequence folder's name and the extractor.
+    pub name: String,
+    /// The camera rig.
+    pub rig: &'a StereoRig,
+    /// Ground truth relative to its first pose, if the sequence has one.
+    pub gt_world: Option<&'a [Se3]>,
+    /// Frames that will run.
+    pub frames: usize,
+}
+
+/// One processed frame, as an observer sees it.
+pub struct FrameEvent<'a> {
+    /// Input frame index.
+    pub index: usize,
+    /// Timestamp (s).
+    pub timestamp: f64,
+    /// The left image.
+    pub image: &'a image::GrayImage,
+    /// The tracking result, with the map's keyframe and point counts after it; `None` when
+    /// the frame was rejected as bad input.
+    pub result: Option<(&'a TrackResult, usize, usize)>,
+    /// The system (map, last frame's observations, the extractor's last keypoints).
+    pub system: &'a RunSystem,
+    /// Ground truth of this frame relative to the first, if any.
+    pub gt_T_w_c: Option<Se3>,
+}
+
+/// Sees a run as it goes. Every method has a default that does nothing.
+pub trait RunObserver {
+    /// Whether the observer looks at frames' keypoints (turns on keypoint recording and, for
+    /// `ssp`, the semantic head).
+    fn wants_frames(&self) -> bool {
+        false
+    }
+    /// A line for the user (the model chosen, the threshold read, what is off).
+    fn note(&mut self, _text: &str) {}
+    /// The run starts.
+    fn start(&mut self, _start: &RunStart<'_>) -> Result<()> {
+        Ok(())
+    }
+    /// A frame was processed.
+    fn frame(&mut self, _event: &FrameEvent<'_>) -> Result<()> {
+        Ok(())
+    }
+    /// Tracking is over (the threads are shut down): the system and the per-frame poses.
+    fn finish(&mut self, _system: &RunSystem, _poses: &[Se3]) -> Result<()> {
+        Ok(())
+    }
+}
+
+/// An observer that ignores everything.
+#[derive(Debug, Default, Clone, Copy)]
+pub struct Silent;
+
+impl RunObserver for Silent {}
+
+/// Mean and median of one timing component (ms per frame).
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct MsStats {
+    /// Mean.
+    pub mean: f64,
+    /// Median.
+    pub median: f64,
+}
+
+fn ms_stats(values: impl Iterator<Item = f64>) -> MsStats {
+    let mut v: Vec<f64> = values.collect();
+    if v.is_empty() {
+        return MsStats {
+            mean: 0.0,
+            median: 0.0,
+        };
+    }
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    let median = if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    };
+    MsStats {
+        mean: v.iter().sum::<f64>() / n as f64,
+        median,
+    }
+}
+
+/// `stats.json`.
+#[derive(Debug, Serialize)]
+pub struct RunStats {
+    /// Sequence folder.
+    pub sequence: String,
+    /// `stereo` or `mono`.
+    pub mode: &'static str,
+    /// Extractor name.
+    pub arch: String,
+    /// Deterministic mode.
+    pub deterministic: bool,
+    /// Seed.
+    pub seed: u64,
+    /// Frames run.
+    pub frames: usize,
+    /// Keyframes in the final map.
+    pub keyframes: usize,
+    /// Keyframes culled by local mapping.
+    pub keyframes_culled: usize,
+    /// Map points in the final map.
+    pub map_points: usize,
+    /// Frames lost.
+    pub frames_lost: usize,
+    /// Frames before initialisation.
+    pub frames_not_initialized: usize,
+    /// Frames whose pose is the last known one (lost, not initialised or unusable input).
+    pub untracked_frames: Vec<usize>,
+    /// Frames rejected as bad input (with the reason).
+    pub bad_input: Vec<(usize, String)>,
+    /// Wall time of the tracking loop (s).
+    pub wall_s: f64,
+    /// Input frames per second over the whole run (wall clock).
+    pub fps: f64,
+    /// Per component: mean and median ms per frame.
+    pub ms: std::collections::BTreeMap<&'static str, MsStats>,
+    /// The model used and why.
+    pub model: ModelChoice,
+    /// Where the models and vocabularies were found.
+    pub registry: ModelRegistry,
+    /// The ground-truth poses file of the sequence, if any.
+    pub gt_poses: Option<PathBuf>,
+    /// The Rerun recording written, if any.
+    pub recording: Option<PathBuf>,
+    /// The map file saved, if any.
+    pub map_saved: Option<PathBuf>,
+    /// The map file the run started from, if any.
+    pub map_loaded: Option<PathBuf>,
+    /// With a loaded map: tracking only, no keyframe inserted (`--localization-only`).
+    pub localization_only: bool,
+    /// The bag-of-words vocabulary (relocalisation, loop closing), if any.
+    pub vocabulary: Option<PathBuf>,
+    /// Whether loop closing ran.
+    pub loop_closing: bool,
+    /// Loops closed: `[current keyframe id, loop keyframe id]`.
+    pub loops: Vec<[u32; 2]>,
+    /// The same loops as input frame indices `[current, loop]`.
+    pub loop_frames: Vec<[usize; 2]>,
+    /// Frames relocalised by bag of words after tracking was lost.
+    pub relocalisations: Vec<usize>,
+    /// Frames recovered from the motion-model prediction after an outage.
+    pub recoveries: Vec<usize>,
+    /// Milliseconds spent in loop closing (detection, correction, global BA).
+    pub loop_closing_ms: f64,
+    /// Per loop: inliers, matches, how far the current keyframe moved and the essential-graph
+    /// optimisation (vertices, edges by kind, cost before/after, iterations).
+    pub loop_details: Vec<LoopDetail>,
+    /// Background global BAs after the loops (threaded mode; the deterministic mode runs them
+    /// inside the correction): snapshot size, iterations, cost, aborted, what the merge changed.
+    pub global_ba: Vec<ssp_slam::loop_closing::GlobalBaReport>,
+}
+
+/// One closed loop in `stats.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct LoopDetail {
+    /// Input frames `[current, loop]`.
+    pub frames: [usize; 2],
+    /// Sim(3)/SE(3) inliers.
+    pub inliers: usize,
+    /// Matches.
+    pub matches: usize,
+    /// How far the current keyframe moved (m).
+    pub correction_m: f64,
+    /// Essential-graph vertices.
+    pub essential_vertices: usize,
+    /// Loop connections, spanning tree, past loop edges, covisibility.
+    pub essential_edges: [usize; 4],
+    /// Essential-graph cost before.
+    pub essential_cost_before: f64,
+    /// Essential-graph cost after.
+    pub essential_cost_after: f64,
+    /// Essential-graph iterations.
+    pub essential_iterations: usize,
+}
+
+/// What a finished run wrote.
+#[derive(Debug)]
+pub struct RunOutputs {
+    /// `stats.json`'s content.
+    pub stats: RunStats,
+    /// The output folder.
+    pub out: PathBuf,
+}
+
+/// Builds the extractor and the scale pyramid it detects on; `model_threshold` is the
+/// model's own detection threshold ([`ModelExtractorSettings`]), below the spec's.
+fn build_extractor(
+    spec: &RunSpec,
+    registry: &ModelRegistry,
+    model: &ModelChoice,
+    model_threshold: Option<f32>,
+    cfg: &RunConfig,
+    semantic: bool,
+) -> Result<(RecordingExtractor, ScalePyramid)> {
+    let n_features = cfg.orb_value(|o| o.n_features, ORB_FEATURES);
+    match model.arch {
+        ExtractorArch::Orb if spec.precision != "f32" || spec.int8_scales.is_some() => bail!(
+            "--precision {} / --int8-scales apply to the SuperPoint extractors, not to --arch orb",
+            spec.precision
+        ),
+        ExtractorArch::Orb => {
+            let scale = cfg.orb_value(|o| o.scale_factor, ORB_SCALE);
+            let levels = cfg.orb_value(|o| o.n_levels, ORB_LEVELS);
+            let orb = OrbExtractor::new(
+                i32::try_from(n_features)
+                    .ok()
+                    .context("n_features too large")?,
+                scale as f32,
+                i32::try_from(levels).ok().context("n_levels too large")?,
+            )?;
+            Ok((
+                RecordingExtractor::new(Box::new(orb)),
+                ScalePyramid::new(scale, levels)?,
+            ))
+        }
+        ExtractorArch::Sift => {
+            bail!("--arch sift is not supported by ssp run (orb, sp-v1, sp, ssp)")
+        }
+        arch => {
+            let int8_scales = match (&spec.int8_scales, arch) {
+                (Some(p), _) => Some(p.clone()),
+                (None, ExtractorArch::SpV1) if spec.precision == "int8" => {
+                    Some(registry.models.join(SP_V1_INT8_SCALES))
+                }
+                _ => None,
+            };
+            let ex = ExtractorSpec {
+                weights: model.weights.clone(),
+                threshold: spec
+                    .detection_threshold
+                    .or(model_threshold)
+                    .unwrap_or(ssp_features::postprocess::DEFAULT_THRESHOLD),
+                top_k: Some(spec.top_k.unwrap_or(n_features as usize)),
+                device: spec.device.clone(),
+                precision: spec.precision.clone(),
+                int8_scales,
+                semantic: semantic && arch == ExtractorArch::Ssp,
+                ..ExtractorSpec::new(arch)
+            };
+            Ok((
+                RecordingExtractor::new(Box::new(ex.superpoint()?)),
+                ScalePyramid::new(SINGLE_SCALE, 1)?,
+            ))
+        }
+    }
+}
+
+/// Descriptor length of each kind as our extractors make them: ORB's 256-bit strings (32
+/// bytes) and SuperPoint's 256 floats.
+fn descriptor_dim(kind: DescriptorKind) -> usize {
+    const ORB_DESCRIPTOR_BYTES: usize = 32;
+    const SUPERPOINT_DESCRIPTOR_DIM: usize = 256;
+    match kind {
+        DescriptorKind::Binary => ORB_DESCRIPTOR_BYTES,
+        DescriptorKind::Float => SUPERPOINT_DESCRIPTOR_DIM,
+    }
+}
+
+/// What this run's maps are made with: the extractor name plus its weights file name (two
+/// weight files of one architecture give incompatible descriptors), descriptor kind and
+/// length, and the vocabulary file name (relocalisation and loop closing use it).
+fn map_header(
+    extractor: &str,
+    kind: DescriptorKind,
+    model: &ModelChoice,
+    vocabulary: Option<&Path>,
+) -> MapHeader {
+    let weights = model
+        .weights
+        .as_ref()
+        .and_then(|w| w.file_name())
+        .map(|n| n.to_string_lossy().into_owned());
+    MapHeader {
+        extractor: match weights {
+            Some(w) => format!("{extractor}:{w}"),
+            None => extractor.to_string(),
+        },
+        descriptor_kind: kind,
+        descriptor_dim: descriptor_dim(kind),
+        vocabulary: vocabulary
+            .and_then(|v| v.file_name())
+            .map(|n| n.to_string_lossy().into_owned()),
+    }
+}
+
+/// Builds the system, from scratch or from a loaded map ([`System::from_map`]: localisation
+/// only, or continue mapping; the first frame is relocalised by bag of words, so a loaded map
+/// needs a vocabulary).
+fn build_system(
+    config: SlamConfig,
+    extractor: RecordingExtractor,
+    loaded: Option<(PathBuf, Map)>,
+    localization_only: bool,
+    vocabulary: Option<&Path>,
+) -> Result<System<RecordingExtractor>> {
+    let Some((path, map)) = loaded else {
+        return Ok(System::new(config, extractor)?);
+    };
+    if vocabulary.is_none() {
+        bail!(
+            "{}: starting from a loaded map relocalises the first frame by bag of words, \
+             which needs a vocabulary (--vocab FILE)",
+            path.display()
+        );
+    }
+    let mode = if localization_only {
+        LoadedMapMode::LocalizationOnly
+    } else {
+        LoadedMapMode::ContinueMapping
+    };
+    System::from_map(config, extractor, map, mode)
+        .with_context(|| format!("cannot start from the map {}", path.display()))
+}
+
+fn to_gray(img: &image::GrayImage) -> Result<GrayImage> {
+    Ok(GrayImage::from_u8(
+        img.width() as usize,
+        img.height() as usize,
+        img.as_raw(),
+    )?)
+}
+
+/// Writes `frames.csv`: one line per input frame.
+fn write_frames_csv(path: &Path, rows: &[FrameRow], timings: &[FrameTiming]) -> Result<()> {
+    let mut text = String::from(
+        "frame,timestamp,state,inliers,keyframe,extraction_ms,stereo_ms,tracking_ms,\
+         local_map_ms,local_ba_ms\n",
+    );
+    for (i, r) in rows.iter().enumerate() {
+        let t = timings.get(i).copied().unwrap_or_default();
+        text.push_str(&format!(
+            "{i},{:.6},{},{},{},{:.3},{:.3},{:.3},{:.3},{:.3}\n",
+            r.timestamp,
+            r.state,
+            r.inliers,
+            u8::from(r.keyframe),
+            t.extraction_ms,
+            t.stereo_ms,
+            t.tracking_ms,
+            t.local_map_ms,
+            t.local_ba_ms
+        ));
+    }
+    std::fs::write(path, text).with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// One input frame as the run loop saw it.
+struct FrameRow {
+    timestamp: f64,
+    state: &'static str,
+    inliers: usize,
+    keyframe: bool,
+}
+
+/// The name of a tracking state in `frames.csv` and the recording.
+pub fn state_str(s: TrackState) -> &'static str {
+    match s {
+        TrackState::Ok => "Ok",
+        TrackState::Lost => "Lost",
+        TrackState::NotInitialized => "NotInitialized",
+    }
+}
+
+/// Writes a file atomically: a temporary beside it, renamed into place.
+pub fn write_atomic(path: &Path, text: &str) -> Result<()> {
+    let tmp = path.with_extension("partial");
+    std::fs::write(&tmp, text).with_context(|| format!("cannot write {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// Runs SLAM as `spec` says, telling `observer` as it goes; writes the outputs of the module
+/// doc and returns `stats.json`'s content.
+pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<RunOutputs> {
+    let mono = spec.mode == Mode::Mono;
+    let seq = KittiSequence::open(&spec.sequence, spec.gt.as_deref())
+        .with_context(|| format!("cannot open sequence {}", spec.sequence.display()))?;
+    if !mono && seq.right.is_none() {
+        bail!(
+            "{}: no right images (image_1): stereo mode needs them",
+            seq.dir.display()
+        );
+    }
+    let cfg = match &spec.config {
+        Some(p) => RunConfig::read(p)?,
+        None => RunConfig::default(),
+    };
+    let rig = match (mono, &cfg.camera, &seq.rig) {
+        // Monocular without a stereo calibration: the left camera alone.
+        (true, None, None) => StereoRig::new(seq.camera, MONO_NOMINAL_BASELINE)?,
+        _ => cfg.rig(&seq)?,
+    };
+    tch::manual_seed(spec.seed as i64);
+    let registry = ModelRegistry::resolve(&spec.models)?;
+    let model = default_model(spec.arch, spec.weights.clone(), &registry)?;
+    observer.note(&format!(
+        "model: {}{} ({}); {}",
+        model.arch,
+        model
+            .weights
+            .as_ref()
+            .map(|w| format!(" {}", w.display()))
+            .unwrap_or_default(),
+        model.source,
+        registry.describe()
+    ));
+    let wants_frames = observer.wants_frames();
+    let model_threshold = ModelExtractorSettings::for_model(&model)?.detection_threshold;
+    if let (None, Some(t)) = (spec.detection_threshold, model_threshold) {
+        observer.note(&format!(
+            "detection threshold: {t} (the model's {MODEL_EXTRACTOR_SETTINGS})"
+        ));
+    }
+    let (mut extractor, pyramid) =
+        build_extractor(spec, &registry, &model, model_threshold, &cfg, wants_frames)?;
+    extractor.record = wants_frames;
+    extractor.images_per_frame = if mono { 1 } else { 2 };
+    let arch = extractor.name().to_string();
+    let vocab_path = spec
+        .vocab
+        .clone()
+        .or_else(|| default_vocabulary(&model, &registry));
+    let header = map_header(
+        &arch,
+        extractor.descriptor_kind(),
+        &model,
+        vocab_path.as_deref(),
+    );
+    let loaded = match &spec.load_map {
+        Some(p) => {
+            let (saved, map) = map_io::load(p)?;
+            map_io::check_compatible(&saved, &header, &p.display().to_string())?;
+            Some((p.clone(), map))
+        }
+        None => None,
+    };
+    let mut config = SlamConfig::new(rig, pyramid);
+    config.deterministic = spec.deterministic;
+    config.monocular = mono;
+    cfg.apply(&mut config, extractor.descriptor_kind())?;
+    let mut system = build_system(
+        config,
+        extractor,
+        loaded,
+        spec.localization_only,
+        vocab_path.as_deref(),
+    )?;
+    if let Some(p) = &vocab_path {
+        let kind = system.extractor().descriptor_kind();
+        let vocab = ssp_slam::bow::Vocabulary::load_for(p, kind, descriptor_dim(kind), None)?;
+        // Monocular maps close loops in Sim(3) (`SlamConfig::monocular` → `fix_scale` off).
+        let loop_closing = !spec.no_loop_closing;
+        system.enable_back_end(std::sync::Arc::new(vocab), loop_closing, spec.seed)?;
+    } else {
+        observer.note(&format!(
+            "no vocabulary for {}: no relocalisation, no loop closing",
+            model.arch
+        ));
+    }
+
+    let n = spec.max_frames.unwrap_or(usize::MAX).min(seq.len());
+    if n == 0 {
+        bail!("{}: no frames to run", seq.dir.display());
+    }
+    let gt_world = seq.ground_truth.as_deref().map(relative_to_first);
+    observer.start(&RunStart {
+        name: format!(
+            "{} {}",
+            seq.dir
+                .file_name()
+                .map(|f| f.to_string_lossy().into_owned())
+                .unwrap_or_default(),
+            arch
+        ),
+        rig: &rig,
+        gt_world: gt_world.as_deref(),
+        frames: n,
+    })?;
+    let mut bad_input = Vec::new();
+    let mut rows = Vec::with_capacity(n);
+    let t0 = Instant::now();
+    for i in 0..n {
+        let left_img = seq.left_image(i)?;
+        let left =
+            to_gray(&left_img).with_context(|| format!("frame {i}: {}", seq.left[i].display()))?;
+        let tracked = if mono {
+            system.track_mono(&left, seq.times[i])
+        } else {
+            let right =
+                to_gray(&seq.right_image(i)?).with_context(|| format!("frame {i}: right image"))?;
+            system.track_stereo(&left, &right, seq.times[i])
+        };
+        let result = match tracked {
+            Ok(r) => {
+                let (kfs, mps) = system.with_map(|m| (m.num_keyframes(), m.num_map_points()));
+                Some((r, kfs, mps))
+            }
+            Err(SlamError::BadInput(msg)) => {
+                tracing::warn!("frame {i}: {msg}");
+                bad_input.push((i, msg));
+                None
+            }
+            Err(e) => return Err(e).with_context(|| format!("frame {i}")),
+        };
+        rows.push(FrameRow {
+            timestamp: seq.times[i],
+            state: result
+                .as_ref()
+                .map_or("BadInput", |(r, _, _)| state_str(r.state)),
+            inliers: result.as_ref().map_or(0, |(r, _, _)| r.inliers),
+            keyframe: result
+                .as_ref()
+                .is_some_and(|(r, _, _)| r.keyframe.is_some()),
+        });
+        observer.frame(&FrameEvent {
+            index: i,
+            timestamp: seq.times[i],
+            image: &left_img,
+            result: result.as_ref().map(|(r, k, m)| (r, *k, *m)),
+            system: &system,
+            gt_T_w_c: gt_world.as_ref().and_then(|g| g.get(i).copied()),
+        })?;
+    }
+    system.shutdown()?;
+    let wall_s = t0.elapsed().as_secs_f64();
+
+    let traj = system.trajectory()?;
+    if traj.len() != n {
+        bail!("internal: {} trajectory entries for {n} frames", traj.len());
+    }
+    // Untracked frames repeat the last tracked pose (identity before the first one).
+    let mut last = Se3::identity();
+    let mut poses = Vec::with_capacity(n);
+    let mut untracked = Vec::new();
+    let (mut lost, mut not_init) = (0, 0);
+    for (i, p) in traj.iter().enumerate() {
+        match p.state {
+            TrackState::Ok => last = p.T_w_c,
+            TrackState::Lost => {
+                lost += 1;
+                untracked.push(i);
+            }
+            TrackState::NotInitialized => {
+                not_init += 1;
+                untracked.push(i);
+            }
+        }
+        poses.push(last);
+    }
+    std::fs::create_dir_all(&spec.out)
+        .with_context(|| format!("cannot create {}", spec.out.display()))?;
+    write_kitti(spec.out.join("trajectory.txt"), &poses)?;
+    let (kf_t, kf_p): (Vec<f64>, Vec<Se3>) = system.keyframe_trajectory().into_iter().unzip();
+    write_tum(spec.out.join("keyframes.txt"), &kf_t, &kf_p)?;
+    write_frames_csv(&spec.out.join("frames.csv"), &rows, system.timings())?;
+
+    observer.finish(&system, &poses)?;
+    if let Some(path) = &spec.save_map {
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir)
+                .with_context(|| format!("cannot create {}", dir.display()))?;
+        }
+        system.with_map(|m| map_io::save(path, m, &header))?;
+    }
+
+    let timings = system.timings();
+    let comp = |f: fn(&FrameTiming) -> f64| ms_stats(timings.iter().map(f));
+    let ms = [
+        ("extraction", comp(|t| t.extraction_ms)),
+        ("stereo", comp(|t| t.stereo_ms)),
+        ("tracking", comp(|t| t.tracking_ms)),
+        ("local_map", comp(|t| t.local_map_ms)),
+        ("local_ba", comp(|t| t.local_ba_ms)),
+        (
+            "total",
+            comp(|t| {
+                t.extraction_ms + t.stereo_ms + t.tracking_ms + t.local_map_ms + t.local_ba_ms
+            }),
+        ),
+    ]
+    .into_iter()
+    .collect();
+    let (keyframes, map_points) = system.with_map(|m| (m.num_keyframes(), m.num_map_points()));
+    let stats = RunStats {
+        sequence: seq.dir.display().to_string(),
+        mode: spec.mode.name(),
+        arch,
+        deterministic: spec.deterministic,
+        seed: spec.seed,
+        frames: n,
+        keyframes,
+        keyframes_culled: system.num_culled_keyframes(),
+        map_points,
+        frames_lost: lost,
+        frames_not_initialized: not_init,
+        untracked_frames: untracked,
+        bad_input,
+        wall_s,
+        fps: n as f64 / wall_s.max(f64::MIN_POSITIVE),
+        ms,
+        model,
+        registry,
+        gt_poses: seq.ground_truth_path.clone(),
+        recording: spec.recording.clone(),
+        map_saved: spec.save_map.clone(),
+        map_loaded: spec.load_map.clone(),
+        localization_only: system.is_localization_only(),
+        loop_closing: vocab_path.is_some() && !spec.no_loop_closing,
+        vocabulary: vocab_path,
+        loops: system.back_end().map_or_else(Vec::new, |b| {
+            b.closer
+                .events()
+                .iter()
+                .map(|e| [e.current.0, e.loop_kf.0])
+                .collect()
+        }),
+        loop_frames: system.back_end().map_or_else(Vec::new, |b| {
+            b.closer
+                .events()
+                .iter()
+                .map(|e| [e.frames.0, e.frames.1])
+                .collect()
+        }),
+        relocalisations: system.back_end().map_or_else(Vec::new, |b| {
+            b.relocalisations().iter().map(|r| r.0).collect()
+        }),
+        recoveries: system
+            .back_end()
+            .map_or_else(Vec::new, |b| b.recoveries().to_vec()),
+        loop_closing_ms: system.back_end().map_or(0.0, |b| b.loop_closing_ms()),
+        loop_details: system.back_end().map_or_else(Vec::new, |b| {
+            b.closer
+                .events()
+                .iter()
+                .map(|e| LoopDetail {
+                    frames: [e.frames.0, e.frames.1],
+                    inliers: e.inliers,
+                    matches: e.matches,
+                    correction_m: e.correction_m,
+                    essential_vertices: e.essential.vertices,
+                    essential_edges: e.essential.edges,
+                    essential_cost_before: e.essential.optimiser.initial_cost,
+                    essential_cost_after: e.essential.optimiser.final_cost,
+                    essential_iterations: e.essential.optimiser.iterations,
+                })
+                .collect()
+        }),
+        global_ba: system
+            .back_end()
+            .map_or_else(Vec::new, |b| b.global_ba_reports().to_vec()),
+    };
+    let text = serde_json::to_string_pretty(&stats)?;
+    write_atomic(&spec.out.join("stats.json"), &(text + "\n"))?;
+    Ok(RunOutputs {
+        stats,
+        out: spec.out.clone(),
+    })
+}
+
+/// Poses relative to the first one (`T_0^-1 · T_i`), so that a ground truth starts at the
+/// origin as the estimate does.
+pub fn relative_to_first(poses: &[Se3]) -> Vec<Se3> {
+    match poses.first() {
+        Some(first) => {
+            let T_0_w = first.inverse();
+            poses.iter().map(|p| T_0_w.compose(p)).collect()
+        }
+        None => Vec::new(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_spec_writes_the_command_line_that_runs_it() {
+        let mut spec = RunSpec::new("seq/00", "out/0");
+        spec.arch = Some(ExtractorArch::Orb);
+        spec.seed = 3;
+        spec.deterministic = true;
+        spec.top_k = Some(500);
+        spec.mode = Mode::Mono;
+        assert_eq!(
+            spec.to_args().join(" "),
+            "run seq/00 --mode mono --arch orb --seed 3 --out out/0 --top-k 500 --deterministic"
+        );
+    }
+
+    #[test]
+    fn a_missing_sequence_names_the_folder() {
+        let spec = RunSpec::new("/nonexistent/seq", "/nonexistent/out");
+        let e = crate::error_chain(&run_sequence(&spec, &mut Silent).unwrap_err());
+        assert!(e.contains("/nonexistent/seq"), "{e}");
+    }
+}

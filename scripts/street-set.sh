@@ -4,7 +4,7 @@
 # CamVid class ids), laid out as one folder per kind so that `ssp train joint` reads them:
 #   datasets/generated/street-<H>x<W>/images/<stem>.png     (symlinks)
 #   datasets/generated/street-<H>x<W>/semantic/<stem>.png   (symlinks; CamVid ids, 11 = void)
-#   datasets/generated/street-<H>x<W>/keypoints/<stem>.txt  (symlinks to models/labels/*)
+#   datasets/generated/street-<H>x<W>/keypoints/<stem>.txt  (symlinks to datasets/generated/labels/*)
 #   datasets/generated/street-<H>x<W>/render/               (the rendered sequences)
 # Renders: six sequences along KITTI 00's ground-truth path (../shared/data/kitti/poses/00.txt),
 # world seeds 1..6, starting at poses 0, 750, ..., 3750, every 5th pose, 60 frames each, at the
@@ -47,7 +47,7 @@ done
 # Labels: at 160x120 CamVid's from export-camvid-cpu.toml and the renders' from
 # export-street-cpu.toml; at 320x240 both from export-street-240x320-cpu.toml (run the export
 # first for a complete set; missing label files are reported by `ssp train joint`).
-for d in "models/labels/camvid-$HW" "models/labels/synth-$HW" "models/labels/street-$HW"; do
+for d in "datasets/generated/labels/camvid-$HW" "datasets/generated/labels/synth-$HW" "datasets/generated/labels/street-$HW"; do
   [ -d "$d" ] || continue
   for f in "$d"/*.txt; do
     [ -e "$f" ] || continue  # an empty folder (an export just started)

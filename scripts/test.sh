@@ -27,4 +27,13 @@ if [ "${SSP_RERUN_TESTS:-0}" = "1" ]; then
     cargo clippy -p ssp-cli --all-targets --features rerun --locked -- -D warnings
     cargo test -p ssp-cli --features rerun --locked --test rerun_cli --test workflow
 fi
+# The repository-size policy (docs/ARCHITECTURE.md).
+echo "== tree size"
+bash scripts/tree-size.sh
+# An installed binary runs the demo from an empty folder (on with SSP_INSTALL_CHECK=1, which CI
+# sets).
+if [ "${SSP_INSTALL_CHECK:-0}" = "1" ]; then
+    echo "== install check"
+    bash scripts/install-check.sh
+fi
 echo "== all checks passed in $(( $(date +%s) - start )) s"

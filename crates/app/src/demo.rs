@@ -108,6 +108,8 @@ pub fn run_demo(spec: &DemoSpec, io: DemoIo<'_>) -> Result<serde_json::Value> {
         observer,
     } = io;
     let started = std::time::Instant::now();
+    // Where the models come from, before anything is rendered: a wrong --models fails at once.
+    let registry = ModelRegistry::resolve(&spec.models)?;
     let out = &spec.out;
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let synth_root = out.join("synth");
@@ -185,7 +187,6 @@ pub fn run_demo(spec: &DemoSpec, io: DemoIo<'_>) -> Result<serde_json::Value> {
         orb.len(),
         orb_png.display()
     ));
-    let registry = ModelRegistry::resolve(&spec.models)?;
     let model = default_model(None, None, &registry)?;
     let model_arch = model.arch.name();
     if let Some(w) = model.weights.as_ref().filter(|w| w.is_file()) {

@@ -522,11 +522,9 @@ mod tests {
     #[test]
     #[ignore]
     fn sp_v1_beats_orb_on_the_real_sequences() {
-        let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data");
-        if !data.is_dir() {
-            eprintln!("skipping: shared data folder {} is missing", data.display());
+        let Some(data) = ssp_testdata::shared("") else {
             return;
-        }
+        };
         let seqs = vec![
             hpatches::read_sequence(&data.join("hpatches/v_churchill")).unwrap(),
             hpatches::read_sequence(&data.join("oxford/v_graf")).unwrap(),

@@ -325,11 +325,7 @@ mod tests {
     use clap::Parser;
 
     fn root() -> PathBuf {
-        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
-    }
-
-    fn shared() -> PathBuf {
-        root().join("../shared/data")
+        ssp_testdata::repo_root()
     }
 
     #[derive(Debug, Parser)]
@@ -349,11 +345,9 @@ mod tests {
     /// Place recognition on real images: KITTI 06 frames 435 and 436 (same place) score higher
     /// against each other than against frames 01, 12 and 13 (elsewhere).
     fn kitti06_place_recognition(vocab: &str, arch: &str) {
-        let frames = shared().join("kitti/frames");
-        if !frames.is_dir() {
-            eprintln!("skipping: {} is missing", frames.display());
+        let Some(frames) = ssp_testdata::shared("kitti/frames") else {
             return;
-        }
+        };
         let voc = Vocabulary::load(&root().join("vocab").join(vocab)).unwrap();
         let mut ex = extractor(arch);
         let names = [

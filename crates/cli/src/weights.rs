@@ -408,13 +408,12 @@ mod tests {
     /// file next to them): the same file twice, loadable as sp-v1 scales.
     #[test]
     fn calibrate_writes_the_same_scales_twice() {
-        let shared = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/weights");
-        let gguf = shared.join("superpoint_v1/superpoint.gguf");
-        let dog = shared.join("superpoint_v1/dog_color.jpg");
-        if !gguf.exists() || !dog.exists() {
-            eprintln!("skipping: {} is missing", gguf.display());
+        let Some(gguf) = ssp_testdata::shared("weights/superpoint_v1/superpoint.gguf") else {
             return;
-        }
+        };
+        let Some(dog) = ssp_testdata::shared("weights/superpoint_v1/dog_color.jpg") else {
+            return;
+        };
         let dir = tempfile::tempdir().unwrap();
         let imgs = dir.path().join("imgs");
         std::fs::create_dir_all(imgs.join("sub")).unwrap();
@@ -462,12 +461,9 @@ mod tests {
 
     #[test]
     fn import_gguf_then_info_and_errors() {
-        let gguf = Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../../../shared/data/weights/superpoint_v1/superpoint.gguf");
-        if !gguf.exists() {
-            eprintln!("skipping: {} is missing", gguf.display());
+        let Some(gguf) = ssp_testdata::shared("weights/superpoint_v1/superpoint.gguf") else {
             return;
-        }
+        };
         let dir = tempfile::tempdir().unwrap();
         let out = dir.path().join("sp.safetensors");
         run(WeightsCommand::Import(ImportArgs {

@@ -6,7 +6,7 @@
 
 use std::time::Instant;
 
-use ssp_features::superpoint::{Backend, Precision, SuperPointExtractor, SuperPointOptions};
+use ssp_features::nn::superpoint::{Backend, Precision, SuperPointExtractor, SuperPointOptions};
 use ssp_features::weights::shared_superpoint_gguf;
 use ssp_features::{GrayImage, PostConfig};
 
@@ -41,8 +41,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let filter = args.get(3).cloned().unwrap_or_default();
     let gguf = shared_superpoint_gguf();
     let dog = GrayImage::load(&gguf.with_file_name("dog_color.jpg"))?;
-    let kitti = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../../shared/data/stereo/slambook2_kitti_like/left.png");
+    let kitti = ssp_testdata::data_dir().join("stereo/slambook2_kitti_like/left.png");
     let kitti = GrayImage::load(&kitti)?;
     for (backend, precision) in [
         (Backend::Eager, Precision::F32),

@@ -8,40 +8,52 @@
 //!
 //! Cargo features: `nn` (tch networks, default) and `opencv` (ORB/SIFT, default). With
 //! `default-features = false` the crate has no tch or OpenCV dependency and still offers
-//! [`types`], [`matching`], [`postprocess`], [`gguf`] and [`weights`]: the SLAM crate depends on it
-//! that way and sees features only through [`Extractor`], [`Features`] and
-//! [`DescriptorDistance`].
+//! [`types`], [`matching`], [`postprocess`] and [`weights`] (with [`weights::gguf`] and
+//! [`weights::pth`]): the SLAM crate depends on it that way and sees features only through
+//! [`Extractor`], [`Features`] and [`DescriptorDistance`].
+//!
+//! ## Layout, by layer (lowest first; a module imports only modules of lower layers)
+//!
+//! * [`error`]: the crate's error enum.
+//! * [`types`]: images, keypoints, descriptors, the [`Extractor`] trait; [`types::distance`]:
+//!   the descriptor distances (dot product, squared L2, Hamming).
+//! * [`matching`]: the matchers (brute force, projection-guided) on those distances.
+//! * [`postprocess`]: from the network's raw maps to keypoints and descriptors (plain Rust).
+//! * [`weights`]: architectures, safetensors with metadata, GGUF and PyTorch imports.
+//! * `nn` (feature `nn`): the networks and their executors (tch, oneDNN, int8, the C++ shim)
+//!   and the SuperPoint extractor.
+//! * `baselines` (feature `opencv`): ORB and SIFT through OpenCV.
+//!
+//! Four modules of the former flat layout keep their old paths as re-exports, because the cli
+//! and the SLAM crate's tests name them: `superpoint`, `int8` and `transplant` (of `nn`) and
+//! `pth` (of [`weights`]).
 //!
 //! Status (what is partial): the CUDA path (`DeviceChoice::Cuda`, `Precision::F16`) is written
-//! but untested (no GPU on the development machine); the int8 path ([`int8`], oneDNN's quantised
+//! but untested (no GPU on the development machine); the int8 path (`nn::int8`, oneDNN's quantised
 //! convolutions through a C++ shim) is CPU only and needs a calibration file per weights (one
 //! ships for Magic Leap's sp-v1); `pth` reads zip-format `torch.save` files only (not the legacy pre-1.6 format); OpenCV's
 //! ORB stands in for ORB-SLAM2's own quadtree-distributed ORB extractor.
 #![allow(non_snake_case)]
+#![warn(missing_docs)]
+#![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used))]
 
 pub mod error;
-pub mod gguf;
 pub mod matching;
 pub mod postprocess;
-pub mod pth;
 pub mod types;
 pub mod weights;
 
 #[cfg(feature = "nn")]
-pub mod int8;
-#[cfg(feature = "nn")]
-pub mod net;
-#[cfg(feature = "nn")]
-pub mod onednn;
-#[cfg(feature = "nn")]
-pub mod shim;
-#[cfg(feature = "nn")]
-pub mod superpoint;
-#[cfg(feature = "nn")]
-pub mod transplant;
+pub mod nn;
 
 #[cfg(feature = "opencv")]
 pub mod baselines;
+
+// Former top-level modules under their old paths (named by the cli and slam's tests).
+pub use weights::pth;
+
+#[cfg(feature = "nn")]
+pub use nn::{int8, superpoint, transplant};
 
 pub use error::{FeatureError, Result};
 pub use matching::{match_descriptors, Match, MatchOptions};

@@ -5,23 +5,18 @@
 
 use std::path::{Path, PathBuf};
 
-use ssp_features::int8::{self, Int8Scales};
-use ssp_features::superpoint::{Precision, SuperPointExtractor, SuperPointOptions};
+use ssp_features::nn::int8::{self, Int8Scales};
+use ssp_features::nn::superpoint::{Precision, SuperPointExtractor, SuperPointOptions};
 use ssp_features::{Arch, Extractor, FeatureError, GrayImage, WeightSet};
 
+/// The folder of Magic Leap's weights and reference outputs, if its `superpoint.gguf` is there.
 fn shared() -> Option<PathBuf> {
-    let p =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/weights/superpoint_v1");
-    if p.join("superpoint.gguf").exists() {
-        Some(p)
-    } else {
-        eprintln!("skipping: shared data folder {} is missing", p.display());
-        None
-    }
+    ssp_testdata::shared("weights/superpoint_v1/superpoint.gguf")?;
+    Some(ssp_testdata::data_dir().join("weights/superpoint_v1"))
 }
 
 fn scales_path() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/int8/sp-v1.scales.json")
+    ssp_testdata::repo_root().join("models/int8/sp-v1.scales.json")
 }
 
 fn weights(dir: &Path) -> WeightSet {

@@ -8,19 +8,14 @@
 
 use std::path::{Path, PathBuf};
 
+use ssp_features::nn::superpoint::{Backend, Precision, SuperPointExtractor, SuperPointOptions};
 use ssp_features::postprocess::{PostConfig, Sampling};
-use ssp_features::superpoint::{Backend, Precision, SuperPointExtractor, SuperPointOptions};
 use ssp_features::{Descriptors, Extractor, Features, GrayImage};
 
+/// The folder of Magic Leap's weights and reference outputs, if its `superpoint.gguf` is there.
 fn shared() -> Option<PathBuf> {
-    let p =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/weights/superpoint_v1");
-    if p.join("superpoint.gguf").exists() {
-        Some(p)
-    } else {
-        eprintln!("skipping: shared data folder {} is missing", p.display());
-        None
-    }
+    ssp_testdata::shared("weights/superpoint_v1/superpoint.gguf")?;
+    Some(ssp_testdata::data_dir().join("weights/superpoint_v1"))
 }
 
 fn read_rows(path: &Path) -> Vec<Vec<f32>> {
@@ -213,8 +208,8 @@ fn bf16_path_stays_close_to_the_reference() {
 /// the calibration images.
 #[test]
 fn sp_v1_carried_into_ssp_reproduces_reference() {
-    use ssp_features::net;
-    use ssp_features::transplant::sp_from_v1;
+    use ssp_features::nn::net;
+    use ssp_features::nn::transplant::sp_from_v1;
     use ssp_features::weights::{self, Arch};
     let Some(dir) = shared() else { return };
     let v1 = weights::read_weights(&dir.join("superpoint.gguf"), Some(Arch::SpV1)).unwrap();

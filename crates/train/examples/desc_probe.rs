@@ -150,7 +150,7 @@ fn eval_only(j: &JointParams, arch: &str, weights: &str) -> Res<()> {
     let arch = Arch::parse(arch)?;
     let mut model = Model::new(arch, j.num_classes, Device::Cpu);
     let w = ssp_features::weights::read_weights(Path::new(weights), Some(arch))?;
-    ssp_features::net::load_into(&mut model.vs, &w)?;
+    ssp_features::nn::net::load_into(&mut model.vs, &w)?;
     let m = measure(&model, &held, HELD_PAIRS as i64, "held")?;
     println!(
         "{weights}: held_acc {:.3} other_acc {:.3}",

@@ -16,8 +16,8 @@ use std::sync::mpsc;
 use std::time::Instant;
 
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
-use ssp_features::net::{self, SuperPointNet};
-use ssp_features::superpoint::DeviceChoice;
+use ssp_features::nn::net::{self, SuperPointNet};
+use ssp_features::nn::superpoint::DeviceChoice;
 use ssp_features::weights::{self, Arch, WeightMeta};
 use tch::{nn, Device, Tensor};
 
@@ -166,8 +166,8 @@ impl TrainPrecision {
 
     /// The autocast region of a forward pass (none for f32); drop it before the losses and the
     /// backward pass.
-    pub fn autocast(self) -> Option<ssp_features::shim::CpuAutocastBf16> {
-        (self == Self::Bf16).then(ssp_features::shim::CpuAutocastBf16::enter)
+    pub fn autocast(self) -> Option<ssp_features::nn::shim::CpuAutocastBf16> {
+        (self == Self::Bf16).then(ssp_features::nn::shim::CpuAutocastBf16::enter)
     }
 
     /// The training forward pass of `net` on `x` in this precision: for bf16 under autocast,
@@ -179,7 +179,7 @@ impl TrainPrecision {
         net: &dyn SuperPointNet,
         x: &Tensor,
         semantic: bool,
-    ) -> Result<ssp_features::net::NetOutput> {
+    ) -> Result<ssp_features::nn::net::NetOutput> {
         let x = self.input(x)?;
         let o = {
             let _autocast = self.autocast();
@@ -189,7 +189,7 @@ impl TrainPrecision {
             return Ok(o);
         }
         let f32 = |t: &Tensor| t.f_to_kind(tch::Kind::Float);
-        Ok(ssp_features::net::NetOutput {
+        Ok(ssp_features::nn::net::NetOutput {
             logits: f32(&o.logits)?,
             descriptors: f32(&o.descriptors)?,
             semantic: o.semantic.as_ref().map(f32).transpose()?,

@@ -6,25 +6,26 @@
 //!
 //! Precision: `f32` (default), `bf16` (weights and activations in bfloat16; on CPUs with AVX-512
 //! BF16 / AMX, oneDNN runs the convolutions on those units), `f16` (CUDA only), `int8` (CPU
-//! only: the executor of [`crate::int8`], uint8 activations with calibrated scales, int8
+//! only: the executor of [`crate::nn::int8`], uint8 activations with calibrated scales, int8
 //! weights; needs an [`Int8Scales`] file, see [`SuperPointExtractor::with_int8_scales`]).
 //! Outputs are converted to `f32` before post-processing.
 //!
 //! Executors ([`Backend`]): on the CPU the default is the channels-last oneDNN executor of
-//! [`crate::onednn`] (BatchNorm folded, heads merged; the fastest measured, docs/RESULTS.md);
+//! [`crate::nn::onednn`] (BatchNorm folded, heads merged; the fastest measured, docs/RESULTS.md);
 //! `onednn` selects the same executor with oneDNN's blocked layout, `eager` the tch `nn`
-//! modules of [`crate::net`] (the training path, and the only one on CUDA). The CUDA path
+//! modules of [`crate::nn::net`] (the training path, and the only one on CUDA). The CUDA path
 //! (`--device cuda`, f16/bf16) is written but untested: no GPU was available during development.
 
 use std::path::Path;
 use std::time::Instant;
 
-use tch::{nn, Device, Kind, Tensor};
+use tch::{nn, Device, Kind};
 
 use crate::error::{FeatureError, Result};
-use crate::int8::{Int8Net, Int8Scales};
-use crate::net::{self, SuperPointNet};
-use crate::onednn::{unit_cells, FastLayout, OneDnnNet, RawHeads};
+use crate::nn::input::padded_input;
+use crate::nn::int8::{Int8Net, Int8Scales};
+use crate::nn::net::{self, SuperPointNet};
+use crate::nn::onednn::{unit_cells, FastLayout, OneDnnNet, RawHeads};
 use crate::postprocess::{self, padded_size, PostConfig, RawMaps, CELL};
 use crate::types::{DescriptorKind, Descriptors, Extractor, Features, GrayImage, LabelMap};
 use crate::weights::{self, Arch, WeightMeta, WeightSet};
@@ -90,9 +91,9 @@ pub enum Backend {
     Auto,
     /// tch `nn` modules, eager (any device; the training path).
     Eager,
-    /// The oneDNN executor of [`crate::onednn`] with oneDNN's blocked layout (CPU only).
+    /// The oneDNN executor of [`crate::nn::onednn`] with oneDNN's blocked layout (CPU only).
     OneDnn,
-    /// The oneDNN executor of [`crate::onednn`] with channels-last tensors (CPU only), ReLU
+    /// The oneDNN executor of [`crate::nn::onednn`] with channels-last tensors (CPU only), ReLU
     /// fused into the convolutions.
     ChannelsLast,
     /// As [`Backend::ChannelsLast`] with the ReLU as its own pass (for comparison).
@@ -164,36 +165,6 @@ impl DeviceChoice {
             }
         }
     }
-}
-
-/// The network input of `image`: grey values padded on the right and bottom to a multiple of 8
-/// by replicating the last column and row, as `1 x 1 x H8 x W8`.
-pub(crate) fn padded_input(image: &GrayImage) -> Result<Tensor> {
-    let (padded, w8, h8) = padded_map(image, |v| v);
-    Ok(Tensor::f_from_slice(&padded)?.f_view([1, 1, h8 as i64, w8 as i64])?)
-}
-
-/// `f` of every grey value of `image`, padded on the right and bottom to a multiple of 8 by
-/// replicating the last column and row (row-major `w8 x h8`, with `(w8, h8)`): the padding of
-/// [`padded_input`], in one pass, for any element type (the int8 executor's quantised input).
-pub(crate) fn padded_map<T: Copy + Default>(
-    image: &GrayImage,
-    f: impl Fn(f32) -> T,
-) -> (Vec<T>, usize, usize) {
-    let (w, h) = (image.width(), image.height());
-    let (w8, h8) = padded_size(w, h);
-    let mut padded = vec![T::default(); w8 * h8];
-    let src = image.data();
-    for (y, dst) in padded.chunks_exact_mut(w8).enumerate() {
-        let sy = y.min(h.saturating_sub(1));
-        let row = &src[sy * w..(sy + 1) * w];
-        for (d, &v) in dst.iter_mut().zip(row) {
-            *d = f(v);
-        }
-        let last = row.last().map_or_else(T::default, |&v| f(v));
-        dst[w..].fill(last);
-    }
-    (padded, w8, h8)
 }
 
 /// Options of the SuperPoint extractor.

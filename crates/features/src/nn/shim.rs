@@ -3,9 +3,9 @@
 //! an error message at run time instead of a link failure).
 //!
 //! * oneDNN's quantised convolution, its weight prepacking and the uint8 max-pool, for the int8
-//!   executor ([`crate::int8`]);
+//!   executor ([`crate::nn::int8`]);
 //! * oneDNN's convolution with a fused ReLU post-op (`mkldnn::_convolution_pointwise`), for the
-//!   channels-last f32/bf16 executor ([`crate::onednn`]): `relu(W * x + b)` in one primitive;
+//!   channels-last f32/bf16 executor ([`crate::nn::onednn`]): `relu(W * x + b)` in one primitive;
 //! * CPU autocast to bfloat16 ([`CpuAutocastBf16`]), for mixed-precision training.
 //!
 //! Interop: tch's `C_tensor*` is an `at::Tensor*`; inputs are borrowed, outputs are heap tensors

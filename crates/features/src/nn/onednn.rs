@@ -1,6 +1,6 @@
 //! Fast CPU inference paths for the SuperPoint family (feature `nn`), both on libtorch's oneDNN.
 //!
-//! Same maths as [`crate::net`], arranged for speed:
+//! Same maths as [`crate::nn::net`], arranged for speed:
 //! * BatchNorm folded into the preceding convolution (inference, running statistics):
 //!   `s = gamma / sqrt(var + eps)`, `W' = s W` (per output channel), `b' = s (b - mean) + beta`;
 //! * the heads as separate convolutions (`Pa → Pb`, `Da → Db`, and `Sa → Sb` for `ssp`). Merged
@@ -9,7 +9,7 @@
 //!   than the two apart (bf16 at 640x480: 2.98 + 1.68 ms against 2 x 1.32 + 0.54 + 0.35 ms in
 //!   PyTorch's four convolutions, oneDNN verbose timings, docs/RESULTS.md "Session 6");
 //! * ReLU fused into the convolution as a oneDNN post-op (`mkldnn::_convolution_pointwise`
-//!   through the C++ shim, [`crate::shim`], the operator PyTorch's inductor uses), which saves
+//!   through the C++ shim, [`crate::nn::shim`], the operator PyTorch's inductor uses), which saves
 //!   a read and a write of every activation; without that operator, and in
 //!   [`FastLayout::ChannelsLastUnfused`], ReLU runs in place after the convolution (on the pooled
 //!   map where a max-pool follows: ReLU and max-pool commute), under `tch::no_grad` (set by the
@@ -28,7 +28,7 @@
 //!   for comparison; it measured slower than channels-last in bf16 (see docs/RESULTS.md).
 //!
 //! Precision f32 or bf16 (`Kind::Float` / `Kind::BFloat16`). int8 is the separate executor of
-//! [`crate::int8`] (same folded convolutions, heads kept apart, oneDNN's quantised convolutions
+//! [`crate::nn::int8`] (same folded convolutions, heads kept apart, oneDNN's quantised convolutions
 //! through a small C++ shim, since tch 0.26 does not bind the `onednn::` / `quantized::`
 //! operators).
 //!
@@ -41,7 +41,7 @@ use std::sync::Mutex;
 use tch::{Kind, Tensor};
 
 use crate::error::{FeatureError, Result};
-use crate::net::NetOutput;
+use crate::nn::net::NetOutput;
 use crate::weights::{Arch, NamedTensor, WeightSet};
 
 /// PyTorch's default BatchNorm epsilon.
@@ -346,7 +346,7 @@ impl OneDnnNet {
             layout,
             first,
             cl,
-            fused: layout == FastLayout::ChannelsLast && crate::shim::fused_conv_available(),
+            fused: layout == FastLayout::ChannelsLast && crate::nn::shim::fused_conv_available(),
             prepared: Mutex::new(HashMap::new()),
         })
     }
@@ -438,7 +438,7 @@ impl OneDnnNet {
         let conv_relu = |h: &Tensor, i: usize| -> Result<Tensor> {
             if self.fused {
                 let (w, b) = &self.cl[i];
-                crate::shim::conv_pointwise(h, w, b, self.convs[i].pad(), true)
+                crate::nn::shim::conv_pointwise(h, w, b, self.convs[i].pad(), true)
             } else {
                 Ok(conv(h, i)?.f_relu_()?)
             }
@@ -538,7 +538,7 @@ impl OneDnnNet {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
-    use crate::net;
+    use crate::nn::net;
     use crate::weights::{NamedTensor, WeightMeta};
     use rand::{Rng, SeedableRng};
     use tch::nn;
@@ -593,7 +593,7 @@ pub(crate) mod tests {
     fn fast_executors_match_eager_modules() {
         // The libtorch of this project registers oneDNN's fused convolution: the default
         // layout must use it (else the fused path would go untested).
-        assert!(crate::shim::fused_conv_available());
+        assert!(crate::nn::shim::fused_conv_available());
         // A deterministic image-like input in [0, 1].
         let x = ((Tensor::arange(40 * 56, (Kind::Float, tch::Device::Cpu)) * 0.37).sin() * 0.5
             + 0.5)

@@ -3,7 +3,7 @@
 //!
 //! # Maths
 //!
-//! Same network as [`crate::onednn`] (BatchNorm folded, four head convolutions), with activations and
+//! Same network as [`crate::nn::onednn`] (BatchNorm folded, four head convolutions), with activations and
 //! weights in 8 bits:
 //! * activations, all post-ReLU (so zero points are 0): `q = clamp(round(x / s), 0, 255)`
 //!   (uint8), `x ~ s q`. The input image (values in `[0, 1]`) has `s = 1/255`; the output of
@@ -53,11 +53,11 @@ use serde::{Deserialize, Serialize};
 use tch::{Kind, Tensor};
 
 use crate::error::{FeatureError, Result};
-use crate::net::NetOutput;
-use crate::onednn::{
+use crate::nn::net::NetOutput;
+use crate::nn::onednn::{
     folded_convs, Conv, OneDnnNet, RawHeads, ENCODER_CONVS, HEAD_D, HEAD_P, HEAD_S,
 };
-use crate::shim::{ffi, shim_error, take};
+use crate::nn::shim::{ffi, shim_error, take};
 use crate::types::GrayImage;
 use crate::weights::{Arch, WeightSet};
 
@@ -423,7 +423,7 @@ impl Int8Net {
         self.forward_quantised(q, semantic)?.normalised()
     }
 
-    /// Forward pass of an image (padded to a multiple of 8 as [`crate::superpoint`] pads);
+    /// Forward pass of an image (padded to a multiple of 8 as [`crate::nn::superpoint`] pads);
     /// the same as [`Self::forward`] of its padded float tensor, with the input quantised in
     /// one pass ([`quantised_input`]) and the descriptors not yet normalised. Call under
     /// `tch::no_grad`.
@@ -474,12 +474,12 @@ impl Int8Net {
 
 /// The image quantised to the input scale, `q = min(floor(v / scale + 1/2), 255)` (rounding
 /// half up: the grey values are non-negative), padded to `w8 x h8` as
-/// [`crate::superpoint::padded_input`] pads ([`crate::superpoint::padded_map`]). One pass over
+/// [`crate::nn::input::padded_input`] pads ([`crate::nn::input::padded_map`]). One pass over
 /// the image, instead of the float tensor plus four element-wise passes (scale, round, clamp,
 /// cast).
 pub(crate) fn quantised_input(image: &GrayImage, scale: f64) -> (Vec<u8>, usize, usize) {
     let inv = (1.0 / scale) as f32;
-    crate::superpoint::padded_map(image, |v| {
+    crate::nn::input::padded_map(image, |v| {
         (v * inv + 0.5).clamp(0.0, U8_LEVELS as f32) as u8
     })
 }
@@ -602,7 +602,7 @@ pub fn calibrate(
                 let p = convs[i].pad();
                 Ok(h.f_conv2d(wt, Some(b), [1, 1], [p, p], [1, 1], 1)?)
             };
-            let mut h = crate::superpoint::padded_input(img)?;
+            let mut h = crate::nn::input::padded_input(img)?;
             for (i, hist) in hists.iter_mut().enumerate().take(ENCODER_CONVS) {
                 h = conv(&h, i)?.f_relu()?;
                 hist.add(&h)?;
@@ -654,8 +654,8 @@ pub fn in_memory() -> PathBuf {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::onednn::tests::random_weights;
-    use crate::onednn::FastLayout;
+    use crate::nn::onednn::tests::random_weights;
+    use crate::nn::onednn::FastLayout;
 
     /// Relative max error `max |a - b| / max |a|`.
     fn rel(a: &Tensor, b: &Tensor) -> f64 {
@@ -721,7 +721,7 @@ mod tests {
         let image = GrayImage::new(w, h, data).unwrap();
         let (q, w8, h8) = quantised_input(&image, INPUT_SCALE);
         assert_eq!((w8, h8), (16, 16));
-        let x = crate::superpoint::padded_input(&image).unwrap();
+        let x = crate::nn::input::padded_input(&image).unwrap();
         let want = Vec::<u8>::try_from(
             &(&x * 255.0)
                 .round()

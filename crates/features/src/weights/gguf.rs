@@ -323,15 +323,7 @@ mod tests {
     }
 
     fn shared(name: &str) -> Option<PathBuf> {
-        let p = Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../../../shared/data/weights/superpoint_v1")
-            .join(name);
-        if p.exists() {
-            Some(p)
-        } else {
-            eprintln!("skipping: shared data {} is missing", p.display());
-            None
-        }
+        ssp_testdata::shared(Path::new("weights/superpoint_v1").join(name))
     }
 
     #[test]

@@ -19,6 +19,7 @@ use std::ops::RangeInclusive;
 use rayon::prelude::*;
 
 use crate::error::{FeatureError, Result};
+pub use crate::types::distance::{dot, hamming, l2_squared};
 use crate::types::{DescriptorRef, Descriptors, Keypoint};
 
 /// Default distance threshold for unit float descriptors (Magic Leap's demo `nn_thresh`).
@@ -31,8 +32,6 @@ pub const ORB_HAMMING_HIGH: f32 = 100.0;
 const QUERY_BLOCK: usize = 16;
 /// Train descriptors per tile.
 const TRAIN_TILE: usize = 64;
-/// Independent accumulator lanes in the dot product (lets the compiler vectorise).
-const LANES: usize = 16;
 
 /// One correspondence.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -64,54 +63,6 @@ impl Default for MatchOptions {
             max_distance: Some(DEFAULT_L2_THRESHOLD),
         }
     }
-}
-
-/// Dot product with `LANES` independent partial sums.
-pub fn dot(a: &[f32], b: &[f32]) -> f32 {
-    let mut acc = [0.0f32; LANES];
-    let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
-    let (ra, rb) = (ca.remainder(), cb.remainder());
-    for (x, y) in ca.zip(cb) {
-        for l in 0..LANES {
-            acc[l] += x[l] * y[l];
-        }
-    }
-    let tail: f32 = ra.iter().zip(rb).map(|(x, y)| x * y).sum();
-    acc.iter().sum::<f32>() + tail
-}
-
-/// Squared Euclidean distance.
-pub fn l2_squared(a: &[f32], b: &[f32]) -> f32 {
-    let mut acc = [0.0f32; LANES];
-    let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
-    let (ra, rb) = (ca.remainder(), cb.remainder());
-    for (x, y) in ca.zip(cb) {
-        for l in 0..LANES {
-            let d = x[l] - y[l];
-            acc[l] += d * d;
-        }
-    }
-    let tail: f32 = ra.iter().zip(rb).map(|(x, y)| (x - y) * (x - y)).sum();
-    acc.iter().sum::<f32>() + tail
-}
-
-/// Hamming distance between two bit strings of equal length.
-pub fn hamming(a: &[u8], b: &[u8]) -> u32 {
-    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
-    let (ra, rb) = (ca.remainder(), cb.remainder());
-    let mut n = 0u32;
-    for (x, y) in ca.zip(cb) {
-        let mut wx = [0u8; 8];
-        let mut wy = [0u8; 8];
-        wx.copy_from_slice(x);
-        wy.copy_from_slice(y);
-        n += (u64::from_le_bytes(wx) ^ u64::from_le_bytes(wy)).count_ones();
-    }
-    n + ra
-        .iter()
-        .zip(rb)
-        .map(|(x, y)| (x ^ y).count_ones())
-        .sum::<u32>()
 }
 
 /// Best and second-best of a query, and best query per train column within a block.
@@ -441,164 +392,4 @@ pub fn match_guided(
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-    use rand::{Rng, SeedableRng};
-    use rand_chacha::ChaCha8Rng;
-
-    fn unit_rows(rng: &mut ChaCha8Rng, n: usize, dim: usize) -> Vec<f32> {
-        let mut v: Vec<f32> = (0..n * dim).map(|_| rng.random::<f32>() - 0.5).collect();
-        for r in v.chunks_mut(dim) {
-            let s = dot(r, r).sqrt();
-            r.iter_mut().for_each(|x| *x /= s);
-        }
-        v
-    }
-
-    /// Reference: the plain double loop.
-    fn naive(a: &[f32], b: &[f32], dim: usize) -> Vec<(usize, f32)> {
-        a.chunks(dim)
-            .map(|q| {
-                b.chunks(dim)
-                    .enumerate()
-                    .map(|(j, t)| (j, l2_squared(q, t).sqrt()))
-                    .min_by(|x, y| x.1.total_cmp(&y.1))
-                    .unwrap()
-            })
-            .collect()
-    }
-
-    #[test]
-    fn blocked_matcher_equals_naive_loop() {
-        let mut rng = ChaCha8Rng::seed_from_u64(7);
-        let dim = 256;
-        let a = unit_rows(&mut rng, 150, dim);
-        let b = unit_rows(&mut rng, 133, dim);
-        let opts = MatchOptions {
-            mutual: false,
-            ratio: None,
-            max_distance: None,
-        };
-        let m = match_float(&a, &b, dim, &opts).unwrap();
-        let r = naive(&a, &b, dim);
-        assert_eq!(m.len(), 150);
-        for x in &m {
-            assert_eq!(x.train, r[x.query].0);
-            assert!((x.distance - r[x.query].1).abs() < 1e-4);
-        }
-    }
-
-    #[test]
-    fn perturbed_copies_match_back_mutually() {
-        let mut rng = ChaCha8Rng::seed_from_u64(11);
-        let dim = 256;
-        let a = unit_rows(&mut rng, 300, dim);
-        // b = a permuted (reverse) plus small noise.
-        let mut b = Vec::with_capacity(a.len());
-        for r in a.chunks(dim).rev() {
-            b.extend(r.iter().map(|x| x + 0.01 * (rng.random::<f32>() - 0.5)));
-        }
-        let m = match_float(&a, &b, dim, &MatchOptions::default()).unwrap();
-        assert_eq!(m.len(), 300);
-        assert!(m
-            .iter()
-            .all(|x| x.train == 299 - x.query && x.distance < 0.2));
-        // A ratio of 0 rejects everything; a threshold below the noise rejects everything.
-        let none = MatchOptions {
-            ratio: Some(0.0),
-            ..MatchOptions::default()
-        };
-        assert!(match_float(&a, &b, dim, &none).unwrap().is_empty());
-        let tight = MatchOptions {
-            max_distance: Some(1e-4),
-            ..MatchOptions::default()
-        };
-        assert!(match_float(&a, &b, dim, &tight).unwrap().is_empty());
-    }
-
-    #[test]
-    fn mutual_check_removes_many_to_one() {
-        // Two queries both nearest to train 0; only the closer survives the mutual check.
-        let a = vec![1.0, 0.0, 0.9, 0.1];
-        let b = vec![1.0, 0.0, -1.0, 0.0];
-        let opts = MatchOptions {
-            mutual: true,
-            ratio: None,
-            max_distance: None,
-        };
-        let m = match_float(&a, &b, 2, &opts).unwrap();
-        assert_eq!(m.len(), 1);
-        assert_eq!((m[0].query, m[0].train), (0, 0));
-    }
-
-    #[test]
-    fn hamming_matching() {
-        assert_eq!(hamming(&[0xFF; 32], &[0x00; 32]), 256);
-        let mut rng = ChaCha8Rng::seed_from_u64(3);
-        let a: Vec<u8> = (0..32 * 50).map(|_| rng.random()).collect();
-        let mut b = a.clone();
-        for r in b.chunks_mut(32) {
-            r[0] ^= 0b101; // flip 2 bits
-        }
-        let opts = MatchOptions {
-            max_distance: Some(ORB_HAMMING_LOW),
-            ..MatchOptions::default()
-        };
-        let m = match_binary(&a, &b, 32, &opts).unwrap();
-        assert_eq!(m.len(), 50);
-        assert!(m.iter().all(|x| x.query == x.train && x.distance == 2.0));
-        let fa = Descriptors::Float {
-            dim: 2,
-            data: vec![0.0; 2],
-        };
-        let bb = Descriptors::Binary { bytes: 32, data: b };
-        assert!(match_descriptors(&fa, &bb, &opts).is_err());
-    }
-
-    #[test]
-    fn guided_matching_respects_radius_and_class() {
-        let kp = |x: f32, y: f32, class: Option<u16>| Keypoint {
-            x,
-            y,
-            score: 1.0,
-            octave: 0,
-            class,
-        };
-        let keypoints = vec![
-            kp(10.0, 10.0, Some(1)),
-            kp(50.0, 10.0, Some(2)),
-            kp(13.0, 14.0, Some(2)),
-        ];
-        let descriptors = Descriptors::Float {
-            dim: 2,
-            data: vec![1.0, 0.0, 1.0, 0.0, 0.8, 0.6],
-        };
-        let grid = KeypointGrid::new(&keypoints, 64, 32, 8.0).unwrap();
-        assert_eq!(grid.within(&keypoints, 11.0, 11.0, 5.0).len(), 2);
-        let q = [1.0f32, 0.0];
-        let mk = |x: f32, radius: f32, class: Option<u16>| GuidedQuery {
-            x,
-            y: 10.0,
-            radius,
-            descriptor: DescriptorRef::Float(&q),
-            octaves: None,
-            class,
-        };
-        let m = match_guided(
-            &[
-                mk(11.0, 6.0, None),
-                mk(11.0, 6.0, Some(2)),
-                mk(30.0, 3.0, None),
-            ],
-            &keypoints,
-            &descriptors,
-            &grid,
-            0.7,
-            None,
-        )
-        .unwrap();
-        assert_eq!(m[0].map(|x| x.train), Some(0));
-        assert_eq!(m[1].map(|x| x.train), Some(2));
-        assert!(m[2].is_none());
-    }
-}
+mod tests;

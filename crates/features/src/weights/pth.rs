@@ -15,7 +15,7 @@ use std::io::Read;
 use std::path::Path;
 
 use crate::error::{FeatureError, Result};
-use crate::gguf::f16_to_f32;
+use crate::weights::gguf::f16_to_f32;
 use crate::weights::{map_state_dict_name, Arch, NamedTensor, WeightMeta, WeightSet};
 
 /// Bound on pickle memo/stack growth and storage sizes, to reject garbage.

@@ -27,7 +27,7 @@
 use tch::{nn, Kind, Tensor};
 
 use crate::error::{FeatureError, Result};
-use crate::net;
+use crate::nn::net;
 use crate::types::GrayImage;
 use crate::weights::{Arch, WeightMeta, WeightSet};
 

@@ -72,10 +72,10 @@ const COVISIBILITY: [u8; 4] = [120, 200, 120, 110];
 const LOOP: [u8; 3] = [255, 0, 160];
 
 /// The semantic class colour: the SegNet CamVid palette the synthetic renderer uses for its
-/// label previews (`ssp_datasets::synth::CLASS_COLOURS`); classes beyond it take the last
+/// label previews (`ssp_synth::CLASS_COLOURS`); classes beyond it take the last
 /// entry (Void).
 fn class_colour(c: u16) -> Color {
-    let palette = &ssp_datasets::synth::CLASS_COLOURS;
+    let palette = &ssp_synth::CLASS_COLOURS;
     let [r, g, b] = palette
         .get(usize::from(c))
         .or(palette.last())

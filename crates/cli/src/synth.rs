@@ -1,15 +1,15 @@
 //! `ssp synth`: render a synthetic KITTI-format stereo sequence with ground truth.
 //!
-//! Thin wrapper over [`ssp_datasets::synth::generate`]: resolves the default data folders
+//! Thin wrapper over [`ssp_synth::generate`]: resolves the default data folders
 //! (`../shared/data/...` relative to the project root), shows a progress bar and prints the
 //! rendering speed (stereo frames per second, including PNG writing). `--bench` times the
-//! phases separately ([`ssp_datasets::synth::bench`]): rendering alone, PNG encoding alone
+//! phases separately ([`ssp_synth::bench`]): rendering alone, PNG encoding alone
 //! and rendering + writing, each as wall-clock stereo frames/s and CPU seconds per frame.
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use ssp_datasets::synth::{self, PathSource, Preset, SynthOptions, TextureSource};
+use ssp_synth::{self as synth, PathSource, Preset, SynthOptions, TextureSource};
 use std::path::PathBuf;
 
 /// Arguments of `ssp synth`.

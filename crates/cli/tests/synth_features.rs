@@ -7,11 +7,11 @@
 //! to the epipolar line `l = E x_a` is `|x_bᵀ l| / ‖l₁,₂‖` (times fx for pixels).
 #![allow(non_snake_case)]
 
-use ssp_datasets::synth::{self, path, PathSource, Preset, SynthOptions, TextureSource};
 use ssp_features::baselines::OrbExtractor;
 use ssp_features::matching::{match_descriptors, MatchOptions, ORB_HAMMING_LOW};
 use ssp_features::{Extractor, GrayImage};
 use ssp_geometry::{so3, Vec3};
+use ssp_synth::{self as synth, path, PathSource, Preset, SynthOptions, TextureSource};
 use std::path::Path;
 
 /// ORB-SLAM2's KITTI tracking asks for 2000 ORB features; at least this many must be found.

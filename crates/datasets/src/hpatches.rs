@@ -554,7 +554,7 @@ pub struct SynthReport {
 /// `out`, deterministically from `seed`. Photos smaller than [`SYNTH_MIN_SIDE`] on either side
 /// and ground-truth maps (`*GT.*`, not photographs) are skipped and reported.
 pub fn generate_synthetic(photos: &Path, out: &Path, seed: u64) -> Result<SynthReport> {
-    let list = crate::synth::texture::list_photos(photos)?;
+    let list = crate::image_io::list_photos(photos)?;
     std::fs::create_dir_all(out).map_err(|e| DatasetError::io(out, e))?;
     let mut report = SynthReport {
         sequences: Vec::new(),
@@ -622,14 +622,11 @@ pub fn generate_synthetic(photos: &Path, out: &Path, seed: u64) -> Result<SynthR
 mod tests {
     use super::*;
 
+    /// The data folder, if it holds the HPatches and Oxford sequences these tests read.
     fn shared() -> Option<PathBuf> {
-        let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data");
-        if p.is_dir() {
-            Some(p)
-        } else {
-            eprintln!("skipping: shared data folder {} is missing", p.display());
-            None
-        }
+        ssp_testdata::shared("hpatches/v_churchill")?;
+        ssp_testdata::shared("oxford/v_graf")?;
+        Some(ssp_testdata::data_dir())
     }
 
     #[test]

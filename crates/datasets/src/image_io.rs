@@ -3,13 +3,18 @@
 //! Colour images are converted to grey with the ITU-R BT.601 luma weights used by OpenCV's
 //! `cvtColor(RGB2GRAY)` and by the SuperPoint reference code: `Y = 0.299 R + 0.587 G + 0.114 B`
 //! (the `image` crate's own `to_luma8` uses BT.709 weights, which would change detections).
+//!
+//! [`list_photos`] lists the photographs of a folder (the textures of the synthetic renderer and
+//! the sources of the HPatches-style sequences).
 
 use crate::{DatasetError, Result};
 use image::{DynamicImage, GrayImage, RgbImage};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// BT.601 luma weights (R, G, B).
 pub const LUMA_BT601: [f32; 3] = [0.299, 0.587, 0.114];
+/// Image file extensions loaded from a photo folder ([`list_photos`]).
+const PHOTO_EXTENSIONS: [&str; 4] = ["png", "jpg", "jpeg", "ppm"];
 
 /// Loads an image file and converts it to 8-bit grey (BT.601). Errors name the file.
 pub fn load_gray(path: &Path) -> Result<GrayImage> {
@@ -76,6 +81,43 @@ pub fn dimensions(path: &Path) -> Result<(u32, u32)> {
         path: path.to_path_buf(),
         message: e.to_string(),
     })
+}
+
+/// Lists the photographs of a folder (recursively, sorted by path for determinism).
+pub fn list_photos(dir: &Path) -> Result<Vec<PathBuf>> {
+    if !dir.is_dir() {
+        return Err(DatasetError::invalid(
+            dir,
+            "the photo folder does not exist (give --photos DIR, or ask for procedural textures \
+             with --procedural-textures)",
+        ));
+    }
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        let entries = std::fs::read_dir(&d).map_err(|e| DatasetError::io(&d, e))?;
+        for entry in entries {
+            let entry = entry.map_err(|e| DatasetError::io(&d, e))?;
+            let p = entry.path();
+            if p.is_dir() {
+                stack.push(p);
+            } else if p
+                .extension()
+                .and_then(|e| e.to_str())
+                .is_some_and(|e| PHOTO_EXTENSIONS.contains(&e.to_ascii_lowercase().as_str()))
+            {
+                out.push(p);
+            }
+        }
+    }
+    out.sort();
+    if out.is_empty() {
+        return Err(DatasetError::invalid(
+            dir,
+            "the photo folder holds no .png/.jpg/.ppm image",
+        ));
+    }
+    Ok(out)
 }
 
 #[cfg(test)]

@@ -408,14 +408,7 @@ mod tests {
     use nalgebra::Vector6;
 
     fn raw_dir() -> Option<PathBuf> {
-        let p = Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../../../shared/data/kitti/raw_2011_09_26_drive_0001_sync_02");
-        if p.is_dir() {
-            Some(p)
-        } else {
-            eprintln!("skipping: shared data not found at {}", p.display());
-            None
-        }
+        ssp_testdata::shared("kitti/raw_2011_09_26_drive_0001_sync_02")
     }
 
     /// Builds a small KITTI odometry tree: dataset/sequences/07 + dataset/poses/07.txt.

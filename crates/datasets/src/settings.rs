@@ -233,18 +233,7 @@ mod tests {
     use super::*;
 
     fn shared(name: &str) -> Option<PathBuf> {
-        let p = Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../../../shared/data/kitti/settings")
-            .join(name);
-        if p.exists() {
-            Some(p)
-        } else {
-            eprintln!(
-                "skipping: {} not found (the shared data folder is missing)",
-                p.display()
-            );
-            None
-        }
+        ssp_testdata::shared(Path::new("kitti/settings").join(name))
     }
 
     #[test]

@@ -624,11 +624,9 @@ mod tests {
 
     #[test]
     fn reads_real_files_of_each_format() {
-        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/evo");
-        if !root.exists() {
-            eprintln!("skipping: {} missing", root.display());
+        let Some(root) = ssp_testdata::shared("evo") else {
             return;
-        }
+        };
         let k = read_trajectory(root.join("KITTI_00_gt.txt"), None).unwrap();
         assert_eq!(k.len(), 4541);
         assert!(k.timestamps.is_none());

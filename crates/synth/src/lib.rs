@@ -1,3 +1,5 @@
+//! # ssp-synth
+//!
 //! Synthetic KITTI-format stereo driving sequences with ground truth.
 //!
 //! A textured 3-D street world (road with lane markings, pavements, building façades, parked
@@ -45,6 +47,10 @@
 //! (≥ 500 keypoints, matches consistent with the ground-truth essential matrix) is
 //! `crates/cli/tests/synth_features.rs`.
 
+#![allow(non_snake_case)]
+#![warn(missing_docs)]
+#![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used))]
+
 pub mod path;
 pub mod render;
 pub mod texture;
@@ -56,8 +62,6 @@ mod tests;
 pub use path::{Preset, CAMERA_HEIGHT_M};
 pub use world::{Class, CLASS_COLOURS};
 
-use crate::kitti::PARTIAL_SUFFIX;
-use crate::{DatasetError, Result};
 use image::codecs::png::{CompressionType, FilterType, PngEncoder};
 use image::ImageEncoder;
 use rand::{Rng, SeedableRng};
@@ -65,6 +69,8 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use render::{render_stereo, render_view, Tracer, ViewOptions};
 use serde_json::json;
+use ssp_datasets::kitti::PARTIAL_SUFFIX;
+pub use ssp_datasets::{DatasetError, Result};
 use ssp_geometry::{PinholeCamera, Se3, StereoRig, Vec3};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};

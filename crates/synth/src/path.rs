@@ -145,10 +145,10 @@ pub fn parse_pose_line(path: &Path, line_no: usize, line: &str) -> Result<Se3> {
 }
 
 /// Reads a whole KITTI poses file with the project's one reader,
-/// [`crate::trajectory::read_kitti_poses`] (errors name the file, line and value); kept under
+/// [`ssp_datasets::trajectory::read_kitti_poses`] (errors name the file, line and value); kept under
 /// this name and `&Path` signature for the renderer's callers.
 pub fn read_kitti_poses(path: &Path) -> Result<Vec<Se3>> {
-    crate::trajectory::read_kitti_poses(path)
+    ssp_datasets::trajectory::read_kitti_poses(path)
 }
 
 /// Formats a number like C's `printf("%.*e")`: mantissa with `digits` decimals, exponent with a

@@ -4,8 +4,9 @@
 use super::*;
 use ssp_geometry::Vec2;
 
+/// The shared data folder (whether or not it exists).
 fn shared() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data")
+    ssp_testdata::data_dir()
 }
 
 /// Photos when the shared folder is there (it is in CI), else procedural textures.
@@ -430,11 +431,9 @@ fn faults_black_frozen_and_dropped_frames() {
 
 #[test]
 fn kitti00_preset_follows_the_real_path() {
-    let poses_file = shared().join("kitti/poses/00.txt");
-    if !poses_file.is_file() {
-        eprintln!("skipping: {} is missing", poses_file.display());
+    let Some(poses_file) = ssp_testdata::shared("kitti/poses/00.txt") else {
         return;
-    }
+    };
     let dir = tempfile::tempdir().unwrap();
     let mut opt = SynthOptions::new(
         PathSource::Preset(Preset::Kitti00),

@@ -14,7 +14,7 @@
 use crate::{DatasetError, Result};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// Mean grey level of a normalised photograph.
 pub const PHOTO_MEAN: f32 = 0.5;
@@ -26,8 +26,6 @@ const MAX_PHOTO_SIDE: u32 = 1024;
 const MIN_PHOTO_SIDE: u32 = 16;
 /// Side of the procedural noise textures (texels, a power of two).
 const NOISE_SIDE: usize = 256;
-/// Image file extensions loaded from the photo folder.
-const PHOTO_EXTENSIONS: [&str; 4] = ["png", "jpg", "jpeg", "ppm"];
 
 /// Fraction of a level-of-detail step, at each end, sampled from one level only (0 would be
 /// plain trilinear filtering). The blend between levels `⌊λ⌋` and `⌊λ⌋ + 1` then ramps over
@@ -338,46 +336,10 @@ fn normalise(data: &mut [f32]) {
     }
 }
 
-/// Lists the photographs of a folder (recursively, sorted by path for determinism).
-pub fn list_photos(dir: &Path) -> Result<Vec<PathBuf>> {
-    if !dir.is_dir() {
-        return Err(DatasetError::invalid(
-            dir,
-            "the photo folder does not exist (give --photos DIR, or ask for procedural textures \
-             with --procedural-textures)",
-        ));
-    }
-    let mut out = Vec::new();
-    let mut stack = vec![dir.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        let entries = std::fs::read_dir(&d).map_err(|e| DatasetError::io(&d, e))?;
-        for entry in entries {
-            let entry = entry.map_err(|e| DatasetError::io(&d, e))?;
-            let p = entry.path();
-            if p.is_dir() {
-                stack.push(p);
-            } else if p
-                .extension()
-                .and_then(|e| e.to_str())
-                .is_some_and(|e| PHOTO_EXTENSIONS.contains(&e.to_ascii_lowercase().as_str()))
-            {
-                out.push(p);
-            }
-        }
-    }
-    out.sort();
-    if out.is_empty() {
-        return Err(DatasetError::invalid(
-            dir,
-            "the photo folder holds no .png/.jpg/.ppm image",
-        ));
-    }
-    Ok(out)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use ssp_datasets::image_io::list_photos;
 
     #[test]
     fn mirror_addressing() {
@@ -410,14 +372,9 @@ mod tests {
 
     #[test]
     fn photo_loading_normalises() {
-        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/photos");
-        if !dir.is_dir() {
-            eprintln!(
-                "skipping: shared photos folder {} is missing",
-                dir.display()
-            );
+        let Some(dir) = ssp_testdata::shared("photos") else {
             return;
-        }
+        };
         let photos = list_photos(&dir).unwrap();
         assert!(photos.len() >= 20);
         let brick = photos.iter().find(|p| p.ends_with("brick.png")).unwrap();

@@ -407,7 +407,7 @@ impl TextureSet {
     /// Loads photos from a folder; roles go to named photos when present (`gravel`, `brick`,
     /// `grass`), else to the first photos; every photo is a façade candidate.
     pub fn from_photos(dir: &Path, seed: u64) -> Result<Self> {
-        let paths = super::texture::list_photos(dir)?;
+        let paths = ssp_datasets::image_io::list_photos(dir)?;
         let mut textures = Vec::with_capacity(paths.len() + 3);
         for p in &paths {
             // Ground-truth disparity maps are not photographs.
@@ -1401,7 +1401,7 @@ pub fn build_world(poses_w_c: &[Se3], seed: u64, tex: &TextureSet) -> Result<Wor
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::synth::path::{procedural_poses, rebase_and_round, Preset};
+    use crate::path::{procedural_poses, rebase_and_round, Preset};
 
     #[test]
     fn ground_frame_of_a_level_path_is_exact() {

@@ -4,10 +4,9 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use ssp_datasets::trajectory::read_kitti_poses;
 use ssp_eval::{ape, rpe, AlignmentKind, Relation, RpeOptions};
 use std::hint::black_box;
-use std::path::Path;
 
 fn bench(c: &mut Criterion) {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/evo");
+    let root = ssp_testdata::data_dir().join("evo");
     if !root.exists() {
         eprintln!("skipping benchmark: {} missing", root.display());
         return;

@@ -8,7 +8,7 @@
 use ssp_eval::input::{load_pair, LoadOptions};
 use ssp_eval::metrics::parse_alignment;
 use ssp_eval::{ape, rpe, DeltaUnit, Relation, RpeOptions, Statistics};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 /// Relative tolerance required by the issue.
 const REL_TOL: f64 = 1e-6;
@@ -16,13 +16,7 @@ const REL_TOL: f64 = 1e-6;
 const ABS_FLOOR: f64 = 1e-12;
 
 fn data() -> Option<PathBuf> {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/evo");
-    if p.exists() {
-        Some(p)
-    } else {
-        eprintln!("skipping: {} is missing", p.display());
-        None
-    }
+    ssp_testdata::shared("evo")
 }
 
 /// evo stats in its order: rmse, mean, median, std, min, max, sse.

@@ -8,7 +8,6 @@
 
 use ssp_datasets::trajectory::read_kitti_poses;
 use ssp_eval::kitti::kitti_odometry;
-use std::path::Path;
 
 fn rel(a: f64, b: f64) -> f64 {
     (a - b).abs() / b.abs()
@@ -16,11 +15,9 @@ fn rel(a: f64, b: f64) -> f64 {
 
 #[test]
 fn kitti00_orb_and_sptam() {
-    let d = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/evo");
-    if !d.exists() {
-        eprintln!("skipping: {} is missing", d.display());
+    let Some(d) = ssp_testdata::shared("evo") else {
         return;
-    }
+    };
     let gt = read_kitti_poses(d.join("KITTI_00_gt.txt")).unwrap();
     let orb = kitti_odometry(&gt, &read_kitti_poses(d.join("KITTI_00_ORB.txt")).unwrap()).unwrap();
     assert_eq!(orb.segments, 3283);

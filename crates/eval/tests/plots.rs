@@ -4,16 +4,14 @@
 use ssp_eval::compare::{compare, CompareOptions};
 use ssp_eval::input::{load_ground_truth, load_pair, LoadOptions};
 use ssp_eval::{ape, plot, AlignmentKind, Relation};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
-fn data() -> Option<PathBuf> {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data");
-    if p.exists() {
-        Some(p)
-    } else {
-        eprintln!("skipping: {} is missing", p.display());
-        None
+/// The data folder, if it holds every path of `needed`.
+fn data(needed: &[&str]) -> Option<PathBuf> {
+    for rel in needed {
+        ssp_testdata::shared(rel)?;
     }
+    Some(ssp_testdata::data_dir())
 }
 
 fn out_dir() -> (Option<tempfile::TempDir>, PathBuf) {
@@ -32,7 +30,7 @@ fn out_dir() -> (Option<tempfile::TempDir>, PathBuf) {
 
 #[test]
 fn ape_figure_png_and_svg() {
-    let Some(d) = data() else { return };
+    let Some(d) = data(&["evo"]) else { return };
     let (_keep, out) = out_dir();
     let p = load_pair(
         &d.join("evo/KITTI_00_gt.txt"),
@@ -65,7 +63,9 @@ fn ape_figure_png_and_svg() {
 
 #[test]
 fn box_plot_of_paper_runs() {
-    let Some(d) = data() else { return };
+    let Some(d) = data(&["kitti/poses/06.txt", "ssp_paper_runs/06"]) else {
+        return;
+    };
     let (_keep, out) = out_dir();
     let load = LoadOptions {
         gt_times: Some(d.join("kitti/poses/06_times.txt")),

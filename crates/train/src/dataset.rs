@@ -286,11 +286,9 @@ mod tests {
 
     #[test]
     fn camvid_labels_resize_keeps_ids() {
-        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/camvid");
-        if !root.exists() {
-            eprintln!("skipping: {} missing", root.display());
+        let Some(root) = ssp_testdata::shared("camvid") else {
             return;
-        }
+        };
         let f = list_images(&root.join("train")).unwrap();
         let stem = f[0].file_stem().unwrap().to_str().unwrap().to_string();
         let s = read_semantic(

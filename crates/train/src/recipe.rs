@@ -333,7 +333,7 @@ mod tests {
 
     #[test]
     fn shipped_recipes_parse() {
-        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/train");
+        let dir = ssp_testdata::repo_root().join("configs/train");
         let mut n = 0;
         for e in std::fs::read_dir(&dir).unwrap() {
             let p = e.unwrap().path();

@@ -325,13 +325,11 @@ mod tests {
 
     #[test]
     fn scaled_ground_truth_aligns_real_preprocessed_images() {
-        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data");
-        if !root.is_dir() {
-            eprintln!("skipping: shared data folder {} is missing", root.display());
-            return;
-        }
         for dir in ["hpatches/v_churchill", "oxford/v_graf"] {
-            let seq = ssp_datasets::hpatches::read_sequence(&root.join(dir)).unwrap();
+            let Some(seq_dir) = ssp_testdata::shared(dir) else {
+                return;
+            };
+            let seq = ssp_datasets::hpatches::read_sequence(&seq_dir).unwrap();
             let load = |k: usize| {
                 let rgb = ssp_datasets::image_io::load_rgb(seq.image(k).unwrap()).unwrap();
                 prepare(&rgb, super::super::PAPER_SIZE, false, Path::new(dir)).unwrap()

@@ -7,7 +7,6 @@
 //! to the epipolar line `l = E x_a` is `|x_bᵀ l| / ‖l₁,₂‖` (times fx for pixels).
 #![allow(non_snake_case)]
 
-use ssp_datasets::synth::{self, path, PathSource, Preset, SynthOptions, TextureSource};
 use ssp_features::baselines::OrbExtractor;
 use ssp_features::matching::{match_descriptors, MatchOptions, ORB_HAMMING_LOW};
 use ssp_features::{Extractor, GrayImage};

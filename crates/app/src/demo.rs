@@ -19,7 +19,7 @@ use std::path::{Path, PathBuf};
 
 use serde_json::json;
 use ssp_datasets::kitti::KittiSequence;
-use ssp_datasets::synth::{self, PathSource, Preset, SynthOptions, TextureSource};
+use ssp_synth::{self as synth, PathSource, Preset, SynthOptions, TextureSource};
 use ssp_eval::compare::CompareOptions;
 use ssp_eval::input::LoadOptions;
 use ssp_eval::AlignmentKind;

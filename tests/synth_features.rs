@@ -11,6 +11,7 @@ use ssp_features::baselines::OrbExtractor;
 use ssp_features::matching::{match_descriptors, MatchOptions, ORB_HAMMING_LOW};
 use ssp_features::{Extractor, GrayImage};
 use ssp_geometry::{so3, Vec3};
+use ssp_synth::{self as synth, path, PathSource, Preset, SynthOptions, TextureSource};
 
 /// ORB-SLAM2's KITTI tracking asks for 2000 ORB features; at least this many must be found.
 const MIN_KEYPOINTS: usize = 500;

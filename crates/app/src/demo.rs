@@ -19,10 +19,10 @@ use std::path::{Path, PathBuf};
 
 use serde_json::json;
 use ssp_datasets::kitti::KittiSequence;
-use ssp_synth::{self as synth, PathSource, Preset, SynthOptions, TextureSource};
 use ssp_eval::compare::CompareOptions;
 use ssp_eval::input::LoadOptions;
 use ssp_eval::AlignmentKind;
+use ssp_synth::{self as synth, PathSource, Preset, SynthOptions, TextureSource};
 
 use crate::evaluation::{
     compare_globs, comparison_text, plot_comparison, plot_run_ape, run_errors,

@@ -335,7 +335,7 @@ mod tests {
     }
 
     fn extractor(arch: &str) -> Box<dyn Extractor> {
-        let weights = shared().join("weights/superpoint_v1/superpoint.gguf");
+        let weights = ssp_testdata::data_dir().join("weights/superpoint_v1/superpoint.gguf");
         let w = weights.to_string_lossy().into_owned();
         let args = Wrap::parse_from(["x", "--arch", arch, "--weights", &w]).e;
         assert!(matches!(args.arch, ArchArg::Orb | ArchArg::SpV1));

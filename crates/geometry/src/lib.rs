@@ -7,6 +7,8 @@
 //! Naming follows the frame convention `T_a_b`: the pose of frame `b` expressed in frame `a`,
 //! so that `p_a = T_a_b * p_b`. No I/O, no threads, no tch/OpenCV.
 #![allow(non_snake_case)]
+#![warn(missing_docs)]
+#![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used))]
 
 pub mod align;
 pub mod camera;
@@ -24,7 +26,7 @@ pub mod two_view;
 pub use align::{umeyama, Alignment, AlignmentKind};
 pub use camera::{PinholeCamera, StereoRig};
 pub use error::{GeometryError, Result};
-pub use se3::Se3;
+pub use se3::{orthonormal, Se3};
 pub use sim3::Sim3;
 
 /// 3-vector of f64.

@@ -3,6 +3,10 @@
 //! The twist ξ = (ρ, ω) ∈ ℝ⁶ (translation part first) maps to
 //! `exp(ξ) = [exp(ω)  J(ω) ρ; 0 1]` with `J` the left Jacobian of SO(3), and `log` inverts it.
 //! Updates in optimisation are left-multiplicative: `T ← exp(δ) · T`.
+//!
+//! [`orthonormal`] re-projects the rotation of a transform onto SO(3) (the closest rotation in
+//! Frobenius norm, [`so3::orthonormalize`]): products of many poses accumulate rounding, which
+//! slowly takes `R` off the group.
 
 use crate::{so3, GeometryError, Mat3, Mat4, Result, Vec3};
 use nalgebra::{Matrix3x4, UnitQuaternion, Vector6};
@@ -153,6 +157,12 @@ impl Se3 {
             .copy_from(&(so3::hat(&self.translation) * self.rotation));
         a
     }
+}
+
+/// Re-orthonormalises the rotation of `T` ([`so3::orthonormalize`]), keeping its translation:
+/// products of poses accumulate rounding.
+pub fn orthonormal(T: Se3) -> Se3 {
+    Se3::new(so3::orthonormalize(&T.rotation), T.translation)
 }
 
 impl std::ops::Mul for Se3 {

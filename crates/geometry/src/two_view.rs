@@ -962,7 +962,7 @@ mod kitti_raw {
     use crate::pnp::{pnp_ransac, PnpRansacParams};
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
-    use std::path::{Path, PathBuf};
+    use std::path::Path;
 
     const NPY_HEADER_LEN_OFFSET: usize = 8;
     /// Second frames paired with frame 0 (about 1.4 m of driving per frame).
@@ -970,11 +970,6 @@ mod kitti_raw {
     /// An accepted initialisation may be off by ~1° in rotation here (0.5 px noise on a
     /// 416-pixel-wide image, road-dominated structure); bundle adjustment refines it later.
     const ACCEPTED_ROTATION_TOL: f64 = 0.03;
-
-    fn folder() -> PathBuf {
-        PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-            .join("../../../shared/data/kitti/raw_2011_09_26_drive_0001_sync_02")
-    }
 
     fn read_matrix_rows(path: &Path) -> Vec<Vec<f64>> {
         std::fs::read_to_string(path)
@@ -1004,11 +999,9 @@ mod kitti_raw {
 
     #[test]
     fn two_view_never_accepts_a_wrong_motion_and_pnp_recovers_the_real_kitti_pose() {
-        let dir = folder();
-        if !dir.is_dir() {
-            eprintln!("skipping: {} is missing", dir.display());
+        let Some(dir) = ssp_testdata::shared("kitti/raw_2011_09_26_drive_0001_sync_02") else {
             return;
-        }
+        };
         let k = read_matrix_rows(&dir.join("cam.txt"));
         let cam = PinholeCamera::new(k[0][0], k[1][1], k[0][2], k[1][2], 416, 128).unwrap();
         let poses = read_matrix_rows(&dir.join("poses.txt"));

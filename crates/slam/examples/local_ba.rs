@@ -3,8 +3,8 @@
 //!
 //! `cargo run -p ssp-slam --release --example local_ba`
 
-use ssp_slam::optim::synthetic::{synthetic_problem, LOCAL_BA_MAX_TRACK};
 use ssp_slam::optim::{bundle_adjust, BaOptions};
+use ssp_slam::testing::synthetic::{synthetic_problem, LOCAL_BA_MAX_TRACK};
 
 const RUNS: usize = 20;
 

@@ -1,6 +1,6 @@
 //! The error type of the SLAM crate.
 
-use crate::map::{KeyFrameId, MapPointId};
+use crate::ids::{KeyFrameId, MapPointId};
 
 /// Everything that can go wrong in the SLAM core.
 #[derive(Debug, thiserror::Error, Clone, PartialEq)]

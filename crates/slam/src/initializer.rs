@@ -41,6 +41,8 @@ use rand_chacha::ChaCha8Rng;
 use ssp_geometry::two_view::{self, TwoViewParams, TwoViewResult};
 use ssp_geometry::{PinholeCamera, Vec2};
 
+/// Seed of the monocular initialiser's RANSAC (fixed: runs are reproducible).
+pub const INIT_SEED: u64 = 2015;
 /// Keypoints a frame needs to start or continue an initialisation (ORB-SLAM2: > 100).
 pub const MIN_INIT_KEYPOINTS: usize = 100;
 /// Matches needed to try the two-view reconstruction (ORB-SLAM2: 100).

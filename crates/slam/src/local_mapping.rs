@@ -20,19 +20,19 @@
 //!    to its spanning-tree parent, ORB-SLAM2's `mTcp`, so that trajectory entries referring to
 //!    it stay valid).
 //!
-//! **Concurrency.** The map lives in a [`MapState`] behind a `Mutex`. The tracker holds the
-//! lock while it tracks one frame; local mapping holds it for each step above, except the
-//! bundle adjustment, which copies its problem under the lock ([`LocalBaJob::prepare`]),
-//! optimises without it, and writes back under it ([`LocalBaJob::apply`]) only what still
-//! exists (a keyframe culled or a point erased meanwhile is skipped). As in ORB-SLAM2, the
-//! tracker reads an "accept keyframes" flag (false while a keyframe is being processed) in its
-//! keyframe decision and raises an abort flag that stops the running bundle adjustment before
-//! its next linearisation when it inserts a keyframe anyway. In the inline mode the same code
-//! runs with an uncontended lock, in a fixed order, so a run is bitwise reproducible.
-//! The thread holds a gate ([`Shared::stop_local_mapping`]) while it processes a keyframe: the
-//! loop-closing thread takes it to keep local mapping stopped between two keyframes during a
-//! loop correction or a global-BA merge (ORB-SLAM2 `RequestStop` / `isStopped`), and each
-//! finished keyframe is handed to that thread ([`Shared::loop_inbox`]).
+//! **Concurrency.** The map lives in a [`crate::shared::MapState`] behind a `Mutex`. The tracker
+//! holds the lock while it tracks one frame; local mapping holds it for each step above, except the
+//! bundle adjustment, which copies its problem under the lock ([`LocalBaJob::prepare`]), optimises
+//! without it, and writes back under it ([`LocalBaJob::apply`]) only what still exists (a keyframe
+//! culled or a point erased meanwhile is skipped). As in ORB-SLAM2, the tracker reads an "accept
+//! keyframes" flag (false while a keyframe is being processed) in its keyframe decision and raises
+//! an abort flag that stops the running bundle adjustment before its next linearisation when it
+//! inserts a keyframe anyway. In the inline mode the same code runs with an uncontended lock, in a
+//! fixed order, so a run is bitwise reproducible. The thread holds a gate
+//! ([`crate::shared::Shared::stop_local_mapping`]) while it processes a keyframe: the loop-closing
+//! thread takes it to keep local mapping stopped between two keyframes during a loop correction or
+//! a global-BA merge (ORB-SLAM2 `RequestStop` / `isStopped`), and each finished keyframe is handed
+//! to that thread ([`crate::shared::Shared::loop_inbox`]).
 //!
 //! A failure of the mapping thread ends it; the tracker returns its error on the next call
 //! ([`crate::SlamError::LocalMapping`]); a panic inside it poisons the lock, which the tracker
@@ -41,12 +41,14 @@
 use crate::map::{KeyFrameId, Map, MapPointId};
 use crate::matcher::MatchThresholds;
 use crate::optim::{bundle_adjust_abortable, BaOptions, BaProblem};
-use crate::{Result, SlamError};
-use ssp_geometry::{Se3, StereoRig};
+use crate::shared::{ms_since, MapState, MapperMessage, MappingTiming, NewKeyFrame, Shared};
+use crate::Result;
+use ssp_geometry::se3::orthonormal;
+use ssp_geometry::StereoRig;
 use std::collections::{BTreeMap, BTreeSet};
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{Receiver, Sender};
-use std::sync::{Arc, Mutex, MutexGuard};
+use std::sync::Arc;
 use std::time::Instant;
 
 /// Recent map point culling (ORB-SLAM2 `MapPointCulling`): minimum found ratio.
@@ -67,60 +69,6 @@ const LBA_ROBUST_ITERATIONS: usize = 5;
 /// See [`LBA_ROBUST_ITERATIONS`].
 const LBA_REFINE_ITERATIONS: usize = 10;
 
-/// Everything local mapping and tracking share: the map and its bookkeeping.
-#[derive(Debug, Clone)]
-pub struct MapState {
-    /// Keyframes and map points.
-    pub map: Map,
-    /// Culled keyframes: their spanning-tree parent and pose relative to it (`T_c_parent`).
-    pub culled: BTreeMap<KeyFrameId, (KeyFrameId, Se3)>,
-    /// Recently created map points and the keyframe sequence number at their creation.
-    pub recent_points: Vec<(MapPointId, u32)>,
-    /// Keyframes created so far (the sequence number of the latest one).
-    pub n_keyframes_created: u32,
-}
-
-impl MapState {
-    /// An empty state around `map`.
-    pub fn new(map: Map) -> Self {
-        Self {
-            map,
-            culled: BTreeMap::new(),
-            recent_points: Vec::new(),
-            n_keyframes_created: 0,
-        }
-    }
-
-    /// Camera → world pose of a keyframe, live or culled (through its parent chain).
-    pub fn keyframe_T_w_c(&self, kf: KeyFrameId) -> Result<Se3> {
-        let mut k = kf;
-        let mut T_kf_k = Se3::identity();
-        // Each step moves to the parent; the chain ends at a live keyframe.
-        for _ in 0..=self.culled.len() {
-            if let Ok(live) = self.map.keyframe(k) {
-                return Ok(live.T_w_c().compose(&T_kf_k.inverse()));
-            }
-            let (parent, T_k_parent) = self.culled.get(&k).ok_or(SlamError::UnknownKeyFrame(k))?;
-            T_kf_k = T_kf_k.compose(T_k_parent);
-            k = *parent;
-        }
-        Err(SlamError::UnknownKeyFrame(kf))
-    }
-
-    /// The live keyframe that stands for `kf`: itself, or the first live ancestor of a culled
-    /// keyframe; `None` if the chain is broken.
-    pub fn live_keyframe(&self, kf: KeyFrameId) -> Option<KeyFrameId> {
-        let mut k = kf;
-        for _ in 0..=self.culled.len() {
-            if self.map.keyframe(k).is_ok() {
-                return Some(k);
-            }
-            k = self.culled.get(&k)?.0;
-        }
-        None
-    }
-}
-
 /// The parameters local mapping needs.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MappingParams {
@@ -133,129 +81,6 @@ pub struct MappingParams {
     /// Monocular mode: no stereo depth (20 triangulation neighbours, keyframe culling counts
     /// every point, ORB-SLAM2's `mbMonocular`).
     pub monocular: bool,
-}
-
-/// Flags shared between tracking and the mapping thread (ORB-SLAM2's `mbAcceptKeyFrames`,
-/// `mbAbortBA`, and the length of `mlNewKeyFrames`).
-#[derive(Debug)]
-pub struct MappingFlags {
-    /// Local mapping is idle and accepts keyframes.
-    pub accept_keyframes: AtomicBool,
-    /// Stop the running bundle adjustment.
-    pub abort_ba: AtomicBool,
-    /// Keyframes sent and not yet taken up by the mapper (ORB-SLAM2 `KeyframesInQueue`).
-    pub queued: AtomicUsize,
-    /// Map corrections made by the loop-closing thread so far (loop corrections and global-BA
-    /// merges; ORB-SLAM2's `mnBigChangeIdx`): the tracker re-reads its last frame's pose from
-    /// its reference keyframe when this changes.
-    pub corrections: AtomicUsize,
-}
-
-impl Default for MappingFlags {
-    fn default() -> Self {
-        Self {
-            accept_keyframes: AtomicBool::new(true),
-            abort_ba: AtomicBool::new(false),
-            queued: AtomicUsize::new(0),
-            corrections: AtomicUsize::new(0),
-        }
-    }
-}
-
-/// The shared part of the system.
-#[derive(Debug)]
-pub struct Shared {
-    /// The map and its bookkeeping.
-    pub state: Mutex<MapState>,
-    /// Coordination flags.
-    pub flags: MappingFlags,
-    /// Held by the mapping thread while it processes a keyframe; whoever else holds it keeps
-    /// local mapping stopped between two keyframes (ORB-SLAM2 `RequestStop` / `isStopped`, see
-    /// [`Shared::stop_local_mapping`]).
-    mapping_gate: Mutex<()>,
-    /// Where the mapping thread hands each finished keyframe: the loop-closing thread's inbox
-    /// ([`crate::loop_closing::LoopClosingThread`]), when there is one.
-    pub loop_inbox: Mutex<Option<Sender<crate::loop_closing::LoopMessage>>>,
-}
-
-impl Shared {
-    /// Shared state around `map`.
-    pub fn new(map: Map) -> Self {
-        Self {
-            state: Mutex::new(MapState::new(map)),
-            flags: MappingFlags::default(),
-            mapping_gate: Mutex::new(()),
-            loop_inbox: Mutex::new(None),
-        }
-    }
-
-    /// Stops local mapping (ORB-SLAM2 `RequestStop` + wait for `isStopped`): raises the abort
-    /// flag of a running local BA and waits until the keyframe being processed is finished;
-    /// the mapping thread takes no other keyframe while the guard lives. Lock order: this
-    /// gate before the map lock. Without a mapping thread it returns at once.
-    pub fn stop_local_mapping(&self) -> MutexGuard<'_, ()> {
-        self.flags.abort_ba.store(true, Ordering::SeqCst);
-        // The gate guards no data: a poisoned gate is still a valid gate.
-        self.mapping_gate
-            .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner)
-    }
-
-    /// Hands a finished keyframe to the loop-closing thread, if one is attached.
-    fn hand_to_loop_closing(&self, kf: KeyFrameId) {
-        let inbox = self
-            .loop_inbox
-            .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner);
-        if let Some(tx) = inbox.as_ref() {
-            // A stopped loop closer reports its own error to the tracker.
-            let _ = tx.send(crate::loop_closing::LoopMessage::KeyFrame(kf));
-        }
-    }
-
-    /// Locks the map; a lock poisoned by a panic of the other thread is an error.
-    pub fn lock(&self) -> Result<MutexGuard<'_, MapState>> {
-        self.state.lock().map_err(|_| {
-            SlamError::LocalMapping("the map lock is poisoned: a SLAM thread panicked".into())
-        })
-    }
-
-    /// Locks the map for reading even if poisoned (the data of a panicked writer is still
-    /// structurally valid: every map edit leaves the arenas consistent before it can fail).
-    pub fn lock_for_reading(&self) -> MutexGuard<'_, MapState> {
-        self.state
-            .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner)
-    }
-}
-
-/// Milliseconds spent by local mapping on one keyframe.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub struct MappingTiming {
-    /// Insertion, culling, triangulation, fusion, keyframe culling.
-    pub local_map_ms: f64,
-    /// Local bundle adjustment.
-    pub local_ba_ms: f64,
-}
-
-/// A keyframe handed to local mapping.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct NewKeyFrame {
-    /// The keyframe.
-    pub kf: KeyFrameId,
-    /// Its creation sequence number ([`MapState::n_keyframes_created`] right after it).
-    pub seq: u32,
-    /// Index of the input frame it was made from.
-    pub frame: usize,
-}
-
-/// Messages to the mapping thread.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum MapperMessage {
-    /// Process a new keyframe.
-    KeyFrame(NewKeyFrame),
-    /// Finish the queue and stop.
-    Stop,
 }
 
 /// Processes one keyframe (steps 1–4 of the module doc), taking the lock step by step.
@@ -521,6 +346,7 @@ impl LocalBaJob {
     }
 
     /// Number of (free and fixed) poses and points of the problem.
+    #[allow(dead_code)] // kept for diagnostics; nothing in the crate reads it
     pub fn size(&self) -> (usize, usize) {
         (self.pose_ids.len(), self.point_ids.len())
     }
@@ -590,17 +416,4 @@ impl LocalBaJob {
         }
         Ok(())
     }
-}
-
-/// Re-orthonormalises the rotation: products of poses accumulate rounding.
-pub fn orthonormal(T: Se3) -> Se3 {
-    Se3::new(
-        ssp_geometry::so3::orthonormalize(&T.rotation),
-        T.translation,
-    )
-}
-
-/// Milliseconds since `t`.
-pub fn ms_since(t: Instant) -> f64 {
-    t.elapsed().as_secs_f64() * 1e3
 }

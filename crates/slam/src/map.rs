@@ -24,6 +24,7 @@
 //! deterministic.
 
 use crate::descriptor::{medoid, Descriptor, Descriptors, Keypoint};
+pub use crate::ids::{KeyFrameId, MapPointId};
 use crate::{Result, SlamError};
 use serde::{Deserialize, Serialize};
 use ssp_geometry::{Se3, Vec3};
@@ -35,14 +36,6 @@ pub const COVISIBILITY_MIN_WEIGHT: usize = 15;
 /// Distance ratio a single-scale extractor (SuperPoint) is assumed to tolerate either way:
 /// `1.2⁷ ≈ 3.58`, the range ORB-SLAM2's 8-level ORB pyramid covers (an assumption, not tuned).
 pub const SINGLE_SCALE_RANGE: f64 = 3.583_180_8;
-
-/// Id of a keyframe in a [`Map`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
-pub struct KeyFrameId(pub u32);
-
-/// Id of a map point in a [`Map`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
-pub struct MapPointId(pub u32);
 
 /// The image pyramid of the extractor: level `l` has scale `sˡ` and keypoint variance `s²ˡ`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -286,35 +279,6 @@ pub struct Map {
 }
 
 impl Map {
-    /// The bundle-adjustment observation of keypoint `i` of keyframe `kf` between pose `pose`
-    /// and point `point` of a problem: stereo `(u_L, v, u_R)` when the keypoint has a right
-    /// match, else monocular `(u, v)`, weighted by its pyramid level's `1/σ²`; `None` for a
-    /// keypoint index out of range.
-    pub fn ba_observation(
-        &self,
-        kf: KeyFrameId,
-        i: usize,
-        pose: usize,
-        point: usize,
-    ) -> Result<Option<crate::optim::BaObservation>> {
-        let key = self.keyframe(kf)?;
-        let Some(kp) = key.features.keypoints.get(i) else {
-            return Ok(None);
-        };
-        let uv = ssp_geometry::Vec2::new(f64::from(kp.x), f64::from(kp.y));
-        let measurement = match key.features.stereo.get(i).copied().flatten() {
-            Some(s) => crate::optim::Measurement::Stereo(Vec3::new(uv.x, uv.y, s.u_right)),
-            None => crate::optim::Measurement::Mono(uv),
-        };
-        let weight = self.pyramid.inv_sigma2(u32::from(kp.octave));
-        Ok(Some(crate::optim::BaObservation::new(
-            pose,
-            point,
-            measurement,
-            weight,
-        )))
-    }
-
     /// An empty map.
     pub fn new(pyramid: ScalePyramid) -> Self {
         Self {
@@ -745,6 +709,25 @@ impl Map {
         self.keyframes[kf.0 as usize] = None;
         Ok(())
     }
+}
+
+/// Median depth (camera z) of the map points a keyframe observes (ORB-SLAM2
+/// `ComputeSceneMedianDepth`); `None` without points in front.
+pub fn scene_median_depth(map: &Map, kf: &KeyFrame) -> Option<f64> {
+    let mut z: Vec<f64> = kf
+        .map_points()
+        .iter()
+        .flatten()
+        .filter_map(|m| map.map_point(*m).ok())
+        .map(|p| kf.T_c_w.transform_point(&p.p_w).z)
+        .filter(|z| z.is_finite() && *z > 0.0)
+        .collect();
+    if z.is_empty() {
+        return None;
+    }
+    let mid = z.len() / 2;
+    z.select_nth_unstable_by(mid, f64::total_cmp);
+    Some(z[mid])
 }
 
 #[cfg(test)]

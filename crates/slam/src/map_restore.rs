@@ -32,8 +32,8 @@
 //! and relocalised again. A system without a vocabulary cannot relocalise, so its first frame
 //! never tracks; the CLI refuses `--load-map` without one.
 
-use crate::local_mapping::MapState;
 use crate::map::Map;
+use crate::shared::MapState;
 use crate::system::{System, TrackState};
 use crate::{Result, SlamError};
 use ssp_features::Extractor;
@@ -125,8 +125,8 @@ impl<E> System<E> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::SlamConfig;
     use crate::map::ScalePyramid;
-    use crate::system::SlamConfig;
     use ssp_geometry::{PinholeCamera, StereoRig};
 
     fn config(pyramid: ScalePyramid) -> SlamConfig {

@@ -1,8 +1,9 @@
 //! Relocalisation of a frame when tracking is lost (ORB-SLAM2 `Tracking::Relocalization`), and
-//! the recovery from a prediction after a short outage.
+//! the frame pose estimation it shares with tracking (EPnP RANSAC, pose-only optimisation).
+//! The recovery from a motion-model prediction after a short outage is [`crate::recovery`].
 //!
 //! **Relocalisation** ([`relocalise`]): the frame's bag of words queries the keyframe database
-//! ([`crate::loop_closing::PlaceRecognition::candidates`], no exclusion, no minimum score, as
+//! ([`crate::place_recognition::PlaceRecognition::candidates`], no exclusion, no minimum score, as
 //! `DetectRelocalizationCandidates`); for each candidate keyframe the frame's keypoints are
 //! matched to the candidate's map points through the direct index (ratio 0.75, strict
 //! threshold), ≥ [`RelocOptions::min_bow_matches`] (15); EPnP inside RANSAC
@@ -12,38 +13,20 @@
 //! candidate's remaining map points are searched by projection (window 10) and the pose is
 //! optimised again; the frame is relocalised with ≥ 50 inliers. The caller then tracks the
 //! local map as for a normal frame.
-//!
-//! **Recovery from a prediction** ([`track_from_prediction`]): after an outage of a few frames
-//! (black or unusable images) the constant-velocity model extrapolated over the missing frames,
-//! `T_c_w ≈ Vⁿ⁺¹ T_c_w,last`, predicts the pose; the map points of the reference keyframe and its
-//! covisible keyframes are projected with it and matched in a wide window
-//! ([`PREDICTION_WINDOW`]), then the pose is optimised (≥ [`MIN_PREDICTION_INLIERS`] inliers).
-//! This is ORB-SLAM3's "recently lost" idea with the motion model in place of the IMU: it helps
-//! when the camera kept moving steadily while blind, where the keyframes seen before the
-//! outage no longer look like the new view (bag-of-words relocalisation then fails).
 
 use crate::bow::matching::BOW_MATCH_RATIO;
 use crate::bow::search_by_bow;
 use crate::frame::Frame;
-use crate::loop_closing::PlaceRecognition;
 use crate::map::{KeyFrameId, Map, MapPointId};
-use crate::matcher::{
-    nearest_candidate, project_in_frustum, search_local_points, MatchThresholds, Projection,
-};
+use crate::matcher::{nearest_candidate, project_in_frustum, MatchThresholds};
 use crate::optim::{optimize_pose, Measurement, PoseObservation, PoseOptOptions};
+use crate::place_recognition::PlaceRecognition;
 use crate::Result;
 use rand::Rng;
 use ssp_geometry::pnp::{pnp_ransac, PnpRansacParams};
-use ssp_geometry::{Se3, StereoRig, Vec2, Vec3};
+use ssp_geometry::se3::orthonormal;
+use ssp_geometry::{StereoRig, Vec2, Vec3};
 use std::collections::BTreeSet;
-
-/// Projection window factor of the prediction search (ORB-SLAM2 uses 7 px for the motion model;
-/// an extrapolation over several frames needs more).
-pub const PREDICTION_WINDOW: f64 = 4.0;
-/// Inliers needed to accept a predicted pose (ORB-SLAM2's local-map threshold: 30).
-pub const MIN_PREDICTION_INLIERS: usize = 30;
-/// Covisible keyframes of the reference whose points are projected.
-const PREDICTION_COVISIBLES: usize = 20;
 
 /// Parameters of [`relocalise`] (defaults: ORB-SLAM2).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -115,7 +98,7 @@ pub fn optimize_frame_pose_with(
         });
     }
     let res = optimize_pose(rig, &T, &obs, &PoseOptOptions::default());
-    frame.T_c_w = Some(crate::local_mapping::orthonormal(res.T_c_w));
+    frame.T_c_w = Some(orthonormal(res.T_c_w));
     frame.outliers.iter_mut().for_each(|o| *o = false);
     for (&i, &inl) in idx.iter().zip(&res.inliers) {
         if !inl {
@@ -297,46 +280,6 @@ pub fn relocalise<R: Rng>(
     Ok(None)
 }
 
-/// Tracks `frame` from a predicted pose against the points of `reference` and its covisible
-/// keyframes (see the module doc); returns the inlier count on success, leaving the frame
-/// untouched (no pose, no matches) on failure.
-pub fn track_from_prediction(
-    frame: &mut Frame,
-    map: &Map,
-    reference: KeyFrameId,
-    T_c_w_pred: &Se3,
-    rig: &StereoRig,
-    thresholds: &MatchThresholds,
-) -> Result<Option<usize>> {
-    let key = map.keyframe(reference)?;
-    let mut kfs = key.best_covisibles(PREDICTION_COVISIBLES);
-    kfs.push(reference);
-    let mut seen = BTreeSet::new();
-    let mut points: Vec<(MapPointId, Projection)> = Vec::new();
-    for k in kfs {
-        let Ok(kf) = map.keyframe(k) else { continue };
-        for m in kf.map_points().iter().flatten() {
-            if !seen.insert(*m) {
-                continue;
-            }
-            let Ok(mp) = map.map_point(*m) else { continue };
-            if let Some(p) = project_in_frustum(map, mp, T_c_w_pred, rig) {
-                points.push((*m, p));
-            }
-        }
-    }
-    frame.map_points.iter_mut().for_each(|m| *m = None);
-    frame.T_c_w = Some(*T_c_w_pred);
-    search_local_points(frame, map, &points, PREDICTION_WINDOW, thresholds);
-    let n = optimize_frame_pose(frame, map, rig);
-    if n >= MIN_PREDICTION_INLIERS {
-        return Ok(Some(n));
-    }
-    frame.map_points.iter_mut().for_each(|m| *m = None);
-    frame.T_c_w = None;
-    Ok(None)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -345,7 +288,7 @@ mod tests {
     use crate::optim::synthetic::kitti_rig;
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
-    use ssp_geometry::so3;
+    use ssp_geometry::{so3, Se3};
 
     fn features(uv: &[Vec2]) -> FrameFeatures {
         FrameFeatures {

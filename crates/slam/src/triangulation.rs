@@ -35,7 +35,7 @@
 //! closer than the baseline is skipped, a monocular one when `baseline / median scene depth of
 //! keyframe 2 < 0.01` ([`MIN_BASELINE_DEPTH_RATIO`]).
 
-use crate::map::{KeyFrame, KeyFrameId, Map, MapPointId};
+use crate::map::{scene_median_depth, KeyFrame, KeyFrameId, Map, MapPointId};
 use crate::matcher::{ratio_nearest, Claims, MatchThresholds};
 use crate::optim::{CHI2_MONO, CHI2_STEREO};
 use crate::Result;
@@ -177,25 +177,6 @@ fn search_pairs(
         }
     }
     claims.pairs()
-}
-
-/// Median depth (camera z) of the map points a keyframe observes (ORB-SLAM2
-/// `ComputeSceneMedianDepth`); `None` without points in front.
-pub fn scene_median_depth(map: &Map, kf: &KeyFrame) -> Option<f64> {
-    let mut z: Vec<f64> = kf
-        .map_points()
-        .iter()
-        .flatten()
-        .filter_map(|m| map.map_point(*m).ok())
-        .map(|p| kf.T_c_w.transform_point(&p.p_w).z)
-        .filter(|z| z.is_finite() && *z > 0.0)
-        .collect();
-    if z.is_empty() {
-        return None;
-    }
-    let mid = z.len() / 2;
-    z.select_nth_unstable_by(mid, f64::total_cmp);
-    Some(z[mid])
 }
 
 /// The fundamental matrix `F₂₁` (`x₂ᵀ F₂₁ x₁ = 0` in pixels) between two keyframes of one

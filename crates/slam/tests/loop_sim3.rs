@@ -18,9 +18,8 @@
 mod loop_fixture;
 
 use loop_fixture::*;
-use ssp_slam::loop_closing::{LoopClosing, LoopClosingOptions};
 use ssp_slam::matcher::MatchThresholds;
-use ssp_slam::optim::synthetic::kitti_rig;
+use ssp_slam::testing::{kitti_rig, LoopClosing, LoopClosingOptions};
 use ssp_slam::{DescriptorKind, KeyFrameId, Map};
 use std::sync::Arc;
 

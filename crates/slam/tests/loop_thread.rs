@@ -1,5 +1,5 @@
 //! Loop closing in its own thread and the background global BA's merge through the spanning
-//! tree ([`ssp_slam::loop_closing::LoopClosingThread`], [`ssp_slam::loop_closing::merge_global_ba`]).
+//! tree ([`ssp_slam::testing::LoopClosingThread`], [`ssp_slam::testing::merge_global_ba`]).
 //!
 //! - Merge, on a hand-made chain of 4 keyframes 1 m apart along x (each the spanning-tree
 //!   child of the one before, 20 points each, 5 m ahead of their keyframe): the "snapshot"
@@ -24,13 +24,12 @@ mod loop_fixture;
 use loop_fixture::*;
 use ssp_features::Keypoint;
 use ssp_geometry::{Se3, Vec3};
-use ssp_slam::local_mapping::Shared;
-use ssp_slam::loop_closing::{
-    merge_global_ba, BackEnd, GlobalBaResult, LoopClosing, LoopClosingOptions, LoopClosingThread,
-};
+use ssp_slam::loop_closing::{BackEnd, GlobalBaResult};
 use ssp_slam::map::FrameFeatures;
 use ssp_slam::matcher::MatchThresholds;
-use ssp_slam::optim::synthetic::kitti_rig;
+use ssp_slam::testing::{
+    kitti_rig, merge_global_ba, LoopClosing, LoopClosingOptions, LoopClosingThread, Shared,
+};
 use ssp_slam::{DescriptorKind, Descriptors, KeyFrameId, Map, MapPointId, ScalePyramid, SlamError};
 use std::sync::Arc;
 use std::time::{Duration, Instant};

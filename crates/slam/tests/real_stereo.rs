@@ -12,7 +12,8 @@
 //!   sub-pixel disparities at ORB keypoints against its 8-bit dense disparity map.
 //!
 //! Counts and medians are printed (`--nocapture`) and reported in docs/RESULTS.md.
-//! Skips with a message when the shared data folder is missing.
+//! Skips with a message when the data are missing (`ssp_testdata::shared`; a failure with
+//! `SSP_REQUIRE_DATA=1`).
 
 use ssp_features::baselines::OrbExtractor;
 use ssp_features::superpoint::{SuperPointExtractor, SuperPointOptions};
@@ -21,7 +22,7 @@ use ssp_geometry::{PinholeCamera, StereoRig};
 use ssp_slam::frame::{stereo_match, StereoOptions};
 use ssp_slam::matcher::MatchThresholds;
 use ssp_slam::ScalePyramid;
-use std::path::PathBuf;
+use std::path::Path;
 
 /// KITTI 04-12 left camera (ORB-SLAM2 `KITTI04-12.yaml`).
 const FX: f64 = 707.0912;
@@ -56,16 +57,6 @@ const MIN_GROUND_POINTS: usize = 20;
 const GROUND_RATIO_RANGE: (f64, f64) = (0.7, 1.3);
 /// Close-point threshold in baselines (ORB-SLAM2 KITTI04-12 `ThDepth`: 40).
 const TH_DEPTH_BASELINES: f64 = 40.0;
-
-fn shared() -> Option<PathBuf> {
-    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data");
-    if p.is_dir() {
-        Some(p)
-    } else {
-        eprintln!("skipped: {} is missing", p.display());
-        None
-    }
-}
 
 fn rig(width: usize, height: usize, fx: f64, cx: f64, cy: f64, b: f64) -> StereoRig {
     let cam = PinholeCamera::new(fx, fx, cx, cy, width as u32, height as u32).unwrap();
@@ -114,8 +105,13 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 /// Checks the KITTI 06 pair for one extractor; returns (count, median depth).
-fn check_kitti(name: &str, ex: &mut dyn Extractor, pyramid: &ScalePyramid) -> (usize, f64) {
-    let dir = shared().unwrap().join("kitti/frames");
+/// `dir`: the folder of the KITTI frames.
+fn check_kitti(
+    name: &str,
+    dir: &Path,
+    ex: &mut dyn Extractor,
+    pyramid: &ScalePyramid,
+) -> (usize, f64) {
     let left = GrayImage::load(&dir.join("kitti06-12.png")).unwrap();
     let right = GrayImage::load(&dir.join("kitti06-12-R.png")).unwrap();
     let rig = rig(left.width(), left.height(), FX, CX, CY, BASELINE);
@@ -165,18 +161,22 @@ fn check_kitti(name: &str, ex: &mut dyn Extractor, pyramid: &ScalePyramid) -> (u
 
 #[test]
 fn kitti06_stereo_depths_orb() {
-    if shared().is_none() {
+    let Some(dir) = ssp_testdata::shared("kitti/frames") else {
         return;
-    }
+    };
     let mut orb = OrbExtractor::new(N_FEATURES, ORB_SCALE, ORB_LEVELS).unwrap();
     let pyramid = ScalePyramid::new(f64::from(ORB_SCALE), ORB_LEVELS as u32).unwrap();
-    check_kitti("orb", &mut orb, &pyramid);
+    check_kitti("orb", &dir, &mut orb, &pyramid);
 }
 
 #[test]
 fn kitti06_stereo_depths_sp_v1() {
-    let Some(data) = shared() else { return };
-    let weights = data.join("weights/superpoint_v1/superpoint.gguf");
+    let Some(dir) = ssp_testdata::shared("kitti/frames") else {
+        return;
+    };
+    let Some(weights) = ssp_testdata::shared("weights/superpoint_v1/superpoint.gguf") else {
+        return;
+    };
     let options = SuperPointOptions {
         post: PostConfig {
             top_k: Some(N_FEATURES as usize),
@@ -186,14 +186,15 @@ fn kitti06_stereo_depths_sp_v1() {
     };
     let mut sp = SuperPointExtractor::from_file(&weights, Some(Arch::SpV1), options).unwrap();
     let pyramid = ScalePyramid::new(1.0, 1).unwrap();
-    check_kitti("sp-v1", &mut sp, &pyramid);
+    check_kitti("sp-v1", &dir, &mut sp, &pyramid);
 }
 
 /// Our disparities at ORB keypoints against the pair's dense 8-bit disparity map (0 = none).
 #[test]
 fn slambook2_disparities_agree_with_the_dense_map() {
-    let Some(data) = shared() else { return };
-    let dir = data.join("stereo/slambook2_kitti_like");
+    let Some(dir) = ssp_testdata::shared("stereo/slambook2_kitti_like") else {
+        return;
+    };
     let left = GrayImage::load(&dir.join("left.png")).unwrap();
     let right = GrayImage::load(&dir.join("right.png")).unwrap();
     // Grey values in [0, 1] (8-bit / 255): the map's disparity in pixels is 255 × that.

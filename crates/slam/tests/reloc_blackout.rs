@@ -24,7 +24,7 @@ use ssp_features::Features;
 use ssp_geometry::{Se3, Vec3};
 use ssp_slam::bow::{DescriptorRows, Vocabulary, VocabularyParams};
 use ssp_slam::map_io::{self, MapHeader};
-use ssp_slam::optim::synthetic::kitti_rig;
+use ssp_slam::testing::kitti_rig;
 use ssp_slam::{
     DescriptorKind, LoadedMapMode, NoExtractor, ScalePyramid, SlamConfig, System, TrackState,
 };

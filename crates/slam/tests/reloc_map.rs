@@ -15,10 +15,10 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use ssp_geometry::{Se3, Vec3};
 use ssp_slam::frame::Frame;
-use ssp_slam::loop_closing::PlaceRecognition;
 use ssp_slam::matcher::MatchThresholds;
-use ssp_slam::optim::synthetic::kitti_rig;
-use ssp_slam::relocalisation::{relocalise, track_from_prediction, RelocOptions};
+use ssp_slam::testing::{
+    kitti_rig, relocalise, track_from_prediction, PlaceRecognition, RelocOptions,
+};
 use ssp_slam::DescriptorKind;
 use std::sync::Arc;
 

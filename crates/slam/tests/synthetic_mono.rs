@@ -17,7 +17,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use ssp_features::Features;
 use ssp_geometry::{umeyama, Se3, Vec3};
-use ssp_slam::optim::synthetic::kitti_rig;
+use ssp_slam::testing::kitti_rig;
 use ssp_slam::{DescriptorKind, ScalePyramid, SlamConfig, SlamError, System, TrackState};
 
 const N_POINTS: usize = 9000;

@@ -15,7 +15,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use ssp_features::{Descriptors, Extractor, FeatureError, Features, GrayImage, Keypoint};
 use ssp_geometry::Se3;
-use ssp_slam::optim::synthetic::kitti_rig;
+use ssp_slam::testing::kitti_rig;
 use ssp_slam::{DescriptorKind, ScalePyramid, SlamConfig, System, TrackState};
 
 const N_POINTS: usize = 9000;

@@ -19,6 +19,7 @@
 //! The initial `λ = τ · max diag(H)` with `τ` = [`BaOptions::initial_lambda_factor`].
 
 use super::{linearize, residual, Measurement};
+use crate::map::{KeyFrameId, Map};
 use crate::{Result, SlamError};
 use faer::linalg::solvers::Solve;
 use faer::{Mat, Side};
@@ -68,6 +69,32 @@ impl BaObservation {
             active: true,
             robust: true,
         }
+    }
+}
+
+impl Map {
+    /// The bundle-adjustment observation of keypoint `i` of keyframe `kf` between pose `pose`
+    /// and point `point` of a problem: stereo `(u_L, v, u_R)` when the keypoint has a right
+    /// match, else monocular `(u, v)`, weighted by its pyramid level's `1/σ²`; `None` for a
+    /// keypoint index out of range.
+    pub fn ba_observation(
+        &self,
+        kf: KeyFrameId,
+        i: usize,
+        pose: usize,
+        point: usize,
+    ) -> Result<Option<BaObservation>> {
+        let key = self.keyframe(kf)?;
+        let Some(kp) = key.features.keypoints.get(i) else {
+            return Ok(None);
+        };
+        let uv = ssp_geometry::Vec2::new(f64::from(kp.x), f64::from(kp.y));
+        let measurement = match key.features.stereo.get(i).copied().flatten() {
+            Some(s) => Measurement::Stereo(Vec3::new(uv.x, uv.y, s.u_right)),
+            None => Measurement::Mono(uv),
+        };
+        let weight = self.pyramid.inv_sigma2(u32::from(kp.octave));
+        Ok(Some(BaObservation::new(pose, point, measurement, weight)))
     }
 }
 

@@ -13,11 +13,15 @@
 //! - [`ba`]: Levenberg–Marquardt bundle adjustment over poses and points, Schur complement on
 //!   the points and a faer dense Cholesky (LLT) on the reduced camera system.
 //! - [`pose`]: pose-only optimisation for tracking (ORB-SLAM2's `PoseOptimization`).
+//! - [`pose_graph`]: the Sim(3)/SE(3) pose graph and ORB-SLAM2's essential graph.
+//! - `synthetic` (cargo feature `testing`, and the unit tests): synthetic bundle-adjustment
+//!   problems and the KITTI rig, fixtures for tests and benchmarks.
 
 pub mod ba;
 pub mod pose;
 pub mod pose_graph;
 pub mod robust;
+#[cfg(any(test, feature = "testing"))]
 pub mod synthetic;
 
 pub use ba::{

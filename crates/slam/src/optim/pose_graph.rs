@@ -41,8 +41,7 @@
 //! (enough for the synthetic and KITTI-raw sequences here; KITTI 00 would need faer's sparse
 //! Cholesky) — beyond it the optimiser returns an error instead of allocating gigabytes.
 
-use crate::map::{KeyFrameId, Map, MapPointId};
-use crate::triangulation::scene_median_depth;
+use crate::map::{scene_median_depth, KeyFrameId, Map, MapPointId};
 use crate::{Result, SlamError};
 use faer::linalg::solvers::Solve;
 use faer::{Mat, Side};

@@ -9,7 +9,7 @@ use ssp_features::{Descriptors, Keypoint};
 use ssp_geometry::{so3, Se3, Vec2, Vec3};
 use ssp_slam::bow::{DescriptorRows, Vocabulary, VocabularyParams};
 use ssp_slam::map::{FrameFeatures, StereoMatch};
-use ssp_slam::optim::synthetic::kitti_rig;
+use ssp_slam::testing::kitti_rig;
 use ssp_slam::{KeyFrameId, Map, MapPointId, ScalePyramid};
 use std::collections::BTreeMap;
 
@@ -301,11 +301,11 @@ pub fn view_features(w: &World, T_w_c: &Se3, seed: u64) -> FrameFeatures {
 /// index of the keyframe that closed it, after checking that it is a real revisit: on the
 /// second lap, matched with the keyframe of the same place (within 3 of `k − PER_LAP`).
 pub fn first_revisit_loop(
-    lc: &mut ssp_slam::loop_closing::LoopClosing,
+    lc: &mut ssp_slam::testing::LoopClosing,
     map: &mut Map,
     rig: &ssp_geometry::StereoRig,
     kfs: &[KeyFrameId],
-) -> (usize, ssp_slam::loop_closing::LoopEvent) {
+) -> (usize, ssp_slam::testing::LoopEvent) {
     let mut events = Vec::new();
     for (k, &kf) in kfs.iter().enumerate() {
         if let Some(e) = lc.process_keyframe(map, rig, kf).unwrap() {

@@ -14,7 +14,7 @@
 //!   frame's trajectory entry then takes keyframe 0's pose; frames between the reference and
 //!   the initialising frame keep the "not initialised" entry (identity).
 //! - **Tracking** as for stereo, with ORB-SLAM2's monocular motion-model window
-//!   ([`MOTION_WINDOW_MONO`] = 15 px instead of 7).
+//!   ([`super::MOTION_WINDOW_MONO`] = 15 px instead of 7).
 //! - **Keyframe decision** (ORB-SLAM2 `NeedNewKeyFrame`, monocular): with `n_ref` the
 //!   reference keyframe's points with ≥ 2 (≤ 2 keyframes) or ≥ 3 observations, insert when
 //!   `(frames since last KF ≥ fps ∨ local mapping idle) ∧ inliers < 0.9 n_ref ∧ inliers > 15`;
@@ -31,24 +31,22 @@
 //! **Partial**: ORB-SLAM2's reset when tracking is lost within the first 5 keyframes is not
 //! done (the system stays lost until relocalised).
 
-use super::*;
+use super::MIN_KF_INLIERS;
+use crate::frame::Frame;
 use crate::initializer::InitAttempt;
+use crate::map::FrameFeatures;
+use crate::optim::Measurement;
 use crate::optim::{bundle_adjust, BaObservation, BaOptions, BaProblem, CHI2_MONO};
+use crate::shared::{ms_since, MapState, NewKeyFrame};
+use crate::system::{FrameTiming, System, TrackResult, TrackState, TrajectoryEntry};
+use crate::{Result, SlamError};
+use ssp_features::{Extractor, Features, GrayImage};
+use ssp_geometry::se3::orthonormal;
 use ssp_geometry::two_view::TwoViewResult;
+use ssp_geometry::{Se3, Vec2};
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
 
-/// Seed of the initialiser's RANSAC (fixed: runs are reproducible).
-pub(super) const INIT_SEED: u64 = 2015;
-/// Motion-model projection window in the monocular mode (ORB-SLAM2 `TrackWithMotionModel`:
-/// th = 15 for monocular, 7 for stereo).
-pub(super) const MOTION_WINDOW_MONO: f64 = 15.0;
-/// Local-map inliers, as a fraction of the last frame's tracked points, below which a
-/// monocular frame is tracked a second time from the reference keyframe (stereo:
-/// [`WEAK_TRACK_RATIO`] = 0.3; not in ORB-SLAM2). A monocular frame sees fewer, less certain
-/// points, and a wrong motion-model pose keeps more of them: on the half-resolution `loop`
-/// (docs/RESULTS.md, "Session 5") the first frame of the fourth turn (true yaw +6.9°) converged
-/// to −3° with 60 inliers against the last frame's 115 (52 %), kept tracking on that wrong pose
-/// and was lost for 43 frames; 0.6, 0.7 and 0.8 all track the whole sequence.
-pub(super) const WEAK_TRACK_RATIO_MONO: f64 = 0.7;
 /// Inlier ratio to the reference keyframe below which a keyframe is needed (ORB-SLAM2
 /// monocular `thRefRatio` = 0.9).
 const REF_RATIO_MONO: f64 = 0.9;

@@ -1,6 +1,6 @@
 //! SO(3): the rotation group, with exponential and logarithm maps.
 //!
-//! For ω ∈ ℝ³ with θ = ‖ω‖ and K = [ω]ₓ / θ, Rodrigues' formula gives
+//! For ω ∈ ℝ³ with θ = ‖ω‖ and K = \[ω\]ₓ / θ, Rodrigues' formula gives
 //! `exp(ω) = I + sin θ K + (1 − cos θ) K²`. The logarithm inverts it on θ ∈ [0, π]:
 //! θ = acos((tr R − 1)/2), ω = θ/(2 sin θ) · vee(R − Rᵀ), with a series near 0 and an
 //! eigen-axis extraction near π. The left Jacobian `J(ω) = I + (1−cos θ)/θ² [ω]ₓ +

@@ -27,7 +27,7 @@ pub struct SlamConfig {
     /// own thread (ORB-SLAM2's concurrent design, the default).
     pub deterministic: bool,
     /// Monocular mode ([`crate::System::track_mono`]): two-view initialisation, monocular
-    /// observations only, arbitrary scale (see [`crate::initializer`]). Only the left camera
+    /// observations only, arbitrary scale (see the crate's `initializer`). Only the left camera
     /// of `rig` is used.
     pub monocular: bool,
 }

@@ -13,7 +13,7 @@
 //!   [`crate::frame::Frame::new`]: there is no stored grid to rebuild;
 //! - **tracking state**: the system starts `Lost` with no reference keyframe, no last frame and
 //!   no velocity, so the first frame goes through the back end's bag-of-words relocalisation
-//!   ([`crate::relocalisation`]: BoW candidates → EPnP RANSAC → pose optimisation, ≥ 50
+//!   (`relocalisation`: BoW candidates → EPnP RANSAC → pose optimisation, ≥ 50
 //!   inliers), exactly as a frame after a tracking failure; its pose is then in the loaded
 //!   map's world frame (the first camera of the run that saved it). Frames before the first
 //!   successful relocalisation are `Lost` at the identity.

@@ -2,12 +2,12 @@
 //! the global bundle adjustment after them, and the back end the [`crate::System`] drives.
 //!
 //! For each keyframe local mapping has finished, [`LoopClosing::process_keyframe`] asks the
-//! keyframe database ([`crate::place_recognition`]) for loop candidates and keeps the
-//! temporally consistent ones, verifies them geometrically ([`detect`]: `DetectLoop`,
-//! `ComputeSim3`), corrects the verified loop ([`correct`]: `CorrectLoop`, loop fusion, the
+//! keyframe database (`place_recognition`) for loop candidates and keeps the
+//! temporally consistent ones, verifies them geometrically (`detect`: `DetectLoop`,
+//! `ComputeSim3`), corrects the verified loop (`correct`: `CorrectLoop`, loop fusion, the
 //! essential graph of [`crate::optim::pose_graph`]) and runs a global BA ([`global_ba`]). The
 //! keyframe then joins the database. [`BackEnd`] bundles the loop closer with the recovery of
-//! lost tracking ([`crate::recovery`]); [`thread::LoopClosingThread`] runs it in its own thread
+//! lost tracking (`recovery`); `thread::LoopClosingThread` runs it in its own thread
 //! (the default mode), the deterministic mode runs it inline in the tracker's thread.
 //!
 //! **Sim(3)** (monocular maps, `fix_scale = false`, which [`crate::System::enable_back_end`]
@@ -277,14 +277,14 @@ impl BackEnd {
     }
 
     /// Records that tracking was lost after the frame tracked at `T_c_w_last` (index
-    /// `last_index`) moving with `velocity` ([`Recovery::on_lost`]).
+    /// `last_index`) moving with `velocity` (`Recovery::on_lost`).
     pub fn on_lost(&mut self, T_c_w_last: Option<Se3>, velocity: Option<Se3>, last_index: usize) {
         self.recovery.on_lost(T_c_w_last, velocity, last_index);
     }
 
     /// Tries to recover a lost frame: first from the motion-model prediction over the outage,
     /// then by bag-of-words relocalisation against this back end's keyframe database
-    /// ([`Recovery::recover`]). On success the frame has its pose and matches.
+    /// (`Recovery::recover`). On success the frame has its pose and matches.
     pub fn recover(
         &mut self,
         frame: &mut Frame,

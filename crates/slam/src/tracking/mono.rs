@@ -93,7 +93,7 @@ impl<E> System<E> {
 
 impl<E: Extractor> System<E> {
     /// Tracks one image of a monocular camera (the left camera of the configured rig). Needs
-    /// [`SlamConfig::monocular`]. An image of another size than the camera's is a
+    /// [`crate::SlamConfig::monocular`]. An image of another size than the camera's is a
     /// [`SlamError::BadInput`] and still takes a trajectory entry.
     pub fn track_mono(&mut self, image: &GrayImage, timestamp: f64) -> Result<TrackResult> {
         self.require_mono()?;

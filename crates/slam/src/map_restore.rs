@@ -13,7 +13,7 @@
 //!   [`crate::frame::Frame::new`]: there is no stored grid to rebuild;
 //! - **tracking state**: the system starts `Lost` with no reference keyframe, no last frame and
 //!   no velocity, so the first frame goes through the back end's bag-of-words relocalisation
-//!   ([`crate::relocalisation`]: BoW candidates → EPnP RANSAC → pose optimisation, ≥ 50
+//!   (`relocalisation`: BoW candidates → EPnP RANSAC → pose optimisation, ≥ 50
 //!   inliers), exactly as a frame after a tracking failure; its pose is then in the loaded
 //!   map's world frame (the first camera of the run that saved it). Frames before the first
 //!   successful relocalisation are `Lost` at the identity.
@@ -32,8 +32,8 @@
 //! and relocalised again. A system without a vocabulary cannot relocalise, so its first frame
 //! never tracks; the CLI refuses `--load-map` without one.
 
-use crate::local_mapping::MapState;
 use crate::map::Map;
+use crate::shared::MapState;
 use crate::system::{System, TrackState};
 use crate::{Result, SlamError};
 use ssp_features::Extractor;
@@ -125,8 +125,8 @@ impl<E> System<E> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::SlamConfig;
     use crate::map::ScalePyramid;
-    use crate::system::SlamConfig;
     use ssp_geometry::{PinholeCamera, StereoRig};
 
     fn config(pyramid: ScalePyramid) -> SlamConfig {

@@ -14,6 +14,8 @@
 //! HPatches extractor metrics ([`hpatches`]): the metrics are plain Rust; the OpenCV steps
 //! (preprocessing, matching, RANSAC) and the driver need the cargo feature `hpatches`.
 #![allow(non_snake_case)]
+#![warn(missing_docs)]
+#![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used))]
 
 pub mod compare;
 pub mod error;

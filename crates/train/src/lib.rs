@@ -17,6 +17,8 @@
 //! interpretation (see [`balance`]); the shipped models are short CPU runs far from the papers'
 //! budgets (see docs/RESULTS.md, "Training", and `models/*/README.md`).
 #![allow(non_snake_case)]
+#![warn(missing_docs)]
+#![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used))]
 
 pub mod augment;
 pub mod balance;

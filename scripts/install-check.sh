@@ -3,6 +3,7 @@
 # the test build; `--release` is the same code), then `DIR/bin/ssp demo` from an empty folder.
 # Passes when the demo runs, writes its summary, and took its models from beside the executable.
 #   bash scripts/install-check.sh [FRAMES (default 40)]
+# It renders the `tiny` preset (a curve: the evaluation's alignment needs one) at every pose.
 set -euo pipefail
 FRAMES="${1:-40}"
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -11,7 +12,7 @@ empty="$(mktemp -d)"
 trap 'rm -rf "$prefix" "$empty"' EXIT
 bash "$root/scripts/install.sh" "$prefix" --debug
 cd "$empty"
-env -u SSP_MODELS "$prefix/bin/ssp" -q demo --frames "$FRAMES" --json > summary.out
+env -u SSP_MODELS "$prefix/bin/ssp" -q demo --preset tiny --stride 1 --frames "$FRAMES" --json > summary.out
 python3 - "$empty/demo-out/summary.json" "$FRAMES" <<'PY'
 import json, sys
 s = json.load(open(sys.argv[1]))

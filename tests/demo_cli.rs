@@ -1,4 +1,5 @@
-//! `ssp demo` end to end on a short render: the README's first command writes every output it
+//! `ssp demo` end to end on a short render (the `tiny` preset: the `loop`'s first frames are a
+//! straight line, on which the SE3 alignment of the evaluation is degenerate): the README's first command writes every output it
 //! promises, with the default model taken from the models folder it names, and bad options are
 //! clear errors.
 
@@ -22,8 +23,12 @@ fn a_short_demo_writes_its_outputs_and_names_its_models() {
         s(&out),
         "--shared",
         s(&shared),
+        "--preset",
+        "tiny",
+        "--stride",
+        "1",
         "--frames",
-        "12",
+        "16",
         "--models",
         s(&models),
     ]);
@@ -42,7 +47,7 @@ fn a_short_demo_writes_its_outputs_and_names_its_models() {
     }
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
-    assert_eq!(summary["frames"], 12);
+    assert_eq!(summary["frames"], 16);
     assert_eq!(summary["model"]["arch"], "ssp");
     assert_eq!(summary["registry"]["origin"], "command_line");
     assert!(summary["ate_rmse_m"].as_f64().unwrap().is_finite());

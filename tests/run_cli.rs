@@ -453,3 +453,57 @@ fn run_mono_real_kitti_raw() {
     // Measured 1.81 m (1.7 %), mostly scale drift; the bound leaves a margin.
     assert!(rmse < 0.06 * path, "Sim3 ATE {rmse} m over a {path} m path");
 }
+
+#[test]
+fn a_run_that_never_initialises_says_why_and_records_its_status() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (seq, _) = render_tiny(&tmp.path().join("synth"), "00", &["--frames", "4"]);
+    let config = tmp.path().join("strict.toml");
+    std::fs::write(&config, "[slam]\nmin_init_points = 100000\n").unwrap();
+    let out = tmp.path().join("run");
+    let run = ok(&[
+        "-q",
+        "run",
+        s(&seq),
+        "--config",
+        s(&config),
+        "--arch",
+        "orb",
+        "--deterministic",
+        "--out",
+        s(&out),
+    ]);
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(
+        err.contains("none of the 4 frames was initialised")
+            && err.contains("min_init_points = 100000"),
+        "{err}"
+    );
+    let stats = read_stats(&out);
+    assert_eq!(stats["status"], "never_initialised", "{stats}");
+    assert_eq!(stats["frames_not_initialized"], 4);
+    let w = stats["warnings"][0].as_str().unwrap();
+    // The best frame's stereo keypoints are reported: ORB finds hundreds on the tiny render.
+    let best: usize = w
+        .split("the best frame had ")
+        .nth(1)
+        .and_then(|t| t.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap();
+    assert!(best > 100 && best < 100000, "{w}");
+    // A run that initialises says `ok`.
+    let good = tmp.path().join("good");
+    ok(&[
+        "-q",
+        "run",
+        s(&seq),
+        "--config",
+        s(&synthetic_config()),
+        "--arch",
+        "orb",
+        "--deterministic",
+        "--out",
+        s(&good),
+    ]);
+    assert_eq!(read_stats(&good)["status"], "ok");
+}

@@ -297,6 +297,11 @@ pub trait RunObserver {
     }
     /// A line for the user (the model chosen, the threshold read, what is off).
     fn note(&mut self, _text: &str) {}
+    /// Something the user must see even in a quiet run (a run that never initialised). The
+    /// default logs it as a warning; it is also in `stats.json` (`warnings`).
+    fn warning(&mut self, text: &str) {
+        tracing::warn!("{text}");
+    }
     /// The run starts.
     fn start(&mut self, _start: &RunStart<'_>) -> Result<()> {
         Ok(())
@@ -347,6 +352,18 @@ fn ms_stats(values: impl Iterator<Item = f64>) -> MsStats {
     }
 }
 
+/// How a run ended (`stats.json`'s `status`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RunStatus {
+    /// Initialised, and tracking at the last frame.
+    Ok,
+    /// No frame was initialised.
+    NeverInitialised,
+    /// Tracking was lost at the last frame.
+    LostAtEnd,
+}
+
 /// `stats.json`.
 #[derive(Debug, Serialize)]
 pub struct RunStats {
@@ -356,6 +373,12 @@ pub struct RunStats {
     pub mode: &'static str,
     /// Extractor name.
     pub arch: String,
+    /// How the run ended, for scripts: `ok`, `never_initialised` (no frame had what the
+    /// initialisation needs; every pose is the identity) or `lost_at_end` (tracking was lost
+    /// at the last frame).
+    pub status: RunStatus,
+    /// What the user must know about the run (why it never initialised, …).
+    pub warnings: Vec<String>,
     /// Deterministic mode.
     pub deterministic: bool,
     /// Seed.
@@ -705,6 +728,7 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
     config.deterministic = spec.deterministic;
     config.monocular = mono;
     cfg.apply(&mut config, extractor.descriptor_kind())?;
+    let min_init_points = config.min_init_points;
     let mut system = build_system(
         config,
         extractor,
@@ -814,6 +838,36 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
         }
         poses.push(last);
     }
+    let mut warnings = Vec::new();
+    let status = if not_init == n {
+        let why = if mono {
+            "monocular initialisation found no pair of frames with enough matches and parallax"
+                .to_string()
+        } else {
+            format!(
+                "stereo initialisation needs [slam] min_init_points = {min_init_points} stereo \
+                 keypoints in one frame, and the best frame had {} ({arch}); lower \
+                 min_init_points in the --config TOML (the demo's config uses 100)",
+                system.most_stereo_points_before_init()
+            )
+        };
+        warnings.push(format!(
+            "{}: none of the {n} frames was initialised: {why}; every pose is the identity",
+            seq.dir.display()
+        ));
+        RunStatus::NeverInitialised
+    } else if traj.last().is_some_and(|p| p.state == TrackState::Lost) {
+        warnings.push(format!(
+            "{}: tracking was lost at the last frame ({lost} frames lost in all)",
+            seq.dir.display()
+        ));
+        RunStatus::LostAtEnd
+    } else {
+        RunStatus::Ok
+    };
+    for w in &warnings {
+        observer.warning(w);
+    }
     std::fs::create_dir_all(&spec.out)
         .with_context(|| format!("cannot create {}", spec.out.display()))?;
     write_kitti(spec.out.join("trajectory.txt"), &poses)?;
@@ -852,6 +906,8 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
         sequence: seq.dir.display().to_string(),
         mode: spec.mode.name(),
         arch,
+        status,
+        warnings,
         deterministic: spec.deterministic,
         seed: spec.seed,
         frames: n,

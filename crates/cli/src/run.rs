@@ -283,6 +283,10 @@ impl RunObserver for CliObserver {
         }
     }
 
+    fn warning(&mut self, text: &str) {
+        self.bar.suspend(|| eprintln!("warning: {text}"));
+    }
+
     fn start(&mut self, start: &RunStart<'_>) -> ssp_app::Result<()> {
         if let Some(t) = &self.target {
             let mut v = recorder::open(t, &start.name).map_err(app_error)?;

@@ -157,6 +157,9 @@ pub struct System<E> {
     pub(crate) velocity: Option<Se3>,
     pub(crate) reference_kf: Option<KeyFrameId>,
     pub(crate) last_kf_frame: usize,
+    /// The most stereo keypoints a frame had while the stereo map was not initialised (what a
+    /// run that never initialises reports against `min_init_points`).
+    pub(crate) most_stereo_points: usize,
     /// Monocular: the last frame made a keyframe, or needed one while the mapper was busy, so
     /// the next one waits for the mapper ([`System::wait_for_deferred_keyframe`]).
     pub(crate) keyframe_deferred: bool,
@@ -236,6 +239,7 @@ impl<E> System<E> {
             last_frame: None,
             velocity: None,
             reference_kf: None,
+            most_stereo_points: 0,
             last_kf_frame: 0,
             keyframe_deferred: false,
             n_frames: 0,
@@ -415,6 +419,12 @@ impl<E> System<E> {
     /// Whether local mapping runs inline (deterministic mode).
     pub fn is_deterministic(&self) -> bool {
         self.config.deterministic
+    }
+
+    /// The most stereo keypoints (left keypoints with a stereo match) a frame had while the
+    /// stereo map waited to be initialised; 0 before any such frame and in monocular mode.
+    pub fn most_stereo_points_before_init(&self) -> usize {
+        self.most_stereo_points
     }
 
     /// Number of keyframes removed by keyframe culling.

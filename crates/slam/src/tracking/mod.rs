@@ -448,6 +448,7 @@ impl<E> System<E> {
 
     fn initialize(&mut self, st: &mut MapState, frame: &mut Frame) -> Result<Option<KeyFrameId>> {
         let n_stereo = frame.features.stereo.iter().flatten().count();
+        self.most_stereo_points = self.most_stereo_points.max(n_stereo);
         if n_stereo < self.config.min_init_points {
             return Ok(None);
         }

@@ -208,30 +208,43 @@ pub fn run_errors(gt_poses: &Path, trajectory: &Path, align: AlignmentKind) -> R
     })
 }
 
+/// The title of an APE/RPE figure: `KIND FILE (ALIGN alignment): rmse R, mean M UNIT`, as
+/// `ssp eval ape|rpe --plot` and the demo write it.
+pub fn error_plot_title(
+    kind: &str,
+    estimate: &Path,
+    align: AlignmentKind,
+    relation: Relation,
+    e: &PoseErrors,
+) -> String {
+    let name = estimate
+        .file_name()
+        .map(|f| f.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    format!(
+        "{kind} {name} ({align:?} alignment): rmse {:.4}, mean {:.4} {}",
+        e.stats.rmse,
+        e.stats.mean,
+        relation.unit()
+    )
+}
+
 /// Writes the APE figure of a run (top view coloured by error, error over time) to `path`
-/// (`.png` or `.svg`), titled as `ssp eval ape --plot` titles it.
+/// (`.png` or `.svg`), titled by [`error_plot_title`].
 pub fn plot_run_ape(
     path: &Path,
     trajectory: &Path,
     e: &RunErrors,
     align: AlignmentKind,
 ) -> Result<()> {
-    let name = trajectory
-        .file_name()
-        .map(|f| f.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let unit = Relation::Trans.unit();
-    let title = format!(
-        "APE {name} ({align:?} alignment): rmse {:.4}, mean {:.4} {unit}",
-        e.ape.stats.rmse, e.ape.stats.mean
-    );
+    let title = error_plot_title("APE", trajectory, align, Relation::Trans, &e.ape);
     plot::plot_ape(
         path,
         &e.paired.reference,
         &e.ape,
         e.paired.timestamps.as_deref(),
         &title,
-        unit,
+        Relation::Trans.unit(),
     )?;
     Ok(())
 }

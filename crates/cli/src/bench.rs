@@ -418,7 +418,7 @@ fn extract(a: BenchExtractArgs) -> Result<()> {
 fn run_python(py: &Path, a: &BenchExtractArgs, threads: usize) -> Result<serde_json::Value> {
     let weights = match &a.extractor.weights {
         Some(p) => p.clone(),
-        None => crate::extract::default_sp_v1_weights(),
+        None => ssp_app::extractor::default_sp_v1_weights(),
     };
     let script =
         Path::new(env!("CARGO_MANIFEST_DIR")).join("../../benches/superpoint_torch_bench.py");

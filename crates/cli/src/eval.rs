@@ -22,7 +22,8 @@ use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
 use serde_json::json;
 use ssp_app::evaluation::{
-    compare_globs, comparison_json, comparison_text, plot_comparison, relation_name,
+    compare_globs, comparison_json, comparison_text, error_plot_title, plot_comparison,
+    relation_name,
 };
 use ssp_datasets::trajectory::{TrajectoryFormat, DEFAULT_MAX_TIME_DIFF};
 use ssp_eval::compare::{CompareOptions, RunMetric, RunStat};
@@ -280,18 +281,7 @@ fn write_plots(
 }
 
 fn plot_title(kind: &str, p: &PairArgs, r: &PoseErrors) -> String {
-    let name = p
-        .est
-        .file_name()
-        .map(|f| f.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    format!(
-        "{kind} {name} ({:?} alignment): rmse {:.4}, mean {:.4} {}",
-        p.align,
-        r.stats.rmse,
-        r.stats.mean,
-        p.relation.unit()
-    )
+    error_plot_title(kind, &p.est, p.align, p.relation, r)
 }
 
 fn run_ape(a: ApeArgs) -> Result<()> {

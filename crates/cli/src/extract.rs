@@ -18,12 +18,6 @@ use ssp_features::postprocess::{DEFAULT_BORDER, DEFAULT_NMS_RADIUS, DEFAULT_THRE
 use ssp_features::superpoint::SuperPointExtractor;
 use ssp_features::{Arch, Extractor};
 
-/// Magic Leap's SuperPoint v1 weights, the default of `--arch sp-v1`
-/// ([`ssp_app::extractor::default_sp_v1_weights`]: in `$SSP_DATA_DIR` or `../shared/data`).
-pub fn default_sp_v1_weights() -> PathBuf {
-    ssp_app::extractor::default_sp_v1_weights()
-}
-
 /// Extractor architectures of the command line.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum ArchArg {

@@ -189,13 +189,7 @@ pub struct SynthArgs {
 }
 
 fn arch_name(a: ArchArg) -> &'static str {
-    match a {
-        ArchArg::SpV1 => "sp-v1",
-        ArchArg::Sp => "sp",
-        ArchArg::Ssp => "ssp",
-        ArchArg::Orb => "orb",
-        ArchArg::Sift => "sift",
-    }
+    ssp_app::ExtractorArch::from(a).name()
 }
 
 type ExtractFn = Box<dyn FnMut(&Prepared) -> std::result::Result<ImageFeatures, String>>;
@@ -255,7 +249,7 @@ fn build_extractor(
     };
     let path = match (weights, sp_arch) {
         (Some(p), _) => p,
-        (None, Arch::SpV1) => crate::extract::default_sp_v1_weights(),
+        (None, Arch::SpV1) => ssp_app::extractor::default_sp_v1_weights(),
         (None, a) => bail!("--arch {} needs weights (--weights FILE)", a.name()),
     };
     let options = SuperPointOptions {

@@ -199,7 +199,7 @@ fn from_v1(a: FromV1Args) -> Result<()> {
     let path = a
         .weights
         .clone()
-        .unwrap_or_else(crate::extract::default_sp_v1_weights);
+        .unwrap_or_else(ssp_app::extractor::default_sp_v1_weights);
     let v1 = weights::read_weights(&path, Some(Arch::SpV1))
         .with_context(|| format!("cannot load sp-v1 weights from {}", path.display()))?;
     let images = load_resized(&a.images, a.max_images, a.width, a.height)?;
@@ -316,7 +316,7 @@ pub fn calibrate(a: CalibrateArgs) -> Result<()> {
     let arch = Arch::parse(&a.arch)?;
     let path = match (&a.weights, arch) {
         (Some(p), _) => p.clone(),
-        (None, Arch::SpV1) => crate::extract::default_sp_v1_weights(),
+        (None, Arch::SpV1) => ssp_app::extractor::default_sp_v1_weights(),
         (None, a) => bail!("--arch {} needs --weights FILE.safetensors", a.name()),
     };
     if let Some(t) = a.threads {

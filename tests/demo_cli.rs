@@ -53,6 +53,17 @@ fn a_short_demo_writes_its_outputs_and_names_its_models() {
     assert!(summary["ate_rmse_m"].as_f64().unwrap().is_finite());
     let stats = common::read_stats(&out);
     assert_eq!(stats["registry"]["models"], s(&models));
+    // The default path: precision auto (bf16 where the CPU has bfloat16 units), recorded; the
+    // learned keypoints' scaled thresholds initialise from the first frame without a tuned
+    // config.
+    let cpu = ssp_features::precision::CpuFeatures::detect();
+    let expected = if cpu.has_bf16() { "bf16" } else { "f32" };
+    assert_eq!(summary["precision"], expected, "{summary}");
+    assert_eq!(stats["precision"], expected, "{stats}");
+    assert_eq!(stats["threshold_features"], 2000, "{stats}");
+    assert_eq!(stats["frames_not_initialized"], 0, "{stats}");
+    assert_eq!(stats["status"], "ok", "{stats}");
+    assert_eq!(stats["deterministic"], false);
     // A second demo in the same folder reuses the complete render.
     ok(&[
         "-q",

@@ -355,6 +355,23 @@ fn run_rejects_missing_sequence_and_bad_config() {
         assert!(!out.status.success());
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(err.contains("int4"), "{err}");
+        // int8 loses track in SLAM: refused, saying why and what to use instead.
+        let out = ssp(&[
+            "run",
+            s(&seq),
+            "--arch",
+            "sp-v1",
+            "--weights",
+            s(&weights),
+            "--precision",
+            "int8",
+        ]);
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            err.contains("int8 is refused") && err.contains("58.9 m") && err.contains("bf16"),
+            "{err}"
+        );
     }
 }
 

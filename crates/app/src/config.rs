@@ -54,8 +54,14 @@ pub struct SlamTable {
     pub fps: Option<f64>,
     /// Close/far threshold in baselines (ORB-SLAM2 `ThDepth`).
     pub th_depth: Option<f64>,
-    /// Stereo keypoints needed to initialise (ORB-SLAM2: 500).
+    /// Stereo keypoints needed to initialise (ORB-SLAM2: 500), for `threshold_features`
+    /// keypoints when that is on.
     pub min_init_points: Option<usize>,
+    /// The feature count the point-count thresholds (`min_init_points`, the keyframe decision's
+    /// close points) are given for; they scale to each frame's keypoints
+    /// ([`SlamConfig::threshold_feature_count`]). Default: 2000 (ORB-SLAM2's) for the learned
+    /// extractors, 0 (absolute counts, ORB-SLAM2's behaviour) for ORB; 0 turns scaling off.
+    pub threshold_features: Option<usize>,
     /// Loose descriptor threshold of the projection-guided searches (ORB-SLAM2 `TH_HIGH`;
     /// default: ORB 100 bits, SuperPoint 0.9 in L2).
     pub match_high: Option<f32>,
@@ -143,6 +149,7 @@ impl RunConfig {
                     fps: Some(s.fps),
                     th_depth: s.th_depth,
                     min_init_points: None,
+                    threshold_features: None,
                     match_high: None,
                     match_low: None,
                 }),
@@ -200,6 +207,9 @@ impl RunConfig {
             }
             if let Some(v) = s.min_init_points {
                 config.min_init_points = v;
+            }
+            if let Some(v) = s.threshold_features {
+                config.threshold_feature_count = (v > 0).then_some(v);
             }
             config.thresholds = s.thresholds(kind)?;
         }

@@ -73,16 +73,14 @@ impl Default for DemoSpec {
     }
 }
 
-/// The demo's run settings (`demo-out/demo.toml`): `configs/synthetic.toml` except the
-/// initialisation threshold. SuperPoint keeps ~300 keypoints above its detection threshold at
-/// 620×188 where ORB keeps its 2000, fewer than ORB-SLAM2's 500 stereo points to initialise,
-/// so the demo initialises from 100.
-pub const DEMO_CONFIG: &str =
-    "# Written by `ssp demo`: configs/synthetic.toml with min_init_points 100 (see demo.rs).
+/// The demo's run settings (`demo-out/demo.toml`): `configs/synthetic.toml` as it is. The
+/// learned extractors' point-count thresholds scale to their keypoints (about 300 at 620×188,
+/// where ORB keeps its 2000), so the demo needs no threshold of its own.
+pub const DEMO_CONFIG: &str = "# Written by `ssp demo`: configs/synthetic.toml.
 [slam]
 fps = 10.0
 th_depth = 35.0
-min_init_points = 100
+min_init_points = 500
 
 [orb]
 n_features = 2000
@@ -232,8 +230,14 @@ pub fn run_demo(spec: &DemoSpec, io: DemoIo<'_>) -> Result<serde_json::Value> {
     let t_run = t_run0.elapsed().as_secs_f64();
     let stats = &outputs.stats;
     say(&format!(
-        "{} frames in {:.1} s ({:.1} fps): {} keyframes, {} map points, {} lost",
-        stats.frames, stats.wall_s, stats.fps, stats.keyframes, stats.map_points, stats.frames_lost
+        "{} frames in {:.1} s ({:.1} frames/s, {}): {} keyframes, {} map points, {} lost",
+        stats.frames,
+        stats.wall_s,
+        stats.fps,
+        stats.precision_reason.as_deref().unwrap_or("no network"),
+        stats.keyframes,
+        stats.map_points,
+        stats.frames_lost
     ));
 
     heading(
@@ -285,6 +289,8 @@ pub fn run_demo(spec: &DemoSpec, io: DemoIo<'_>) -> Result<serde_json::Value> {
         "rpe_rmse_m": rpe_t.stats.rmse,
         "path_length_m": path_length,
         "fps": stats.fps,
+        "precision": stats.precision,
+        "deterministic": stats.deterministic,
         "model": stats.model,
         "registry": stats.registry,
         "recording": spec.recording.as_ref().map(|r| r.display().to_string()),
@@ -350,13 +356,19 @@ pub fn summary_text(summary: &serde_json::Value, out: &Path) -> String {
     );
     t.push_str(&format!(
         "ATE (SE3-aligned RMSE) {:.3} m = {:.2} % of the {:.0} m path; RPE {:.3} m/frame; \
-         {:.1} frames/s ({})\n",
+         {:.1} frames/s ({}, {}, {})\n",
         f("ate_rmse_m"),
         f("ate_percent_of_path"),
         f("path_length_m"),
         f("rpe_rmse_m"),
         f("fps"),
-        summary["model"]["arch"].as_str().unwrap_or("?")
+        summary["model"]["arch"].as_str().unwrap_or("?"),
+        summary["precision"].as_str().unwrap_or("no network"),
+        if summary["deterministic"].as_bool().unwrap_or(false) {
+            "deterministic"
+        } else {
+            "threaded"
+        }
     ));
     t.push_str(&format!(
         "outputs in {} ({:.0} s): trajectory.txt, stats.json, ape_rpe.json, trajectory.png, \

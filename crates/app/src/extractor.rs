@@ -16,6 +16,7 @@ use ssp_features::int8::Int8Scales;
 use ssp_features::postprocess::{
     GridSelection, PostConfig, Sampling, DEFAULT_BORDER, DEFAULT_NMS_RADIUS, DEFAULT_THRESHOLD,
 };
+use ssp_features::precision::{select_precision, CpuFeatures, PrecisionChoice, SelectedPrecision};
 use ssp_features::superpoint::{
     Backend, DeviceChoice, Precision, SuperPointExtractor, SuperPointOptions, MIN_IMAGE_SIDE,
 };
@@ -138,7 +139,7 @@ pub struct ExtractorSpec {
     pub grid: Option<usize>,
     /// Device: cpu, cuda, cuda:N.
     pub device: String,
-    /// Network precision: f32, bf16, f16, int8.
+    /// Network precision: auto (the default: [`select_precision`]), f32, bf16, f16, int8.
     pub precision: String,
     /// Activation scales for int8 (sp-v1 defaults to [`default_sp_v1_int8_scales`]).
     pub int8_scales: Option<PathBuf>,
@@ -164,7 +165,7 @@ impl ExtractorSpec {
             subpixel: false,
             grid: None,
             device: "cpu".into(),
-            precision: "f32".into(),
+            precision: "auto".into(),
             int8_scales: None,
             threads: None,
             semantic: false,
@@ -189,11 +190,20 @@ impl ExtractorSpec {
         }
     }
 
+    /// The precision the network runs at: `auto` resolved for the device and this CPU.
+    pub fn selected_precision(&self) -> Result<SelectedPrecision> {
+        Ok(select_precision(
+            PrecisionChoice::parse(&self.precision)?,
+            DeviceChoice::parse(&self.device)?,
+            CpuFeatures::detect(),
+        ))
+    }
+
     /// SuperPoint options.
     pub fn sp_options(&self) -> Result<SuperPointOptions> {
         Ok(SuperPointOptions {
             device: DeviceChoice::parse(&self.device)?,
-            precision: Precision::parse(&self.precision)?,
+            precision: self.selected_precision()?.precision,
             threads: self.threads,
             post: self.post(),
             semantic: self.semantic,

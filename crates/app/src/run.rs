@@ -36,18 +36,20 @@ use serde::Serialize;
 use ssp_datasets::kitti::KittiSequence;
 use ssp_datasets::trajectory::{write_kitti, write_tum};
 use ssp_features::baselines::OrbExtractor;
+use ssp_features::precision::SelectedPrecision;
+use ssp_features::superpoint::Precision;
 use ssp_features::{DescriptorKind, Extractor, Features, GrayImage, Keypoint};
 use ssp_geometry::{Se3, StereoRig};
 use ssp_slam::map_io::{self, MapHeader};
 use ssp_slam::{
-    FrameTiming, LoadedMapMode, Map, ScalePyramid, SlamConfig, SlamError, System, TrackResult,
-    TrackState,
+    FrameTiming, LoadedMapMode, Map, NoExtractor, ScalePyramid, SlamConfig, SlamError, System,
+    TrackResult, TrackState, ORB_SLAM2_FEATURES,
 };
 
 use crate::config::{RunConfig, ORB_FEATURES, ORB_LEVELS, ORB_SCALE};
 use crate::extractor::{
     default_model, default_vocabulary, ExtractorArch, ExtractorSpec, ModelChoice,
-    ModelExtractorSettings, MODEL_EXTRACTOR_SETTINGS, SP_V1_INT8_SCALES,
+    ModelExtractorSettings, MODEL_EXTRACTOR_SETTINGS,
 };
 use crate::registry::{ModelRegistry, RegistryRequest};
 use crate::{bail, Context, Result};
@@ -98,6 +100,10 @@ pub struct RunSpec {
     pub out: PathBuf,
     /// Local mapping and loop closing inline, in a fixed order (identical trajectories).
     pub deterministic: bool,
+    /// Feed the frames at their timestamps, as a camera would, with ORB-SLAM2's real-time
+    /// local-mapping policy (a busy mapper is interrupted, not waited for); `stats.json`
+    /// reports the frames tracking could not keep up with (`realtime`).
+    pub realtime: bool,
     /// Seed of libtorch's random generators (and of the back end's RANSAC).
     pub seed: u64,
     /// Process only the first N frames.
@@ -106,7 +112,9 @@ pub struct RunSpec {
     pub gt: Option<PathBuf>,
     /// Device of the SuperPoint network: cpu, cuda, cuda:N.
     pub device: String,
-    /// Precision of the SuperPoint network: f32, bf16, f16, int8.
+    /// Precision of the SuperPoint network: auto (the default, see
+    /// [`ssp_features::precision::select_precision`]), f32, bf16, f16; int8 is refused
+    /// ([`INT8_REFUSAL`]).
     pub precision: String,
     /// Activation scales for int8.
     pub int8_scales: Option<PathBuf>,
@@ -140,11 +148,12 @@ impl RunSpec {
             models: RegistryRequest::Search,
             out: out.into(),
             deterministic: false,
+            realtime: false,
             seed: 0,
             max_frames: None,
             gt: None,
             device: "cpu".into(),
-            precision: "f32".into(),
+            precision: "auto".into(),
             int8_scales: None,
             top_k: None,
             detection_threshold: None,
@@ -184,7 +193,7 @@ impl RunSpec {
         if self.device != "cpu" {
             opt("--device", Some(self.device.clone()));
         }
-        if self.precision != "f32" {
+        if self.precision != "auto" {
             opt("--precision", Some(self.precision.clone()));
         }
         opt("--int8-scales", path(&self.int8_scales));
@@ -196,6 +205,9 @@ impl RunSpec {
         opt("--save-map", path(&self.save_map));
         opt("--load-map", path(&self.load_map));
         opt("--vocab", path(&self.vocab));
+        if self.realtime {
+            v.push("--realtime".into());
+        }
         if self.deterministic {
             v.push("--deterministic".into());
         }
@@ -209,55 +221,9 @@ impl RunSpec {
     }
 }
 
-/// `Box<dyn Extractor>` as an [`Extractor`] (the system is generic over its extractor). With
-/// `record` it keeps the keypoints of the last left image (the first of each left/right pair)
-/// for the visualisation.
-pub struct RecordingExtractor {
-    inner: Box<dyn Extractor>,
-    record: bool,
-    calls: usize,
-    /// Images extracted per frame: 2 (stereo: left, then right) or 1 (mono).
-    images_per_frame: usize,
-    last_left: Vec<Keypoint>,
-}
-
-impl RecordingExtractor {
-    fn new(inner: Box<dyn Extractor>) -> Self {
-        Self {
-            inner,
-            record: false,
-            calls: 0,
-            images_per_frame: 2,
-            last_left: Vec::new(),
-        }
-    }
-
-    /// The keypoints of the last left image (empty unless the observer asked for frames).
-    pub fn last_left(&self) -> &[Keypoint] {
-        &self.last_left
-    }
-}
-
-impl Extractor for RecordingExtractor {
-    fn name(&self) -> &str {
-        self.inner.name()
-    }
-    fn descriptor_kind(&self) -> DescriptorKind {
-        self.inner.descriptor_kind()
-    }
-    fn extract(&mut self, image: &GrayImage) -> ssp_features::Result<Features> {
-        let f = self.inner.extract(image)?;
-        // `System::track_stereo` extracts the left image, then the right one.
-        if self.record && self.calls.is_multiple_of(self.images_per_frame.max(1)) {
-            self.last_left = f.keypoints.clone();
-        }
-        self.calls += 1;
-        Ok(f)
-    }
-}
-
-/// The SLAM system of a run.
-pub type RunSystem = System<RecordingExtractor>;
+/// The SLAM system of a run: its features come from the run's extraction pipeline (see the
+/// module doc), so the system holds no extractor.
+pub type RunSystem = System<NoExtractor>;
 
 /// What an observer is told when the run starts.
 pub struct RunStart<'a> {
@@ -282,8 +248,10 @@ pub struct FrameEvent<'a> {
     /// The tracking result, with the map's keyframe and point counts after it; `None` when
     /// the frame was rejected as bad input.
     pub result: Option<(&'a TrackResult, usize, usize)>,
-    /// The system (map, last frame's observations, the extractor's last keypoints).
+    /// The system (map, last frame's observations).
     pub system: &'a RunSystem,
+    /// The left image's keypoints (empty unless the observer wants frames).
+    pub keypoints: &'a [Keypoint],
     /// Ground truth of this frame relative to the first, if any.
     pub gt_T_w_c: Option<Se3>,
 }
@@ -322,13 +290,15 @@ pub struct Silent;
 
 impl RunObserver for Silent {}
 
-/// Mean and median of one timing component (ms per frame).
+/// Mean, median and 95th percentile of one timing component (ms per frame).
 #[derive(Debug, Clone, Copy, Serialize)]
 pub struct MsStats {
     /// Mean.
     pub mean: f64,
     /// Median.
     pub median: f64,
+    /// 95th percentile (nearest rank: the value at rank ⌈0.95 n⌉).
+    pub p95: f64,
 }
 
 fn ms_stats(values: impl Iterator<Item = f64>) -> MsStats {
@@ -337,6 +307,7 @@ fn ms_stats(values: impl Iterator<Item = f64>) -> MsStats {
         return MsStats {
             mean: 0.0,
             median: 0.0,
+            p95: 0.0,
         };
     }
     v.sort_by(f64::total_cmp);
@@ -346,9 +317,11 @@ fn ms_stats(values: impl Iterator<Item = f64>) -> MsStats {
     } else {
         0.5 * (v[n / 2 - 1] + v[n / 2])
     };
+    let rank = ((0.95 * n as f64).ceil() as usize).clamp(1, n);
     MsStats {
         mean: v.iter().sum::<f64>() / n as f64,
         median,
+        p95: v[rank - 1],
     }
 }
 
@@ -373,6 +346,10 @@ pub struct RunStats {
     pub mode: &'static str,
     /// Extractor name.
     pub arch: String,
+    /// The network's precision (`None` for ORB) and why it was chosen (`auto` or asked for).
+    pub precision: Option<String>,
+    /// Why that precision (e.g. "bf16 (auto: the CPU has AVX-512 BF16)").
+    pub precision_reason: Option<String>,
     /// How the run ended, for scripts: `ok`, `never_initialised` (no frame had what the
     /// initialisation needs; every pose is the identity) or `lost_at_end` (tracking was lost
     /// at the last frame).
@@ -381,6 +358,16 @@ pub struct RunStats {
     pub warnings: Vec<String>,
     /// Deterministic mode.
     pub deterministic: bool,
+    /// `--realtime`: frames fed at their timestamps; how far extraction fell behind them.
+    pub realtime: Option<LagStats>,
+    /// Threaded mode: keyframe decisions that waited for a busy local mapper (backpressure,
+    /// the offline default) and the milliseconds they waited in all.
+    pub mapper_waits: usize,
+    /// See `mapper_waits`.
+    pub mapper_wait_ms: f64,
+    /// The point-count thresholds scale to each frame's keypoints for this many features
+    /// (`null`: ORB-SLAM2's absolute counts).
+    pub threshold_features: Option<usize>,
     /// Seed.
     pub seed: u64,
     /// Frames run.
@@ -399,12 +386,20 @@ pub struct RunStats {
     pub untracked_frames: Vec<usize>,
     /// Frames rejected as bad input (with the reason).
     pub bad_input: Vec<(usize, String)>,
+    /// Resident memory of the process (MB) after frame i, every [`RSS_SAMPLE_FRAMES`] frames
+    /// and after the last: `[i, MB]` (Linux; empty elsewhere).
+    pub rss_mb: Vec<(usize, f64)>,
+    /// Peak resident memory of the process (MB, `VmHWM`) at the end of the run.
+    pub peak_rss_mb: Option<f64>,
     /// Wall time of the tracking loop (s).
     pub wall_s: f64,
     /// Input frames per second over the whole run (wall clock).
     pub fps: f64,
-    /// Per component: mean and median ms per frame.
+    /// Per component: mean, median and p95 ms per frame.
     pub ms: std::collections::BTreeMap<&'static str, MsStats>,
+    /// Local mapping and local BA over the keyframes only (the frames whose keyframe the
+    /// mapper processed): mean, median and p95 ms per keyframe.
+    pub ms_per_keyframe: std::collections::BTreeMap<&'static str, MsStats>,
     /// The model used and why.
     pub model: ModelChoice,
     /// Where the models and vocabularies were found.
@@ -475,17 +470,26 @@ pub struct RunOutputs {
 
 /// Builds the extractor and the scale pyramid it detects on; `model_threshold` is the
 /// model's own detection threshold ([`ModelExtractorSettings`]), below the spec's.
+/// Why `ssp run` refuses `--precision int8` (docs/RESULTS.md, "int8 in SLAM").
+pub const INT8_REFUSAL: &str = "--precision int8 is refused by ssp run: the int8 network keeps \
+     96 % of its keypoints within 1 px of f32 but loses track in SLAM (demo sequence: ATE 58.9 m \
+     against 0.34 m in f32), so it is not yet accurate enough for tracking; use auto or bf16 \
+     (`ssp extract`, `ssp hpatches` and `ssp bench extract` still take int8)";
+
+/// The extractor, its scale pyramid and, for SuperPoint, the precision it runs at.
+type BuiltExtractor = (Box<dyn Extractor>, ScalePyramid, Option<SelectedPrecision>);
+
 fn build_extractor(
     spec: &RunSpec,
-    registry: &ModelRegistry,
     model: &ModelChoice,
     model_threshold: Option<f32>,
     cfg: &RunConfig,
     semantic: bool,
-) -> Result<(RecordingExtractor, ScalePyramid)> {
+) -> Result<BuiltExtractor> {
     let n_features = cfg.orb_value(|o| o.n_features, ORB_FEATURES);
+    let default_precision = matches!(spec.precision.as_str(), "auto" | "f32");
     match model.arch {
-        ExtractorArch::Orb if spec.precision != "f32" || spec.int8_scales.is_some() => bail!(
+        ExtractorArch::Orb if !default_precision || spec.int8_scales.is_some() => bail!(
             "--precision {} / --int8-scales apply to the SuperPoint extractors, not to --arch orb",
             spec.precision
         ),
@@ -499,23 +503,15 @@ fn build_extractor(
                 scale as f32,
                 i32::try_from(levels).ok().context("n_levels too large")?,
             )?;
-            Ok((
-                RecordingExtractor::new(Box::new(orb)),
-                ScalePyramid::new(scale, levels)?,
-            ))
+            Ok((Box::new(orb), ScalePyramid::new(scale, levels)?, None))
         }
         ExtractorArch::Sift => {
             bail!("--arch sift is not supported by ssp run (orb, sp-v1, sp, ssp)")
         }
         arch => {
-            let int8_scales = match (&spec.int8_scales, arch) {
-                (Some(p), _) => Some(p.clone()),
-                (None, ExtractorArch::SpV1) if spec.precision == "int8" => {
-                    Some(registry.models.join(SP_V1_INT8_SCALES))
-                }
-                _ => None,
-            };
-            let ex = ExtractorSpec {
+            // int8 is refused below, so its scales are only passed on (for the message order).
+            let int8_scales = spec.int8_scales.clone();
+            let mut ex = ExtractorSpec {
                 weights: model.weights.clone(),
                 threshold: spec
                     .detection_threshold
@@ -528,9 +524,16 @@ fn build_extractor(
                 semantic: semantic && arch == ExtractorArch::Ssp,
                 ..ExtractorSpec::new(arch)
             };
+            let selected = ex.selected_precision()?;
+            if selected.precision == Precision::Int8 {
+                bail!("{INT8_REFUSAL}");
+            }
+            // The extractor runs exactly the precision printed and recorded.
+            ex.precision = selected.precision.name().into();
             Ok((
-                RecordingExtractor::new(Box::new(ex.superpoint()?)),
+                Box::new(ex.superpoint()?),
                 ScalePyramid::new(SINGLE_SCALE, 1)?,
+                Some(selected),
             ))
         }
     }
@@ -579,13 +582,13 @@ fn map_header(
 /// needs a vocabulary).
 fn build_system(
     config: SlamConfig,
-    extractor: RecordingExtractor,
+    kind: DescriptorKind,
     loaded: Option<(PathBuf, Map)>,
     localization_only: bool,
     vocabulary: Option<&Path>,
-) -> Result<System<RecordingExtractor>> {
+) -> Result<RunSystem> {
     let Some((path, map)) = loaded else {
-        return Ok(System::new(config, extractor)?);
+        return Ok(System::without_extractor(config, kind)?);
     };
     if vocabulary.is_none() {
         bail!(
@@ -599,7 +602,8 @@ fn build_system(
     } else {
         LoadedMapMode::ContinueMapping
     };
-    System::from_map(config, extractor, map, mode)
+    System::without_extractor(config, kind)
+        .and_then(|s| s.load_map(map, mode))
         .with_context(|| format!("cannot start from the map {}", path.display()))
 }
 
@@ -701,21 +705,18 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
             "detection threshold: {t} (the model's {MODEL_EXTRACTOR_SETTINGS})"
         ));
     }
-    let (mut extractor, pyramid) =
-        build_extractor(spec, &registry, &model, model_threshold, &cfg, wants_frames)?;
-    extractor.record = wants_frames;
-    extractor.images_per_frame = if mono { 1 } else { 2 };
+    let (extractor, pyramid, precision) =
+        build_extractor(spec, &model, model_threshold, &cfg, wants_frames)?;
+    if let Some(p) = &precision {
+        observer.note(&format!("precision: {}", p.reason));
+    }
     let arch = extractor.name().to_string();
+    let kind = extractor.descriptor_kind();
     let vocab_path = spec
         .vocab
         .clone()
         .or_else(|| default_vocabulary(&model, &registry));
-    let header = map_header(
-        &arch,
-        extractor.descriptor_kind(),
-        &model,
-        vocab_path.as_deref(),
-    );
+    let header = map_header(&arch, kind, &model, vocab_path.as_deref());
     let loaded = match &spec.load_map {
         Some(p) => {
             let (saved, map) = map_io::load(p)?;
@@ -727,17 +728,22 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
     let mut config = SlamConfig::new(rig, pyramid);
     config.deterministic = spec.deterministic;
     config.monocular = mono;
-    cfg.apply(&mut config, extractor.descriptor_kind())?;
+    if precision.is_some() {
+        // Learned keypoints: ORB-SLAM2's point counts scaled to the frame's keypoints.
+        config.threshold_feature_count = Some(ORB_SLAM2_FEATURES);
+    }
+    config.wait_for_mapper = !spec.realtime;
+    cfg.apply(&mut config, kind)?;
     let min_init_points = config.min_init_points;
+    let scaled_thresholds = config.threshold_feature_count;
     let mut system = build_system(
         config,
-        extractor,
+        kind,
         loaded,
         spec.localization_only,
         vocab_path.as_deref(),
     )?;
     if let Some(p) = &vocab_path {
-        let kind = system.extractor().descriptor_kind();
         let vocab = ssp_slam::bow::Vocabulary::load_for(p, kind, descriptor_dim(kind), None)?;
         // Monocular maps close loops in Sim(3) (`SlamConfig::monocular` → `fix_scale` off).
         let loop_closing = !spec.no_loop_closing;
@@ -770,48 +776,56 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
     let mut bad_input = Vec::new();
     let mut rows = Vec::with_capacity(n);
     let t0 = Instant::now();
-    for i in 0..n {
-        let left_img = seq.left_image(i)?;
-        let left =
-            to_gray(&left_img).with_context(|| format!("frame {i}: {}", seq.left[i].display()))?;
-        let tracked = if mono {
-            system.track_mono(&left, seq.times[i])
-        } else {
-            let right =
-                to_gray(&seq.right_image(i)?).with_context(|| format!("frame {i}: right image"))?;
-            system.track_stereo(&left, &right, seq.times[i])
-        };
-        let result = match tracked {
-            Ok(r) => {
-                let (kfs, mps) = system.with_map(|m| (m.num_keyframes(), m.num_map_points()));
-                Some((r, kfs, mps))
+    let feed = Feed {
+        seq: &seq,
+        frames: n,
+        mono,
+        record_keypoints: wants_frames,
+        realtime: spec.realtime,
+        torch_threads: tch::get_num_threads(),
+    };
+    let mut lag = LagStats::default();
+    let mut rss_samples = Vec::new();
+    std::thread::scope(|scope| -> Result<()> {
+        // One frame ahead: frame i+1 is loaded and extracted while frame i is tracked.
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Result<Extracted>>(PIPELINE_DEPTH);
+        let producer = scope.spawn(move || feed.run(extractor, t0, &tx));
+        let mut outcome = Ok(());
+        for i in 0..n {
+            let item = match rx.recv() {
+                Ok(item) => item,
+                Err(_) => break,
+            };
+            let step = item.and_then(|x| {
+                lag.add(x.lag_ms, x.period_ms);
+                track_one(
+                    &mut system,
+                    i,
+                    x,
+                    &seq,
+                    observer,
+                    &mut rows,
+                    &mut bad_input,
+                    gt_world.as_deref(),
+                )
+            });
+            if let Err(e) = step {
+                outcome = Err(e);
+                break;
             }
-            Err(SlamError::BadInput(msg)) => {
-                tracing::warn!("frame {i}: {msg}");
-                bad_input.push((i, msg));
-                None
+            if i % RSS_SAMPLE_FRAMES == 0 || i + 1 == n {
+                if let Some((rss, _)) = memory_mb() {
+                    rss_samples.push((i, rss));
+                }
             }
-            Err(e) => return Err(e).with_context(|| format!("frame {i}")),
-        };
-        rows.push(FrameRow {
-            timestamp: seq.times[i],
-            state: result
-                .as_ref()
-                .map_or("BadInput", |(r, _, _)| state_str(r.state)),
-            inliers: result.as_ref().map_or(0, |(r, _, _)| r.inliers),
-            keyframe: result
-                .as_ref()
-                .is_some_and(|(r, _, _)| r.keyframe.is_some()),
-        });
-        observer.frame(&FrameEvent {
-            index: i,
-            timestamp: seq.times[i],
-            image: &left_img,
-            result: result.as_ref().map(|(r, k, m)| (r, *k, *m)),
-            system: &system,
-            gt_T_w_c: gt_world.as_ref().and_then(|g| g.get(i).copied()),
-        })?;
-    }
+        }
+        // Unblocks the producer if tracking stopped early.
+        drop(rx);
+        producer
+            .join()
+            .map_err(|_| crate::AppError::msg("the extraction thread panicked"))?;
+        outcome
+    })?;
     system.shutdown()?;
     let wall_s = t0.elapsed().as_secs_f64();
 
@@ -845,9 +859,14 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
                 .to_string()
         } else {
             format!(
-                "stereo initialisation needs [slam] min_init_points = {min_init_points} stereo \
-                 keypoints in one frame, and the best frame had {} ({arch}); lower \
-                 min_init_points in the --config TOML (the demo's config uses 100)",
+                "stereo initialisation needs {} stereo keypoints in one frame ([slam] \
+                 min_init_points = {min_init_points}{}), and the best frame had {} ({arch}); \
+                 lower min_init_points in the --config TOML",
+                system.init_points_needed().unwrap_or(min_init_points),
+                match scaled_thresholds {
+                    Some(f) => format!(", given for {f} keypoints, scaled to the frame's"),
+                    None => String::new(),
+                },
                 system.most_stereo_points_before_init()
             )
         };
@@ -901,14 +920,32 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
     ]
     .into_iter()
     .collect();
+    let mapped: Vec<&FrameTiming> = timings
+        .iter()
+        .filter(|t| t.local_map_ms > 0.0 || t.local_ba_ms > 0.0)
+        .collect();
+    let ms_per_keyframe = [
+        ("local_map", ms_stats(mapped.iter().map(|t| t.local_map_ms))),
+        ("local_ba", ms_stats(mapped.iter().map(|t| t.local_ba_ms))),
+    ]
+    .into_iter()
+    .collect();
     let (keyframes, map_points) = system.with_map(|m| (m.num_keyframes(), m.num_map_points()));
     let stats = RunStats {
         sequence: seq.dir.display().to_string(),
         mode: spec.mode.name(),
         arch,
+        precision: precision.as_ref().map(|p| p.precision.name().to_string()),
+        precision_reason: precision.as_ref().map(|p| p.reason.clone()),
         status,
         warnings,
         deterministic: spec.deterministic,
+        realtime: spec.realtime.then_some(lag),
+        mapper_waits: system.mapper_waits().0,
+        mapper_wait_ms: system.mapper_waits().1,
+        threshold_features: scaled_thresholds,
+        rss_mb: rss_samples,
+        peak_rss_mb: memory_mb().map(|m| m.1),
         seed: spec.seed,
         frames: n,
         keyframes,
@@ -921,6 +958,7 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
         wall_s,
         fps: n as f64 / wall_s.max(f64::MIN_POSITIVE),
         ms,
+        ms_per_keyframe,
         model,
         registry,
         gt_poses: seq.ground_truth_path.clone(),
@@ -977,6 +1015,215 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
     Ok(RunOutputs {
         stats,
         out: spec.out.clone(),
+    })
+}
+
+/// Frames between two samples of the resident memory in `stats.json`.
+pub const RSS_SAMPLE_FRAMES: usize = 100;
+
+/// The process's resident memory and its peak, in MB (`VmRSS`, `VmHWM` of
+/// `/proc/self/status`); `None` where that file does not exist.
+pub fn memory_mb() -> Option<(f64, f64)> {
+    let text = std::fs::read_to_string("/proc/self/status").ok()?;
+    let field = |name: &str| {
+        text.lines()
+            .find_map(|l| l.strip_prefix(name))
+            .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
+            .map(|kb| kb / 1024.0)
+    };
+    Some((field("VmRSS:")?, field("VmHWM:")?))
+}
+
+/// Frames extracted ahead of tracking: 1 (frame t+1 is extracted while frame t is tracked; a
+/// deeper queue only adds latency and memory).
+const PIPELINE_DEPTH: usize = 1;
+
+/// One frame as the extraction thread hands it to tracking.
+struct Extracted {
+    /// The left image as read (for the observer).
+    image: image::GrayImage,
+    left: GrayImage,
+    right: Option<GrayImage>,
+    /// Left and (stereo) right features, or the extractor's error.
+    features: std::result::Result<(Features, Option<Features>), String>,
+    extraction_ms: f64,
+    /// The left keypoints, kept for an observer that wants frames.
+    keypoints: Vec<Keypoint>,
+    /// `--realtime`: how late the frame's extraction started after its arrival time (ms), and
+    /// the sequence's frame period (ms).
+    lag_ms: f64,
+    period_ms: f64,
+}
+
+/// The extraction side of the pipeline: reads each frame's images and extracts their features,
+/// in its own thread, at most [`PIPELINE_DEPTH`] frames ahead of tracking. With `realtime` a
+/// frame is not read before its timestamp (relative to the first frame's) has come on the
+/// run's clock, as a camera delivers it.
+struct Feed<'a> {
+    seq: &'a KittiSequence,
+    frames: usize,
+    mono: bool,
+    record_keypoints: bool,
+    realtime: bool,
+    /// libtorch's intra-op threads as set in the calling thread: its thread-local OpenMP
+    /// setting does not carry over to a new thread, where the network ran on one core (492 ms
+    /// per stereo pair in bf16 against 274 ms).
+    torch_threads: i32,
+}
+
+impl Feed<'_> {
+    fn run(
+        &self,
+        mut extractor: Box<dyn Extractor>,
+        t0: Instant,
+        tx: &std::sync::mpsc::SyncSender<Result<Extracted>>,
+    ) {
+        tch::set_num_threads(self.torch_threads.max(1));
+        let ts0 = self.seq.times.first().copied().unwrap_or(0.0);
+        for i in 0..self.frames {
+            let period_ms = if i > 0 {
+                (self.seq.times[i] - self.seq.times[i - 1]) * 1e3
+            } else {
+                0.0
+            };
+            let mut lag_ms = 0.0;
+            if self.realtime {
+                let due = std::time::Duration::from_secs_f64((self.seq.times[i] - ts0).max(0.0));
+                let now = t0.elapsed();
+                if now < due {
+                    std::thread::sleep(due - now);
+                } else {
+                    lag_ms = (now - due).as_secs_f64() * 1e3;
+                }
+            }
+            let item = self.read(i).map(|(image, left, right)| {
+                let t = Instant::now();
+                let features = extractor
+                    .extract(&left)
+                    .and_then(|l| {
+                        let r = match &right {
+                            Some(r) => Some(extractor.extract(r)?),
+                            None => None,
+                        };
+                        Ok((l, r))
+                    })
+                    .map_err(|e| e.to_string());
+                let extraction_ms = t.elapsed().as_secs_f64() * 1e3;
+                let keypoints = match (&features, self.record_keypoints) {
+                    (Ok((l, _)), true) => l.keypoints.clone(),
+                    _ => Vec::new(),
+                };
+                Extracted {
+                    image,
+                    left,
+                    right,
+                    features,
+                    extraction_ms,
+                    keypoints,
+                    lag_ms,
+                    period_ms,
+                }
+            });
+            if tx.send(item).is_err() {
+                return;
+            }
+        }
+    }
+
+    fn read(&self, i: usize) -> Result<(image::GrayImage, GrayImage, Option<GrayImage>)> {
+        let seq = self.seq;
+        let image = seq.left_image(i)?;
+        let left =
+            to_gray(&image).with_context(|| format!("frame {i}: {}", seq.left[i].display()))?;
+        let right = if self.mono {
+            None
+        } else {
+            Some(to_gray(&seq.right_image(i)?).with_context(|| format!("frame {i}: right image"))?)
+        };
+        Ok((image, left, right))
+    }
+}
+
+/// `--realtime`: how far extraction fell behind the frames' arrival times.
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct LagStats {
+    /// Frames whose extraction started more than one frame period after the frame arrived
+    /// (tracking could not keep up with them).
+    pub frames_late: usize,
+    /// Largest delay between a frame's arrival and the start of its extraction (ms).
+    pub max_lag_ms: f64,
+    /// Mean of that delay over the frames (ms).
+    pub mean_lag_ms: f64,
+    #[serde(skip)]
+    n: usize,
+}
+
+impl LagStats {
+    fn add(&mut self, lag_ms: f64, period_ms: f64) {
+        if period_ms > 0.0 && lag_ms > period_ms {
+            self.frames_late += 1;
+        }
+        self.max_lag_ms = self.max_lag_ms.max(lag_ms);
+        self.n += 1;
+        self.mean_lag_ms += (lag_ms - self.mean_lag_ms) / self.n as f64;
+    }
+}
+
+/// Tracks one extracted frame and tells the observer.
+fn track_one(
+    system: &mut RunSystem,
+    i: usize,
+    x: Extracted,
+    seq: &KittiSequence,
+    observer: &mut dyn RunObserver,
+    rows: &mut Vec<FrameRow>,
+    bad_input: &mut Vec<(usize, String)>,
+    gt_world: Option<&[Se3]>,
+) -> Result<()> {
+    let ts = seq.times[i];
+    let tracked = match &x.right {
+        None => {
+            let features = x.features.map(|(l, _)| l);
+            system.track_mono_extracted(&x.left, features, x.extraction_ms, ts)
+        }
+        Some(right) => {
+            let features = x.features.and_then(|(l, r)| {
+                r.map(|r| (l, r))
+                    .ok_or_else(|| "no features of the right image".to_string())
+            });
+            system.track_stereo_extracted(&x.left, right, features, x.extraction_ms, ts)
+        }
+    };
+    let result = match tracked {
+        Ok(r) => {
+            let (kfs, mps) = system.with_map(|m| (m.num_keyframes(), m.num_map_points()));
+            Some((r, kfs, mps))
+        }
+        Err(SlamError::BadInput(msg)) => {
+            tracing::warn!("frame {i}: {msg}");
+            bad_input.push((i, msg));
+            None
+        }
+        Err(e) => return Err(e).with_context(|| format!("frame {i}")),
+    };
+    rows.push(FrameRow {
+        timestamp: ts,
+        state: result
+            .as_ref()
+            .map_or("BadInput", |(r, _, _)| state_str(r.state)),
+        inliers: result.as_ref().map_or(0, |(r, _, _)| r.inliers),
+        keyframe: result
+            .as_ref()
+            .is_some_and(|(r, _, _)| r.keyframe.is_some()),
+    });
+    observer.frame(&FrameEvent {
+        index: i,
+        timestamp: ts,
+        image: &x.image,
+        result: result.as_ref().map(|(r, k, m)| (r, *k, *m)),
+        system,
+        keypoints: &x.keypoints,
+        gt_T_w_c: gt_world.and_then(|g| g.get(i).copied()),
     })
 }
 

@@ -15,6 +15,8 @@
 //! iteration runs every precision once, in a rotating order), so that a change of load on the
 //! shared machine affects them alike; `--order blocks` times each precision's runs back to back,
 //! as the Python script does (its caches and heap then hold one network's activations only).
+//!
+//! `ssp bench slam` is [`crate::bench_slam`].
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -45,6 +47,9 @@ const SIZES: [(u32, u32); 2] = [(640, 480), (1241, 376)];
 pub enum BenchCommand {
     /// Time the SuperPoint extractor.
     Extract(BenchExtractArgs),
+    /// The SLAM paths (orb, sp-v1, the default model; threaded and deterministic) side by side
+    /// on one rendered KITTI-size sequence: frames/s, ms per stage, keyframes, ATE, memory.
+    Slam(crate::bench_slam::BenchSlamArgs),
 }
 
 /// Arguments of `ssp bench extract`.
@@ -92,6 +97,7 @@ pub enum BenchOrder {
 pub fn run(cmd: BenchCommand) -> Result<()> {
     match cmd {
         BenchCommand::Extract(a) => extract(a),
+        BenchCommand::Slam(a) => crate::bench_slam::run(a),
     }
 }
 

@@ -80,9 +80,10 @@ pub struct ExtractorArgs {
     /// Device: cpu, cuda, cuda:N.
     #[arg(long, default_value = "cpu")]
     pub device: String,
-    /// Network precision: f32, bf16 (CPU AMX/AVX-512 or CUDA), f16 (CUDA), int8 (CPU, oneDNN;
-    /// needs --int8-scales except for sp-v1 with its default weights).
-    #[arg(long, default_value = "f32")]
+    /// Network precision: auto (bf16 on a CPU with AMX/AVX-512 BF16, else f32; f16 on CUDA),
+    /// f32, bf16, f16 (CUDA), int8 (CPU, oneDNN; needs --int8-scales except for sp-v1 with its
+    /// default weights).
+    #[arg(long, default_value = "auto")]
     pub precision: String,
     /// Activation scales for --precision int8 (from `ssp weights calibrate`). Default for
     /// sp-v1: models/int8/sp-v1.scales.json.

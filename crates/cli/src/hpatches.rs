@@ -27,7 +27,8 @@ use ssp_eval::hpatches::subpixel::soft_argmax_refine;
 use ssp_eval::hpatches::{DescriptorRows, EvalConfig, Protocol, Report, Resize, Summary};
 use ssp_features::baselines::{OrbExtractor, SiftExtractor};
 use ssp_features::postprocess::{self, PostConfig, Sampling, CELL};
-use ssp_features::superpoint::{DeviceChoice, Precision, SuperPointExtractor, SuperPointOptions};
+use ssp_features::precision::{select_precision, CpuFeatures, PrecisionChoice};
+use ssp_features::superpoint::{DeviceChoice, SuperPointExtractor, SuperPointOptions};
 use ssp_features::{Arch, Descriptors, Extractor, Features, GrayImage};
 
 use crate::extract::ArchArg;
@@ -106,8 +107,9 @@ pub struct CommonArgs {
     /// Device of the learned extractors: cpu, cuda, cuda:N.
     #[arg(long, default_value = "cpu")]
     pub device: String,
-    /// Network precision: f32, bf16, f16 (CUDA).
-    #[arg(long, default_value = "f32")]
+    /// Network precision: auto (bf16 on a CPU with AMX/AVX-512 BF16, else f32; f16 on CUDA),
+    /// f32, bf16, f16 (CUDA).
+    #[arg(long, default_value = "auto")]
     pub precision: String,
     /// libtorch intra-op threads.
     #[arg(long)]
@@ -254,7 +256,12 @@ fn build_extractor(
     };
     let options = SuperPointOptions {
         device: DeviceChoice::parse(&common.device)?,
-        precision: Precision::parse(&common.precision)?,
+        precision: select_precision(
+            PrecisionChoice::parse(&common.precision)?,
+            DeviceChoice::parse(&common.device)?,
+            CpuFeatures::detect(),
+        )
+        .precision,
         threads: common.threads,
         post: PostConfig {
             threshold: EVAL_THRESHOLD,

@@ -8,6 +8,7 @@ use anyhow::Result;
 use clap::{Parser, Subcommand};
 
 mod bench;
+mod bench_slam;
 mod demo;
 mod eval;
 mod experiment;

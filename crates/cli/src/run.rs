@@ -4,7 +4,8 @@
 //!
 //! ```text
 //! ssp run SEQUENCE_DIR [--config configs/KITTI00-02.toml | ORB-SLAM2.yaml] [--mode stereo|mono]
-//!         [--arch orb|sp-v1|sp|ssp] [--weights FILE] [--out DIR] [--deterministic] [--seed S]
+//!         [--arch orb|sp-v1|sp|ssp] [--weights FILE] [--out DIR] [--deterministic | --realtime]
+//!         [--precision auto|f32|bf16|f16] [--seed S]
 //!         [--max-frames N] [--rerun FILE.rrd | --rerun-connect ADDR | --spawn]
 //!         [--save-map FILE] [--load-map FILE [--localization-only]] [--models DIR] [--json]
 //! ```
@@ -115,6 +116,12 @@ pub struct RunArgs {
     /// for the same input and seed) instead of in its own thread.
     #[arg(long)]
     pub deterministic: bool,
+    /// Feed the frames at their timestamps (times.txt), as a camera delivers them, with
+    /// ORB-SLAM2's real-time local mapping (a busy mapper is interrupted instead of waited for);
+    /// stats.json's `realtime` reports the frames tracking could not keep up with. Without it
+    /// (offline) frames are read as fast as they are tracked and a keyframe waits for the mapper.
+    #[arg(long, conflicts_with = "deterministic")]
+    pub realtime: bool,
     /// Seed of libtorch's random generators.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -128,9 +135,11 @@ pub struct RunArgs {
     /// Device of the SuperPoint network: cpu, cuda, cuda:N.
     #[arg(long, default_value = "cpu")]
     pub device: String,
-    /// Precision of the SuperPoint network: f32, bf16 (CPU AMX/AVX-512 or CUDA), f16 (CUDA),
-    /// int8 (CPU, oneDNN; needs --int8-scales except for sp-v1). ORB takes only f32.
-    #[arg(long, default_value = "f32")]
+    /// Precision of the SuperPoint network: auto (the default: bf16 on a CPU with AMX/AVX-512
+    /// BF16, else f32; f16 on CUDA; printed and written to stats.json), f32, bf16, f16 (CUDA).
+    /// int8 is refused until it tracks as well as bf16 (see docs/RESULTS.md). ORB ignores auto
+    /// and takes no other value.
+    #[arg(long, default_value = "auto")]
     pub precision: String,
     /// Activation scales for --precision int8 (from `ssp weights calibrate`). Default for
     /// sp-v1: models/int8/sp-v1.scales.json.
@@ -193,6 +202,7 @@ impl RunArgs {
             },
             out: self.out.clone(),
             deterministic: self.deterministic,
+            realtime: self.realtime,
             seed: self.seed,
             max_frames: self.max_frames,
             gt: self.gt.clone(),
@@ -313,7 +323,7 @@ impl RunObserver for CliObserver {
                 let system = e.system;
                 let (keypoints, points) = match system.last_frame_observations() {
                     Some((k, p)) => (k, Some(p)),
-                    None => (system.extractor().last_left().to_vec(), None),
+                    None => (e.keypoints.to_vec(), None),
                 };
                 let (tracked, matches) = match &points {
                     Some(p) => {

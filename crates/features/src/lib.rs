@@ -53,7 +53,7 @@ pub mod baselines;
 pub use weights::pth;
 
 #[cfg(feature = "nn")]
-pub use nn::{int8, superpoint, transplant};
+pub use nn::{int8, precision, superpoint, transplant};
 
 pub use error::{FeatureError, Result};
 pub use matching::{match_descriptors, Match, MatchOptions};

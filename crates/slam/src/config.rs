@@ -3,10 +3,35 @@
 //! close/far depth threshold `th_depth = ThDepth · b` (in baselines `b`), the initialisation
 //! threshold, the descriptor thresholds, and the threading (threaded or deterministic) and
 //! camera (stereo or monocular) modes.
+//!
+//! **Point-count thresholds for learned keypoints.** ORB-SLAM2's counts (500 stereo points to
+//! initialise, 100 tracked / 70 untracked close points in the keyframe decision, 100 new close
+//! points per keyframe) were set for 2000 ORB features. With
+//! [`SlamConfig::threshold_feature_count`] = `Some(N)` each count `c` becomes
+//! `ceil(c · f)`, `f = clamp(n / N, F_MIN, 1)`, `n` = the frame's keypoints and
+//! `F_MIN` = [`MIN_THRESHOLD_SCALE`]: a SuperPoint frame with 600 keypoints initialises with
+//! 150 stereo points and asks for a keyframe when fewer than 30 close points are tracked. `None`
+//! (ORB) keeps ORB-SLAM2's counts as they are.
+//!
+//! **Backpressure** ([`SlamConfig::wait_for_mapper`], the offline default): in the threaded
+//! mode, a frame that needs a keyframe while local mapping is still busy waits for the mapper
+//! (the map lock released) and then decides again, instead of ORB-SLAM2's real-time policy
+//! (interrupt the local BA, queue at most 2 keyframes, otherwise skip the keyframe). Tracking
+//! of the frames in between still overlaps mapping. So the keyframe decisions see an idle mapper
+//! as in the deterministic mode, the local BA is never interrupted and the queue never holds more
+//! than one keyframe; `false` is ORB-SLAM2's policy, for input that arrives in real time.
 
 use crate::map::ScalePyramid;
 use crate::matcher::MatchThresholds;
 use ssp_geometry::StereoRig;
+
+/// Smallest factor of the scaled point-count thresholds: a frame with very few keypoints still
+/// needs `0.2 · 500 = 100` stereo points to initialise (the demo's former hand-set value).
+pub const MIN_THRESHOLD_SCALE: f64 = 0.2;
+
+/// The feature count ORB-SLAM2's point-count thresholds were set for (its KITTI settings:
+/// `ORBextractor.nFeatures: 2000`).
+pub const ORB_SLAM2_FEATURES: usize = 2000;
 
 /// Configuration of the system.
 #[derive(Debug, Clone, PartialEq)]
@@ -19,8 +44,16 @@ pub struct SlamConfig {
     pub fps: f64,
     /// Close/far threshold in baselines (ORB-SLAM2 `ThDepth`, KITTI: 35).
     pub th_depth_baselines: f64,
-    /// Stereo keypoints needed to initialise (ORB-SLAM2: 500).
+    /// Stereo keypoints needed to initialise (ORB-SLAM2: 500), for
+    /// [`SlamConfig::threshold_feature_count`] features when that is set.
     pub min_init_points: usize,
+    /// The feature count for which the point-count thresholds are given (see the module doc):
+    /// `Some(2000)` scales them to the frame's keypoints (learned extractors), `None` keeps them
+    /// absolute (ORB, ORB-SLAM2's behaviour).
+    pub threshold_feature_count: Option<usize>,
+    /// Threaded mode: a keyframe waits for a busy mapper instead of interrupting it (see the
+    /// module doc; default `true`, `false` = ORB-SLAM2's real-time policy).
+    pub wait_for_mapper: bool,
     /// Descriptor thresholds; `None` = [`MatchThresholds::for_kind`] of the extractor's kind.
     pub thresholds: Option<MatchThresholds>,
     /// Run local mapping inline after each keyframe (bitwise reproducible) instead of in its
@@ -42,14 +75,63 @@ impl SlamConfig {
             fps: 10.0,
             th_depth_baselines: 35.0,
             min_init_points: 500,
+            threshold_feature_count: None,
+            wait_for_mapper: true,
             thresholds: None,
             deterministic: false,
             monocular: false,
         }
     }
 
+    /// The factor `f` of the point-count thresholds for a frame with `n_keypoints` (module doc).
+    pub fn threshold_scale(&self, n_keypoints: usize) -> f64 {
+        match self.threshold_feature_count {
+            Some(n_ref) if n_ref > 0 => {
+                (n_keypoints as f64 / n_ref as f64).clamp(MIN_THRESHOLD_SCALE, 1.0)
+            }
+            _ => 1.0,
+        }
+    }
+
+    /// A point-count threshold `count` (given for ORB-SLAM2's 2000 features) scaled for a frame
+    /// with `n_keypoints`: `ceil(count · f)`.
+    pub fn scaled_count(&self, count: usize, n_keypoints: usize) -> usize {
+        let f = self.threshold_scale(n_keypoints);
+        if f >= 1.0 {
+            return count;
+        }
+        (count as f64 * f).ceil() as usize
+    }
+
     /// Depth below which a stereo point is "close" (metres).
     pub fn th_depth(&self) -> f64 {
         self.th_depth_baselines * self.rig.baseline
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ssp_geometry::PinholeCamera;
+
+    fn config() -> SlamConfig {
+        let cam = PinholeCamera::new(718.856, 718.856, 607.19, 185.2, 1241, 376).unwrap();
+        let rig = StereoRig::new(cam, 0.537).unwrap();
+        SlamConfig::new(rig, ScalePyramid::new(1.0, 1).unwrap())
+    }
+
+    #[test]
+    fn point_thresholds_scale_with_the_keypoints_only_when_asked() {
+        let mut c = config();
+        // ORB: ORB-SLAM2's counts, whatever the frame holds.
+        assert_eq!(c.scaled_count(500, 300), 500);
+        c.threshold_feature_count = Some(ORB_SLAM2_FEATURES);
+        assert_eq!(c.scaled_count(500, 600), 150);
+        assert_eq!(c.scaled_count(100, 600), 30);
+        assert_eq!(c.scaled_count(70, 1000), 35);
+        // Never above ORB-SLAM2's, never below a fifth of them.
+        assert_eq!(c.scaled_count(500, 4000), 500);
+        assert_eq!(c.scaled_count(500, 40), 100);
+        assert_eq!(c.scaled_count(500, 0), 100);
     }
 }

@@ -101,10 +101,22 @@ fn run_mode(
     seed: u64,
     deterministic: bool,
 ) -> (Vec<Se3>, Vec<Se3>, Vec<TrackState>, usize) {
-    let w = box_world(seed, N_POINTS);
-    let mut rng = ChaCha8Rng::seed_from_u64(seed + 1);
     let mut c = config();
     c.deterministic = deterministic;
+    let (est, gt, states, n_kf, _) = run_config(n, seed, c);
+    (est, gt, states, n_kf)
+}
+
+/// Runs `n` frames with configuration `c`; also returns the system's (mapper waits, most
+/// keyframes queued at once).
+#[allow(clippy::type_complexity)]
+fn run_config(
+    n: usize,
+    seed: u64,
+    c: SlamConfig,
+) -> (Vec<Se3>, Vec<Se3>, Vec<TrackState>, usize, (usize, usize)) {
+    let w = box_world(seed, N_POINTS);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed + 1);
     let mut sys = System::without_extractor(c, DescriptorKind::Float).unwrap();
     for t in 0..n {
         let (l, r) = render(&w, t, &mut rng);
@@ -158,6 +170,7 @@ fn run_mode(
         gt,
         traj.iter().map(|p| p.state).collect(),
         sys.with_map(|m| m.num_keyframes()),
+        (sys.mapper_waits().0, sys.max_mapper_queue()),
     )
 }
 
@@ -215,6 +228,29 @@ fn threaded_local_mapping_tracks_like_the_inline_order() {
     // tracking depends on the machine's load (0.03-0.14 m seen here for the same input), so
     // only the accuracy bar (1 % of the path, above) and "never lost" are asserted.
     assert!(n_kf >= 2, "{n_kf} keyframes");
+}
+
+#[test]
+fn backpressure_keeps_the_mapper_queue_at_one_keyframe() {
+    let n = 60;
+    let mut c = config();
+    c.deterministic = false;
+    assert!(c.wait_for_mapper, "backpressure is the default");
+    let (est, gt, states, n_kf, (waits, max_queue)) = run_config(n, 3, c.clone());
+    let (rmse, path) = rmse_and_path(&est, &gt);
+    println!(
+        "backpressure: RMSE {rmse:.4} m, {n_kf} keyframes, {waits} waits, queue ≤ {max_queue}"
+    );
+    assert!(states.iter().all(|&s| s == TrackState::Ok), "{states:?}");
+    // A keyframe is only handed over once the mapper is idle: nothing ever waits behind it.
+    assert!(max_queue <= 1, "{max_queue} keyframes queued at once");
+    assert!(rmse < 0.01 * path, "RMSE {rmse} m over {path} m");
+    // ORB-SLAM2's real-time policy queues up to 3 and never waits.
+    c.wait_for_mapper = false;
+    let (_, _, states, _, (waits, max_queue)) = run_config(n, 3, c);
+    assert!(states.iter().all(|&s| s == TrackState::Ok), "{states:?}");
+    assert_eq!(waits, 0);
+    assert!(max_queue <= 3, "{max_queue}");
 }
 
 #[test]

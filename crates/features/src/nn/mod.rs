@@ -16,13 +16,14 @@
 //! Layers, lowest first (each file imports only the ones before it):
 //! [`shim`] (C++ entry points tch does not bind) and [`input`] (padding of the input),
 //! [`net`], [`onednn`], [`int8`], then [`superpoint`] (the [`crate::Extractor`]: image →
-//! executor → [`crate::postprocess`]). [`transplant`] converts Magic Leap's weights to the
-//! `sp` architecture with [`net`].
+//! executor → [`crate::postprocess`]) and [`precision`] (what `--precision auto` picks).
+//! [`transplant`] converts Magic Leap's weights to the `sp` architecture with [`net`].
 
 pub mod input;
 pub mod int8;
 pub mod net;
 pub mod onednn;
+pub mod precision;
 pub mod shim;
 pub mod superpoint;
 pub mod transplant;

@@ -14,8 +14,10 @@
 //! neighbours ([`crate::fusion`]), local bundle adjustment, keyframe culling. By default it runs in
 //! **its own thread** as in ORB-SLAM2: the tracker sends each new keyframe over a channel, the
 //! keyframe decision reads the mapper's "accept keyframes" flag (`c1b` = frames since last KF ≥ 0 ∧
-//! mapper idle; a keyframe made while the mapper is busy raises its abort-BA flag and is queued
-//! only while fewer than 3 wait), and [`System::shutdown`] drains the queue and joins the thread.
+//! mapper idle; by default a keyframe needed while the mapper is busy waits for it,
+//! [`SlamConfig::wait_for_mapper`]; with that off, ORB-SLAM2's real-time policy: it raises the
+//! abort-BA flag and is queued only while fewer than 3 wait), and [`System::shutdown`] drains the
+//! queue and joins the thread.
 //! With [`SlamConfig::deterministic`] the same steps run inline after the keyframe is created,
 //! which makes a run bitwise reproducible (all containers iterate in id order and the optimisers
 //! reduce in a fixed order). A failed or panicked mapping thread is reported as
@@ -160,6 +162,14 @@ pub struct System<E> {
     /// The most stereo keypoints a frame had while the stereo map was not initialised (what a
     /// run that never initialises reports against `min_init_points`).
     pub(crate) most_stereo_points: usize,
+    /// The stereo points the last uninitialised frame needed (`min_init_points` scaled, see
+    /// [`SlamConfig::scaled_count`]); `None` before the first stereo frame.
+    pub(crate) init_points_needed: Option<usize>,
+    /// Keyframe decisions that waited for a busy mapper ([`SlamConfig::wait_for_mapper`]) and
+    /// the milliseconds they waited in all.
+    pub(crate) mapper_waits: (usize, f64),
+    /// The most keyframes that waited in the mapper's queue at once (threaded mode).
+    pub(crate) max_mapper_queue: usize,
     /// Monocular: the last frame made a keyframe, or needed one while the mapper was busy, so
     /// the next one waits for the mapper ([`System::wait_for_deferred_keyframe`]).
     pub(crate) keyframe_deferred: bool,
@@ -240,6 +250,9 @@ impl<E> System<E> {
             velocity: None,
             reference_kf: None,
             most_stereo_points: 0,
+            init_points_needed: None,
+            mapper_waits: (0, 0.0),
+            max_mapper_queue: 0,
             last_kf_frame: 0,
             keyframe_deferred: false,
             n_frames: 0,
@@ -296,7 +309,8 @@ impl<E> System<E> {
                     .flags
                     .accept_keyframes
                     .store(false, Ordering::SeqCst);
-                self.shared.flags.queued.fetch_add(1, Ordering::SeqCst);
+                let queued = self.shared.flags.queued.fetch_add(1, Ordering::SeqCst) + 1;
+                self.max_mapper_queue = self.max_mapper_queue.max(queued);
                 if m.inbox.send(MapperMessage::KeyFrame(new)).is_err() {
                     self.shared.flags.queued.fetch_sub(1, Ordering::SeqCst);
                     // The thread is gone: collect its error.
@@ -425,6 +439,26 @@ impl<E> System<E> {
     /// stereo map waited to be initialised; 0 before any such frame and in monocular mode.
     pub fn most_stereo_points_before_init(&self) -> usize {
         self.most_stereo_points
+    }
+
+    /// The stereo points the stereo initialisation asked of the last frame it saw
+    /// (`min_init_points`, scaled to the frame's keypoints for learned extractors); `None`
+    /// before any stereo frame.
+    pub fn init_points_needed(&self) -> Option<usize> {
+        self.init_points_needed
+    }
+
+    /// How many keyframe decisions waited for a busy local mapper
+    /// ([`SlamConfig::wait_for_mapper`]) and for how many milliseconds in all.
+    pub fn mapper_waits(&self) -> (usize, f64) {
+        self.mapper_waits
+    }
+
+    /// The most keyframes that waited at once in the local mapper's queue (threaded mode; the
+    /// keyframe being processed does not count). With [`SlamConfig::wait_for_mapper`] it is at
+    /// most 1; ORB-SLAM2's real-time policy lets 3 wait.
+    pub fn max_mapper_queue(&self) -> usize {
+        self.max_mapper_queue
     }
 
     /// Number of keyframes removed by keyframe culling.

@@ -26,7 +26,11 @@
 //!    `(frames since last KF ≥ max_frames ∨ frames since last KF ≥ min_frames ∨ inliers <
 //!    0.25 n_ref ∨ need close) ∧ (inliers < 0.75 n_ref ∨ need close) ∧ inliers > 15`
 //!    (local mapping is always idle in the inline mode, so the second clause of c1 holds;
-//!    in the threaded mode it is the mapper's idle flag, see [`crate::system`]);
+//!    in the threaded mode it is the mapper's idle flag, see [`crate::system`]; a keyframe
+//!    needed while the mapper is busy waits for it by default,
+//!    [`crate::SlamConfig::wait_for_mapper`]). The counts 500 (initialisation), 100 and 70
+//!    (close points) and 100 (new points, step 5) scale with the frame's keypoints for learned
+//!    extractors ([`crate::SlamConfig::threshold_feature_count`]);
 //! 5. **new keyframe**: its matched points gain an observation; its close stereo keypoints
 //!    (depth < 35 b) without a point become new map points, sorted by depth, at least 100;
 //!
@@ -125,6 +129,43 @@ impl<E: Extractor> System<E> {
         right: &GrayImage,
         timestamp: f64,
     ) -> Result<TrackResult> {
+        self.check_stereo_images(left, right, timestamp)?;
+        let t0 = Instant::now();
+        let extracted = self
+            .extractor
+            .extract(left)
+            .and_then(|l| Ok((l, self.extractor.extract(right)?)))
+            .map_err(|e| e.to_string());
+        let extraction_ms = ms_since(t0);
+        self.finish_stereo(left, right, extracted, extraction_ms, timestamp)
+    }
+}
+
+impl<E> System<E> {
+    /// [`System::track_stereo`] for features extracted outside the system, e.g. by a pipeline
+    /// that extracts frame t+1 while frame t is tracked: `features` is what the extractor
+    /// returned for the left and right images (its error as text), `extraction_ms` the time it
+    /// took. The images are checked against the rig and refine the disparities as in
+    /// `track_stereo`.
+    pub fn track_stereo_extracted(
+        &mut self,
+        left: &GrayImage,
+        right: &GrayImage,
+        features: std::result::Result<(Features, Features), String>,
+        extraction_ms: f64,
+        timestamp: f64,
+    ) -> Result<TrackResult> {
+        self.check_stereo_images(left, right, timestamp)?;
+        self.finish_stereo(left, right, features, extraction_ms, timestamp)
+    }
+
+    /// Images of another size than the rig's: a trajectory entry and a [`SlamError::BadInput`].
+    fn check_stereo_images(
+        &mut self,
+        left: &GrayImage,
+        right: &GrayImage,
+        timestamp: f64,
+    ) -> Result<()> {
         let (w, h) = (
             self.config.rig.left.width as usize,
             self.config.rig.left.height as usize,
@@ -140,12 +181,18 @@ impl<E: Extractor> System<E> {
                 )));
             }
         }
-        let t0 = Instant::now();
-        let extracted = self
-            .extractor
-            .extract(left)
-            .and_then(|l| Ok((l, self.extractor.extract(right)?)));
-        let (fl, fr) = match extracted {
+        Ok(())
+    }
+
+    fn finish_stereo(
+        &mut self,
+        left: &GrayImage,
+        right: &GrayImage,
+        features: std::result::Result<(Features, Features), String>,
+        extraction_ms: f64,
+        timestamp: f64,
+    ) -> Result<TrackResult> {
+        let (fl, fr) = match features {
             Ok(f) => f,
             Err(e) => {
                 let n = self.n_frames;
@@ -155,7 +202,6 @@ impl<E: Extractor> System<E> {
                 )));
             }
         };
-        let extraction_ms = ms_since(t0);
         let mut r = self.track_stereo_features(fl, fr, Some((left, right)), timestamp)?;
         r.timing.extraction_ms = extraction_ms;
         if let Some(t) = self.timings.last_mut() {
@@ -333,7 +379,29 @@ impl<E> System<E> {
                         let need = if self.config.monocular {
                             self.need_new_keyframe_mono(&st, &frame, n)?
                         } else {
-                            self.need_new_keyframe(&st, &frame, n)?
+                            match self.need_new_keyframe(&st, &frame, n)? {
+                                KeyframeNeed::No => false,
+                                KeyframeNeed::Yes => true,
+                                KeyframeNeed::WhenMapperIdle => {
+                                    // Backpressure (`SlamConfig::wait_for_mapper`): release
+                                    // the map, wait for the mapper, decide again on the map
+                                    // it leaves. A loop correction meanwhile moved the map
+                                    // under this frame's pose: no keyframe from it then.
+                                    drop(st);
+                                    let waited = self.wait_for_idle_mapper();
+                                    self.mapper_waits.0 += 1;
+                                    self.mapper_waits.1 += waited;
+                                    st = shared.lock()?;
+                                    self.reference_kf =
+                                        self.reference_kf.and_then(|r| st.live_keyframe(r));
+                                    let corrections =
+                                        self.shared.flags.corrections.load(Ordering::SeqCst);
+                                    corrections == self.seen_corrections
+                                        && self.reference_kf.is_some()
+                                        && self.need_new_keyframe(&st, &frame, n)?
+                                            == KeyframeNeed::Yes
+                                }
+                            }
                         };
                         if need {
                             let kf = self.create_keyframe(&mut st, &mut frame)?;
@@ -449,7 +517,11 @@ impl<E> System<E> {
     fn initialize(&mut self, st: &mut MapState, frame: &mut Frame) -> Result<Option<KeyFrameId>> {
         let n_stereo = frame.features.stereo.iter().flatten().count();
         self.most_stereo_points = self.most_stereo_points.max(n_stereo);
-        if n_stereo < self.config.min_init_points {
+        let needed = self
+            .config
+            .scaled_count(self.config.min_init_points, frame.len());
+        self.init_points_needed = Some(needed);
+        if n_stereo < needed {
             return Ok(None);
         }
         frame.T_c_w = Some(Se3::identity());
@@ -684,9 +756,14 @@ impl<E> System<E> {
         Ok((inliers >= MIN_LOCAL_MAP_INLIERS).then_some(inliers))
     }
 
-    fn need_new_keyframe(&self, st: &MapState, frame: &Frame, inliers: usize) -> Result<bool> {
+    fn need_new_keyframe(
+        &self,
+        st: &MapState,
+        frame: &Frame,
+        inliers: usize,
+    ) -> Result<KeyframeNeed> {
         if self.localization_only {
-            return Ok(false);
+            return Ok(KeyframeNeed::No);
         }
         let n_kfs = st.map.num_keyframes();
         let min_obs = if n_kfs <= 2 { 2 } else { 3 };
@@ -705,7 +782,9 @@ impl<E> System<E> {
                 }
             }
         }
-        let need_close = tracked_close < CLOSE_TRACKED_MAX && untracked_close > CLOSE_UNTRACKED_MIN;
+        let n_kp = frame.len();
+        let need_close = tracked_close < self.config.scaled_count(CLOSE_TRACKED_MAX, n_kp)
+            && untracked_close > self.config.scaled_count(CLOSE_UNTRACKED_MIN, n_kp);
         let since = frame.index.saturating_sub(self.last_kf_frame);
         let max_frames = self.config.fps as usize;
         let inl = inliers as f64;
@@ -718,14 +797,24 @@ impl<E> System<E> {
         let c1c = inl < WEAK_RATIO * n_ref as f64 || need_close;
         let c2 = (inl < REF_RATIO * n_ref as f64 || need_close) && inliers > MIN_KF_INLIERS;
         if !((c1a || c1b || c1c) && c2) {
-            return Ok(false);
+            return Ok(KeyframeNeed::No);
         }
         if idle {
-            return Ok(true);
+            return Ok(KeyframeNeed::Yes);
         }
-        // Busy mapper: interrupt its BA; stereo keeps inserting while the queue is short.
+        if self.config.wait_for_mapper {
+            return Ok(KeyframeNeed::WhenMapperIdle);
+        }
+        // ORB-SLAM2's real-time policy for a busy mapper: interrupt its BA; stereo keeps
+        // inserting while the queue is short.
         flags.abort_ba.store(true, Ordering::SeqCst);
-        Ok(flags.queued.load(Ordering::SeqCst) < MAX_QUEUED_KEYFRAMES)
+        Ok(
+            if flags.queued.load(Ordering::SeqCst) < MAX_QUEUED_KEYFRAMES {
+                KeyframeNeed::Yes
+            } else {
+                KeyframeNeed::No
+            },
+        )
     }
 
     fn create_keyframe(&mut self, st: &mut MapState, frame: &mut Frame) -> Result<KeyFrameId> {
@@ -760,6 +849,7 @@ impl<E> System<E> {
             .collect();
         by_depth.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
         let th_depth = self.config.th_depth();
+        let min_new = self.config.scaled_count(MIN_NEW_CLOSE_POINTS, frame.len());
         let mut n_points = 0;
         for (depth, i) in by_depth {
             let has_point = frame.map_points[i]
@@ -774,7 +864,7 @@ impl<E> System<E> {
                 }
             }
             n_points += 1;
-            if depth > th_depth && n_points > MIN_NEW_CLOSE_POINTS {
+            if depth > th_depth && n_points > min_new {
                 break;
             }
         }
@@ -782,6 +872,18 @@ impl<E> System<E> {
         self.last_kf_frame = frame.index;
         Ok(kf)
     }
+}
+
+/// The stereo keyframe decision.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum KeyframeNeed {
+    /// No keyframe.
+    No,
+    /// A keyframe now.
+    Yes,
+    /// A keyframe is needed but the mapper is busy: wait for it, then decide again
+    /// ([`crate::SlamConfig::wait_for_mapper`]).
+    WhenMapperIdle,
 }
 
 /// Whether a local-map result deserves a second opinion: none, or fewer than `ratio`

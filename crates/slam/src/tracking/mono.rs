@@ -79,7 +79,13 @@ impl<E> System<E> {
         if !std::mem::take(&mut self.keyframe_deferred) {
             return;
         }
-        let Some(m) = &self.mapper else { return };
+        self.wait_for_idle_mapper();
+    }
+
+    /// Waits (at most [`MAX_KEYFRAME_WAIT`]; the caller holds no map lock) until the mapping
+    /// thread accepts keyframes again; returns the milliseconds waited (0 without a thread).
+    pub(super) fn wait_for_idle_mapper(&self) -> f64 {
+        let Some(m) = &self.mapper else { return 0.0 };
         let start = Instant::now();
         while !self.shared.flags.accept_keyframes.load(Ordering::SeqCst) {
             let gone = m.handle.as_ref().is_none_or(|h| h.is_finished());
@@ -88,6 +94,7 @@ impl<E> System<E> {
             }
             std::thread::sleep(Duration::from_micros(200));
         }
+        start.elapsed().as_secs_f64() * 1e3
     }
 }
 
@@ -96,6 +103,29 @@ impl<E: Extractor> System<E> {
     /// [`crate::SlamConfig::monocular`]. An image of another size than the camera's is a
     /// [`SlamError::BadInput`] and still takes a trajectory entry.
     pub fn track_mono(&mut self, image: &GrayImage, timestamp: f64) -> Result<TrackResult> {
+        self.check_mono_image(image, timestamp)?;
+        let t0 = Instant::now();
+        let features = self.extractor.extract(image).map_err(|e| e.to_string());
+        let extraction_ms = ms_since(t0);
+        self.finish_mono(features, extraction_ms, timestamp)
+    }
+}
+
+impl<E> System<E> {
+    /// [`System::track_mono`] for features extracted outside the system (a pipeline; see
+    /// [`System::track_stereo_extracted`]).
+    pub fn track_mono_extracted(
+        &mut self,
+        image: &GrayImage,
+        features: std::result::Result<Features, String>,
+        extraction_ms: f64,
+        timestamp: f64,
+    ) -> Result<TrackResult> {
+        self.check_mono_image(image, timestamp)?;
+        self.finish_mono(features, extraction_ms, timestamp)
+    }
+
+    fn check_mono_image(&mut self, image: &GrayImage, timestamp: f64) -> Result<()> {
         self.require_mono()?;
         let (w, h) = (
             self.config.rig.left.width as usize,
@@ -110,8 +140,16 @@ impl<E: Extractor> System<E> {
                 image.height()
             )));
         }
-        let t0 = Instant::now();
-        let features = match self.extractor.extract(image) {
+        Ok(())
+    }
+
+    fn finish_mono(
+        &mut self,
+        features: std::result::Result<Features, String>,
+        extraction_ms: f64,
+        timestamp: f64,
+    ) -> Result<TrackResult> {
+        let features = match features {
             Ok(f) => f,
             Err(e) => {
                 let n = self.n_frames;
@@ -121,7 +159,6 @@ impl<E: Extractor> System<E> {
                 )));
             }
         };
-        let extraction_ms = ms_since(t0);
         let mut r = self.track_mono_features(features, timestamp)?;
         r.timing.extraction_ms = extraction_ms;
         if let Some(t) = self.timings.last_mut() {

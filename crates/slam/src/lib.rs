@@ -58,7 +58,7 @@
 //! - [`bow`]: bag of words (vocabulary tree, TF-IDF, L1 score, direct/inverted index, binary
 //!   file format, `SearchByBoW`).
 //! - [`map_io`]: versioned, checksummed binary map files (save/load, compatibility check of
-//!   extractor, descriptor and vocabulary).
+//!   extractor, descriptor and vocabulary; float descriptors stored as f32, f16 or q8).
 //! - `error`, `ids` *(internal; [`SlamError`], [`Result`], [`KeyFrameId`], [`MapPointId`] are
 //!   re-exported)*.
 //!

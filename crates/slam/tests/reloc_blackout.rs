@@ -12,7 +12,8 @@
 //! frames 0–24 goes through the map file format and a new system starts on it at frame 10 of
 //! the drive; its first frame must be relocalised by bag of words, every pose must be in the
 //! saved map's world frame (within 0.3 m of the ground truth, where a fresh system would
-//! start at the origin, 10 m off), and in localisation-only mode no keyframe may be added.
+//! start at the origin, 10 m off), and in localisation-only mode no keyframe may be added;
+//! this holds for each descriptor encoding of the file (f32, f16, q8).
 #![allow(non_snake_case)]
 
 mod point_world;
@@ -23,7 +24,7 @@ use rand_chacha::ChaCha8Rng;
 use ssp_features::Features;
 use ssp_geometry::{Se3, Vec3};
 use ssp_slam::bow::{DescriptorRows, Vocabulary, VocabularyParams};
-use ssp_slam::map_io::{self, MapHeader};
+use ssp_slam::map_io::{self, DescriptorEncoding, MapHeader};
 use ssp_slam::testing::kitti_rig;
 use ssp_slam::{
     DescriptorKind, LoadedMapMode, NoExtractor, ScalePyramid, SlamConfig, System, TrackState,
@@ -264,37 +265,74 @@ fn a_reloaded_map_relocalises_the_first_frame_and_tracks_in_its_frame() {
         descriptor_dim: DIM,
         vocabulary: Some("fixture".into()),
     };
-    let bytes = sys.with_map(|m| map_io::to_bytes(m, &header)).unwrap();
+    let files: Vec<(DescriptorEncoding, Vec<u8>)> = DescriptorEncoding::ALL
+        .into_iter()
+        .map(|e| {
+            (
+                e,
+                sys.with_map(|m| map_io::to_bytes_with(m, &header, e))
+                    .unwrap(),
+            )
+        })
+        .collect();
     let saved_keyframes = sys.with_map(|m| m.num_keyframes());
     drop(sys);
+    // The reloaded runs all see the same frames (same noise), so that the encodings compare.
+    let reload_frames: Vec<(Features, Features)> = (0..RELOAD_FRAMES)
+        .map(|k| features(&w, RELOAD_FROM + k, &mut rng))
+        .collect();
+    // Poses of the f32 file's runs, by mode.
+    let mut f32_poses: Vec<(LoadedMapMode, Vec<Vec3>)> = Vec::new();
 
-    for mode in [
+    let modes = [
         LoadedMapMode::LocalizationOnly,
         LoadedMapMode::ContinueMapping,
-    ] {
-        let (_, map) = map_io::from_bytes(&bytes, "fixture.sspmap").unwrap();
+    ];
+    for ((encoding, bytes), mode) in files
+        .iter()
+        .flat_map(|f| modes.iter().map(move |&m| (f, m)))
+    {
+        let mode_name = format!("{mode:?}, {encoding} ({} bytes)", bytes.len());
+        let (_, map) = map_io::from_bytes(bytes, "fixture.sspmap").unwrap();
         let mut sys: System<NoExtractor> =
             System::without_extractor(fixture_config(), DescriptorKind::Float)
                 .unwrap()
                 .load_map(map, mode)
                 .unwrap();
         sys.enable_back_end(Arc::clone(&vocab), false, 0).unwrap();
-        for k in 0..RELOAD_FRAMES {
+        let mut poses = Vec::new();
+        for (k, (l, r)) in reload_frames.iter().cloned().enumerate() {
             let t = RELOAD_FROM + k;
-            let (l, r) = features(&w, t, &mut rng);
             let res = sys
                 .track_stereo_features(l, r, None, k as f64 * 0.1)
                 .unwrap();
-            assert_eq!(res.state, TrackState::Ok, "{mode:?}: frame {k}");
+            assert_eq!(res.state, TrackState::Ok, "{mode_name}: frame {k}");
             let err = (res.T_w_c.translation - gt_pose(t).translation).norm();
-            assert!(err < 0.3, "{mode:?}: frame {k} (drive {t}): {err} m");
+            assert!(err < 0.3, "{mode_name}: frame {k} (drive {t}): {err} m");
+            poses.push(res.T_w_c.translation);
+        }
+        // The lossy encodings track where the exact one does.
+        match f32_poses.iter().find(|(m, _)| *m == mode) {
+            None => f32_poses.push((mode, poses)),
+            Some((_, exact)) => {
+                let diff = exact
+                    .iter()
+                    .zip(&poses)
+                    .map(|(a, b)| (a - b).norm())
+                    .fold(0.0, f64::max);
+                eprintln!("{mode_name}: largest position difference to f32 {diff:.2e} m");
+                assert!(
+                    diff < 0.05,
+                    "{mode_name}: {diff} m from the f32 file's poses"
+                );
+            }
         }
         sys.shutdown().unwrap();
         let b = sys.back_end().unwrap();
         assert_eq!(
             b.relocalisations().first().map(|r| r.0),
             Some(0),
-            "{mode:?}"
+            "{mode_name}"
         );
         let n_kf = sys.with_map(|m| m.num_keyframes());
         match mode {

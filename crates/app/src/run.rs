@@ -124,6 +124,9 @@ pub struct RunSpec {
     pub detection_threshold: Option<f32>,
     /// Save the final map to this file.
     pub save_map: Option<PathBuf>,
+    /// How the saved map stores float descriptors: `q8` (the default: int8 with a scale per
+    /// descriptor, 0.28x the f32 file), `f16` or `f32` ([`map_io::DescriptorEncoding`]).
+    pub map_descriptors: map_io::DescriptorEncoding,
     /// Start from a saved map.
     pub load_map: Option<PathBuf>,
     /// Bag-of-words vocabulary (default: the model's).
@@ -158,6 +161,7 @@ impl RunSpec {
             top_k: None,
             detection_threshold: None,
             save_map: None,
+            map_descriptors: map_io::DescriptorEncoding::default(),
             load_map: None,
             vocab: None,
             no_loop_closing: false,
@@ -203,6 +207,9 @@ impl RunSpec {
             self.detection_threshold.map(|t| t.to_string()),
         );
         opt("--save-map", path(&self.save_map));
+        if self.map_descriptors != map_io::DescriptorEncoding::default() {
+            opt("--map-descriptors", Some(self.map_descriptors.name().into()));
+        }
         opt("--load-map", path(&self.load_map));
         opt("--vocab", path(&self.vocab));
         if self.realtime {
@@ -410,6 +417,10 @@ pub struct RunStats {
     pub recording: Option<PathBuf>,
     /// The map file saved, if any.
     pub map_saved: Option<PathBuf>,
+    /// Its size in bytes and how it stores float descriptors.
+    pub map_bytes: Option<u64>,
+    /// See `map_bytes`.
+    pub map_descriptors: Option<map_io::DescriptorEncoding>,
     /// The map file the run started from, if any.
     pub map_loaded: Option<PathBuf>,
     /// With a loaded map: tracking only, no keyframe inserted (`--localization-only`).
@@ -900,7 +911,7 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
             std::fs::create_dir_all(dir)
                 .with_context(|| format!("cannot create {}", dir.display()))?;
         }
-        system.with_map(|m| map_io::save(path, m, &header))?;
+        system.with_map(|m| map_io::save_with(path, m, &header, spec.map_descriptors))?;
     }
 
     let timings = system.timings();
@@ -964,6 +975,12 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
         gt_poses: seq.ground_truth_path.clone(),
         recording: spec.recording.clone(),
         map_saved: spec.save_map.clone(),
+        map_bytes: spec
+            .save_map
+            .as_ref()
+            .and_then(|p| std::fs::metadata(p).ok())
+            .map(|m| m.len()),
+        map_descriptors: spec.save_map.as_ref().map(|_| spec.map_descriptors),
         map_loaded: spec.load_map.clone(),
         localization_only: system.is_localization_only(),
         loop_closing: vocab_path.is_some() && !spec.no_loop_closing,

@@ -42,6 +42,9 @@
 //!   spanning tree, map point normal, depth range and medoid descriptor.
 //! - [`frame`]: stereo matching along the rows with SAD + parabola sub-pixel refinement, close
 //!   points, grid.
+//! - [`stereo_rows`]: stereo matches of the left keypoints found in the right *image* along the
+//!   row (patch cost, uniqueness, parabola), without right keypoints: one network pass per
+//!   stereo frame.
 //! - [`descriptor`]: keypoints, descriptor sets and their distances.
 //! - [`matcher`]: projection-guided matching (last frame, local map) and the brute-force
 //!   reference-keyframe matching; [`matcher::MatchThresholds`].
@@ -92,6 +95,7 @@ pub(crate) mod place_recognition;
 pub(crate) mod recovery;
 pub(crate) mod relocalisation;
 pub(crate) mod shared;
+pub mod stereo_rows;
 pub(crate) mod system;
 pub(crate) mod tracking;
 pub(crate) mod triangulation;

@@ -1,4 +1,6 @@
-//! Stereo matching ([`ssp_slam::frame::stereo_match`]) on real rectified pairs:
+//! Stereo matching on real rectified pairs, by both matchers: [`ssp_slam::frame::stereo_match`]
+//! (left and right keypoints matched by descriptor) and
+//! [`ssp_slam::stereo_rows::stereo_by_rows`] (left keypoints searched for in the right image):
 //!
 //! - KITTI odometry 06, frame 12 (`../shared/data/kitti/frames/kitti06-12.png` + `-R.png`),
 //!   KITTI 04-12 calibration (fx 707.0912, cx 601.8873, cy 183.1104, baseline 0.5372 m, as
@@ -11,7 +13,8 @@
 //! - The slambook2 KITTI-like pair (`../shared/data/stereo/slambook2_kitti_like`): our
 //!   sub-pixel disparities at ORB keypoints against its 8-bit dense disparity map.
 //!
-//! Counts and medians are printed (`--nocapture`) and reported in docs/RESULTS.md.
+//! The same checks hold for both. Counts and medians are printed (`--nocapture`) and reported
+//! in docs/RESULTS.md.
 //! Skips with a message when the data are missing (`ssp_testdata::shared`; a failure with
 //! `SSP_REQUIRE_DATA=1`).
 
@@ -21,6 +24,7 @@ use ssp_features::{Arch, Extractor, GrayImage, PostConfig};
 use ssp_geometry::{PinholeCamera, StereoRig};
 use ssp_slam::frame::{stereo_match, StereoOptions};
 use ssp_slam::matcher::MatchThresholds;
+use ssp_slam::stereo_rows::{stereo_by_rows, RowStereoOptions};
 use ssp_slam::ScalePyramid;
 use std::path::Path;
 
@@ -44,7 +48,8 @@ const GROUND_X_MIN: f64 = 60.0;
 /// See [`GROUND_X_MIN`].
 const GROUND_X_MAX: f64 = 1100.0;
 /// A street scene with buildings and trees down the road: hundreds of matches, median depth
-/// in this range (metres). Measured: ORB 1390 matches, 22.0 m; sp-v1 567, 31.2 m.
+/// in this range (metres). Measured: ORB 1390 matches, 22.0 m; sp-v1 567, 31.2 m; with the
+/// row matcher ORB 1534, 21.6 m, sp-v1 621, 30.7 m (ground ratio 0.84).
 const MEDIAN_DEPTH_RANGE_M: (f64, f64) = (8.0, 45.0);
 /// See [`MEDIAN_DEPTH_RANGE_M`].
 const MIN_MATCHES: usize = 300;
@@ -55,6 +60,14 @@ const MIN_GROUND_POINTS: usize = 20;
 /// pavement is a kerb higher): measured 0.85 with sp-v1; a wrong baseline or focal length
 /// (factor 2) would fall far outside.
 const GROUND_RATIO_RANGE: (f64, f64) = (0.7, 1.3);
+/// The row matcher on the slambook2 pair at ORB keypoints: comparable matches, median
+/// |Δd| to the dense map and share within 2 px. Measured: 1372 matches, 0.32 px, 97.4 %
+/// (the two-pass matcher: 1246, 0.43 px, 94.5 %).
+const ROWS_MIN_COMPARABLE: usize = 1000;
+/// See [`ROWS_MIN_COMPARABLE`].
+const ROWS_MAX_MEDIAN_PX: f64 = 0.6;
+/// See [`ROWS_MIN_COMPARABLE`].
+const ROWS_MIN_WITHIN_2PX: f64 = 0.92;
 /// Close-point threshold in baselines (ORB-SLAM2 KITTI04-12 `ThDepth`: 40).
 const TH_DEPTH_BASELINES: f64 = 40.0;
 
@@ -63,30 +76,52 @@ fn rig(width: usize, height: usize, fx: f64, cx: f64, cy: f64, b: f64) -> Stereo
     StereoRig::new(cam, b).unwrap()
 }
 
-/// Stereo matches of one pair: (left x, disparity, depth) per matched keypoint.
+/// How the left keypoints get their right columns.
+#[derive(Debug, Clone, Copy)]
+enum Matcher {
+    /// Right keypoints and descriptors, [`stereo_match`].
+    TwoPass,
+    /// The right image searched along the row, [`stereo_by_rows`] with its defaults.
+    Rows,
+}
+
+/// Stereo matches of one pair: (left x, left y, disparity, depth) per matched keypoint.
 fn matches(
     ex: &mut dyn Extractor,
     left: &GrayImage,
     right: &GrayImage,
     rig: &StereoRig,
     pyramid: &ScalePyramid,
+    matcher: Matcher,
 ) -> Vec<(f64, f64, f64, f64)> {
     let fl = ex.extract(left).unwrap();
-    let fr = ex.extract(right).unwrap();
-    let th = MatchThresholds::for_kind(ex.descriptor_kind());
-    let st = stereo_match(
-        &fl.keypoints,
-        &fl.descriptors,
-        &fr.keypoints,
-        &fr.descriptors,
-        Some((left, right)),
-        rig,
-        pyramid,
-        &StereoOptions {
-            max_descriptor_distance: th.stereo(),
-        },
-    )
-    .unwrap();
+    let st = match matcher {
+        Matcher::TwoPass => {
+            let fr = ex.extract(right).unwrap();
+            let th = MatchThresholds::for_kind(ex.descriptor_kind());
+            stereo_match(
+                &fl.keypoints,
+                &fl.descriptors,
+                &fr.keypoints,
+                &fr.descriptors,
+                Some((left, right)),
+                rig,
+                pyramid,
+                &StereoOptions {
+                    max_descriptor_distance: th.stereo(),
+                },
+            )
+            .unwrap()
+        }
+        Matcher::Rows => stereo_by_rows(
+            &fl.keypoints,
+            left,
+            right,
+            rig,
+            &RowStereoOptions::default(),
+        )
+        .unwrap(),
+    };
     fl.keypoints
         .iter()
         .zip(&st)
@@ -111,11 +146,13 @@ fn check_kitti(
     dir: &Path,
     ex: &mut dyn Extractor,
     pyramid: &ScalePyramid,
+    matcher: Matcher,
 ) -> (usize, f64) {
+    let name = format!("{name}, {matcher:?}");
     let left = GrayImage::load(&dir.join("kitti06-12.png")).unwrap();
     let right = GrayImage::load(&dir.join("kitti06-12-R.png")).unwrap();
     let rig = rig(left.width(), left.height(), FX, CX, CY, BASELINE);
-    let m = matches(ex, &left, &right, &rig, pyramid);
+    let m = matches(ex, &left, &right, &rig, pyramid, matcher);
     let depths: Vec<f64> = m.iter().map(|t| t.3).collect();
     let n = depths.len();
     let med = median(depths.clone());
@@ -166,7 +203,17 @@ fn kitti06_stereo_depths_orb() {
     };
     let mut orb = OrbExtractor::new(N_FEATURES, ORB_SCALE, ORB_LEVELS).unwrap();
     let pyramid = ScalePyramid::new(f64::from(ORB_SCALE), ORB_LEVELS as u32).unwrap();
-    check_kitti("orb", &dir, &mut orb, &pyramid);
+    check_kitti("orb", &dir, &mut orb, &pyramid, Matcher::TwoPass);
+}
+
+#[test]
+fn kitti06_row_stereo_depths_orb() {
+    let Some(dir) = ssp_testdata::shared("kitti/frames") else {
+        return;
+    };
+    let mut orb = OrbExtractor::new(N_FEATURES, ORB_SCALE, ORB_LEVELS).unwrap();
+    let pyramid = ScalePyramid::new(f64::from(ORB_SCALE), ORB_LEVELS as u32).unwrap();
+    check_kitti("orb", &dir, &mut orb, &pyramid, Matcher::Rows);
 }
 
 #[test]
@@ -186,15 +233,15 @@ fn kitti06_stereo_depths_sp_v1() {
     };
     let mut sp = SuperPointExtractor::from_file(&weights, Some(Arch::SpV1), options).unwrap();
     let pyramid = ScalePyramid::new(1.0, 1).unwrap();
-    check_kitti("sp-v1", &dir, &mut sp, &pyramid);
+    for matcher in [Matcher::TwoPass, Matcher::Rows] {
+        check_kitti("sp-v1", &dir, &mut sp, &pyramid, matcher);
+    }
 }
 
-/// Our disparities at ORB keypoints against the pair's dense 8-bit disparity map (0 = none).
-#[test]
-fn slambook2_disparities_agree_with_the_dense_map() {
-    let Some(dir) = ssp_testdata::shared("stereo/slambook2_kitti_like") else {
-        return;
-    };
+/// Our disparities at ORB keypoints against the pair's dense 8-bit disparity map (0 = none):
+/// (comparable matches, median |Δd|, share within 2 px).
+fn slambook2_agreement(matcher: Matcher) -> Option<(usize, f64, f64)> {
+    let dir = ssp_testdata::shared("stereo/slambook2_kitti_like")?;
     let left = GrayImage::load(&dir.join("left.png")).unwrap();
     let right = GrayImage::load(&dir.join("right.png")).unwrap();
     // Grey values in [0, 1] (8-bit / 255): the map's disparity in pixels is 255 × that.
@@ -211,7 +258,7 @@ fn slambook2_disparities_agree_with_the_dense_map() {
     );
     let mut orb = OrbExtractor::new(N_FEATURES, ORB_SCALE, ORB_LEVELS).unwrap();
     let pyramid = ScalePyramid::new(f64::from(ORB_SCALE), ORB_LEVELS as u32).unwrap();
-    let m = matches(&mut orb, &left, &right, &rig, &pyramid);
+    let m = matches(&mut orb, &left, &right, &rig, &pyramid, matcher);
     let mut diffs = Vec::new();
     for &(x, y, d, _) in &m {
         let (xi, yi) = (x.round() as usize, y.round() as usize);
@@ -225,14 +272,33 @@ fn slambook2_disparities_agree_with_the_dense_map() {
     let med = median(diffs.clone());
     let within = diffs.iter().filter(|&&e| e <= 2.0).count();
     println!(
-        "slambook2 pair: {} stereo matches, {n} with a dense disparity, median |Δd| {med:.2} px, \
-         {within} within 2 px",
+        "slambook2 pair, {matcher:?}: {} stereo matches, {n} with a dense disparity, median \
+         |Δd| {med:.2} px, {within} within 2 px",
         m.len()
     );
+    Some((n, med, within as f64 / n.max(1) as f64))
+}
+
+#[test]
+fn slambook2_disparities_agree_with_the_dense_map() {
+    let Some((n, med, within)) = slambook2_agreement(Matcher::TwoPass) else {
+        return;
+    };
     assert!(n >= 200, "{n} comparable matches");
     assert!(med < 1.5, "median disparity difference {med} px");
+    assert!(within > 0.7, "{within} within 2 px");
+}
+
+/// The row search agrees with the dense map more closely than the descriptor matches.
+#[test]
+fn slambook2_row_disparities_agree_with_the_dense_map() {
+    let Some((n, med, within)) = slambook2_agreement(Matcher::Rows) else {
+        return;
+    };
+    assert!(n >= ROWS_MIN_COMPARABLE, "{n} comparable matches");
     assert!(
-        within as f64 > 0.7 * n as f64,
-        "{within} of {n} within 2 px"
+        med < ROWS_MAX_MEDIAN_PX,
+        "median disparity difference {med} px"
     );
+    assert!(within > ROWS_MIN_WITHIN_2PX, "{within} within 2 px");
 }

@@ -64,6 +64,8 @@ fn a_short_demo_writes_its_outputs_and_names_its_models() {
     assert_eq!(stats["frames_not_initialized"], 0, "{stats}");
     assert_eq!(stats["status"], "ok", "{stats}");
     assert_eq!(stats["deterministic"], false);
+    // One network pass per stereo frame: the right image by correlation along the row.
+    assert_eq!(stats["stereo"], "rows", "{stats}");
     // A second demo in the same folder reuses the complete render.
     ok(&[
         "-q",

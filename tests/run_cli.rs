@@ -76,6 +76,14 @@ fn run_tiny_synthetic_deterministic_twice() {
             serde_json::from_str(&std::fs::read_to_string(out.join("stats.json")).unwrap())
                 .unwrap();
         assert_eq!(stats["frames"], TINY_FRAMES);
+        // ORB keeps ORB-SLAM2's stereo matching and absolute point counts.
+        assert_eq!(stats["stereo"], "descriptors", "{stats}");
+        assert_eq!(
+            stats["threshold_features"],
+            serde_json::Value::Null,
+            "{stats}"
+        );
+        assert_eq!(stats["precision"], serde_json::Value::Null, "{stats}");
         assert_eq!(stats["frames_lost"], 0, "{stats}");
         assert_eq!(stats["frames_not_initialized"], 0, "{stats}");
         assert_eq!(stats["keyframes"].as_u64().unwrap() as usize, n_kf);

@@ -62,6 +62,11 @@ pub struct SlamTable {
     /// ([`SlamConfig::threshold_feature_count`]). Default: 2000 (ORB-SLAM2's) for the learned
     /// extractors, 0 (absolute counts, ORB-SLAM2's behaviour) for ORB; 0 turns scaling off.
     pub threshold_features: Option<usize>,
+    /// Threaded mode: each frame waits for local mapping to finish the last keyframe
+    /// (`true`, the offline default; [`SlamConfig::wait_for_mapper`]) or tracks on while the
+    /// mapper works, interrupting its BA for a new keyframe (`false`, ORB-SLAM2's policy; the
+    /// default of `--realtime`).
+    pub wait_for_mapper: Option<bool>,
     /// Loose descriptor threshold of the projection-guided searches (ORB-SLAM2 `TH_HIGH`;
     /// default: ORB 100 bits, SuperPoint 0.9 in L2).
     pub match_high: Option<f32>,
@@ -150,6 +155,7 @@ impl RunConfig {
                     th_depth: s.th_depth,
                     min_init_points: None,
                     threshold_features: None,
+                    wait_for_mapper: None,
                     match_high: None,
                     match_low: None,
                 }),
@@ -210,6 +216,9 @@ impl RunConfig {
             }
             if let Some(v) = s.threshold_features {
                 config.threshold_feature_count = (v > 0).then_some(v);
+            }
+            if let Some(v) = s.wait_for_mapper {
+                config.wait_for_mapper = v;
             }
             config.thresholds = s.thresholds(kind)?;
         }

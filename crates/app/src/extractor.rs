@@ -639,6 +639,8 @@ mod tests {
             border: 10,
             top_k: Some(100),
             bilinear: true,
+            // Magic Leap's reference is f32 (the default `auto` is bf16 on a CPU with AMX).
+            precision: "f32".into(),
             ..ExtractorSpec::new(arch)
         };
         let dir = tempfile::tempdir().unwrap();

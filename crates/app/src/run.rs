@@ -41,9 +41,10 @@ use ssp_features::superpoint::Precision;
 use ssp_features::{DescriptorKind, Extractor, Features, GrayImage, Keypoint};
 use ssp_geometry::{Se3, StereoRig};
 use ssp_slam::map_io::{self, MapHeader};
+use ssp_slam::stereo_rows::RowStereoOptions;
 use ssp_slam::{
-    FrameTiming, LoadedMapMode, Map, NoExtractor, ScalePyramid, SlamConfig, SlamError, System,
-    TrackResult, TrackState, ORB_SLAM2_FEATURES,
+    FrameTiming, LoadedMapMode, Map, NoExtractor, ScalePyramid, SlamConfig, SlamError,
+    StereoMatching, System, TrackResult, TrackState, ORB_SLAM2_FEATURES,
 };
 
 use crate::config::{RunConfig, ORB_FEATURES, ORB_LEVELS, ORB_SCALE};
@@ -100,6 +101,8 @@ pub struct RunSpec {
     pub out: PathBuf,
     /// Local mapping and loop closing inline, in a fixed order (identical trajectories).
     pub deterministic: bool,
+    /// How stereo depths are found ([`StereoMethod`], default `auto`).
+    pub stereo: StereoMethod,
     /// Feed the frames at their timestamps, as a camera would, with ORB-SLAM2's real-time
     /// local-mapping policy (a busy mapper is interrupted, not waited for); `stats.json`
     /// reports the frames tracking could not keep up with (`realtime`).
@@ -152,6 +155,7 @@ impl RunSpec {
             out: out.into(),
             deterministic: false,
             realtime: false,
+            stereo: StereoMethod::Auto,
             seed: 0,
             max_frames: None,
             gt: None,
@@ -208,12 +212,19 @@ impl RunSpec {
         );
         opt("--save-map", path(&self.save_map));
         if self.map_descriptors != map_io::DescriptorEncoding::default() {
-            opt("--map-descriptors", Some(self.map_descriptors.name().into()));
+            opt(
+                "--map-descriptors",
+                Some(self.map_descriptors.name().into()),
+            );
         }
         opt("--load-map", path(&self.load_map));
         opt("--vocab", path(&self.vocab));
         if self.realtime {
             v.push("--realtime".into());
+        }
+        if self.stereo != StereoMethod::Auto {
+            v.push("--stereo".into());
+            v.push(self.stereo.name().into());
         }
         if self.deterministic {
             v.push("--deterministic".into());
@@ -365,10 +376,15 @@ pub struct RunStats {
     pub warnings: Vec<String>,
     /// Deterministic mode.
     pub deterministic: bool,
+    /// Stereo depths: `rows` (correlation along the row, one extraction per frame) or
+    /// `descriptors` (ORB-SLAM2's); `null` in monocular mode.
+    pub stereo: Option<&'static str>,
     /// `--realtime`: frames fed at their timestamps; how far extraction fell behind them.
     pub realtime: Option<LagStats>,
-    /// Threaded mode: keyframe decisions that waited for a busy local mapper (backpressure,
-    /// the offline default) and the milliseconds they waited in all.
+    /// Threaded mode: whether frames waited for the local mapper (backpressure, the offline
+    /// default; `false` with `--realtime` or `[slam] wait_for_mapper = false`).
+    pub wait_for_mapper: bool,
+    /// Frames that waited for a busy local mapper and the milliseconds they waited in all.
     pub mapper_waits: usize,
     /// See `mapper_waits`.
     pub mapper_wait_ms: f64,
@@ -481,6 +497,29 @@ pub struct RunOutputs {
 
 /// Builds the extractor and the scale pyramid it detects on; `model_threshold` is the
 /// model's own detection threshold ([`ModelExtractorSettings`]), below the spec's.
+/// How a stereo run finds the right-image match of each left keypoint.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StereoMethod {
+    /// `rows` for the learned extractors (one network pass per frame), `descriptors` for ORB.
+    Auto,
+    /// ORB-SLAM2's: right-image keypoints and descriptors (the extractor runs on both images).
+    Descriptors,
+    /// Patch correlation along the rectified row ([`ssp_slam::stereo_rows`]; left image only).
+    Rows,
+}
+
+impl StereoMethod {
+    /// The command line's name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Auto => "auto",
+            Self::Descriptors => "descriptors",
+            Self::Rows => "rows",
+        }
+    }
+}
+
 /// Why `ssp run` refuses `--precision int8` (docs/RESULTS.md, "int8 in SLAM").
 pub const INT8_REFUSAL: &str = "--precision int8 is refused by ssp run: the int8 network keeps \
      96 % of its keypoints within 1 px of f32 but loses track in SLAM (demo sequence: ATE 58.9 m \
@@ -744,9 +783,21 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
         config.threshold_feature_count = Some(ORB_SLAM2_FEATURES);
     }
     config.wait_for_mapper = !spec.realtime;
+    let row_stereo = match spec.stereo {
+        StereoMethod::Rows => true,
+        StereoMethod::Descriptors => false,
+        // Measured on rendered KITTI frames against true depth (docs/RESULTS.md): more
+        // matches and more of them right than the right image's network pass, for 13 ms
+        // instead of ~230 ms.
+        StereoMethod::Auto => precision.is_some(),
+    };
+    if row_stereo && !mono {
+        config.stereo_matching = StereoMatching::Rows(RowStereoOptions::default());
+    }
     cfg.apply(&mut config, kind)?;
     let min_init_points = config.min_init_points;
     let scaled_thresholds = config.threshold_feature_count;
+    let wait_for_mapper = config.wait_for_mapper && !config.deterministic;
     let mut system = build_system(
         config,
         kind,
@@ -791,6 +842,7 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
         seq: &seq,
         frames: n,
         mono,
+        right_features: !mono && !row_stereo,
         record_keypoints: wants_frames,
         realtime: spec.realtime,
         torch_threads: tch::get_num_threads(),
@@ -951,7 +1003,9 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
         status,
         warnings,
         deterministic: spec.deterministic,
+        stereo: (!mono).then_some(if row_stereo { "rows" } else { "descriptors" }),
         realtime: spec.realtime.then_some(lag),
+        wait_for_mapper,
         mapper_waits: system.mapper_waits().0,
         mapper_wait_ms: system.mapper_waits().1,
         threshold_features: scaled_thresholds,
@@ -1080,6 +1134,8 @@ struct Feed<'a> {
     seq: &'a KittiSequence,
     frames: usize,
     mono: bool,
+    /// Extract the right image too (descriptor stereo matching).
+    right_features: bool,
     record_keypoints: bool,
     realtime: bool,
     /// libtorch's intra-op threads as set in the calling thread: its thread-local OpenMP
@@ -1119,8 +1175,8 @@ impl Feed<'_> {
                     .extract(&left)
                     .and_then(|l| {
                         let r = match &right {
-                            Some(r) => Some(extractor.extract(r)?),
-                            None => None,
+                            Some(r) if self.right_features => Some(extractor.extract(r)?),
+                            _ => None,
                         };
                         Ok((l, r))
                     })
@@ -1187,6 +1243,7 @@ impl LagStats {
 }
 
 /// Tracks one extracted frame and tells the observer.
+#[allow(clippy::too_many_arguments)]
 fn track_one(
     system: &mut RunSystem,
     i: usize,
@@ -1204,11 +1261,7 @@ fn track_one(
             system.track_mono_extracted(&x.left, features, x.extraction_ms, ts)
         }
         Some(right) => {
-            let features = x.features.and_then(|(l, r)| {
-                r.map(|r| (l, r))
-                    .ok_or_else(|| "no features of the right image".to_string())
-            });
-            system.track_stereo_extracted(&x.left, right, features, x.extraction_ms, ts)
+            system.track_stereo_extracted(&x.left, right, x.features, x.extraction_ms, ts)
         }
     };
     let result = match tracked {

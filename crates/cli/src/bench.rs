@@ -107,7 +107,7 @@ fn median(v: &mut [f64]) -> f64 {
 }
 
 /// The 1, 5 and 15 minute load averages from `/proc/loadavg` (empty if unreadable).
-fn load_average() -> Vec<f64> {
+pub(crate) fn load_average() -> Vec<f64> {
     std::fs::read_to_string("/proc/loadavg")
         .unwrap_or_default()
         .split_whitespace()

@@ -25,6 +25,8 @@ use serde_json::{json, Value};
 use ssp_app::evaluation::run_errors;
 use ssp_eval::AlignmentKind;
 
+use crate::bench::load_average;
+
 /// Arguments of `ssp bench slam`.
 #[derive(Debug, Args)]
 pub struct BenchSlamArgs {
@@ -218,6 +220,7 @@ fn row(arch: &str, mode: &str, stats: &Value, ate: f64, wall_s: f64) -> Value {
         "extractor": stats["arch"],
         "mode": mode,
         "precision": stats["precision"],
+        "stereo": stats["stereo"],
         "fps": stats["fps"],
         "process_wall_s": wall_s,
         "ms_per_frame": {
@@ -245,7 +248,7 @@ fn row(arch: &str, mode: &str, stats: &Value, ate: f64, wall_s: f64) -> Value {
 /// The report as a Markdown table.
 fn table(report: &Value) -> String {
     let mut t = String::from(
-        "| extractor | mode | precision | frames/s | extraction ms (median / p95) | stereo ms | \
+        "| extractor | mode | precision, stereo | frames/s | extraction ms (median / p95) | stereo ms | \
          tracking ms | local map ms/KF | local BA ms/KF | loop closing ms | keyframes (/100 \
          frames) | ATE m | peak RSS MB | status |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
@@ -253,10 +256,11 @@ fn table(report: &Value) -> String {
     let mp = |v: &Value| format!("{:.0} / {:.0}", f(&v["median"]), f(&v["p95"]));
     for r in report["runs"].as_array().into_iter().flatten() {
         t.push_str(&format!(
-            "| {} | {} | {} | {:.2} | {} | {} | {} | {} | {} | {:.0} | {} ({:.0}) | {:.3} | {:.0} | {}{} |\n",
+            "| {} | {} | {}, {} | {:.2} | {} | {} | {} | {} | {} | {:.0} | {} ({:.0}) | {:.3} | {:.0} | {}{} |\n",
             r["extractor"].as_str().unwrap_or("?"),
             r["mode"].as_str().unwrap_or("?"),
             r["precision"].as_str().unwrap_or("–"),
+            r["stereo"].as_str().unwrap_or("?"),
             f(&r["fps"]),
             mp(&r["ms_per_frame"]["extraction"]),
             mp(&r["ms_per_frame"]["stereo"]),
@@ -276,14 +280,4 @@ fn table(report: &Value) -> String {
         ));
     }
     t
-}
-
-/// The 1, 5 and 15 minute load averages (empty if unreadable).
-fn load_average() -> Vec<f64> {
-    std::fs::read_to_string("/proc/loadavg")
-        .unwrap_or_default()
-        .split_whitespace()
-        .take(3)
-        .filter_map(|v| v.parse().ok())
-        .collect()
 }

@@ -67,7 +67,7 @@ use std::path::PathBuf;
 use anyhow::Result;
 use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
-use ssp_app::run::{state_str, FrameEvent, RunObserver, RunStart, RunSystem};
+use ssp_app::run::{state_str, FrameEvent, RunObserver, RunStart, RunSystem, StereoMethod};
 use ssp_app::{ExtractorArch, RegistryRequest, RunSpec};
 use ssp_features::Keypoint;
 use ssp_geometry::Se3;
@@ -76,6 +76,17 @@ use ssp_slam::{Map, MapPointId, TrackState};
 use crate::extract::ArchArg;
 use crate::recorder;
 use crate::viz::{FrameRecord, MapSnapshot, Target, Visualizer};
+
+/// `--stereo`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum StereoArg {
+    /// rows for the learned extractors, descriptors for ORB.
+    Auto,
+    /// Patch correlation along the row (one extraction per frame).
+    Rows,
+    /// ORB-SLAM2's descriptor matching against the right image's keypoints.
+    Descriptors,
+}
 
 /// Tracking mode.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -122,6 +133,11 @@ pub struct RunArgs {
     /// (offline) frames are read as fast as they are tracked and a keyframe waits for the mapper.
     #[arg(long, conflicts_with = "deterministic")]
     pub realtime: bool,
+    /// Stereo depths: auto (rows for the learned extractors, descriptors for ORB), rows (the
+    /// left keypoints found in the right image by patch correlation along the row: one network
+    /// pass per frame), descriptors (ORB-SLAM2's: the right image's keypoints and descriptors).
+    #[arg(long, value_enum, default_value = "auto")]
+    pub stereo: StereoArg,
     /// Seed of libtorch's random generators.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -207,6 +223,11 @@ impl RunArgs {
             out: self.out.clone(),
             deterministic: self.deterministic,
             realtime: self.realtime,
+            stereo: match self.stereo {
+                StereoArg::Auto => StereoMethod::Auto,
+                StereoArg::Rows => StereoMethod::Rows,
+                StereoArg::Descriptors => StereoMethod::Descriptors,
+            },
             seed: self.seed,
             max_frames: self.max_frames,
             gt: self.gt.clone(),

@@ -5,8 +5,9 @@
 //! camera (stereo or monocular) modes.
 //!
 //! **Point-count thresholds for learned keypoints.** ORB-SLAM2's counts (500 stereo points to
-//! initialise, 100 tracked / 70 untracked close points in the keyframe decision, 100 new close
-//! points per keyframe) were set for 2000 ORB features. With
+//! initialise, 100 tracked / 70 untracked close points in the keyframe decision) were set for
+//! 2000 ORB features. (Its 100 new points per keyframe are not scaled: scaling them to 20 took
+//! the demo sequence's deterministic ATE from 0.40 to 0.53 m, docs/RESULTS.md.) With
 //! [`SlamConfig::threshold_feature_count`] = `Some(N)` each count `c` becomes
 //! `ceil(c · f)`, `f = clamp(n / N, F_MIN, 1)`, `n` = the frame's keypoints and
 //! `F_MIN` = [`MIN_THRESHOLD_SCALE`]: a SuperPoint frame with 600 keypoints initialises with
@@ -14,15 +15,21 @@
 //! (ORB) keeps ORB-SLAM2's counts as they are.
 //!
 //! **Backpressure** ([`SlamConfig::wait_for_mapper`], the offline default): in the threaded
-//! mode, a frame that needs a keyframe while local mapping is still busy waits for the mapper
-//! (the map lock released) and then decides again, instead of ORB-SLAM2's real-time policy
-//! (interrupt the local BA, queue at most 2 keyframes, otherwise skip the keyframe). Tracking
-//! of the frames in between still overlaps mapping. So the keyframe decisions see an idle mapper
-//! as in the deterministic mode, the local BA is never interrupted and the queue never holds more
+//! stereo mode a frame waits, before it is tracked, until local mapping has finished the last
+//! keyframe (the map lock is not held meanwhile), so tracking never sees a half-processed map
+//! (new points not yet fused or culled, a local BA not yet applied) and the local BA is never
+//! interrupted; a keyframe needed while the mapper is busy anyway (after a loop correction)
+//! waits for it too. Mapping then overlaps the extraction of the next frames, which the
+//! application runs in its own thread, rather than tracking. On a rendered KITTI sequence
+//! waiting only at the keyframe decision left one threaded `ssp` run 10x worse than the
+//! deterministic one (0.89 against 0.09 m: a frame tracked on a half-processed map, then 8
+//! keyframes in a row from drifting poses; docs/RESULTS.md), for the same frames/s. The
+//! monocular mode waits after each keyframe ([`crate::tracking`]). The queue never holds more
 //! than one keyframe; `false` is ORB-SLAM2's policy, for input that arrives in real time.
 
 use crate::map::ScalePyramid;
 use crate::matcher::MatchThresholds;
+use crate::stereo_rows::RowStereoOptions;
 use ssp_geometry::StereoRig;
 
 /// Smallest factor of the scaled point-count thresholds: a frame with very few keypoints still
@@ -32,6 +39,17 @@ pub const MIN_THRESHOLD_SCALE: f64 = 0.2;
 /// The feature count ORB-SLAM2's point-count thresholds were set for (its KITTI settings:
 /// `ORBextractor.nFeatures: 2000`).
 pub const ORB_SLAM2_FEATURES: usize = 2000;
+
+/// How a stereo frame's left keypoints get their right-image match.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum StereoMatching {
+    /// ORB-SLAM2's: the right image's keypoints and descriptors along the row, refined by SAD
+    /// ([`crate::frame::stereo_match`]); the extractor runs on both images.
+    Descriptors,
+    /// The left keypoints found in the right image by patch correlation along the row
+    /// ([`crate::stereo_rows`]); the extractor runs on the left image only.
+    Rows(RowStereoOptions),
+}
 
 /// Configuration of the system.
 #[derive(Debug, Clone, PartialEq)]
@@ -51,6 +69,8 @@ pub struct SlamConfig {
     /// `Some(2000)` scales them to the frame's keypoints (learned extractors), `None` keeps them
     /// absolute (ORB, ORB-SLAM2's behaviour).
     pub threshold_feature_count: Option<usize>,
+    /// Stereo matching (default: [`StereoMatching::Descriptors`], ORB-SLAM2's).
+    pub stereo_matching: StereoMatching,
     /// Threaded mode: a keyframe waits for a busy mapper instead of interrupting it (see the
     /// module doc; default `true`, `false` = ORB-SLAM2's real-time policy).
     pub wait_for_mapper: bool,
@@ -77,6 +97,7 @@ impl SlamConfig {
             min_init_points: 500,
             threshold_feature_count: None,
             wait_for_mapper: true,
+            stereo_matching: StereoMatching::Descriptors,
             thresholds: None,
             deterministic: false,
             monocular: false,

@@ -100,7 +100,7 @@ pub(crate) mod system;
 pub(crate) mod tracking;
 pub(crate) mod triangulation;
 
-pub use config::{SlamConfig, MIN_THRESHOLD_SCALE, ORB_SLAM2_FEATURES};
+pub use config::{SlamConfig, StereoMatching, MIN_THRESHOLD_SCALE, ORB_SLAM2_FEATURES};
 pub use descriptor::{Descriptor, DescriptorDistance, DescriptorKind, Descriptors, Keypoint};
 pub use error::{Result, SlamError};
 pub use loop_closing::{BackEnd, GlobalBaReport, LoopClosing, LoopEvent};

@@ -1,8 +1,10 @@
 //! Tracking (ORB-SLAM2's `Tracking`): the per-frame work of [`crate::System`] for a stereo
 //! camera; the monocular variant is [`mono`].
 //!
-//! Per frame: extract features in both images, match them along the rows ([`crate::frame`]),
-//! then
+//! Per frame: extract features in both images and match them along the rows
+//! ([`crate::frame`], [`crate::StereoMatching::Descriptors`]), or extract the left image only and
+//! find its keypoints in the right image by correlation along the row ([`crate::stereo_rows`],
+//! [`crate::StereoMatching::Rows`]), then
 //! 1. **initialise** from the first frame with at least `min_init_points` stereo keypoints: it
 //!    becomes keyframe 0 at the world origin and each stereo keypoint a map point;
 //! 2. **track** with the constant-velocity model `T_c_w ≈ V · T_c_w,last`,
@@ -28,9 +30,9 @@
 //!    (local mapping is always idle in the inline mode, so the second clause of c1 holds;
 //!    in the threaded mode it is the mapper's idle flag, see [`crate::system`]; a keyframe
 //!    needed while the mapper is busy waits for it by default,
-//!    [`crate::SlamConfig::wait_for_mapper`]). The counts 500 (initialisation), 100 and 70
-//!    (close points) and 100 (new points, step 5) scale with the frame's keypoints for learned
-//!    extractors ([`crate::SlamConfig::threshold_feature_count`]);
+//!    [`crate::SlamConfig::wait_for_mapper`]). The counts 500 (initialisation) and 100 and 70
+//!    (close points) scale with the frame's keypoints for learned extractors
+//!    ([`crate::SlamConfig::threshold_feature_count`]);
 //! 5. **new keyframe**: its matched points gain an observation; its close stereo keypoints
 //!    (depth < 35 b) without a point become new map points, sorted by depth, at least 100;
 //!
@@ -48,15 +50,17 @@
 
 pub(crate) mod mono;
 
+use crate::config::StereoMatching;
 use crate::frame::{stereo_match, Frame, StereoOptions};
 use crate::loop_closing::thread::LoopClosingThread;
 use crate::loop_closing::BackEnd;
-use crate::map::{FrameFeatures, KeyFrameId, Map, MapPointId};
+use crate::map::{FrameFeatures, KeyFrameId, Map, MapPointId, StereoMatch};
 use crate::matcher::{
     project_in_frustum, search_by_descriptor, search_by_mutual_nearest, search_by_projection_last,
     search_local_points, Projection,
 };
 use crate::shared::{ms_since, MapState, NewKeyFrame};
+use crate::stereo_rows::{stereo_by_rows, RowStereoOptions};
 use crate::system::{pose_of, FrameTiming, System, TrackResult, TrackState, TrajectoryEntry};
 use crate::{Result, SlamError};
 use rand::SeedableRng;
@@ -131,10 +135,18 @@ impl<E: Extractor> System<E> {
     ) -> Result<TrackResult> {
         self.check_stereo_images(left, right, timestamp)?;
         let t0 = Instant::now();
+        let one_pass = matches!(self.config.stereo_matching, StereoMatching::Rows(_));
         let extracted = self
             .extractor
             .extract(left)
-            .and_then(|l| Ok((l, self.extractor.extract(right)?)))
+            .and_then(|l| {
+                let r = if one_pass {
+                    None
+                } else {
+                    Some(self.extractor.extract(right)?)
+                };
+                Ok((l, r))
+            })
             .map_err(|e| e.to_string());
         let extraction_ms = ms_since(t0);
         self.finish_stereo(left, right, extracted, extraction_ms, timestamp)
@@ -144,14 +156,15 @@ impl<E: Extractor> System<E> {
 impl<E> System<E> {
     /// [`System::track_stereo`] for features extracted outside the system, e.g. by a pipeline
     /// that extracts frame t+1 while frame t is tracked: `features` is what the extractor
-    /// returned for the left and right images (its error as text), `extraction_ms` the time it
-    /// took. The images are checked against the rig and refine the disparities as in
-    /// `track_stereo`.
+    /// returned for the left image and, for [`StereoMatching::Descriptors`], the right one (its
+    /// error as text; [`StereoMatching::Rows`] needs no right features and ignores them),
+    /// `extraction_ms` the time it took. The images are checked against the rig and give the
+    /// disparities as in `track_stereo`.
     pub fn track_stereo_extracted(
         &mut self,
         left: &GrayImage,
         right: &GrayImage,
-        features: std::result::Result<(Features, Features), String>,
+        features: std::result::Result<(Features, Option<Features>), String>,
         extraction_ms: f64,
         timestamp: f64,
     ) -> Result<TrackResult> {
@@ -188,10 +201,17 @@ impl<E> System<E> {
         &mut self,
         left: &GrayImage,
         right: &GrayImage,
-        features: std::result::Result<(Features, Features), String>,
+        features: std::result::Result<(Features, Option<Features>), String>,
         extraction_ms: f64,
         timestamp: f64,
     ) -> Result<TrackResult> {
+        let features = features.and_then(|(l, r)| match (&self.config.stereo_matching, r) {
+            (StereoMatching::Rows(_), _) => Ok((l, None)),
+            (StereoMatching::Descriptors, Some(r)) => Ok((l, Some(r))),
+            (StereoMatching::Descriptors, None) => {
+                Err("descriptor stereo matching needs the right image's features".to_string())
+            }
+        });
         let (fl, fr) = match features {
             Ok(f) => f,
             Err(e) => {
@@ -202,7 +222,17 @@ impl<E> System<E> {
                 )));
             }
         };
-        let mut r = self.track_stereo_features(fl, fr, Some((left, right)), timestamp)?;
+        let mut r = match (fr, self.config.stereo_matching) {
+            (Some(fr), _) => self.track_stereo_features(fl, fr, Some((left, right)), timestamp)?,
+            (None, StereoMatching::Rows(options)) => {
+                self.track_stereo_rows(fl, (left, right), &options, timestamp)?
+            }
+            (None, StereoMatching::Descriptors) => {
+                return Err(SlamError::InvalidProblem(
+                    "descriptor stereo matching without right features".into(),
+                ))
+            }
+        };
         r.timing.extraction_ms = extraction_ms;
         if let Some(t) = self.timings.last_mut() {
             t.extraction_ms = extraction_ms;
@@ -224,8 +254,7 @@ impl<E> System<E> {
         timestamp: f64,
     ) -> Result<TrackResult> {
         self.check_mapper()?;
-        let index = self.n_frames;
-        let mut timing = FrameTiming::default();
+        let timing = FrameTiming::default();
         let t0 = Instant::now();
         let stereo = stereo_match(
             &left.keypoints,
@@ -239,6 +268,41 @@ impl<E> System<E> {
                 max_descriptor_distance: self.thresholds.stereo(),
             },
         );
+        self.track_with_stereo(left, stereo, t0, timing, timestamp)
+    }
+
+    /// Tracks a frame whose left keypoints are found in the right image by correlation along
+    /// the rectified row ([`crate::stereo_rows`]): one extraction per stereo frame.
+    pub fn track_stereo_rows(
+        &mut self,
+        left: Features,
+        images: (&GrayImage, &GrayImage),
+        options: &RowStereoOptions,
+        timestamp: f64,
+    ) -> Result<TrackResult> {
+        self.check_mapper()?;
+        let timing = FrameTiming::default();
+        let t0 = Instant::now();
+        let stereo = stereo_by_rows(
+            &left.keypoints,
+            images.0,
+            images.1,
+            &self.config.rig,
+            options,
+        );
+        self.track_with_stereo(left, stereo, t0, timing, timestamp)
+    }
+
+    /// The frame of left features with their stereo matches, tracked.
+    fn track_with_stereo(
+        &mut self,
+        left: Features,
+        stereo: Result<Vec<Option<StereoMatch>>>,
+        t0: Instant,
+        mut timing: FrameTiming,
+        timestamp: f64,
+    ) -> Result<TrackResult> {
+        let index = self.n_frames;
         let stereo = match stereo {
             Ok(s) => s,
             Err(e) => {
@@ -273,7 +337,18 @@ impl<E> System<E> {
     ) -> Result<TrackResult> {
         let index = frame.index;
         let shared = Arc::clone(&self.shared);
-        self.wait_for_deferred_keyframe();
+        if self.config.wait_for_mapper && !self.config.monocular {
+            // Backpressure (stereo, offline): the frame is tracked on the map local mapping
+            // leaves, never on a half-processed one; mapping meanwhile overlapped the
+            // extraction of this frame (the application's pipeline).
+            if self.mapper.is_some() && !self.shared.flags.accept_keyframes.load(Ordering::SeqCst) {
+                let waited = self.wait_for_idle_mapper();
+                self.mapper_waits.0 += 1;
+                self.mapper_waits.1 += waited;
+            }
+        } else {
+            self.wait_for_deferred_keyframe();
+        }
         let t1 = Instant::now();
         let mut inliers = 0;
         let mut keyframes: Vec<NewKeyFrame> = Vec::new();
@@ -849,7 +924,9 @@ impl<E> System<E> {
             .collect();
         by_depth.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
         let th_depth = self.config.th_depth();
-        let min_new = self.config.scaled_count(MIN_NEW_CLOSE_POINTS, frame.len());
+        // Not scaled with the keypoints: with few of them every far point counts
+        // (`SlamConfig`'s module doc).
+        let min_new = MIN_NEW_CLOSE_POINTS;
         let mut n_points = 0;
         for (depth, i) in by_depth {
             let has_point = frame.map_points[i]

@@ -28,6 +28,7 @@ use ssp_features::postprocess::PostConfig;
 use ssp_features::superpoint::{Precision, SuperPointExtractor};
 use ssp_features::{Arch, Features, GrayImage};
 
+use crate::bench_slam::load_average;
 use crate::extract::ExtractorArgs;
 
 /// Keypoint budget of the post-processing timing the issue asks for.
@@ -104,16 +105,6 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
 fn median(v: &mut [f64]) -> f64 {
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
-}
-
-/// The 1, 5 and 15 minute load averages from `/proc/loadavg` (empty if unreadable).
-pub(crate) fn load_average() -> Vec<f64> {
-    std::fs::read_to_string("/proc/loadavg")
-        .unwrap_or_default()
-        .split_whitespace()
-        .take(3)
-        .filter_map(|v| v.parse().ok())
-        .collect()
 }
 
 /// CPU seconds used by this process so far, all threads (user + system, from `/proc/self/stat`,

@@ -25,8 +25,6 @@ use serde_json::{json, Value};
 use ssp_app::evaluation::run_errors;
 use ssp_eval::AlignmentKind;
 
-use crate::bench::load_average;
-
 /// Arguments of `ssp bench slam`.
 #[derive(Debug, Args)]
 pub struct BenchSlamArgs {
@@ -280,4 +278,14 @@ fn table(report: &Value) -> String {
         ));
     }
     t
+}
+
+/// The 1, 5 and 15 minute load averages from `/proc/loadavg` (empty if unreadable).
+pub(crate) fn load_average() -> Vec<f64> {
+    std::fs::read_to_string("/proc/loadavg")
+        .unwrap_or_default()
+        .split_whitespace()
+        .take(3)
+        .filter_map(|v| v.parse().ok())
+        .collect()
 }

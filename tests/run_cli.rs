@@ -532,3 +532,49 @@ fn a_run_that_never_initialises_says_why_and_records_its_status() {
     ]);
     assert_eq!(read_stats(&good)["status"], "ok");
 }
+
+#[test]
+fn bench_slam_reports_each_run_with_its_stages_and_ate() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (seq, _) = render_tiny(&tmp.path().join("synth"), "00", &["--frames", "40"]);
+    let out = tmp.path().join("bench");
+    ok(&[
+        "-q",
+        "bench",
+        "slam",
+        "--sequence",
+        s(&seq),
+        "--arches",
+        "orb",
+        "--modes",
+        "deterministic,threaded",
+        "--out",
+        s(&out),
+        "--json",
+    ]);
+    let report: Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("bench_slam.json")).unwrap())
+            .unwrap();
+    let runs = report["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 2, "{report}");
+    for (r, mode) in runs.iter().zip(["deterministic", "threaded"]) {
+        assert_eq!(r["mode"], mode);
+        assert_eq!(r["extractor"], "orb");
+        assert_eq!(r["stereo"], "descriptors");
+        assert_eq!(r["status"], "ok", "{r}");
+        assert!(r["fps"].as_f64().unwrap() > 0.0, "{r}");
+        assert!(
+            r["ms_per_frame"]["extraction"]["p95"].as_f64().unwrap() > 0.0,
+            "{r}"
+        );
+        assert!(r["keyframes"].as_u64().unwrap() >= 1, "{r}");
+        // The tiny path is a few metres: a tracked run is well under a metre off.
+        let ate = r["ate_m"].as_f64().unwrap();
+        assert!(ate.is_finite() && ate < 0.5, "{r}");
+        assert!(r["peak_rss_mb"].as_f64().unwrap() > 10.0, "{r}");
+    }
+    // Bad lists are refused before anything runs.
+    let bad = ssp(&["bench", "slam", "--sequence", s(&seq), "--modes", "fast"]);
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("fast"));
+}

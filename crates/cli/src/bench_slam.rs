@@ -123,8 +123,12 @@ pub fn run(a: BenchSlamArgs) -> Result<()> {
                     .with_context(|| format!("{}: no stats.json", dir.display()))?,
             )
             .with_context(|| format!("{}: bad stats.json", dir.display()))?;
-            let errors = run_errors(&gt, &dir.join("trajectory.txt"), AlignmentKind::Se3)?;
-            rows.push(row(arch, mode, &stats, errors.ape.stats.rmse, wall));
+            // A run whose trajectory cannot be aligned (a straight path, nothing tracked) keeps
+            // its row, with the reason instead of an ATE.
+            let ate = run_errors(&gt, &dir.join("trajectory.txt"), AlignmentKind::Se3)
+                .map(|e| e.ape.stats.rmse)
+                .map_err(|e| e.to_string());
+            rows.push(row(arch, mode, &stats, ate, wall));
         }
     }
     let report = json!({
@@ -204,7 +208,13 @@ fn render(exe: &Path, a: &BenchSlamArgs) -> Result<(PathBuf, PathBuf)> {
 }
 
 /// One run's figures.
-fn row(arch: &str, mode: &str, stats: &Value, ate: f64, wall_s: f64) -> Value {
+fn row(
+    arch: &str,
+    mode: &str,
+    stats: &Value,
+    ate: std::result::Result<f64, String>,
+    wall_s: f64,
+) -> Value {
     let ms = |table: &str, stage: &str| {
         json!({
             "median": stats[table][stage]["median"],
@@ -234,7 +244,8 @@ fn row(arch: &str, mode: &str, stats: &Value, ate: f64, wall_s: f64) -> Value {
         "loops": stats["loops"].as_array().map_or(0, |l| l.len()),
         "keyframes": stats["keyframes"],
         "keyframes_per_100_frames": if frames > 0.0 { 100.0 * keyframes / frames } else { 0.0 },
-        "ate_m": ate,
+        "ate_m": ate.as_ref().ok(),
+        "ate_error": ate.as_ref().err(),
         "peak_rss_mb": stats["peak_rss_mb"],
         "mapper_waits": stats["mapper_waits"],
         "frames_lost": stats["frames_lost"],

@@ -11,7 +11,9 @@
 
 mod common;
 
-use common::{kitti_poses as kitti_lines, ok, read_stats, render_tiny, s, ssp, synthetic_config};
+use common::{
+    fails_with, kitti_poses as kitti_lines, ok, read_stats, render_tiny, s, ssp, synthetic_config,
+};
 use serde_json::Value;
 use std::path::Path;
 
@@ -364,21 +366,18 @@ fn run_rejects_missing_sequence_and_bad_config() {
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(err.contains("int4"), "{err}");
         // int8 loses track in SLAM: refused, saying why and what to use instead.
-        let out = ssp(&[
-            "run",
-            s(&seq),
-            "--arch",
-            "sp-v1",
-            "--weights",
-            s(&weights),
-            "--precision",
-            "int8",
-        ]);
-        assert!(!out.status.success());
-        let err = String::from_utf8_lossy(&out.stderr);
-        assert!(
-            err.contains("int8 is refused") && err.contains("58.9 m") && err.contains("bf16"),
-            "{err}"
+        fails_with(
+            &[
+                "run",
+                s(&seq),
+                "--arch",
+                "sp-v1",
+                "--weights",
+                s(&weights),
+                "--precision",
+                "int8",
+            ],
+            &["int8 is refused", "58.9 m", "bf16"],
         );
     }
 }
@@ -574,7 +573,8 @@ fn bench_slam_reports_each_run_with_its_stages_and_ate() {
         assert!(r["peak_rss_mb"].as_f64().unwrap() > 10.0, "{r}");
     }
     // Bad lists are refused before anything runs.
-    let bad = ssp(&["bench", "slam", "--sequence", s(&seq), "--modes", "fast"]);
-    assert!(!bad.status.success());
-    assert!(String::from_utf8_lossy(&bad.stderr).contains("fast"));
+    fails_with(
+        &["bench", "slam", "--sequence", s(&seq), "--modes", "fast"],
+        &["fast"],
+    );
 }

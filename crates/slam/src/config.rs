@@ -17,9 +17,8 @@
 //! **Backpressure** ([`SlamConfig::wait_for_mapper`], the offline default): in the threaded
 //! stereo mode a frame waits, before it is tracked, until local mapping has finished the last
 //! keyframe (the map lock is not held meanwhile), so tracking never sees a half-processed map
-//! (new points not yet fused or culled, a local BA not yet applied) and the local BA is never
-//! interrupted; a keyframe needed while the mapper is busy anyway (after a loop correction)
-//! waits for it too. Mapping then overlaps the extraction of the next frames, which the
+//! (new points not yet fused or culled, a local BA not yet applied), its keyframe decision sees
+//! an idle mapper and the local BA is never interrupted. Mapping then overlaps the extraction of the next frames, which the
 //! application runs in its own thread, rather than tracking. On a rendered KITTI sequence
 //! waiting only at the keyframe decision left one threaded `ssp` run 10x worse than the
 //! deterministic one (0.89 against 0.09 m: a frame tracked on a half-processed map, then 8
@@ -71,8 +70,9 @@ pub struct SlamConfig {
     pub threshold_feature_count: Option<usize>,
     /// Stereo matching (default: [`StereoMatching::Descriptors`], ORB-SLAM2's).
     pub stereo_matching: StereoMatching,
-    /// Threaded mode: a keyframe waits for a busy mapper instead of interrupting it (see the
-    /// module doc; default `true`, `false` = ORB-SLAM2's real-time policy).
+    /// Threaded stereo mode: each frame waits for a busy mapper before it is tracked instead of
+    /// tracking on beside it (see the module doc; default `true`, `false` = ORB-SLAM2's
+    /// real-time policy).
     pub wait_for_mapper: bool,
     /// Descriptor thresholds; `None` = [`MatchThresholds::for_kind`] of the extractor's kind.
     pub thresholds: Option<MatchThresholds>,

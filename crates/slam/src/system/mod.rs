@@ -165,7 +165,7 @@ pub struct System<E> {
     /// The stereo points the last uninitialised frame needed (`min_init_points` scaled, see
     /// [`SlamConfig::scaled_count`]); `None` before the first stereo frame.
     pub(crate) init_points_needed: Option<usize>,
-    /// Frames (and keyframe decisions) that waited for a busy mapper ([`SlamConfig::wait_for_mapper`]) and
+    /// Stereo frames that waited for a busy mapper before tracking ([`SlamConfig::wait_for_mapper`]) and
     /// the milliseconds they waited in all.
     pub(crate) mapper_waits: (usize, f64),
     /// The most keyframes that waited in the mapper's queue at once (threaded mode).
@@ -448,7 +448,7 @@ impl<E> System<E> {
         self.init_points_needed
     }
 
-    /// How many frames (and keyframe decisions) waited for a busy local mapper
+    /// How many stereo frames waited for a busy local mapper before tracking
     /// ([`SlamConfig::wait_for_mapper`]) and for how many milliseconds in all.
     pub fn mapper_waits(&self) -> (usize, f64) {
         self.mapper_waits

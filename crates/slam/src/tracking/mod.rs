@@ -28,8 +28,8 @@
 //!    `(frames since last KF ≥ max_frames ∨ frames since last KF ≥ min_frames ∨ inliers <
 //!    0.25 n_ref ∨ need close) ∧ (inliers < 0.75 n_ref ∨ need close) ∧ inliers > 15`
 //!    (local mapping is always idle in the inline mode, so the second clause of c1 holds;
-//!    in the threaded mode it is the mapper's idle flag, see [`crate::system`]; a keyframe
-//!    needed while the mapper is busy waits for it by default,
+//!    in the threaded mode it is the mapper's idle flag, see [`crate::system`]; by default each
+//!    stereo frame waits for an idle mapper before it is tracked,
 //!    [`crate::SlamConfig::wait_for_mapper`]). The counts 500 (initialisation) and 100 and 70
 //!    (close points) scale with the frame's keypoints for learned extractors
 //!    ([`crate::SlamConfig::threshold_feature_count`]);
@@ -205,39 +205,41 @@ impl<E> System<E> {
         extraction_ms: f64,
         timestamp: f64,
     ) -> Result<TrackResult> {
-        let features = features.and_then(|(l, r)| match (&self.config.stereo_matching, r) {
-            (StereoMatching::Rows(_), _) => Ok((l, None)),
-            (StereoMatching::Descriptors, Some(r)) => Ok((l, Some(r))),
-            (StereoMatching::Descriptors, None) => {
-                Err("descriptor stereo matching needs the right image's features".to_string())
-            }
-        });
         let (fl, fr) = match features {
             Ok(f) => f,
-            Err(e) => {
-                let n = self.n_frames;
-                self.record_unusable_frame(timestamp)?;
-                return Err(SlamError::BadInput(format!(
-                    "frame {n} ({timestamp} s): feature extraction: {e}"
-                )));
-            }
+            Err(e) => return Err(self.extraction_failed(&e, timestamp)?),
         };
-        let mut r = match (fr, self.config.stereo_matching) {
-            (Some(fr), _) => self.track_stereo_features(fl, fr, Some((left, right)), timestamp)?,
-            (None, StereoMatching::Rows(options)) => {
+        let r = match (self.config.stereo_matching, fr) {
+            (StereoMatching::Rows(options), _) => {
                 self.track_stereo_rows(fl, (left, right), &options, timestamp)?
             }
-            (None, StereoMatching::Descriptors) => {
-                return Err(SlamError::InvalidProblem(
-                    "descriptor stereo matching without right features".into(),
-                ))
+            (StereoMatching::Descriptors, Some(fr)) => {
+                self.track_stereo_features(fl, fr, Some((left, right)), timestamp)?
+            }
+            (StereoMatching::Descriptors, None) => {
+                let why = "descriptor stereo matching needs the right image's features";
+                return Err(self.extraction_failed(why, timestamp)?);
             }
         };
-        r.timing.extraction_ms = extraction_ms;
+        Ok(self.with_extraction_ms(r, extraction_ms))
+    }
+
+    /// A frame whose extraction failed: it takes a trajectory entry; the error to return.
+    pub(crate) fn extraction_failed(&mut self, why: &str, timestamp: f64) -> Result<SlamError> {
+        let n = self.n_frames;
+        self.record_unusable_frame(timestamp)?;
+        Ok(SlamError::BadInput(format!(
+            "frame {n} ({timestamp} s): feature extraction: {why}"
+        )))
+    }
+
+    /// The tracked frame's result and timing row with the extraction time filled in.
+    pub(crate) fn with_extraction_ms(&mut self, mut r: TrackResult, ms: f64) -> TrackResult {
+        r.timing.extraction_ms = ms;
         if let Some(t) = self.timings.last_mut() {
-            t.extraction_ms = extraction_ms;
+            t.extraction_ms = ms;
         }
-        Ok(r)
+        r
     }
 }
 
@@ -454,29 +456,7 @@ impl<E> System<E> {
                         let need = if self.config.monocular {
                             self.need_new_keyframe_mono(&st, &frame, n)?
                         } else {
-                            match self.need_new_keyframe(&st, &frame, n)? {
-                                KeyframeNeed::No => false,
-                                KeyframeNeed::Yes => true,
-                                KeyframeNeed::WhenMapperIdle => {
-                                    // Backpressure (`SlamConfig::wait_for_mapper`): release
-                                    // the map, wait for the mapper, decide again on the map
-                                    // it leaves. A loop correction meanwhile moved the map
-                                    // under this frame's pose: no keyframe from it then.
-                                    drop(st);
-                                    let waited = self.wait_for_idle_mapper();
-                                    self.mapper_waits.0 += 1;
-                                    self.mapper_waits.1 += waited;
-                                    st = shared.lock()?;
-                                    self.reference_kf =
-                                        self.reference_kf.and_then(|r| st.live_keyframe(r));
-                                    let corrections =
-                                        self.shared.flags.corrections.load(Ordering::SeqCst);
-                                    corrections == self.seen_corrections
-                                        && self.reference_kf.is_some()
-                                        && self.need_new_keyframe(&st, &frame, n)?
-                                            == KeyframeNeed::Yes
-                                }
-                            }
+                            self.need_new_keyframe(&st, &frame, n)?
                         };
                         if need {
                             let kf = self.create_keyframe(&mut st, &mut frame)?;
@@ -831,14 +811,9 @@ impl<E> System<E> {
         Ok((inliers >= MIN_LOCAL_MAP_INLIERS).then_some(inliers))
     }
 
-    fn need_new_keyframe(
-        &self,
-        st: &MapState,
-        frame: &Frame,
-        inliers: usize,
-    ) -> Result<KeyframeNeed> {
+    fn need_new_keyframe(&self, st: &MapState, frame: &Frame, inliers: usize) -> Result<bool> {
         if self.localization_only {
-            return Ok(KeyframeNeed::No);
+            return Ok(false);
         }
         let n_kfs = st.map.num_keyframes();
         let min_obs = if n_kfs <= 2 { 2 } else { 3 };
@@ -872,24 +847,16 @@ impl<E> System<E> {
         let c1c = inl < WEAK_RATIO * n_ref as f64 || need_close;
         let c2 = (inl < REF_RATIO * n_ref as f64 || need_close) && inliers > MIN_KF_INLIERS;
         if !((c1a || c1b || c1c) && c2) {
-            return Ok(KeyframeNeed::No);
+            return Ok(false);
         }
         if idle {
-            return Ok(KeyframeNeed::Yes);
+            return Ok(true);
         }
-        if self.config.wait_for_mapper {
-            return Ok(KeyframeNeed::WhenMapperIdle);
-        }
-        // ORB-SLAM2's real-time policy for a busy mapper: interrupt its BA; stereo keeps
-        // inserting while the queue is short.
+        // A busy mapper (ORB-SLAM2's real-time policy; with `wait_for_mapper` only when the
+        // frame's wait for the mapper hit its guard): interrupt its BA; stereo keeps inserting
+        // while the queue is short.
         flags.abort_ba.store(true, Ordering::SeqCst);
-        Ok(
-            if flags.queued.load(Ordering::SeqCst) < MAX_QUEUED_KEYFRAMES {
-                KeyframeNeed::Yes
-            } else {
-                KeyframeNeed::No
-            },
-        )
+        Ok(flags.queued.load(Ordering::SeqCst) < MAX_QUEUED_KEYFRAMES)
     }
 
     fn create_keyframe(&mut self, st: &mut MapState, frame: &mut Frame) -> Result<KeyFrameId> {
@@ -949,18 +916,6 @@ impl<E> System<E> {
         self.last_kf_frame = frame.index;
         Ok(kf)
     }
-}
-
-/// The stereo keyframe decision.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum KeyframeNeed {
-    /// No keyframe.
-    No,
-    /// A keyframe now.
-    Yes,
-    /// A keyframe is needed but the mapper is busy: wait for it, then decide again
-    /// ([`crate::SlamConfig::wait_for_mapper`]).
-    WhenMapperIdle,
 }
 
 /// Whether a local-map result deserves a second opinion: none, or fewer than `ratio`

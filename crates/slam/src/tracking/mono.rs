@@ -151,20 +151,10 @@ impl<E> System<E> {
     ) -> Result<TrackResult> {
         let features = match features {
             Ok(f) => f,
-            Err(e) => {
-                let n = self.n_frames;
-                self.record_unusable_frame(timestamp)?;
-                return Err(SlamError::BadInput(format!(
-                    "frame {n} ({timestamp} s): feature extraction: {e}"
-                )));
-            }
+            Err(e) => return Err(self.extraction_failed(&e, timestamp)?),
         };
-        let mut r = self.track_mono_features(features, timestamp)?;
-        r.timing.extraction_ms = extraction_ms;
-        if let Some(t) = self.timings.last_mut() {
-            t.extraction_ms = extraction_ms;
-        }
-        Ok(r)
+        let r = self.track_mono_features(features, timestamp)?;
+        Ok(self.with_extraction_ms(r, extraction_ms))
     }
 }
 

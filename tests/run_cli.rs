@@ -78,6 +78,12 @@ fn run_tiny_synthetic_deterministic_twice() {
             serde_json::from_str(&std::fs::read_to_string(out.join("stats.json")).unwrap())
                 .unwrap();
         assert_eq!(stats["frames"], TINY_FRAMES);
+        // The SLAM loops get half the cores while the network has them all (ssp_app::threads).
+        let cores = stats["threads"]["cores"].as_u64().unwrap();
+        if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+            assert_eq!(stats["threads"]["rayon"], (cores / 2).max(1), "{stats}");
+        }
+        assert_eq!(stats["input_scale"], 1.0);
         // ORB keeps ORB-SLAM2's stereo matching and absolute point counts.
         assert_eq!(stats["stereo"], "descriptors", "{stats}");
         assert_eq!(
@@ -351,6 +357,11 @@ fn run_rejects_missing_sequence_and_bad_config() {
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("--arch orb"), "{err}");
+    // A reduced input is for the learned extractors; ORB has its own pyramid.
+    fails_with(
+        &["run", s(&seq), "--arch", "orb", "--input-scale", "0.5"],
+        &["--input-scale 0.5", "learned"],
+    );
     if let Some(weights) = ssp_testdata::shared("weights/superpoint_v1/superpoint.gguf") {
         let out = ssp(&[
             "run",
@@ -365,6 +376,20 @@ fn run_rejects_missing_sequence_and_bad_config() {
         assert!(!out.status.success());
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(err.contains("int4"), "{err}");
+        // An input scale outside (0, 1] is refused, naming the option and the range.
+        fails_with(
+            &[
+                "run",
+                s(&seq),
+                "--arch",
+                "sp-v1",
+                "--weights",
+                s(&weights),
+                "--input-scale",
+                "1.5",
+            ],
+            &["--input-scale", "1.5", "(0, 1]"],
+        );
         // int8 loses track in SLAM: refused, saying why and what to use instead.
         fails_with(
             &[
@@ -576,5 +601,16 @@ fn bench_slam_reports_each_run_with_its_stages_and_ate() {
     fails_with(
         &["bench", "slam", "--sequence", s(&seq), "--modes", "fast"],
         &["fast"],
+    );
+    fails_with(
+        &[
+            "bench",
+            "slam",
+            "--sequence",
+            s(&seq),
+            "--arches",
+            "orb@0.5",
+        ],
+        &["orb@0.5", "(0, 1]"],
     );
 }

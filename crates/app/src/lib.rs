@@ -32,6 +32,7 @@ pub mod extractor;
 pub mod info;
 pub mod registry;
 pub mod run;
+pub mod threads;
 
 pub use error::{AppError, Context, Result};
 pub use extractor::{default_model, ExtractorArch, ExtractorSpec, ModelChoice};

@@ -38,7 +38,7 @@ use ssp_datasets::trajectory::{write_kitti, write_tum};
 use ssp_features::baselines::OrbExtractor;
 use ssp_features::precision::SelectedPrecision;
 use ssp_features::superpoint::Precision;
-use ssp_features::{DescriptorKind, Extractor, Features, GrayImage, Keypoint};
+use ssp_features::{DescriptorKind, Extractor, Features, GrayImage, Keypoint, ScaledInput};
 use ssp_geometry::{Se3, StereoRig};
 use ssp_slam::map_io::{self, MapHeader};
 use ssp_slam::stereo_rows::RowStereoOptions;
@@ -125,6 +125,10 @@ pub struct RunSpec {
     pub top_k: Option<usize>,
     /// SuperPoint confidence threshold (default: the model's `extractor.toml`, else 0.015).
     pub detection_threshold: Option<f32>,
+    /// Run the learned extractor on the image reduced by this factor in `(0, 1]` (1, the
+    /// default: the full image; [`ssp_features::ScaledInput`]). 0.5 is the real-time variant
+    /// of docs/RESULTS.md: about a quarter of the network's time, at a larger ATE.
+    pub input_scale: f32,
     /// Save the final map to this file.
     pub save_map: Option<PathBuf>,
     /// How the saved map stores float descriptors: `q8` (the default: int8 with a scale per
@@ -164,6 +168,7 @@ impl RunSpec {
             int8_scales: None,
             top_k: None,
             detection_threshold: None,
+            input_scale: 1.0,
             save_map: None,
             map_descriptors: map_io::DescriptorEncoding::default(),
             load_map: None,
@@ -210,6 +215,9 @@ impl RunSpec {
             "--detection-threshold",
             self.detection_threshold.map(|t| t.to_string()),
         );
+        if self.input_scale != 1.0 {
+            opt("--input-scale", Some(self.input_scale.to_string()));
+        }
         opt("--save-map", path(&self.save_map));
         if self.map_descriptors != map_io::DescriptorEncoding::default() {
             opt(
@@ -391,6 +399,10 @@ pub struct RunStats {
     /// The point-count thresholds scale to each frame's keypoints for this many features
     /// (`null`: ORB-SLAM2's absolute counts).
     pub threshold_features: Option<usize>,
+    /// The thread pools the run used (see [`crate::threads`]).
+    pub threads: crate::threads::ThreadPlan,
+    /// The factor the learned extractor's input was reduced by (1: the full image).
+    pub input_scale: f32,
     /// Seed.
     pub seed: u64,
     /// Frames run.
@@ -543,6 +555,11 @@ fn build_extractor(
             "--precision {} / --int8-scales apply to the SuperPoint extractors, not to --arch orb",
             spec.precision
         ),
+        ExtractorArch::Orb if spec.input_scale != 1.0 => bail!(
+            "--input-scale {} applies to the learned extractors (sp-v1, sp, ssp); ORB has its own \
+             scale pyramid ([orb] scale_factor, n_levels)",
+            spec.input_scale
+        ),
         ExtractorArch::Orb => {
             let scale = cfg.orb_value(|o| o.scale_factor, ORB_SCALE);
             let levels = cfg.orb_value(|o| o.n_levels, ORB_LEVELS);
@@ -580,8 +597,14 @@ fn build_extractor(
             }
             // The extractor runs exactly the precision printed and recorded.
             ex.precision = selected.precision.name().into();
+            let network: Box<dyn Extractor> = Box::new(ex.superpoint()?);
+            let extractor: Box<dyn Extractor> = if spec.input_scale == 1.0 {
+                network
+            } else {
+                Box::new(ScaledInput::new(network, spec.input_scale).context("--input-scale")?)
+            };
             Ok((
-                Box::new(ex.superpoint()?),
+                extractor,
                 ScalePyramid::new(SINGLE_SCALE, 1)?,
                 Some(selected),
             ))
@@ -735,6 +758,11 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
         _ => cfg.rig(&seq)?,
     };
     tch::manual_seed(spec.seed as i64);
+    let threads = crate::threads::configure_thread_pools();
+    observer.note(&format!(
+        "threads: network {} (libtorch), SLAM loops {} (rayon: {}) on {} cores",
+        threads.torch, threads.rayon, threads.rayon_source, threads.cores
+    ));
     let registry = ModelRegistry::resolve(&spec.models)?;
     let model = default_model(spec.arch, spec.weights.clone(), &registry)?;
     observer.note(&format!(
@@ -757,6 +785,12 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
     }
     let (extractor, pyramid, precision) =
         build_extractor(spec, &model, model_threshold, &cfg, wants_frames)?;
+    if spec.input_scale != 1.0 {
+        observer.note(&format!(
+            "input scale {}: the network sees the image reduced by that factor",
+            spec.input_scale
+        ));
+    }
     if let Some(p) = &precision {
         observer.note(&format!("precision: {}", p.reason));
     }
@@ -1009,6 +1043,8 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
         mapper_waits: system.mapper_waits().0,
         mapper_wait_ms: system.mapper_waits().1,
         threshold_features: scaled_thresholds,
+        threads,
+        input_scale: spec.input_scale,
         rss_mb: rss_samples,
         peak_rss_mb: memory_mb().map(|m| m.1),
         seed: spec.seed,

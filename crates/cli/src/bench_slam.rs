@@ -3,7 +3,8 @@
 //! Renders once (`ssp synth --preset kitti00`, 1241x376, `--frames` frames; reused when
 //! `OUT/synth` already holds them, or `--sequence DIR` given), then runs each extractor
 //! (`--arches`, default `orb,sp-v1,default`: `default` is what `ssp run` uses without
-//! `--arch`, the shipped model) in each mode (`--modes`, default `threaded,deterministic`) as
+//! `--arch`, the shipped model; `NAME@S`, e.g. `default@0.5`, runs a learned extractor with
+//! `--input-scale S`) in each mode (`--modes`, default `threaded,deterministic`) as
 //! its own `ssp run` process with its defaults (so its peak memory is its own), one after the
 //! other. Per run it reads `stats.json` and computes the ATE (SE3-aligned RMSE of the
 //! per-frame trajectory against the ground truth, as `ssp eval ape --align se3`):
@@ -44,7 +45,8 @@ pub struct BenchSlamArgs {
     /// Ground-truth poses of `--sequence` (default: the layout's `poses/NN.txt`).
     #[arg(long)]
     pub gt: Option<PathBuf>,
-    /// Extractors, comma-separated: orb, sp-v1, sp, ssp, default (the shipped model).
+    /// Extractors, comma-separated: orb, sp-v1, sp, ssp, default (the shipped model); a
+    /// learned one as NAME@S runs with `--input-scale S` (e.g. default@0.5).
     #[arg(long, value_delimiter = ',', default_value = "orb,sp-v1,default")]
     pub arches: Vec<String>,
     /// Modes, comma-separated: threaded (the default of `ssp run`), deterministic, realtime.
@@ -58,6 +60,24 @@ pub struct BenchSlamArgs {
     pub json: bool,
 }
 
+/// `NAME` or `NAME@S` of `--arches`: the extractor and the input scale, checked.
+fn split_arch(x: &str) -> Result<(&str, Option<&str>)> {
+    let (name, scale) = match x.split_once('@') {
+        Some((n, s)) => (n, Some(s)),
+        None => (x, None),
+    };
+    if !matches!(name, "orb" | "sp-v1" | "sp" | "ssp" | "default") {
+        bail!("--arches: unknown extractor {name:?} (orb, sp-v1, sp, ssp, default)");
+    }
+    if let Some(s) = scale {
+        let ok = s.parse::<f32>().is_ok_and(|v| v > 0.0 && v <= 1.0);
+        if !ok || name == "orb" {
+            bail!("--arches: {x:?}: the input scale after @ must be in (0, 1], for a learned extractor");
+        }
+    }
+    Ok((name, scale))
+}
+
 /// Runs `ssp bench slam`.
 pub fn run(a: BenchSlamArgs) -> Result<()> {
     for m in &a.modes {
@@ -66,9 +86,7 @@ pub fn run(a: BenchSlamArgs) -> Result<()> {
         }
     }
     for x in &a.arches {
-        if !matches!(x.as_str(), "orb" | "sp-v1" | "sp" | "ssp" | "default") {
-            bail!("--arches: unknown extractor {x:?} (orb, sp-v1, sp, ssp, default)");
-        }
+        split_arch(x)?;
     }
     let exe = std::env::current_exe().context("cannot find the ssp executable")?;
     std::fs::create_dir_all(&a.out)
@@ -93,8 +111,12 @@ pub fn run(a: BenchSlamArgs) -> Result<()> {
                 .arg(&sequence)
                 .arg("--out")
                 .arg(&dir);
-            if arch != "default" {
-                cmd.args(["--arch", arch]);
+            let (name, scale) = split_arch(arch)?;
+            if name != "default" {
+                cmd.args(["--arch", name]);
+            }
+            if let Some(scale) = scale {
+                cmd.args(["--input-scale", scale]);
             }
             match mode.as_str() {
                 "deterministic" => {
@@ -228,6 +250,7 @@ fn row(
         "extractor": stats["arch"],
         "mode": mode,
         "precision": stats["precision"],
+        "input_scale": stats["input_scale"],
         "stereo": stats["stereo"],
         "fps": stats["fps"],
         "process_wall_s": wall_s,
@@ -266,7 +289,10 @@ fn table(report: &Value) -> String {
     for r in report["runs"].as_array().into_iter().flatten() {
         t.push_str(&format!(
             "| {} | {} | {}, {} | {:.2} | {} | {} | {} | {} | {} | {:.0} | {} ({:.0}) | {:.3} | {:.0} | {}{} |\n",
-            r["extractor"].as_str().unwrap_or("?"),
+            match r["input_scale"].as_f64() {
+                Some(s) if s != 1.0 => format!("{} @{s}", r["extractor"].as_str().unwrap_or("?")),
+                _ => r["extractor"].as_str().unwrap_or("?").to_string(),
+            },
             r["mode"].as_str().unwrap_or("?"),
             r["precision"].as_str().unwrap_or("–"),
             r["stereo"].as_str().unwrap_or("?"),

@@ -169,6 +169,10 @@ pub struct RunArgs {
     /// 416x128 KITTI raw sample give fewer than ORB-SLAM2's 100 keypoints with 0.015).
     #[arg(long)]
     pub detection_threshold: Option<f32>,
+    /// Run the learned extractor on the image reduced by this factor, in (0, 1]: 0.5 is the
+    /// real-time variant (about a quarter of the network's time; larger ATE, docs/RESULTS.md).
+    #[arg(long, default_value_t = 1.0)]
+    pub input_scale: f32,
     /// Save a Rerun recording to this .rrd file (needs the `rerun` feature).
     #[arg(long, value_name = "FILE.rrd", conflicts_with_all = ["rerun_connect", "spawn"])]
     pub rerun: Option<PathBuf>,
@@ -236,6 +240,7 @@ impl RunArgs {
             int8_scales: self.int8_scales.clone(),
             top_k: self.top_k,
             detection_threshold: self.detection_threshold,
+            input_scale: self.input_scale,
             save_map: self.save_map.clone(),
             map_descriptors: self.map_descriptors,
             load_map: self.load_map.clone(),

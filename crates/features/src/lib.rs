@@ -16,7 +16,8 @@
 //!
 //! * [`error`]: the crate's error enum.
 //! * [`types`]: images, keypoints, descriptors, the [`Extractor`] trait; [`types::distance`]:
-//!   the descriptor distances (dot product, squared L2, Hamming).
+//!   the descriptor distances (dot product, squared L2, Hamming); [`types::scaled`]: any
+//!   extractor run on a reduced copy of the image.
 //! * [`matching`]: the matchers (brute force, projection-guided) on those distances.
 //! * [`postprocess`]: from the network's raw maps to keypoints and descriptors (plain Rust).
 //! * [`weights`]: architectures, safetensors with metadata, GGUF and PyTorch imports.
@@ -58,6 +59,7 @@ pub use nn::{int8, precision, superpoint, transplant};
 pub use error::{FeatureError, Result};
 pub use matching::{match_descriptors, Match, MatchOptions};
 pub use postprocess::{GridSelection, PostConfig, Sampling};
+pub use types::scaled::ScaledInput;
 pub use types::{
     Descriptor, DescriptorDistance, DescriptorKind, DescriptorRef, DescriptorRows, Descriptors,
     Extractor, Features, GrayImage, Keypoint, LabelMap,

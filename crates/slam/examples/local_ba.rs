@@ -1,7 +1,11 @@
 //! Times one local bundle adjustment of the size ORB-SLAM2 runs after each keyframe
 //! (10 keyframes, 3000 points, ~3.5 observations per point) on a seeded synthetic problem.
 //!
-//! `cargo run -p ssp-slam --release --example local_ba`
+//! `cargo run -p ssp-slam --release --example local_ba [POSES POINTS MAX_TRACK]`
+//!
+//! With arguments it times a problem of that size instead, e.g. `50 10000 9` for the local BA
+//! of a learned-feature stereo map on the `kitti00` render (50 free keyframes, 10 000 points,
+//! ~4.5 observations per point: the sizes `ssp run -vv` logs as "local BA").
 
 use ssp_slam::optim::{bundle_adjust, BaOptions};
 use ssp_slam::testing::synthetic::{synthetic_problem, LOCAL_BA_MAX_TRACK};
@@ -9,7 +13,18 @@ use ssp_slam::testing::synthetic::{synthetic_problem, LOCAL_BA_MAX_TRACK};
 const RUNS: usize = 20;
 
 fn main() -> Result<(), ssp_slam::SlamError> {
-    let (truth, problem) = synthetic_problem(5, 10, 3000, 1.0, LOCAL_BA_MAX_TRACK);
+    let args: Vec<usize> = std::env::args()
+        .skip(1)
+        .map(|a| {
+            a.parse()
+                .expect("arguments: POSES POINTS MAX_TRACK (integers)")
+        })
+        .collect();
+    let (poses, points, track) = match args[..] {
+        [p, n, t] => (p, n, t),
+        _ => (10, 3000, LOCAL_BA_MAX_TRACK),
+    };
+    let (truth, problem) = synthetic_problem(5, poses, points, 1.0, track);
     let mut times = Vec::with_capacity(RUNS);
     let mut last = None;
     for _ in 0..RUNS {

@@ -40,7 +40,7 @@
 
 use crate::map::{KeyFrameId, Map, MapPointId};
 use crate::matcher::MatchThresholds;
-use crate::optim::{bundle_adjust_abortable, BaOptions, BaProblem};
+use crate::optim::{bundle_adjust_abortable, BaOptions, BaProblem, BaReport};
 use crate::shared::{ms_since, MapState, MapperMessage, MappingTiming, NewKeyFrame, Shared};
 use crate::Result;
 use ssp_geometry::se3::orthonormal;
@@ -130,7 +130,20 @@ pub fn process_keyframe(
     };
     if let Some(mut job) = job {
         shared.flags.abort_ba.store(false, Ordering::SeqCst);
-        job.solve(&shared.flags.abort_ba)?;
+        let (robust, refine) = job.solve(&shared.flags.abort_ba)?;
+        let p = &job.problem;
+        tracing::debug!(
+            keyframe = new.seq,
+            free = p.pose_fixed.iter().filter(|f| !**f).count(),
+            fixed = p.pose_fixed.iter().filter(|f| **f).count(),
+            points = p.points.len(),
+            observations = p.observations.len(),
+            iterations = robust.iterations + refine.map_or(0, |r| r.iterations),
+            robust_cost = format!("{:.0} -> {:.0}", robust.initial_cost, robust.final_cost),
+            refine_cost = refine.map(|r| format!("{:.0} -> {:.0}", r.initial_cost, r.final_cost)),
+            ms = ms_since(t1),
+            "local BA"
+        );
         let mut st = shared.lock()?;
         job.apply(&mut st.map)?;
     }
@@ -360,8 +373,8 @@ impl LocalBaJob {
 
     /// Optimises (without touching the map): robust stage, outliers deactivated, refinement.
     /// A raised `abort` skips the refinement (ORB-SLAM2 `bDoMore = false`).
-    pub fn solve(&mut self, abort: &AtomicBool) -> Result<()> {
-        bundle_adjust_abortable(
+    pub fn solve(&mut self, abort: &AtomicBool) -> Result<(BaReport, Option<BaReport>)> {
+        let robust = bundle_adjust_abortable(
             &mut self.problem,
             &BaOptions {
                 max_iterations: LBA_ROBUST_ITERATIONS,
@@ -370,7 +383,7 @@ impl LocalBaJob {
             abort,
         )?;
         if abort.load(Ordering::SeqCst) {
-            return Ok(());
+            return Ok((robust, None));
         }
         for k in 0..self.problem.observations.len() {
             if self.is_outlier(k) {
@@ -378,7 +391,7 @@ impl LocalBaJob {
             }
             self.problem.observations[k].robust = false;
         }
-        bundle_adjust_abortable(
+        let refine = bundle_adjust_abortable(
             &mut self.problem,
             &BaOptions {
                 max_iterations: LBA_REFINE_ITERATIONS,
@@ -386,7 +399,7 @@ impl LocalBaJob {
             },
             abort,
         )?;
-        Ok(())
+        Ok((robust, Some(refine)))
     }
 
     /// Writes the result back: free poses of keyframes still in the map, positions of points

@@ -16,6 +16,7 @@
 //! This is the lowest layer of the crate: it imports only [`crate::error`].
 
 pub mod distance;
+pub mod scaled;
 
 use std::path::Path;
 

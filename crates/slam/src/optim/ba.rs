@@ -35,11 +35,13 @@ const BEHIND_CAMERA_CHI2: f64 = 1e6;
 const MIN_LAMBDA: f64 = 1e-12;
 /// Largest damping; beyond it the problem is considered converged/stuck.
 const MAX_LAMBDA: f64 = 1e16;
-/// Smallest number of observations per rayon task when linearising.
+/// Smallest number of observations per rayon task when evaluating the cost.
 const OBS_PER_TASK: usize = 1024;
-/// Smallest number of points per rayon task in the Schur complement (each task owns a dense
-/// copy of the reduced system, so tasks must not be too small).
+/// Smallest number of points per rayon task when linearising.
 const POINTS_PER_TASK: usize = 256;
+/// Largest number of rayon tasks when linearising (each holds its own U and b_c of every free
+/// camera, summed afterwards).
+const MAX_TASKS: usize = 64;
 
 /// One observation of point `point` by pose `pose`.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -159,21 +161,30 @@ struct Normal {
     /// Per point: V (3x3) and b_p.
     v: Vec<Matrix3<f64>>,
     bp: Vec<Vector3<f64>>,
-    /// Per observation: W (6x3); zero for fixed cameras / inactive observations.
+    /// Per observation, by its position in [`PointIndex`]: W (6x3); zero for fixed cameras and
+    /// inactive observations.
     w: Vec<Matrix6x3<f64>>,
 }
 
-/// Observation indices grouped by point (CSR layout), and the (observation, camera block)
-/// pairs of the active observations by free cameras, grouped the same way.
+/// Observation indices grouped by point (CSR layout: the observations of point `j` are
+/// `obs[offsets[j]..offsets[j + 1]]`, and an observation's *position* is its index in `obs`),
+/// and the (position, camera block) pairs of the active observations by free cameras, grouped
+/// the same way.
 struct PointIndex {
     offsets: Vec<usize>,
     obs: Vec<usize>,
     free_offsets: Vec<usize>,
     free: Vec<(usize, usize)>,
+    /// The same active free observations grouped by camera block (CSR): `(point, position)`
+    /// in increasing point order, so that each row of the reduced camera system is summed in a
+    /// fixed order.
+    cam_offsets: Vec<usize>,
+    by_cam: Vec<(usize, usize)>,
 }
 
 impl PointIndex {
     fn new(n_points: usize, observations: &[BaObservation], cam_block: &[usize]) -> Self {
+        let n_cams = cam_block.iter().filter(|&&c| c != usize::MAX).count();
         let mut counts = vec![0usize; n_points + 1];
         for o in observations {
             counts[o.point + 1] += 1;
@@ -191,28 +202,45 @@ impl PointIndex {
         let mut free = Vec::with_capacity(observations.len());
         free_offsets.push(0);
         for j in 0..n_points {
-            for &k in &obs[counts[j]..counts[j + 1]] {
+            for (pos, &k) in obs.iter().enumerate().take(counts[j + 1]).skip(counts[j]) {
                 let o = &observations[k];
                 if o.active && cam_block[o.pose] != usize::MAX {
-                    free.push((k, cam_block[o.pose]));
+                    free.push((pos, cam_block[o.pose]));
                 }
             }
             free_offsets.push(free.len());
+        }
+        let mut cam_offsets = vec![0usize; n_cams + 1];
+        for &(_, c) in &free {
+            cam_offsets[c + 1] += 1;
+        }
+        for c in 0..n_cams {
+            cam_offsets[c + 1] += cam_offsets[c];
+        }
+        let mut fill = cam_offsets.clone();
+        let mut by_cam = vec![(0, 0); free.len()];
+        for j in 0..n_points {
+            for &(k, c) in &free[free_offsets[j]..free_offsets[j + 1]] {
+                by_cam[fill[c]] = (j, k);
+                fill[c] += 1;
+            }
         }
         Self {
             offsets: counts,
             obs,
             free_offsets,
             free,
+            cam_offsets,
+            by_cam,
         }
+    }
+
+    fn of_cam(&self, c: usize) -> &[(usize, usize)] {
+        &self.by_cam[self.cam_offsets[c]..self.cam_offsets[c + 1]]
     }
 
     fn free_of(&self, j: usize) -> &[(usize, usize)] {
         &self.free[self.free_offsets[j]..self.free_offsets[j + 1]]
-    }
-
-    fn of(&self, j: usize) -> &[usize] {
-        &self.obs[self.offsets[j]..self.offsets[j + 1]]
     }
 }
 
@@ -412,74 +440,90 @@ pub fn bundle_adjust_abortable(
     Ok(report)
 }
 
-/// Linearises every active observation and accumulates U, V, W, b.
+/// One task's U and b_c of every free camera.
+type CameraBlocks = (Vec<Matrix6<f64>>, Vec<Vector6<f64>>);
+
+/// Linearises every active observation and accumulates U, V, W, b: points in fixed chunks (one
+/// rayon task each, at most [`MAX_TASKS`]), each chunk summing its own U and b_c, which are
+/// then added in chunk order (the result does not depend on rayon's scheduling).
 fn build_normal(
     problem: &BaProblem,
     cam_block: &[usize],
     n_cams: usize,
     index: &PointIndex,
 ) -> Normal {
-    let n_obs = problem.observations.len();
-    // Per observation (in parallel): its contributions to U, b_c, V, b_p and W.
-    let mut u_obs = vec![Matrix6::zeros(); n_obs];
-    let mut bc_obs = vec![Vector6::zeros(); n_obs];
-    let mut v_obs = vec![Matrix3::zeros(); n_obs];
-    let mut bp_obs = vec![Vector3::zeros(); n_obs];
-    let mut w = vec![Matrix6x3::zeros(); n_obs];
-    (
-        &mut u_obs[..],
-        &mut bc_obs[..],
-        &mut v_obs[..],
-        &mut bp_obs[..],
-        &mut w[..],
-        &problem.observations[..],
-    )
-        .into_par_iter()
-        .with_min_len(OBS_PER_TASK)
-        .for_each(|(u, bc, v, bp, w, o)| {
-            if !o.active {
-                return;
+    let n_points = problem.points.len();
+    let per_task = POINTS_PER_TASK.max(n_points.div_ceil(MAX_TASKS));
+    let mut v = vec![Matrix3::zeros(); n_points];
+    let mut bp = vec![Vector3::zeros(); n_points];
+    let mut w = vec![Matrix6x3::zeros(); index.obs.len()];
+    // W split at the chunks' first positions, so that each task owns its observations' blocks.
+    let mut w_chunks: Vec<&mut [Matrix6x3<f64>]> = Vec::with_capacity(n_points.div_ceil(per_task));
+    let mut rest = &mut w[..];
+    for first in (0..n_points).step_by(per_task.max(1)) {
+        let last = (first + per_task).min(n_points);
+        let (head, tail) = rest.split_at_mut(index.offsets[last] - index.offsets[first]);
+        w_chunks.push(head);
+        rest = tail;
+    }
+    let partial: Vec<CameraBlocks> = v
+        .par_chunks_mut(per_task.max(1))
+        .zip(bp.par_chunks_mut(per_task.max(1)))
+        .zip(w_chunks.into_par_iter())
+        .enumerate()
+        .map(|(chunk, ((v, bp), w))| {
+            let mut u = vec![Matrix6::zeros(); n_cams];
+            let mut bc = vec![Vector6::zeros(); n_cams];
+            let first = chunk * per_task;
+            let base = index.offsets[first];
+            for (jj, (v, bp)) in v.iter_mut().zip(bp.iter_mut()).enumerate() {
+                let j = first + jj;
+                for pos in index.offsets[j]..index.offsets[j + 1] {
+                    let o = &problem.observations[index.obs[pos]];
+                    if !o.active {
+                        continue;
+                    }
+                    let Some(lin) = linearize(
+                        &problem.rig,
+                        &problem.poses[o.pose],
+                        &problem.points[j],
+                        &o.measurement,
+                    ) else {
+                        continue;
+                    };
+                    let s = o.information * lin.residual.norm_squared();
+                    let weight = if o.robust {
+                        o.measurement.huber().weight(s)
+                    } else {
+                        1.0
+                    } * o.information;
+                    let jpt_t: Matrix3<f64> = lin.j_point.transpose();
+                    *v += (jpt_t * lin.j_point) * weight;
+                    *bp += (jpt_t * lin.residual) * weight;
+                    let c = cam_block[o.pose];
+                    if c != usize::MAX {
+                        let jp_t: Matrix6x3<f64> = lin.j_pose.transpose();
+                        u[c] += (jp_t * lin.j_pose) * weight;
+                        bc[c] += (jp_t * lin.residual) * weight;
+                        w[pos - base] = (jp_t * lin.j_point) * weight;
+                    }
+                }
             }
-            let Some(lin) = linearize(
-                &problem.rig,
-                &problem.poses[o.pose],
-                &problem.points[o.point],
-                &o.measurement,
-            ) else {
-                return;
-            };
-            let s = o.information * lin.residual.norm_squared();
-            let weight = if o.robust {
-                o.measurement.huber().weight(s)
-            } else {
-                1.0
-            } * o.information;
-            let jpt_t: Matrix3<f64> = lin.j_point.transpose();
-            *v = (jpt_t * lin.j_point) * weight;
-            *bp = (jpt_t * lin.residual) * weight;
-            if cam_block[o.pose] != usize::MAX {
-                let jp_t: Matrix6x3<f64> = lin.j_pose.transpose();
-                *u = (jp_t * lin.j_pose) * weight;
-                *bc = (jp_t * lin.residual) * weight;
-                *w = (jp_t * lin.j_point) * weight;
-            }
-        });
+            (u, bc)
+        })
+        .collect();
     let mut normal = Normal {
         u: vec![Matrix6::zeros(); n_cams],
         bc: vec![Vector6::zeros(); n_cams],
-        v: vec![Matrix3::zeros(); problem.points.len()],
-        bp: vec![Vector3::zeros(); problem.points.len()],
+        v,
+        bp,
         w,
     };
-    for (j, (v, bp)) in normal.v.iter_mut().zip(normal.bp.iter_mut()).enumerate() {
-        for &k in index.of(j) {
-            *v += v_obs[k];
-            *bp += bp_obs[k];
+    for (u, bc) in &partial {
+        for c in 0..n_cams {
+            normal.u[c] += u[c];
+            normal.bc[c] += bc[c];
         }
-    }
-    for &(k, c) in &index.free {
-        normal.u[c] += u_obs[k];
-        normal.bc[c] += bc_obs[k];
     }
     normal
 }
@@ -503,49 +547,50 @@ fn solve_damped(
             damped.cholesky().map(|c| c.inverse())
         })
         .collect::<Option<Vec<_>>>()?;
-    // Reduced system, accumulated per thread into dense column-major buffers (lower triangle).
-    // Fixed chunks, summed in order afterwards: the result does not depend on rayon's
-    // scheduling (bitwise-reproducible runs).
-    let chunks: Vec<(Vec<f64>, Vec<f64>)> = (0..n_points)
-        .collect::<Vec<usize>>()
-        .par_chunks(POINTS_PER_TASK)
-        .map(|js| {
-            let mut s = vec![0.0; dim * dim];
-            let mut rhs = vec![0.0; dim];
-            for &j in js {
-                let vinv = &v_inv[j];
-                let pairs = index.free_of(j);
-                for &(a, ca) in pairs {
-                    let y: Matrix6x3<f64> = normal.w[a] * vinv;
-                    let r = y * normal.bp[j];
-                    for (i, ri) in r.iter().enumerate() {
-                        rhs[6 * ca + i] += ri;
+    // Reduced system, one block row per task: row `ca` holds `S[ca][cb]` for `cb ≤ ca` (the
+    // lower triangle), summed over the points camera `ca` sees in increasing point order, so the
+    // result does not depend on rayon's scheduling (bitwise-reproducible runs) and no task needs
+    // a dense copy of the whole system.
+    let rows: Vec<(Vec<f64>, [f64; 6])> = (0..n_cams)
+        .into_par_iter()
+        .map(|ca| {
+            let mut row = vec![0.0; 36 * (ca + 1)];
+            let mut rhs = [0.0; 6];
+            for &(j, a) in index.of_cam(ca) {
+                let y = mul_6x3_3x3(normal.w[a].as_slice(), v_inv[j].as_slice());
+                let bp = normal.bp[j];
+                for (r, out) in rhs.iter_mut().enumerate() {
+                    *out += y[r] * bp[0] + y[6 + r] * bp[1] + y[12 + r] * bp[2];
+                }
+                for &(b, cb) in index.free_of(j) {
+                    if cb > ca {
+                        continue;
                     }
-                    for &(b, cb) in pairs {
-                        if cb > ca {
-                            continue;
-                        }
-                        let blk: Matrix6<f64> = y * normal.w[b].transpose();
-                        for col in 0..6 {
-                            let base = (6 * cb + col) * dim + 6 * ca;
-                            for row in 0..6 {
-                                s[base + row] -= blk[(row, col)];
-                            }
-                        }
-                    }
+                    sub_6x3_times_3x6t(
+                        &mut row[36 * cb..36 * (cb + 1)],
+                        &y,
+                        normal.w[b].as_slice(),
+                    );
                 }
             }
-            (s, rhs)
+            (row, rhs)
         })
         .collect();
-    let mut s_buf = vec![0.0; dim * dim];
-    let mut rhs_buf = vec![0.0; dim];
-    for (s2, r2) in &chunks {
-        s_buf.iter_mut().zip(s2).for_each(|(a, b)| *a += b);
-        rhs_buf.iter_mut().zip(r2).for_each(|(a, b)| *a += b);
+    let mut s = Mat::<f64>::zeros(dim, dim);
+    let mut rhs = Mat::<f64>::zeros(dim, 1);
+    for (ca, (row, r)) in rows.iter().enumerate() {
+        for cb in 0..=ca {
+            let blk = &row[36 * cb..36 * (cb + 1)];
+            for col in 0..6 {
+                for rr in 0..6 {
+                    s[(6 * ca + rr, 6 * cb + col)] = blk[col * 6 + rr];
+                }
+            }
+        }
+        for (i, v) in r.iter().enumerate() {
+            rhs[(6 * ca + i, 0)] = *v;
+        }
     }
-    let mut s = Mat::<f64>::from_fn(dim, dim, |r, c| s_buf[c * dim + r]);
-    let mut rhs = Mat::<f64>::from_fn(dim, 1, |r, _| rhs_buf[r]);
     for c in 0..n_cams {
         for col in 0..6 {
             for row in col..6 {
@@ -579,6 +624,31 @@ fn solve_damped(
         })
         .collect();
     Some((dc, dp))
+}
+
+/// `W · V` for a column-major 6x3 `W` and 3x3 `V`; column-major 6x3 result. Written out on
+/// arrays rather than with nalgebra's generic product, which the compiler does not inline in the
+/// Schur loop (measured: half the time of a local BA went to its calls).
+#[inline(always)]
+fn mul_6x3_3x3(w: &[f64], v: &[f64]) -> [f64; 18] {
+    let mut y = [0.0; 18];
+    for c in 0..3 {
+        for r in 0..6 {
+            y[c * 6 + r] = w[r] * v[c * 3] + w[6 + r] * v[c * 3 + 1] + w[12 + r] * v[c * 3 + 2];
+        }
+    }
+    y
+}
+
+/// `blk −= Y · Wᵀ` for column-major 6x3 `Y`, `W` and a column-major 6x6 `blk`.
+#[inline(always)]
+fn sub_6x3_times_3x6t(blk: &mut [f64], y: &[f64; 18], w: &[f64]) {
+    for col in 0..6 {
+        let (w0, w1, w2) = (w[col], w[6 + col], w[12 + col]);
+        for r in 0..6 {
+            blk[col * 6 + r] -= y[r] * w0 + y[6 + r] * w1 + y[12 + r] * w2;
+        }
+    }
 }
 
 #[cfg(test)]

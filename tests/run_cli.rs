@@ -376,32 +376,19 @@ fn run_rejects_missing_sequence_and_bad_config() {
         assert!(!out.status.success());
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(err.contains("int4"), "{err}");
+        let sp_v1 = |extra: [&'static str; 2]| {
+            let mut a = vec!["run", s(&seq), "--arch", "sp-v1", "--weights", s(&weights)];
+            a.extend(extra);
+            a
+        };
         // An input scale outside (0, 1] is refused, naming the option and the range.
         fails_with(
-            &[
-                "run",
-                s(&seq),
-                "--arch",
-                "sp-v1",
-                "--weights",
-                s(&weights),
-                "--input-scale",
-                "1.5",
-            ],
+            &sp_v1(["--input-scale", "1.5"]),
             &["--input-scale", "1.5", "(0, 1]"],
         );
         // int8 loses track in SLAM: refused, saying why and what to use instead.
         fails_with(
-            &[
-                "run",
-                s(&seq),
-                "--arch",
-                "sp-v1",
-                "--weights",
-                s(&weights),
-                "--precision",
-                "int8",
-            ],
+            &sp_v1(["--precision", "int8"]),
             &["int8 is refused", "58.9 m", "bf16"],
         );
     }

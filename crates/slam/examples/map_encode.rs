@@ -27,11 +27,7 @@ fn float_descriptors(map: &Map) -> Vec<Vec<f32>> {
 }
 
 fn l2(a: &[f32], b: &[f32]) -> f64 {
-    a.iter()
-        .zip(b)
-        .map(|(&x, &y)| (f64::from(x) - f64::from(y)).powi(2))
-        .sum::<f64>()
-        .sqrt()
+    f64::from(ssp_features::types::distance::l2_squared(a, b)).sqrt()
 }
 
 /// `mean, p99, max` of `v`.

@@ -1176,11 +1176,7 @@ mod tests {
     }
 
     fn l2(a: &[f32], b: &[f32]) -> f64 {
-        a.iter()
-            .zip(b)
-            .map(|(&x, &y)| (f64::from(x) - f64::from(y)).powi(2))
-            .sum::<f64>()
-            .sqrt()
+        f64::from(ssp_features::types::distance::l2_squared(a, b)).sqrt()
     }
 
     #[test]
@@ -1405,55 +1401,21 @@ mod tests {
         );
     }
 
-    /// The version 1 writer of commit ea83e6d, kept as it was (but for the version constant):
-    /// it writes the version 1 files that loading must still read.
+    /// The version 1 layout of commit ea83e6d, kept as it was (but for the version constant;
+    /// the little-endian primitives are the module's [`Writer`]'s): it writes the version 1
+    /// files that loading must still read.
     mod v1 {
         use crate::bow::io::fnv1a64;
         use crate::descriptor::{Descriptor, Descriptors};
         use crate::map::{KeyFrameId, Map};
-        use crate::map_io::{MapHeader, MAGIC};
+        use crate::map_io::{MapHeader, Writer, MAGIC, NO_CLASS, NO_POINT};
         use crate::{DescriptorKind, Result, SlamError};
 
-        const NO_CLASS: u16 = u16::MAX;
-        const NO_POINT: u32 = u32::MAX;
-
-        struct Writer(Vec<u8>);
-
-        impl Writer {
-            fn u8(&mut self, v: u8) {
-                self.0.push(v);
-            }
-            fn u16(&mut self, v: u16) {
-                self.0.extend_from_slice(&v.to_le_bytes());
-            }
-            fn u32(&mut self, v: u32) {
-                self.0.extend_from_slice(&v.to_le_bytes());
-            }
-            fn u64(&mut self, v: u64) {
-                self.0.extend_from_slice(&v.to_le_bytes());
-            }
-            fn f32(&mut self, v: f32) {
-                self.0.extend_from_slice(&v.to_le_bytes());
-            }
-            fn f64(&mut self, v: f64) {
-                self.0.extend_from_slice(&v.to_le_bytes());
-            }
-            fn len_u32(&mut self, n: usize, what: &str) -> Result<()> {
-                let v = u32::try_from(n)
-                    .map_err(|_| SlamError::BadInput(format!("map: {what} = {n} exceeds u32")))?;
-                self.u32(v);
-                Ok(())
-            }
-            fn name(&mut self, s: &str) -> Result<()> {
-                self.len_u32(s.len(), "name length")?;
-                self.0.extend_from_slice(s.as_bytes());
-                Ok(())
-            }
-            fn descriptor_row(&mut self, d: &Descriptor) {
-                match d {
-                    Descriptor::Float(v) => v.iter().for_each(|&x| self.f32(x)),
-                    Descriptor::Binary(v) => self.0.extend_from_slice(v),
-                }
+        /// A descriptor row as version 1 stored it (floats as f32, bits as bytes).
+        fn descriptor_row(w: &mut Writer, d: &Descriptor) {
+            match d {
+                Descriptor::Float(v) => v.iter().for_each(|&x| w.f32(x)),
+                Descriptor::Binary(v) => w.0.extend_from_slice(v),
             }
         }
 
@@ -1552,7 +1514,7 @@ mod tests {
                         mp.id, header.descriptor_kind, header.descriptor_dim
                     )));
                 }
-                w.descriptor_row(&mp.descriptor);
+                descriptor_row(&mut w, &mp.descriptor);
             }
             let sum = fnv1a64(&w.0);
             w.u64(sum);

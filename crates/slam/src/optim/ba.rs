@@ -460,15 +460,15 @@ fn build_normal(
     // W split at the chunks' first positions, so that each task owns its observations' blocks.
     let mut w_chunks: Vec<&mut [Matrix6x3<f64>]> = Vec::with_capacity(n_points.div_ceil(per_task));
     let mut rest = &mut w[..];
-    for first in (0..n_points).step_by(per_task.max(1)) {
+    for first in (0..n_points).step_by(per_task) {
         let last = (first + per_task).min(n_points);
         let (head, tail) = rest.split_at_mut(index.offsets[last] - index.offsets[first]);
         w_chunks.push(head);
         rest = tail;
     }
     let partial: Vec<CameraBlocks> = v
-        .par_chunks_mut(per_task.max(1))
-        .zip(bp.par_chunks_mut(per_task.max(1)))
+        .par_chunks_mut(per_task)
+        .zip(bp.par_chunks_mut(per_task))
         .zip(w_chunks.into_par_iter())
         .enumerate()
         .map(|(chunk, ((v, bp), w))| {

@@ -133,9 +133,18 @@ impl LoopClosing {
                 })
                 .collect();
             if pairs.len() < self.options.min_bow_matches {
+                tracing::debug!(
+                    "loop candidate {c:?} for {kf:?}: {} bow matches (< {})",
+                    pairs.len(),
+                    self.options.min_bow_matches
+                );
                 continue;
             }
             let Some((S_c1_c2, inliers)) = self.ransac(map, rig, kf, c, &pairs, None)? else {
+                tracing::debug!(
+                    "loop candidate {c:?} for {kf:?}: {} bow matches, no Sim3",
+                    pairs.len()
+                );
                 continue;
             };
             let S_c2_w = sim3_of(&cand.T_c_w);

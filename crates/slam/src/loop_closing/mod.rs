@@ -192,17 +192,30 @@ impl LoopClosing {
         if map.keyframe(kf).is_err() {
             return Ok(None); // culled by local mapping
         }
+        let t0 = std::time::Instant::now();
         self.places.compute(map, kf)?;
+        let t1 = std::time::Instant::now();
         let candidates = if self.enabled {
             self.detect(map, kf)?
         } else {
             Vec::new()
         };
         self.places.insert(map, kf)?;
-        if candidates.is_empty() {
-            return Ok(None);
-        }
-        self.verify(map, rig, kf, &candidates)
+        let t2 = std::time::Instant::now();
+        let found = if candidates.is_empty() {
+            None
+        } else {
+            self.verify(map, rig, kf, &candidates)?
+        };
+        tracing::debug!(
+            keyframe = ?kf,
+            candidates = candidates.len(),
+            bow_ms = (t1 - t0).as_secs_f64() * 1e3,
+            detect_ms = (t2 - t1).as_secs_f64() * 1e3,
+            verify_ms = t2.elapsed().as_secs_f64() * 1e3,
+            "loop detection"
+        );
+        Ok(found)
     }
 
     /// Corrects a verified loop and records it; `inline_gba`: run the global BA at once (the

@@ -846,6 +846,17 @@ impl<E> System<E> {
         let c1b = idle;
         let c1c = inl < WEAK_RATIO * n_ref as f64 || need_close;
         let c2 = (inl < REF_RATIO * n_ref as f64 || need_close) && inliers > MIN_KF_INLIERS;
+        tracing::debug!(
+            frame = frame.index,
+            inliers,
+            n_ref,
+            tracked_close,
+            untracked_close,
+            need_close,
+            idle,
+            keyframe = (c1a || c1b || c1c) && c2,
+            "keyframe decision"
+        );
         if !((c1a || c1b || c1c) && c2) {
             return Ok(false);
         }

@@ -498,7 +498,8 @@ pub fn default_model(
                 source: format!("--arch {a} with the shipped model"),
             },
             None => bail!(
-                "--arch {a} needs --weights FILE.safetensors: no trained model in {}/{a}*/",
+                "--arch {a} needs --weights FILE.safetensors: no shipped model in {}/{a}*/ (a \
+                 folder holding a {SHIPPED_MARKER} file)",
                 models.display(),
             ),
         },

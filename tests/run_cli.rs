@@ -450,6 +450,16 @@ fn run_mono_tiny_synthetic() {
         "{untracked:?}"
     );
     assert_eq!(kitti_lines(&out.join("trajectory.txt")).len(), TINY_FRAMES);
+    // Each initialisation step is recorded: a reference first, the accepted pair last, in
+    // frame order, each with its frame's keypoints.
+    let steps = stats["initialisation"].as_array().unwrap();
+    assert_eq!(steps[0]["outcome"], "new reference frame", "{stats}");
+    let last = steps.last().unwrap()["outcome"].as_str().unwrap();
+    assert!(last.starts_with("accepted: "), "{last}");
+    assert!(steps
+        .windows(2)
+        .all(|w| w[0]["frame"].as_u64() < w[1]["frame"].as_u64()));
+    assert!(steps.iter().all(|r| r["keypoints"].as_u64().unwrap() > 100));
     let path = path_length(&gt);
     let rmse = ate_sim3(&gt, &out.join("trajectory.txt"));
     println!("tiny mono: Sim3 ATE {rmse:.4} m over {path:.1} m, untracked {untracked:?}");
@@ -542,6 +552,59 @@ fn a_run_that_never_initialises_says_why_and_records_its_status() {
         s(&good),
     ]);
     assert_eq!(read_stats(&good)["status"], "ok");
+    // Stereo has no monocular initialisation steps.
+    assert_eq!(read_stats(&good)["initialisation"], serde_json::json!([]));
+}
+
+/// A monocular run whose frames have too few keypoints says so, per step and in its warning,
+/// with the option to change: sp-v1 on the real KITTI raw sample at a detection threshold of
+/// 0.2 keeps fewer than ORB-SLAM2's 100 keypoints per frame.
+#[test]
+fn a_mono_run_that_never_initialises_names_each_steps_cause() {
+    let Some(dir) = ssp_testdata::shared("kitti/raw_2011_09_26_drive_0001_sync_02") else {
+        return;
+    };
+    let Some(weights) = ssp_testdata::shared("weights/superpoint_v1/superpoint.gguf") else {
+        return;
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("run");
+    let run = ok(&[
+        "-q",
+        "run",
+        s(&dir),
+        "--mode",
+        "mono",
+        "--arch",
+        "sp-v1",
+        "--weights",
+        s(&weights),
+        "--detection-threshold",
+        "0.2",
+        "--max-frames",
+        "5",
+        "--deterministic",
+        "--out",
+        s(&out),
+    ]);
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(
+        err.contains("too few keypoints (5)") && err.contains("--detection-threshold"),
+        "{err}"
+    );
+    let stats = read_stats(&out);
+    assert_eq!(stats["status"], "never_initialised", "{stats}");
+    let steps = stats["initialisation"].as_array().unwrap();
+    assert_eq!(steps.len(), 5, "{stats}");
+    for (i, r) in steps.iter().enumerate() {
+        let n = r["keypoints"].as_u64().unwrap();
+        assert_eq!(r["frame"], i as u64);
+        assert!(n <= 100, "{r}");
+        assert_eq!(
+            r["outcome"],
+            format!("too few keypoints: {n} (more than 100 needed)")
+        );
+    }
 }
 
 #[test]

@@ -403,6 +403,9 @@ pub struct RunStats {
     pub threads: crate::threads::ThreadPlan,
     /// The factor the learned extractor's input was reduced by (1: the full image).
     pub input_scale: f32,
+    /// Monocular: each initialisation step until the map was made (frame, keypoints, what the
+    /// step found); empty in stereo.
+    pub initialisation: Vec<ssp_slam::InitRecord>,
     /// Seed.
     pub seed: u64,
     /// Frames run.
@@ -530,6 +533,37 @@ impl StereoMethod {
             Self::Rows => "rows",
         }
     }
+}
+
+/// Why a monocular run never initialised, from its initialisation steps: how many steps ended
+/// each way (the outcome up to its first `:`), the most keypoints a frame had, and the option
+/// to try when frames had too few keypoints.
+fn mono_init_summary(log: &[ssp_slam::InitRecord]) -> String {
+    let mut kinds: Vec<(&str, usize)> = Vec::new();
+    for r in log {
+        let kind = r.outcome.split(':').next().unwrap_or("");
+        match kinds.iter_mut().find(|(k, _)| *k == kind) {
+            Some((_, n)) => *n += 1,
+            None => kinds.push((kind, 1)),
+        }
+    }
+    kinds.sort_by_key(|k| std::cmp::Reverse(k.1));
+    let most = log.iter().map(|r| r.keypoints).max().unwrap_or(0);
+    let steps = kinds
+        .iter()
+        .map(|(k, n)| format!("{k} ({n})"))
+        .collect::<Vec<_>>()
+        .join(", ");
+    let hint = if kinds.iter().any(|(k, _)| *k == "too few keypoints") {
+        "; a lower --detection-threshold gives more keypoints"
+    } else {
+        ""
+    };
+    format!(
+        "monocular initialisation found no pair of frames with enough matches and parallax \
+         (steps: {steps}; at most {most} keypoints in a frame{hint}; each step is in stats.json \
+         `initialisation`)"
+    )
 }
 
 /// Why `ssp run` refuses `--precision int8` (docs/RESULTS.md, "int8 in SLAM").
@@ -952,8 +986,7 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
     let mut warnings = Vec::new();
     let status = if not_init == n {
         let why = if mono {
-            "monocular initialisation found no pair of frames with enough matches and parallax"
-                .to_string()
+            mono_init_summary(system.init_log())
         } else {
             format!(
                 "stereo initialisation needs {} stereo keypoints in one frame ([slam] \
@@ -1045,6 +1078,7 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
         threshold_features: scaled_thresholds,
         threads,
         input_scale: spec.input_scale,
+        initialisation: system.init_log().to_vec(),
         rss_mb: rss_samples,
         peak_rss_mb: memory_mb().map(|m| m.1),
         seed: spec.seed,

@@ -131,6 +131,9 @@ pub fn search_for_initialization(
 pub enum InitAttempt {
     /// The current frame became the (new) reference.
     NewReference,
+    /// The current frame has too few keypoints (at most [`MIN_INIT_KEYPOINTS`]) to start or
+    /// continue an initialisation: the reference, if any, was dropped.
+    TooFewKeypoints(usize),
     /// Not enough matches: the reference was dropped (the current frame is the new one when
     /// it has enough keypoints).
     TooFewMatches(usize),
@@ -144,6 +147,43 @@ pub enum InitAttempt {
         /// The two-view result (camera 1 = the reference frame).
         result: Box<TwoViewResult>,
     },
+}
+
+impl InitAttempt {
+    /// What the attempt found, in words (the `outcome` of [`InitRecord`]).
+    pub fn describe(&self) -> String {
+        match self {
+            Self::NewReference => "new reference frame".into(),
+            Self::TooFewKeypoints(n) => {
+                format!("too few keypoints: {n} (more than {MIN_INIT_KEYPOINTS} needed)")
+            }
+            Self::TooFewMatches(n) => format!(
+                "too few matches with the reference: {n} ({MIN_INIT_MATCHES} needed); this frame \
+                 is the new reference"
+            ),
+            Self::Rejected(why) => format!("two-view reconstruction rejected: {why}"),
+            Self::Accepted { pairs, result } => format!(
+                "accepted: {} matches, {:?} (R_H {:.2}), parallax {:.2}°, {} points triangulated",
+                pairs.len(),
+                result.model,
+                result.score_h / (result.score_h + result.score_f).max(f64::MIN_POSITIVE),
+                result.parallax_deg,
+                result.n_triangulated
+            ),
+        }
+    }
+}
+
+/// One monocular initialisation step of a run (`stats.json` `initialisation`): the frame, its
+/// keypoints and what the step found, so that a run that does not initialise says why.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct InitRecord {
+    /// Frame index.
+    pub frame: usize,
+    /// Keypoints of the frame.
+    pub keypoints: usize,
+    /// [`InitAttempt::describe`], or why the map made from an accepted pair was dropped.
+    pub outcome: String,
 }
 
 /// The monocular initialiser's state between frames.
@@ -198,11 +238,11 @@ impl Initializer {
             if current.len() > MIN_INIT_KEYPOINTS {
                 return Ok(self.set_reference(current));
             }
-            return Ok(InitAttempt::TooFewMatches(0));
+            return Ok(InitAttempt::TooFewKeypoints(current.len()));
         };
         if current.len() <= MIN_INIT_KEYPOINTS {
             self.reference = None;
-            return Ok(InitAttempt::TooFewMatches(0));
+            return Ok(InitAttempt::TooFewKeypoints(current.len()));
         }
         let (matches, n) = search_for_initialization(
             reference,
@@ -429,10 +469,27 @@ mod tests {
         assert_eq!(init.reference.as_ref().map(|f| f.index), Some(1));
         // Same pose again: matches but no parallax → rejected, reference kept.
         let f3 = frame(2, &pts2, &desc2, &Se3::identity(), &mut rng);
-        assert!(matches!(
-            init.step(&camera(), &f3, &th).unwrap(),
-            InitAttempt::Rejected(_)
-        ));
+        let rejected = init.step(&camera(), &f3, &th).unwrap();
+        assert!(matches!(rejected, InitAttempt::Rejected(_)));
+        assert!(
+            rejected
+                .describe()
+                .starts_with("two-view reconstruction rejected: "),
+            "{}",
+            rejected.describe()
+        );
         assert_eq!(init.reference.as_ref().map(|f| f.index), Some(1));
+        // A frame with 60 keypoints cannot continue: it is named as such, and the reference
+        // is dropped.
+        let few = frame(3, &pts2[..60], &desc2[..60], &Se3::identity(), &mut rng);
+        let n = few.len();
+        assert!(n <= MIN_INIT_KEYPOINTS);
+        let attempt = init.step(&camera(), &few, &th).unwrap();
+        assert_eq!(attempt, InitAttempt::TooFewKeypoints(n));
+        assert_eq!(
+            attempt.describe(),
+            format!("too few keypoints: {n} (more than 100 needed)")
+        );
+        assert!(init.reference.is_none());
     }
 }

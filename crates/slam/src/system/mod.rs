@@ -168,6 +168,8 @@ pub struct System<E> {
     /// Stereo frames that waited for a busy mapper before tracking ([`SlamConfig::wait_for_mapper`]) and
     /// the milliseconds they waited in all.
     pub(crate) mapper_waits: (usize, f64),
+    /// Monocular: every initialisation step until the map was made ([`System::init_log`]).
+    pub(crate) init_log: Vec<crate::initializer::InitRecord>,
     /// The most keyframes that waited in the mapper's queue at once (threaded mode).
     pub(crate) max_mapper_queue: usize,
     /// Monocular: the last frame made a keyframe, or needed one while the mapper was busy, so
@@ -252,6 +254,7 @@ impl<E> System<E> {
             most_stereo_points: 0,
             init_points_needed: None,
             mapper_waits: (0, 0.0),
+            init_log: Vec::new(),
             max_mapper_queue: 0,
             last_kf_frame: 0,
             keyframe_deferred: false,
@@ -452,6 +455,12 @@ impl<E> System<E> {
     /// ([`SlamConfig::wait_for_mapper`]) and for how many milliseconds in all.
     pub fn mapper_waits(&self) -> (usize, f64) {
         self.mapper_waits
+    }
+
+    /// Monocular: each initialisation step (frame, keypoints, what it found) until the map
+    /// was made, or over the whole run when it never was; empty in stereo.
+    pub fn init_log(&self) -> &[crate::initializer::InitRecord] {
+        &self.init_log
     }
 
     /// The most keyframes that waited at once in the local mapper's queue (threaded mode; the

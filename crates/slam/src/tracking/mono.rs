@@ -33,7 +33,7 @@
 
 use super::MIN_KF_INLIERS;
 use crate::frame::Frame;
-use crate::initializer::InitAttempt;
+use crate::initializer::{InitAttempt, InitRecord};
 use crate::map::FrameFeatures;
 use crate::optim::Measurement;
 use crate::optim::{bundle_adjust, BaObservation, BaOptions, BaProblem, CHI2_MONO};
@@ -203,27 +203,46 @@ impl<E> System<E> {
         frame: &mut Frame,
     ) -> Result<Vec<NewKeyFrame>> {
         let camera = self.config.rig.left;
-        match self.initializer.step(&camera, frame, &self.thresholds)? {
+        let attempt = self.initializer.step(&camera, frame, &self.thresholds)?;
+        let mut record = InitRecord {
+            frame: frame.index,
+            keypoints: frame.len(),
+            outcome: attempt.describe(),
+        };
+        tracing::debug!(
+            "frame {}: monocular initialisation ({} keypoints): {}",
+            frame.index,
+            record.keypoints,
+            record.outcome
+        );
+        let keyframes = match attempt {
             InitAttempt::Accepted { pairs, result } => {
-                self.create_initial_map_mono(st, frame, &pairs, &result)
+                match self.create_initial_map_mono(st, frame, &pairs, &result)? {
+                    Ok(kfs) => kfs,
+                    Err(why) => {
+                        tracing::debug!("monocular initialisation: {why}, reset");
+                        record.outcome = format!("{}; the map was dropped: {why}", record.outcome);
+                        Vec::new()
+                    }
+                }
             }
-            other => {
-                tracing::debug!("frame {}: monocular initialisation: {other:?}", frame.index);
-                Ok(Vec::new())
-            }
-        }
+            _ => Vec::new(),
+        };
+        self.init_log.push(record);
+        Ok(keyframes)
     }
 
-    /// ORB-SLAM2 `CreateInitialMapMonocular` (see the module doc).
+    /// ORB-SLAM2 `CreateInitialMapMonocular` (see the module doc); `Ok(Err(why))` when the
+    /// map is dropped (the initialiser is then reset).
     fn create_initial_map_mono(
         &mut self,
         st: &mut MapState,
         frame: &mut Frame,
         pairs: &[(usize, usize)],
         result: &TwoViewResult,
-    ) -> Result<Vec<NewKeyFrame>> {
+    ) -> Result<std::result::Result<Vec<NewKeyFrame>, String>> {
         let Some(reference) = self.initializer.reference.clone() else {
-            return Ok(Vec::new());
+            return Ok(Err("no reference frame".into()));
         };
         let pyr = &st.map.pyramid;
         let px = |f: &Frame, i: usize| {
@@ -281,16 +300,17 @@ impl<E> System<E> {
             .collect();
         let n_good = depths.len();
         if n_good < MIN_INIT_TRACKED {
-            tracing::debug!("monocular initialisation: {n_good} points after BA, reset");
             self.initializer.reset();
-            return Ok(Vec::new());
+            return Ok(Err(format!(
+                "{n_good} points after its bundle adjustment ({MIN_INIT_TRACKED} needed)"
+            )));
         }
         let mid = n_good / 2;
         depths.select_nth_unstable_by(mid, f64::total_cmp);
         let median = depths[mid];
         if !(median.is_finite() && median > 0.0) {
             self.initializer.reset();
-            return Ok(Vec::new());
+            return Ok(Err(format!("median depth {median} is not positive")));
         }
         let inv = 1.0 / median;
         let T1 = orthonormal(Se3::new(
@@ -346,7 +366,7 @@ impl<E> System<E> {
             n_good
         );
         self.initializer.reset();
-        Ok(vec![
+        Ok(Ok(vec![
             NewKeyFrame {
                 kf: kf0,
                 seq: seq0,
@@ -357,7 +377,7 @@ impl<E> System<E> {
                 seq: seq1,
                 frame: frame.index,
             },
-        ])
+        ]))
     }
 
     /// ORB-SLAM2 `NeedNewKeyFrame` for a monocular camera (see the module doc).

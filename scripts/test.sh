@@ -27,6 +27,12 @@ if [ "${SSP_RERUN_TESTS:-0}" = "1" ]; then
     cargo clippy -p ssp-cli --all-targets --features rerun --locked -- -D warnings
     cargo test -p ssp-cli --features rerun --locked --test rerun_cli --test workflow
 fi
+# `ssp experiment --emit slurm` through a real single-node Slurm (on with SSP_SLURM_TESTS=1:
+# it installs Debian's slurm-wlm and munge when missing and runs daemons as root).
+if [ "${SSP_SLURM_TESTS:-0}" = "1" ]; then
+    echo "== slurm: the emitted job array through a local Slurm"
+    bash scripts/slurm-test.sh
+fi
 # The repository-size policy (docs/ARCHITECTURE.md).
 echo "== tree size"
 bash scripts/tree-size.sh

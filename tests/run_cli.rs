@@ -381,10 +381,10 @@ fn run_rejects_missing_sequence_and_bad_config() {
             a.extend(extra);
             a
         };
-        // An input scale outside (0, 1] is refused, naming the option and the range.
+        // An input scale outside (0, 4] is refused, naming the option and the range.
         fails_with(
-            &sp_v1(["--input-scale", "1.5"]),
-            &["--input-scale", "1.5", "(0, 1]"],
+            &sp_v1(["--input-scale", "4.5"]),
+            &["--input-scale", "4.5", "(0, 4]"],
         );
         // int8 loses track in SLAM: refused, saying why and what to use instead.
         fails_with(
@@ -498,6 +498,163 @@ fn run_mono_real_kitti_raw() {
     println!("KITTI raw mono (orb): Sim3 ATE {rmse:.3} m over {path:.1} m");
     // Measured 1.81 m (1.7 %), mostly scale drift; the bound leaves a margin.
     assert!(rmse < 0.06 * path, "Sim3 ATE {rmse} m over a {path} m path");
+}
+
+/// The default model (the shipped `ssp`, no `--arch`) in monocular mode on the real KITTI raw
+/// sample (416x128, the first 30 frames): `--input-scale auto` enlarges the small images for
+/// the network (recorded in `stats.json`), and the run initialises within 10 frames and is
+/// never lost (issue #25). Before the enlargement it initialised at frame 8 of this sequence
+/// and drifted to a Sim3 ATE of 10.6 m over the 108 frames; the full run against ORB is the
+/// ignored test below.
+#[test]
+fn the_default_model_initialises_early_on_real_kitti_raw_images() {
+    let Some(dir) = ssp_testdata::shared("kitti/raw_2011_09_26_drive_0001_sync_02") else {
+        return;
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("raw");
+    ok(&[
+        "-q",
+        "run",
+        s(&dir),
+        "--mode",
+        "mono",
+        "--max-frames",
+        "30",
+        "--out",
+        s(&out),
+    ]);
+    let stats = read_stats(&out);
+    assert_eq!(stats["arch"], "ssp", "{stats}");
+    assert_eq!(stats["status"], "ok", "{stats}");
+    assert!(stats["input_scale"].as_f64().unwrap() > 1.0, "{stats}");
+    let why = stats["input_scale_reason"].as_str().unwrap();
+    assert!(why.starts_with("auto") && why.contains("416x128"), "{why}");
+    assert_eq!(stats["init_matching"], "ratio_test", "{stats}");
+    assert_eq!(stats["frames_lost"], 0, "{stats}");
+    let untracked = untracked(&stats);
+    assert!(
+        untracked.iter().all(|&i| i < 10),
+        "frames not initialised: {untracked:?}"
+    );
+    let steps = stats["initialisation"].as_array().unwrap();
+    assert!(
+        steps.last().unwrap()["outcome"]
+            .as_str()
+            .unwrap()
+            .starts_with("accepted: "),
+        "{stats}"
+    );
+}
+
+/// The full real KITTI raw sample in monocular mode with the default model against ORB: the
+/// default initialises within 10 frames, is never lost, and its Sim3 ATE is within 2x ORB's
+/// (issue #25; measured in docs/RESULTS.md, "Monocular SLAM"). Long: `--ignored`.
+#[test]
+#[ignore]
+fn the_default_model_tracks_real_kitti_raw_within_twice_orbs_error() {
+    let Some(dir) = ssp_testdata::shared("kitti/raw_2011_09_26_drive_0001_sync_02") else {
+        return;
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let gt = dir.join("poses.txt");
+    let mut ate = Vec::new();
+    for arch in ["orb", "default"] {
+        let out = tmp.path().join(arch);
+        let mut args = vec!["-q", "run", s(&dir), "--mode", "mono", "--out", s(&out)];
+        if arch == "orb" {
+            args.extend(["--arch", "orb"]);
+        }
+        ok(&args);
+        let stats = read_stats(&out);
+        assert_eq!(stats["frames_lost"], 0, "{arch}: {stats}");
+        let untracked = untracked(&stats);
+        assert!(untracked.iter().all(|&i| i < 10), "{arch}: {untracked:?}");
+        let rmse = ate_sim3(&gt, &out.join("trajectory.txt"));
+        println!("KITTI raw mono ({arch}): Sim3 ATE {rmse:.3} m");
+        ate.push(rmse);
+    }
+    assert!(
+        ate[1] <= 2.0 * ate[0],
+        "default {} m against ORB {} m",
+        ate[1],
+        ate[0]
+    );
+}
+
+/// Writes the rectified pair `left`/`right` as a one-frame KITTI odometry sequence under
+/// `root` with the camera `fx, cx, cy` and `bf = fx · baseline`.
+fn one_pair_sequence(root: &Path, left: &Path, right: &Path, fx: f64, cx: f64, cy: f64, bf: f64) {
+    for (cam, img) in [("image_0", left), ("image_1", right)] {
+        std::fs::create_dir_all(root.join(cam)).unwrap();
+        std::fs::copy(img, root.join(cam).join("000000.png")).unwrap();
+    }
+    let p = |tx: f64| format!("{fx} 0 {cx} {tx} 0 {fx} {cy} 0 0 0 1 0");
+    std::fs::write(
+        root.join("calib.txt"),
+        format!("P0: {}\nP1: {}\n", p(0.0), p(-bf)),
+    )
+    .unwrap();
+    std::fs::write(root.join("times.txt"), "0.0\n").unwrap();
+}
+
+/// Stereo initialisation on the real rectified pairs (issue #25): KITTI 06 frame 12 (KITTI
+/// 04-12 calibration) and the slambook2 KITTI-size pair (its ch5 camera, b = 0.573 m). Every
+/// extractor initialises on the first frame with hundreds of points with depth, at least
+/// ORB-SLAM2's 500 (learned extractors need fewer: the count scales with their keypoints).
+/// Measured: ORB 1390 / 1246 map points, sp-v1 617 / 561, `sp` 1068 / 998, `ssp` 1126 / 1041
+/// (docs/RESULTS.md, "Stereo matching on a real KITTI 06 pair").
+#[test]
+fn real_stereo_pairs_initialise_with_every_extractor() {
+    let (Some(kitti), Some(sb2)) = (
+        ssp_testdata::shared("kitti/frames"),
+        ssp_testdata::shared("stereo/slambook2_kitti_like"),
+    ) else {
+        return;
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let pairs = [
+        (
+            "kitti06",
+            kitti.join("kitti06-12.png"),
+            kitti.join("kitti06-12-R.png"),
+            (707.0912, 601.8873, 183.1104, 379.8145),
+        ),
+        (
+            "slambook2",
+            sb2.join("left.png"),
+            sb2.join("right.png"),
+            (718.856, 607.1928, 185.2157, 718.856 * 0.573),
+        ),
+    ];
+    for (name, left, right, (fx, cx, cy, bf)) in pairs {
+        let seq = tmp.path().join(name);
+        one_pair_sequence(&seq, &left, &right, fx, cx, cy, bf);
+        let mut counts = Vec::new();
+        for arch in ["orb", "sp-v1", "sp", "ssp"] {
+            let out = tmp.path().join(format!("{name}-{arch}"));
+            ok(&[
+                "-q",
+                "run",
+                s(&seq),
+                "--arch",
+                arch,
+                "--deterministic",
+                "--no-loop-closing",
+                "--out",
+                s(&out),
+            ]);
+            let stats = read_stats(&out);
+            assert_eq!(stats["frames_not_initialized"], 0, "{name} {arch}: {stats}");
+            let points = stats["map_points"].as_u64().unwrap();
+            assert!(points >= 500, "{name} {arch}: {points} map points");
+            counts.push(format!("{arch} {points}"));
+        }
+        println!(
+            "{name}: stereo initialisation map points: {}",
+            counts.join(", ")
+        );
+    }
 }
 
 #[test]
@@ -661,6 +818,6 @@ fn bench_slam_reports_each_run_with_its_stages_and_ate() {
             "--arches",
             "orb@0.5",
         ],
-        &["orb@0.5", "(0, 1]"],
+        &["orb@0.5", "(0, 4]"],
     );
 }

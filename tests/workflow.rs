@@ -356,6 +356,14 @@ fn experiment_table_equals_eval_compare() {
         s(&recipe),
         "--emit",
         "slurm",
+        "--slurm-partition",
+        "gpu-short",
+        "--slurm-account",
+        "lab42",
+        "--slurm-time",
+        "02:00:00",
+        "--slurm-module",
+        "gcc/12",
         "--out",
         s(&slurm_out),
     ]);
@@ -367,10 +375,38 @@ fn experiment_table_equals_eval_compare() {
     )));
     let array = std::fs::read_to_string(slurm_out.join("slurm/array.sbatch")).unwrap();
     assert!(array.contains("#SBATCH --array=0-11%2"), "{array}");
-    assert!(slurm_out.join("slurm/submit.sh").is_file());
+    for line in [
+        "#SBATCH --partition=gpu-short\n",
+        "#SBATCH --account=lab42\n",
+        "#SBATCH --time=02:00:00\n",
+        "#SBATCH --cpus-per-task=2\n",
+        "\nmodule load gcc/12\n",
+    ] {
+        assert!(array.contains(line), "{line:?} not in {array}");
+    }
+    let submit = std::fs::read_to_string(slurm_out.join("slurm/submit.sh")).unwrap();
+    assert!(submit.contains("--dependency=afterany:"), "{submit}");
+    // Before any task ran, collect names each cell and its missing runs.
     fails_with(
         &["experiment", "collect", s(&slurm_out)],
-        &["12 runs are not finished"],
+        &[
+            "extractor 'orb-1000': 0 of 3 finished",
+            "run 2 (not started)",
+        ],
+    );
+    // A value that would break the script is refused.
+    fails_with(
+        &[
+            "experiment",
+            s(&recipe),
+            "--emit",
+            "slurm",
+            "--slurm-partition",
+            "a b",
+            "--out",
+            s(&slurm_out),
+        ],
+        &["--slurm-partition", "\"a b\""],
     );
 }
 

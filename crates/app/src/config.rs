@@ -73,6 +73,20 @@ pub struct SlamTable {
     /// Strict descriptor threshold of the unguided searches (ORB-SLAM2 `TH_LOW`; default: ORB
     /// 50 bits, SuperPoint 0.7 in L2).
     pub match_low: Option<f32>,
+    /// The monocular initialiser's matching: `"ratio"` (the default: ORB-SLAM2's nearest
+    /// neighbour with the 0.9 ratio test) or `"mutual"` (mutual nearest neighbours, no ratio
+    /// test; measured worse, see [`ssp_slam::InitMatching`]).
+    pub init_matching: Option<InitMatchingName>,
+}
+
+/// The names of [`SlamTable::init_matching`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum InitMatchingName {
+    /// [`ssp_slam::InitMatching::RatioTest`].
+    Ratio,
+    /// [`ssp_slam::InitMatching::MutualNearest`].
+    Mutual,
 }
 
 impl SlamTable {
@@ -158,6 +172,7 @@ impl RunConfig {
                     wait_for_mapper: None,
                     match_high: None,
                     match_low: None,
+                    init_matching: None,
                 }),
                 orb: Some(OrbTable {
                     n_features: s.n_features,
@@ -220,6 +235,12 @@ impl RunConfig {
             if let Some(v) = s.wait_for_mapper {
                 config.wait_for_mapper = v;
             }
+            if let Some(v) = s.init_matching {
+                config.init_matching = match v {
+                    InitMatchingName::Ratio => ssp_slam::InitMatching::RatioTest,
+                    InitMatchingName::Mutual => ssp_slam::InitMatching::MutualNearest,
+                };
+            }
             config.thresholds = s.thresholds(kind)?;
         }
         Ok(())
@@ -250,6 +271,32 @@ mod tests {
             e.contains("match_low = 1.2") && e.contains("match_high = 0.9"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn init_matching_is_the_ratio_test_unless_the_config_says_mutual() {
+        let rig = StereoRig::new(
+            PinholeCamera::new(700.0, 700.0, 600.0, 180.0, 1241, 376).unwrap(),
+            0.5,
+        )
+        .unwrap();
+        let pyramid = ssp_slam::ScalePyramid::new(1.0, 1).unwrap();
+        let mut config = SlamConfig::new(rig, pyramid);
+        assert_eq!(config.init_matching, ssp_slam::InitMatching::RatioTest);
+        let read = |text: &str| RunConfig {
+            slam: Some(toml::from_str(text).unwrap()),
+            ..RunConfig::default()
+        };
+        read("init_matching = \"mutual\"")
+            .apply(&mut config, DescriptorKind::Float)
+            .unwrap();
+        assert_eq!(config.init_matching, ssp_slam::InitMatching::MutualNearest);
+        read("init_matching = \"ratio\"")
+            .apply(&mut config, DescriptorKind::Float)
+            .unwrap();
+        assert_eq!(config.init_matching, ssp_slam::InitMatching::RatioTest);
+        let e = toml::from_str::<SlamTable>("init_matching = \"nearest\"").unwrap_err();
+        assert!(e.to_string().contains("nearest"), "{e}");
     }
 
     #[test]

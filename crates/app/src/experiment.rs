@@ -14,13 +14,23 @@
 //! jobs = 2                   # runs in parallel (local mode)
 //! seed = 0                   # repetition r runs with --seed seed + r
 //! deterministic = false      # the paper's setting: threaded local mapping
+//! mode = "mono"              # ssp run --mode of every sequence: stereo (default) or mono
 //! config = "configs/synthetic.toml"   # optional, for every sequence
 //! align = "sim3"             # alignment of each run before APE / RPE (the paper: sim3)
+//! trajectory = "keyframes"   # evaluate keyframes.txt (TUM, with the sequence's times.txt,
+//!                            # the paper's protocol) instead of trajectory.txt ("frames")
 //! [[sequence]]
 //! name = "00"
 //! path = "datasets/synth/sequences/00"
 //! gt = "datasets/synth/poses/00.txt"  # optional: the layout's poses file
 //! config = "..."                      # optional, overrides the recipe's
+//! mode = "stereo"                     # optional, overrides the recipe's
+//! [[sequence]]
+//! name = "kitti06-mono"
+//! mode = "mono"
+//! # instead of `path`: rendered by `ssp synth` into OUT/synth/ before the runs (reused when
+//! # complete; sequences with the same options share one render); gt = its poses.
+//! synth = { preset = "kitti06", seed = 11, frames = 300, stride = 2, width = 620, height = 188 }
 //! [[extractor]]
 //! name = "orb"
 //! arch = "orb"
@@ -31,7 +41,9 @@
 //! top_k = 1000      # optional
 //! config = "..."    # optional, overrides the sequence's and the recipe's
 //! ```
-//! Relative paths are relative to the recipe's folder.
+//! Relative paths are relative to the recipe's folder. `${NAME}` anywhere in the recipe is
+//! replaced by the value of `ssp experiment --set NAME=VALUE`, else of the environment
+//! variable `NAME` (e.g. `path = "${KITTI_ROOT}/sequences/00"`).
 //!
 //! Layout of `OUT/`: `recipe.toml` (the recipe with absolute paths, which `collect` reads),
 //! `runs/SEQ/EXTRACTOR/R/` (one `ssp run` output folder each, plus `run.log`; a run is
@@ -50,7 +62,9 @@
 //!
 //! `--emit slurm` writes `OUT/slurm/jobs.txt` (one `ssp run` command line per run),
 //! `array.sbatch` (a job array over those lines), `collect.sbatch` (`ssp experiment collect
-//! OUT`) and `submit.sh` (submits the array, then the collection with `afterok`), instead of
+//! OUT`) and `submit.sh` (submits the array, then the collection with `afterany`: it runs when
+//! every task has ended, and when some failed it fails itself naming each missing run and the
+//! last line of its `run.log`, [`unfinished_runs`]), instead of
 //! running locally; the folder layout is the same.
 //!
 //! Locally, each run is a call of [`crate::run::run_sequence`] (threads of this process, `jobs`
@@ -68,7 +82,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
 use crate::extractor::ExtractorArch;
-use crate::run::{run_sequence, RunSpec, Silent};
+use crate::run::{run_sequence, Mode, RunSpec, Silent};
 use crate::{bail, AppError, Context, Result};
 
 /// Default repetitions per (sequence, extractor).
@@ -94,6 +108,59 @@ pub struct ExperimentOptions {
     pub out: Option<PathBuf>,
     /// Write a job script for a cluster instead of running locally.
     pub emit: Option<Emit>,
+    /// Values of the recipe's `${NAME}` variables (`--set NAME=VALUE`), before the environment.
+    pub vars: Vec<(String, String)>,
+    /// What the emitted Slurm scripts ask the cluster for.
+    pub slurm: SlurmOptions,
+}
+
+/// The cluster's side of `--emit slurm`: partition, account, time limit, CPUs per task and the
+/// environment modules each task loads (`--slurm-partition`, `--slurm-account`,
+/// `--slurm-time`, `--slurm-cpus`, `--slurm-module`).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct SlurmOptions {
+    /// `#SBATCH --partition` (default: the cluster's default partition).
+    pub partition: Option<String>,
+    /// `#SBATCH --account`.
+    pub account: Option<String>,
+    /// `#SBATCH --time` of each run, e.g. `02:00:00`.
+    pub time: Option<String>,
+    /// `#SBATCH --cpus-per-task` (default 2: tracking and local mapping).
+    pub cpus_per_task: Option<usize>,
+    /// `module load M` before each run, in order.
+    pub modules: Vec<String>,
+}
+
+impl SlurmOptions {
+    /// The `#SBATCH` lines (each ending in a newline) and the `module load` lines.
+    fn lines(&self) -> Result<(String, String)> {
+        let check = |what: &str, v: &str| -> Result<()> {
+            let ok = !v.is_empty()
+                && v.chars()
+                    .all(|c| c.is_ascii_alphanumeric() || "-_.:/+=,@".contains(c));
+            if !ok {
+                bail!("--slurm-{what} {v:?}: only letters, digits and -_.:/+=,@ are allowed");
+            }
+            Ok(())
+        };
+        let mut sbatch = String::new();
+        for (what, v) in [
+            ("partition", &self.partition),
+            ("account", &self.account),
+            ("time", &self.time),
+        ] {
+            if let Some(v) = v {
+                check(what, v)?;
+                sbatch.push_str(&format!("#SBATCH --{what}={v}\n"));
+            }
+        }
+        let mut modules = String::new();
+        for m in &self.modules {
+            check("module", m)?;
+            modules.push_str(&format!("module load {m}\n"));
+        }
+        Ok((sbatch, modules))
+    }
 }
 
 /// What [`run_experiment`] did.
@@ -135,12 +202,136 @@ impl ExperimentProgress for crate::run::Silent {}
 pub struct SequenceEntry {
     /// Name (a folder name under runs/ and a table row).
     pub name: String,
-    /// Sequence folder.
+    /// Sequence folder (empty with `synth`: the rendered sequence's, set when it is rendered).
+    #[serde(default)]
     pub path: PathBuf,
+    /// Instead of `path`: a sequence `ssp synth` renders into `OUT/synth/` before the runs.
+    pub synth: Option<SynthEntry>,
     /// Ground-truth poses (default: the layout's).
     pub gt: Option<PathBuf>,
     /// Run config for this sequence.
     pub config: Option<PathBuf>,
+    /// `ssp run --mode` for this sequence (default: the recipe's `mode`). A sequence run in
+    /// both modes is listed twice, under two names.
+    pub mode: Option<Mode>,
+}
+
+/// Which trajectory of a run [`collect`] evaluates (the recipe's `trajectory`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EvaluatedTrajectory {
+    /// `trajectory.txt`: one KITTI pose per frame.
+    #[default]
+    Frames,
+    /// `keyframes.txt`: the keyframes' TUM poses.
+    Keyframes,
+}
+
+/// A rendered sequence of a recipe (`ssp synth` options; rendering is part of the experiment).
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct SynthEntry {
+    /// `--preset`: loop, kitti00, kitti06, straight, eight, tiny.
+    pub preset: String,
+    /// `--seed` (world and noise).
+    #[serde(default)]
+    pub seed: u64,
+    /// `--frames` (default: the preset's).
+    pub frames: Option<usize>,
+    /// `--start`.
+    #[serde(default)]
+    pub start: usize,
+    /// `--stride`.
+    #[serde(default = "default_stride")]
+    pub stride: usize,
+    /// `--width` (default: KITTI's 1241, half for `tiny`).
+    pub width: Option<u32>,
+    /// `--height`.
+    pub height: Option<u32>,
+    /// `--procedural-textures` instead of the shared photographs.
+    #[serde(default)]
+    pub procedural_textures: bool,
+}
+
+fn default_stride() -> usize {
+    1
+}
+
+impl SynthEntry {
+    /// The folder under `OUT/synth/` this render goes to: one per distinct set of options, so
+    /// that two sequences of a recipe on the same render (e.g. mono and stereo) share it.
+    fn key(&self) -> String {
+        let size = match (self.width, self.height) {
+            (None, None) => "default".to_string(),
+            (w, h) => format!(
+                "{}x{}",
+                w.map_or("d".into(), |v| v.to_string()),
+                h.map_or("d".into(), |v| v.to_string())
+            ),
+        };
+        format!(
+            "{}-seed{}-start{}-frames{}-stride{}-{size}{}",
+            self.preset,
+            self.seed,
+            self.start,
+            self.frames.map_or("default".into(), |f| f.to_string()),
+            self.stride,
+            if self.procedural_textures {
+                "-procedural"
+            } else {
+                ""
+            }
+        )
+    }
+
+    /// Renders into `root` (the KITTI odometry layout, sequence 00) unless a complete sequence
+    /// is there already; returns the sequence folder and its ground truth.
+    fn render(&self, root: &Path) -> Result<(PathBuf, PathBuf)> {
+        use ssp_synth::{PathSource, Preset, SynthOptions, TextureSource};
+        let seq = root.join("sequences").join("00");
+        let gt = root.join("poses").join("00.txt");
+        if ssp_datasets::kitti::KittiSequence::open(&seq, Some(&gt)).is_ok() {
+            tracing::info!("reusing the rendered sequence {}", seq.display());
+            return Ok((seq, gt));
+        }
+        if root.exists() {
+            std::fs::remove_dir_all(root)
+                .with_context(|| format!("cannot clear the partial render {}", root.display()))?;
+        }
+        let preset = Preset::from_name(&self.preset).with_context(|| {
+            format!(
+                "unknown preset '{}' (known: {})",
+                self.preset,
+                Preset::NAMES.join(", ")
+            )
+        })?;
+        let textures = if self.procedural_textures {
+            TextureSource::Procedural
+        } else {
+            let photos = crate::registry::data_path("photos");
+            if !photos.is_dir() {
+                bail!(
+                    "photo folder {} is missing: set SSP_DATA_DIR, or procedural_textures = true",
+                    photos.display()
+                );
+            }
+            TextureSource::Photos(photos)
+        };
+        let mut opt =
+            SynthOptions::new(PathSource::Preset(preset), root.to_path_buf(), 0, textures);
+        opt.kitti00_poses = crate::registry::data_path("kitti/poses/00.txt");
+        opt.kitti06_poses = crate::registry::data_path("kitti/poses/06.txt");
+        opt.seed = self.seed;
+        opt.frames = self.frames;
+        opt.start = self.start;
+        opt.stride = self.stride;
+        opt.width = self.width;
+        opt.height = self.height;
+        tracing::info!("rendering {} into {}", self.key(), root.display());
+        ssp_synth::generate(&opt, &|_, _| true)
+            .with_context(|| format!("rendering {} into {}", self.key(), root.display()))?;
+        Ok((seq, gt))
+    }
 }
 
 /// One extractor of a recipe.
@@ -180,11 +371,20 @@ pub struct Recipe {
     /// `ssp run --deterministic`.
     #[serde(default)]
     pub deterministic: bool,
+    /// `ssp run --mode` of every sequence: `"stereo"` (the default) or `"mono"` (the paper's
+    /// Table II protocol).
+    #[serde(default)]
+    pub mode: Mode,
     /// Run config for every sequence.
     pub config: Option<PathBuf>,
     /// Alignment before APE/RPE.
     #[serde(default = "default_align")]
     pub align: String,
+    /// The trajectory each run is evaluated on: `"frames"` (the default: `trajectory.txt`, a
+    /// pose per frame) or `"keyframes"` (`keyframes.txt`, TUM, associated with the ground
+    /// truth through the sequence's KITTI `times.txt`: the paper's Table II protocol).
+    #[serde(default)]
+    pub trajectory: EvaluatedTrajectory,
     /// Sequences.
     #[serde(rename = "sequence")]
     pub sequences: Vec<SequenceEntry>,
@@ -227,11 +427,67 @@ fn valid_name(what: &str, name: &str, path: &Path) -> Result<()> {
     Ok(())
 }
 
+/// Replaces each `${NAME}` of a recipe's text by its value: from `vars` (`--set NAME=VALUE`)
+/// first, then the environment variable `NAME`. Comment lines are left as they are. An unknown
+/// variable or an unclosed `${` is an error naming the recipe, the line and the variable.
+pub fn expand_variables(path: &Path, text: &str, vars: &[(String, String)]) -> Result<String> {
+    let mut out = String::with_capacity(text.len());
+    for (i, line) in text.lines().enumerate() {
+        if line.trim_start().starts_with('#') {
+            out.push_str(line);
+            out.push('\n');
+            continue;
+        }
+        let mut rest = line;
+        while let Some(start) = rest.find("${") {
+            out.push_str(&rest[..start]);
+            let after = &rest[start + 2..];
+            let Some(end) = after.find('}') else {
+                bail!("{}:{}: unclosed ${{ in {line:?}", path.display(), i + 1);
+            };
+            let name = &after[..end];
+            let value = vars
+                .iter()
+                .rev()
+                .find(|(k, _)| k == name)
+                .map(|(_, v)| v.clone())
+                .or_else(|| std::env::var(name).ok());
+            let Some(value) = value else {
+                bail!(
+                    "{}:{}: ${{{name}}} is not set: give --set {name}=VALUE or set the \
+                     environment variable {name}",
+                    path.display(),
+                    i + 1
+                );
+            };
+            if value.contains(['"', '\\', '\n']) {
+                bail!(
+                    "{}:{}: the value of {name} ({value:?}) holds a quote, backslash or newline",
+                    path.display(),
+                    i + 1
+                );
+            }
+            out.push_str(&value);
+            rest = &after[end + 1..];
+        }
+        out.push_str(rest);
+        out.push('\n');
+    }
+    Ok(out)
+}
+
 impl Recipe {
-    /// Reads a recipe and makes its paths absolute (relative to the recipe's folder).
+    /// Reads a recipe and makes its paths absolute (relative to the recipe's folder); its
+    /// `${NAME}` variables come from the environment.
     pub fn read(path: &Path) -> Result<Self> {
+        Self::read_with(path, &[])
+    }
+
+    /// [`Recipe::read`] with values for its `${NAME}` variables ([`expand_variables`]).
+    pub fn read_with(path: &Path, vars: &[(String, String)]) -> Result<Self> {
         let text = std::fs::read_to_string(path)
             .with_context(|| format!("cannot read recipe {}", path.display()))?;
+        let text = expand_variables(path, &text, vars)?;
         let mut r: Recipe =
             toml::from_str(&text).with_context(|| format!("invalid recipe {}", path.display()))?;
         let base = path
@@ -253,6 +509,30 @@ impl Recipe {
         })?;
         for (i, s) in r.sequences.iter().enumerate() {
             valid_name("sequence", &s.name, path)?;
+            match (&s.synth, s.path.as_os_str().is_empty()) {
+                (None, true) => bail!(
+                    "{}: sequence '{}' needs a path or a synth table",
+                    path.display(),
+                    s.name
+                ),
+                (Some(_), false) => bail!(
+                    "{}: sequence '{}' has both a path and a synth table",
+                    path.display(),
+                    s.name
+                ),
+                (Some(y), true) => {
+                    if ssp_synth::Preset::from_name(&y.preset).is_none() {
+                        bail!(
+                            "{}: sequence '{}': unknown synth preset '{}' (known: {})",
+                            path.display(),
+                            s.name,
+                            y.preset,
+                            ssp_synth::Preset::NAMES.join(", ")
+                        );
+                    }
+                }
+                (None, false) => {}
+            }
             if r.sequences[..i].iter().any(|o| o.name == s.name) {
                 bail!("{}: sequence '{}' is listed twice", path.display(), s.name);
             }
@@ -276,7 +556,9 @@ impl Recipe {
         ));
         r.config = r.config.map(|c| absolute(&base, &c));
         for s in &mut r.sequences {
-            s.path = absolute(&base, &s.path);
+            if s.synth.is_none() {
+                s.path = absolute(&base, &s.path);
+            }
             s.gt = s.gt.as_ref().map(|g| absolute(&base, g));
             s.config = s.config.as_ref().map(|c| absolute(&base, c));
         }
@@ -322,6 +604,7 @@ fn jobs(recipe: &Recipe, out: &Path) -> Result<Vec<RunJob>> {
                     .cloned();
                 spec.gt = s.gt.clone();
                 spec.deterministic = recipe.deterministic;
+                spec.mode = s.mode.unwrap_or(recipe.mode);
                 v.push(RunJob { dir, spec });
             }
         }
@@ -384,7 +667,16 @@ fn write_recipe(recipe: &Recipe, out: &Path) -> Result<()> {
         .with_context(|| format!("cannot write {}", out.join("recipe.toml").display()))
 }
 
-fn emit_slurm(recipe: &Recipe, out: &Path, all: &[RunJob], jobs: usize, exe: &Path) -> Result<()> {
+fn emit_slurm(
+    recipe: &Recipe,
+    out: &Path,
+    all: &[RunJob],
+    jobs: usize,
+    exe: &Path,
+    slurm: &SlurmOptions,
+) -> Result<()> {
+    let (sbatch_lines, module_lines) = slurm.lines()?;
+    let cpus = slurm.cpus_per_task.unwrap_or(SLURM_CPUS_PER_TASK).max(1);
     let dir = out.join("slurm");
     std::fs::create_dir_all(dir.join("logs"))
         .with_context(|| format!("cannot create {}", dir.display()))?;
@@ -408,7 +700,9 @@ fn emit_slurm(recipe: &Recipe, out: &Path, all: &[RunJob], jobs: usize, exe: &Pa
          #SBATCH --array=0-{last}%{jobs}\n\
          #SBATCH --cpus-per-task={cpus}\n\
          #SBATCH --output={logs}/%A_%a.out\n\
+         {sbatch_lines}\
          set -euo pipefail\n\
+         {module_lines}\
          line=$(sed -n \"$((SLURM_ARRAY_TASK_ID + 1))p\" {jobs_txt})\n\
          out=$(printf '%s\\n' \"$line\" | sed -E 's/.* --out ([^ ]+).*/\\1/')\n\
          if [ -f \"$out/stats.json\" ]; then echo \"finished: $out\"; exit 0; fi\n\
@@ -417,7 +711,6 @@ fn emit_slurm(recipe: &Recipe, out: &Path, all: &[RunJob], jobs: usize, exe: &Pa
         name = recipe.name,
         n = all.len(),
         last = all.len().saturating_sub(1),
-        cpus = SLURM_CPUS_PER_TASK,
         logs = q(&dir.join("logs")),
         jobs_txt = q(&dir.join("jobs.txt")),
     );
@@ -426,7 +719,9 @@ fn emit_slurm(recipe: &Recipe, out: &Path, all: &[RunJob], jobs: usize, exe: &Pa
         "#!/bin/bash\n\
          #SBATCH --job-name=ssp-{name}-collect\n\
          #SBATCH --output={logs}/collect.out\n\
+         {sbatch_lines}\
          set -euo pipefail\n\
+         {module_lines}\
          {exe} experiment collect {out}\n",
         name = recipe.name,
         logs = q(&dir.join("logs")),
@@ -436,14 +731,50 @@ fn emit_slurm(recipe: &Recipe, out: &Path, all: &[RunJob], jobs: usize, exe: &Pa
     std::fs::write(dir.join("collect.sbatch"), collect)?;
     let submit = format!(
         "#!/bin/bash\n\
-         # Submits the runs, then the table once every run succeeded.\n\
+         # Submits the runs, then the table once every task has ended (it names the runs\n\
+         # that failed, if any, in logs/collect.out).\n\
          set -euo pipefail\n\
          array=$(sbatch --parsable {array})\n\
-         sbatch --dependency=afterok:\"$array\" {collect}\n",
+         sbatch --dependency=afterany:\"$array\" {collect}\n",
         array = q(&dir.join("array.sbatch")),
         collect = q(&dir.join("collect.sbatch")),
     );
     std::fs::write(dir.join("submit.sh"), submit)?;
+    Ok(())
+}
+
+/// Renders the recipe's `synth` sequences into `OUT/synth/` (a complete render is reused) and
+/// points their `path` and `gt` at the result.
+fn render_sequences(recipe: &mut Recipe, out: &Path) -> Result<()> {
+    for s in &mut recipe.sequences {
+        let Some(y) = &s.synth else { continue };
+        let (seq, gt) = y
+            .render(&out.join("synth").join(y.key()))
+            .with_context(|| format!("sequence '{}'", s.name))?;
+        s.path = seq;
+        if s.gt.is_none() {
+            s.gt = Some(gt);
+        }
+    }
+    Ok(())
+}
+
+/// Fails before any run when a sequence folder does not open or an extractor's weights file
+/// is missing, naming the recipe's entry.
+fn check_inputs(recipe: &Recipe) -> Result<()> {
+    for s in &recipe.sequences {
+        ssp_datasets::kitti::KittiSequence::open(&s.path, s.gt.as_deref())
+            .with_context(|| format!("sequence '{}': {}", s.name, s.path.display()))?;
+    }
+    for e in &recipe.extractors {
+        if let Some(w) = e.weights.as_ref().filter(|w| !w.is_file()) {
+            bail!(
+                "extractor '{}': weights file {} does not exist",
+                e.name,
+                w.display()
+            );
+        }
+    }
     Ok(())
 }
 
@@ -455,7 +786,7 @@ pub fn run_experiment(
     exe: &Path,
     progress: &dyn ExperimentProgress,
 ) -> Result<ExperimentOutcome> {
-    let mut recipe = Recipe::read(recipe_path)?;
+    let mut recipe = Recipe::read_with(recipe_path, &options.vars)?;
     if let Some(o) = &options.out {
         recipe.out = Some(o.clone());
     }
@@ -463,11 +794,13 @@ pub fn run_experiment(
         .out
         .clone()
         .unwrap_or_else(|| PathBuf::from("experiment"));
+    render_sequences(&mut recipe, &out)?;
+    check_inputs(&recipe)?;
     write_recipe(&recipe, &out)?;
     let all = jobs(&recipe, &out)?;
     let n_jobs = options.jobs.or(recipe.jobs).unwrap_or(DEFAULT_JOBS).max(1);
     if options.emit == Some(Emit::Slurm) {
-        emit_slurm(&recipe, &out, &all, n_jobs, exe)?;
+        emit_slurm(&recipe, &out, &all, n_jobs, exe, &options.slurm)?;
         return Ok(ExperimentOutcome::Emitted {
             dir: out,
             runs: all.len(),
@@ -536,6 +869,45 @@ pub struct Table {
     rows: Vec<Row>,
 }
 
+/// Why a run folder has no `stats.json`: the last line of its `run.log` (the local runner's
+/// error, or the end of a Slurm task's output), else that it never started.
+fn why_unfinished(run: &Path) -> String {
+    match std::fs::read_to_string(run.join("run.log")) {
+        Ok(text) => match text.lines().rev().find(|l| !l.trim().is_empty()) {
+            Some(last) => format!("run.log: {}", last.trim()),
+            None => "started, run.log empty (killed?)".into(),
+        },
+        Err(_) if run.is_dir() => "started, no run.log".into(),
+        Err(_) => "not started".into(),
+    }
+}
+
+/// Per (sequence, extractor) cell with unfinished runs: how many of its runs are finished,
+/// and each missing run with why ([`why_unfinished`]). Empty when every run is finished.
+pub fn unfinished_runs(recipe: &Recipe, dir: &Path) -> Result<Vec<String>> {
+    let mut cells = Vec::new();
+    for s in &recipe.sequences {
+        for e in &recipe.extractors {
+            let missing: Vec<String> = (0..recipe.runs)
+                .map(|r| (r, run_dir(dir, &s.name, &e.name, r)))
+                .filter(|(_, d)| !finished(d))
+                .map(|(r, d)| format!("run {r} ({})", why_unfinished(&d)))
+                .collect();
+            if !missing.is_empty() {
+                cells.push(format!(
+                    "sequence '{}', extractor '{}': {} of {} finished; missing {}",
+                    s.name,
+                    e.name,
+                    recipe.runs - missing.len(),
+                    recipe.runs,
+                    missing.join(", ")
+                ));
+            }
+        }
+    }
+    Ok(cells)
+}
+
 /// Builds the table from the runs of an experiment folder (every run must be finished).
 pub fn collect(dir: &Path) -> Result<Table> {
     let recipe_path = dir.join("recipe.toml");
@@ -549,22 +921,35 @@ pub fn collect(dir: &Path) -> Result<Table> {
         toml::from_str(&text).with_context(|| format!("invalid {}", recipe_path.display()))?;
     let align: AlignmentKind = parse_alignment(&recipe.align)
         .map_err(|e| AppError::msg(format!("{}: align: {e}", recipe_path.display())))?;
-    let missing: Vec<String> = jobs(&recipe, dir)?
-        .iter()
-        .filter(|j| !finished(&j.dir))
-        .map(|j| j.dir.display().to_string())
-        .collect();
+    let missing = unfinished_runs(&recipe, dir)?;
     if !missing.is_empty() {
         bail!(
-            "{}: {} runs are not finished (no stats.json): {}",
+            "{}: runs are not finished (no stats.json), per cell:\n  {}",
             dir.display(),
-            missing.len(),
-            missing.join(", ")
+            missing.join("\n  ")
         );
     }
-    let load = LoadOptions::default();
     let mut rows = Vec::new();
     for s in &recipe.sequences {
+        let (file, load) = match recipe.trajectory {
+            EvaluatedTrajectory::Frames => ("trajectory.txt", LoadOptions::default()),
+            EvaluatedTrajectory::Keyframes => {
+                let times = s.path.join("times.txt");
+                if !times.is_file() {
+                    bail!(
+                        "sequence '{}': trajectory = \"keyframes\" needs the sequence's KITTI \
+                         times.txt ({} is missing)",
+                        s.name,
+                        times.display()
+                    );
+                }
+                let load = LoadOptions {
+                    gt_times: Some(times),
+                    ..LoadOptions::default()
+                };
+                ("keyframes.txt", load)
+            }
+        };
         let gt_path = match &s.gt {
             Some(g) => g.clone(),
             None => ssp_datasets::kitti::KittiSequence::open(&s.path, None)
@@ -590,7 +975,7 @@ pub fn collect(dir: &Path) -> Result<Table> {
             let mut groups = Vec::new();
             for e in &recipe.extractors {
                 let files: Vec<PathBuf> = (0..recipe.runs)
-                    .map(|r| run_dir(dir, &s.name, &e.name, r).join("trajectory.txt"))
+                    .map(|r| run_dir(dir, &s.name, &e.name, r).join(file))
                     .collect();
                 let c = compare(&gt, &[(e.name.clone(), files)], &load, &opts)
                     .with_context(|| format!("sequence '{}', extractor '{}'", s.name, e.name))?;
@@ -780,6 +1165,218 @@ mod tests {
         std::fs::write(&p, "[[sequence]]\nname = \"00\"\npath = \"x\"\n[[extractor]]\nname = \"surf\"\narch = \"surf\"\n").unwrap();
         let e = crate::error_chain(&Recipe::read(&p).unwrap_err());
         assert!(e.contains("'surf'") && e.contains("r.toml"), "{e}");
+    }
+
+    #[test]
+    fn a_recipe_runs_its_sequences_in_the_mode_it_names() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("r.toml");
+        std::fs::write(
+            &p,
+            "runs = 1\nmode = \"mono\"\n[[sequence]]\nname = \"00\"\npath = \"s\"\n\
+             [[sequence]]\nname = \"00-stereo\"\npath = \"s\"\nmode = \"stereo\"\n\
+             [[extractor]]\nname = \"orb\"\narch = \"orb\"\n",
+        )
+        .unwrap();
+        let r = Recipe::read(&p).unwrap();
+        assert_eq!(r.mode, Mode::Mono);
+        let js = jobs(&r, dir.path()).unwrap();
+        assert_eq!(js[0].spec.mode, Mode::Mono);
+        assert_eq!(js[1].spec.mode, Mode::Stereo);
+        let argv = job_argv(&js[0]);
+        let m = argv.iter().position(|a| a == "--mode").unwrap();
+        assert_eq!(argv[m + 1], "mono");
+        assert!(!job_argv(&js[1]).contains(&"--mode".to_string()));
+        // Without `mode` every sequence is stereo; an unknown mode names the recipe.
+        std::fs::write(&p, "[[sequence]]\nname = \"00\"\npath = \"s\"\n[[extractor]]\nname = \"orb\"\narch = \"orb\"\n").unwrap();
+        assert_eq!(Recipe::read(&p).unwrap().mode, Mode::Stereo);
+        std::fs::write(&p, "mode = \"rgbd\"\n[[sequence]]\nname = \"00\"\npath = \"s\"\n[[extractor]]\nname = \"orb\"\narch = \"orb\"\n").unwrap();
+        let e = crate::error_chain(&Recipe::read(&p).unwrap_err());
+        assert!(e.contains("r.toml") && e.contains("rgbd"), "{e}");
+    }
+
+    #[test]
+    fn a_synth_sequence_is_rendered_once_and_bad_entries_are_named() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("r.toml");
+        let synth = "synth = { preset = \"tiny\", frames = 3, procedural_textures = true }";
+        std::fs::write(
+            &p,
+            format!(
+                "runs = 1\n[[sequence]]\nname = \"a\"\n{synth}\n[[sequence]]\nname = \"b\"\n\
+                 mode = \"mono\"\n{synth}\n[[extractor]]\nname = \"orb\"\narch = \"orb\"\n"
+            ),
+        )
+        .unwrap();
+        let mut r = Recipe::read(&p).unwrap();
+        let out = dir.path().join("out");
+        render_sequences(&mut r, &out).unwrap();
+        check_inputs(&r).unwrap();
+        // Both entries share one render, in the KITTI layout, with its poses as ground truth.
+        assert_eq!(r.sequences[0].path, r.sequences[1].path);
+        let renders = std::fs::read_dir(out.join("synth")).unwrap().count();
+        assert_eq!(renders, 1);
+        let seq = ssp_datasets::kitti::KittiSequence::open(
+            &r.sequences[0].path,
+            r.sequences[0].gt.as_deref(),
+        )
+        .unwrap();
+        assert_eq!(seq.len(), 3);
+        assert_eq!(seq.ground_truth.map(|g| g.len()), Some(3));
+        // A second call reuses the complete render.
+        let first = std::fs::metadata(r.sequences[0].path.join("times.txt"))
+            .unwrap()
+            .modified()
+            .unwrap();
+        let mut again = Recipe::read(&p).unwrap();
+        render_sequences(&mut again, &out).unwrap();
+        let second = std::fs::metadata(again.sequences[0].path.join("times.txt"))
+            .unwrap()
+            .modified()
+            .unwrap();
+        assert_eq!(first, second);
+
+        let bad = |body: &str, needles: &[&str]| {
+            std::fs::write(&p, body).unwrap();
+            let e = crate::error_chain(&Recipe::read(&p).unwrap_err());
+            assert!(needles.iter().all(|n| e.contains(n)), "{e}");
+        };
+        let ex = "[[extractor]]\nname = \"orb\"\narch = \"orb\"\n";
+        bad(
+            &format!("[[sequence]]\nname = \"s\"\n{ex}"),
+            &["r.toml", "'s'", "needs a path or a synth table"],
+        );
+        bad(
+            &format!("[[sequence]]\nname = \"s\"\npath = \"x\"\n{synth}\n{ex}"),
+            &["'s'", "both a path and a synth table"],
+        );
+        bad(
+            &format!("[[sequence]]\nname = \"s\"\nsynth = {{ preset = \"kitti99\" }}\n{ex}"),
+            &["'s'", "kitti99", "kitti06"],
+        );
+        // A missing sequence folder or weights file fails before any run, naming the entry.
+        std::fs::write(
+            &p,
+            format!("[[sequence]]\nname = \"gone\"\npath = \"nowhere\"\n{ex}"),
+        )
+        .unwrap();
+        let e = crate::error_chain(&check_inputs(&Recipe::read(&p).unwrap()).unwrap_err());
+        assert!(e.contains("'gone'") && e.contains("nowhere"), "{e}");
+        let mut r = Recipe::read(&p).unwrap();
+        r.sequences = again.sequences.clone();
+        r.extractors[0].weights = Some(dir.path().join("no.safetensors"));
+        let e = crate::error_chain(&check_inputs(&r).unwrap_err());
+        assert!(e.contains("'orb'") && e.contains("no.safetensors"), "{e}");
+    }
+
+    #[test]
+    fn recipe_variables_come_from_set_then_the_environment() {
+        let p = Path::new("r.toml");
+        let vars = vec![("ROOT".to_string(), "/data/kitti".to_string())];
+        let t = expand_variables(
+            p,
+            "# ${NOT_SET} in a comment\npath = \"${ROOT}/sequences/00\"\n",
+            &vars,
+        )
+        .unwrap();
+        assert_eq!(
+            t,
+            "# ${NOT_SET} in a comment\npath = \"/data/kitti/sequences/00\"\n"
+        );
+        // The last --set wins; the environment comes after.
+        let two = vec![
+            ("ROOT".to_string(), "/a".to_string()),
+            ("ROOT".to_string(), "/b".to_string()),
+        ];
+        assert_eq!(
+            expand_variables(p, "x = \"${ROOT}\"", &two).unwrap(),
+            "x = \"/b\"\n"
+        );
+        let home = std::env::var("PATH").unwrap();
+        assert_eq!(
+            expand_variables(p, "x = \"${PATH}\"", &[]).unwrap(),
+            format!("x = \"{home}\"\n")
+        );
+        let e = crate::error_chain(
+            &expand_variables(p, "a = 1\nx = \"${SSP_SURELY_UNSET_VAR}\"", &[]).unwrap_err(),
+        );
+        assert!(
+            e.contains("r.toml:2") && e.contains("--set SSP_SURELY_UNSET_VAR=VALUE"),
+            "{e}"
+        );
+        let e = crate::error_chain(&expand_variables(p, "x = \"${ROOT\"", &vars).unwrap_err());
+        assert!(e.contains("unclosed"), "{e}");
+        let q = vec![("ROOT".to_string(), "a\"b".to_string())];
+        assert!(expand_variables(p, "x = \"${ROOT}\"", &q).is_err());
+    }
+
+    #[test]
+    fn the_shipped_recipes_read_and_name_what_is_missing() {
+        let dir = ssp_testdata::repo_root().join("configs/experiments");
+        let vars = vec![("KITTI_ROOT".to_string(), "/nowhere/kitti".to_string())];
+        let kitti = Recipe::read_with(&dir.join("table2-kitti.toml"), &vars).unwrap();
+        assert_eq!(kitti.mode, Mode::Mono);
+        assert_eq!(kitti.trajectory, EvaluatedTrajectory::Keyframes);
+        assert_eq!((kitti.runs, kitti.align.as_str()), (10, "sim3"));
+        assert_eq!(kitti.sequences.len(), 11);
+        assert_eq!(
+            kitti.sequences[3].path,
+            PathBuf::from("/nowhere/kitti/sequences/03")
+        );
+        assert!(kitti.sequences[3]
+            .config
+            .as_ref()
+            .unwrap()
+            .ends_with("configs/experiments/../KITTI03.toml"));
+        let names: Vec<&str> = kitti.extractors.iter().map(|e| e.name.as_str()).collect();
+        assert_eq!(names, ["orb", "sp", "ssp"]);
+        // A root that does not hold the sequences fails before any run, naming the first.
+        let e = crate::error_chain(&check_inputs(&kitti).unwrap_err());
+        assert!(
+            e.contains("sequence '00'") && e.contains("/nowhere/kitti"),
+            "{e}"
+        );
+        let synthetic = Recipe::read(&dir.join("table2-synthetic.toml")).unwrap();
+        assert_eq!(synthetic.sequences.len(), 4);
+        assert!(synthetic.sequences.iter().all(|s| s.synth.is_some()));
+        let modes: Vec<Mode> = synthetic
+            .sequences
+            .iter()
+            .map(|s| s.mode.unwrap_or(synthetic.mode))
+            .collect();
+        assert_eq!(modes, [Mode::Mono, Mode::Mono, Mode::Stereo, Mode::Stereo]);
+        assert_eq!(synthetic.extractors.len(), 4);
+    }
+
+    #[test]
+    fn collect_names_each_cell_with_missing_runs_and_why() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("r.toml");
+        std::fs::write(
+            &p,
+            "runs = 3\n[[sequence]]\nname = \"00\"\npath = \"s\"\n[[extractor]]\n\
+             name = \"orb\"\narch = \"orb\"\n",
+        )
+        .unwrap();
+        let r = Recipe::read(&p).unwrap();
+        let out = dir.path().join("out");
+        write_recipe(&r, &out).unwrap();
+        let run = |i: usize| run_dir(&out, "00", "orb", i);
+        std::fs::create_dir_all(run(0)).unwrap();
+        std::fs::write(run(0).join("stats.json"), "{}").unwrap();
+        std::fs::create_dir_all(run(1)).unwrap();
+        std::fs::write(
+            run(1).join("run.log"),
+            "tracking...\nerror: frame 7: bad PNG\n",
+        )
+        .unwrap();
+        let e = crate::error_chain(&collect(&out).unwrap_err());
+        assert!(
+            e.contains("sequence '00', extractor 'orb': 1 of 3 finished")
+                && e.contains("run 1 (run.log: error: frame 7: bad PNG)")
+                && e.contains("run 2 (not started)"),
+            "{e}"
+        );
     }
 
     #[test]

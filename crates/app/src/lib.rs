@@ -37,7 +37,9 @@ pub mod threads;
 pub use error::{AppError, Context, Result};
 pub use extractor::{default_model, ExtractorArch, ExtractorSpec, ModelChoice};
 pub use registry::{ModelRegistry, RegistryOrigin, RegistryRequest};
-pub use run::{run_sequence, Mode, RunObserver, RunOutputs, RunSpec, RunStats, RunStatus, Silent};
+pub use run::{
+    run_sequence, InputScale, Mode, RunObserver, RunOutputs, RunSpec, RunStats, RunStatus, Silent,
+};
 
 /// An error with its chain of causes, one line: `context: cause: cause`, as the binary prints
 /// it.

@@ -125,10 +125,12 @@ pub struct RunSpec {
     pub top_k: Option<usize>,
     /// SuperPoint confidence threshold (default: the model's `extractor.toml`, else 0.015).
     pub detection_threshold: Option<f32>,
-    /// Run the learned extractor on the image reduced by this factor in `(0, 1]` (1, the
-    /// default: the full image; [`ssp_features::ScaledInput`]). 0.5 is the real-time variant
-    /// of docs/RESULTS.md: about a quarter of the network's time, at a larger ATE.
-    pub input_scale: f32,
+    /// Run the learned extractor on the image scaled by this factor in `(0, 4]`
+    /// ([`ssp_features::ScaledInput`]; default [`InputScale::Auto`]: 1 on KITTI-size images).
+    /// 0.5 is the real-time variant of docs/RESULTS.md: about a quarter of the network's
+    /// time, at a larger ATE; above 1 the image is enlarged, for small images (more
+    /// keypoints, `s²` the cost).
+    pub input_scale: InputScale,
     /// Save the final map to this file.
     pub save_map: Option<PathBuf>,
     /// How the saved map stores float descriptors: `q8` (the default: int8 with a scale per
@@ -168,7 +170,7 @@ impl RunSpec {
             int8_scales: None,
             top_k: None,
             detection_threshold: None,
-            input_scale: 1.0,
+            input_scale: InputScale::Auto,
             save_map: None,
             map_descriptors: map_io::DescriptorEncoding::default(),
             load_map: None,
@@ -215,8 +217,8 @@ impl RunSpec {
             "--detection-threshold",
             self.detection_threshold.map(|t| t.to_string()),
         );
-        if self.input_scale != 1.0 {
-            opt("--input-scale", Some(self.input_scale.to_string()));
+        if self.input_scale != InputScale::Auto {
+            opt("--input-scale", Some(self.input_scale.name()));
         }
         opt("--save-map", path(&self.save_map));
         if self.map_descriptors != map_io::DescriptorEncoding::default() {
@@ -401,8 +403,14 @@ pub struct RunStats {
     pub threshold_features: Option<usize>,
     /// The thread pools the run used (see [`crate::threads`]).
     pub threads: crate::threads::ThreadPlan,
-    /// The factor the learned extractor's input was reduced by (1: the full image).
+    /// The factor the learned extractor's input was scaled by (1: the image as it is).
     pub input_scale: f32,
+    /// Why that factor (`--input-scale` given, or what `auto` found).
+    pub input_scale_reason: String,
+    /// Monocular: the initialiser's matching (`ratio_test` or `mutual_nearest`); `None` in
+    /// stereo.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub init_matching: Option<ssp_slam::InitMatching>,
     /// Monocular: each initialisation step until the map was made (frame, keypoints, what the
     /// step found); empty in stereo.
     pub initialisation: Vec<ssp_slam::InitRecord>,
@@ -512,6 +520,58 @@ pub struct RunOutputs {
 
 /// Builds the extractor and the scale pyramid it detects on; `model_threshold` is the
 /// model's own detection threshold ([`ModelExtractorSettings`]), below the spec's.
+/// The factor the learned extractor's input image is scaled by (`--input-scale`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum InputScale {
+    /// [`ssp_features::auto_input_scale`] of the sequence's image size (the default): 1 for
+    /// images of at least the networks' 320x240, such as KITTI's; an integer factor in 2..=4
+    /// for smaller ones, bringing them to about KITTI's pixel count; ORB: 1.
+    Auto,
+    /// This factor, in `(0, 4]`.
+    Fixed(f32),
+}
+
+impl InputScale {
+    /// Parses `auto` or a number (the range is checked when the extractor is built).
+    pub fn parse(s: &str) -> std::result::Result<Self, String> {
+        if s == "auto" {
+            return Ok(Self::Auto);
+        }
+        s.parse::<f32>()
+            .map(Self::Fixed)
+            .map_err(|_| format!("{s:?}: expected auto or a number such as 0.5 or 2"))
+    }
+
+    /// The command line's spelling.
+    pub fn name(self) -> String {
+        match self {
+            Self::Auto => "auto".into(),
+            Self::Fixed(s) => s.to_string(),
+        }
+    }
+
+    /// The factor for a learned extractor on `width x height` images, and why.
+    pub fn resolve(self, width: usize, height: usize) -> (f32, String) {
+        match self {
+            Self::Fixed(s) => (s, format!("--input-scale {s}")),
+            Self::Auto => {
+                let s = ssp_features::auto_input_scale(width, height);
+                let why = if s == 1.0 {
+                    format!("auto: the {width}x{height} images are at least the networks' 320x240")
+                } else {
+                    format!(
+                        "auto: the {width}x{height} images are smaller than the networks' \
+                         320x240, enlarged {s}x to {}x{} (about KITTI's pixel count)",
+                        (width as f32 * s).floor(),
+                        (height as f32 * s).floor()
+                    )
+                };
+                (s, why)
+            }
+        }
+    }
+}
+
 /// How a stereo run finds the right-image match of each left keypoint.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
@@ -577,6 +637,7 @@ type BuiltExtractor = (Box<dyn Extractor>, ScalePyramid, Option<SelectedPrecisio
 
 fn build_extractor(
     spec: &RunSpec,
+    input_scale: f32,
     model: &ModelChoice,
     model_threshold: Option<f32>,
     cfg: &RunConfig,
@@ -589,10 +650,10 @@ fn build_extractor(
             "--precision {} / --int8-scales apply to the SuperPoint extractors, not to --arch orb",
             spec.precision
         ),
-        ExtractorArch::Orb if spec.input_scale != 1.0 => bail!(
+        ExtractorArch::Orb if input_scale != 1.0 => bail!(
             "--input-scale {} applies to the learned extractors (sp-v1, sp, ssp); ORB has its own \
              scale pyramid ([orb] scale_factor, n_levels)",
-            spec.input_scale
+            input_scale
         ),
         ExtractorArch::Orb => {
             let scale = cfg.orb_value(|o| o.scale_factor, ORB_SCALE);
@@ -632,10 +693,10 @@ fn build_extractor(
             // The extractor runs exactly the precision printed and recorded.
             ex.precision = selected.precision.name().into();
             let network: Box<dyn Extractor> = Box::new(ex.superpoint()?);
-            let extractor: Box<dyn Extractor> = if spec.input_scale == 1.0 {
+            let extractor: Box<dyn Extractor> = if input_scale == 1.0 {
                 network
             } else {
-                Box::new(ScaledInput::new(network, spec.input_scale).context("--input-scale")?)
+                Box::new(ScaledInput::new(network, input_scale).context("--input-scale")?)
             };
             Ok((
                 extractor,
@@ -817,12 +878,27 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
             "detection threshold: {t} (the model's {MODEL_EXTRACTOR_SETTINGS})"
         ));
     }
-    let (extractor, pyramid, precision) =
-        build_extractor(spec, &model, model_threshold, &cfg, wants_frames)?;
-    if spec.input_scale != 1.0 {
+    let (input_scale, input_scale_reason) = match (model.arch, spec.input_scale) {
+        (ExtractorArch::Orb, InputScale::Auto) => (1.0, "ORB: its own scale pyramid".into()),
+        (_, scale) => {
+            let first = seq
+                .left_image(0)
+                .with_context(|| format!("cannot read the first frame of {}", seq.dir.display()))?;
+            scale.resolve(first.width() as usize, first.height() as usize)
+        }
+    };
+    let (extractor, pyramid, precision) = build_extractor(
+        spec,
+        input_scale,
+        &model,
+        model_threshold,
+        &cfg,
+        wants_frames,
+    )?;
+    if input_scale != 1.0 {
         observer.note(&format!(
-            "input scale {}: the network sees the image reduced by that factor",
-            spec.input_scale
+            "input scale {input_scale}: the network sees the image {} by that factor ({input_scale_reason})",
+            if input_scale < 1.0 { "reduced" } else { "enlarged" }
         ));
     }
     if let Some(p) = &precision {
@@ -1077,7 +1153,9 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
         mapper_wait_ms: system.mapper_waits().1,
         threshold_features: scaled_thresholds,
         threads,
-        input_scale: spec.input_scale,
+        input_scale,
+        input_scale_reason,
+        init_matching: mono.then(|| system.init_matching()),
         initialisation: system.init_log().to_vec(),
         rss_mb: rss_samples,
         peak_rss_mb: memory_mb().map(|m| m.1),

@@ -70,9 +70,11 @@ fn split_arch(x: &str) -> Result<(&str, Option<&str>)> {
         bail!("--arches: unknown extractor {name:?} (orb, sp-v1, sp, ssp, default)");
     }
     if let Some(s) = scale {
-        let ok = s.parse::<f32>().is_ok_and(|v| v > 0.0 && v <= 1.0);
+        let ok = s
+            .parse::<f32>()
+            .is_ok_and(|v| v > 0.0 && v <= ssp_features::MAX_INPUT_SCALE);
         if !ok || name == "orb" {
-            bail!("--arches: {x:?}: the input scale after @ must be in (0, 1], for a learned extractor");
+            bail!("--arches: {x:?}: the input scale after @ must be in (0, 4], for a learned extractor");
         }
     }
     Ok((name, scale))

@@ -3,7 +3,7 @@
 //! [`ssp_app::experiment`] (recipe format, folder layout and statistics are documented there).
 //!
 //! ```text
-//! ssp experiment RECIPE.toml [--jobs J] [--out DIR] [--emit slurm] [--json]
+//! ssp experiment RECIPE.toml [--jobs J] [--out DIR] [--emit slurm] [--set NAME=VALUE] [--json]
 //! ssp experiment collect DIR [--json]
 //! ```
 
@@ -37,6 +37,32 @@ pub struct ExperimentArgs {
     /// Print the table as JSON on stdout.
     #[arg(long)]
     pub json: bool,
+    /// A value for the recipe's `${NAME}` (repeatable; the environment variable NAME
+    /// otherwise), e.g. `--set KITTI_ROOT=/data/kitti/dataset`.
+    #[arg(long = "set", value_name = "NAME=VALUE", value_parser = parse_var)]
+    pub vars: Vec<(String, String)>,
+    /// With --emit slurm: the partition the jobs go to (default: the cluster's default).
+    #[arg(long, value_name = "NAME")]
+    pub slurm_partition: Option<String>,
+    /// With --emit slurm: the account the jobs are charged to.
+    #[arg(long, value_name = "NAME")]
+    pub slurm_account: Option<String>,
+    /// With --emit slurm: the time limit of each run, e.g. 02:00:00.
+    #[arg(long, value_name = "TIME")]
+    pub slurm_time: Option<String>,
+    /// With --emit slurm: CPUs per run (default 2: tracking and local mapping).
+    #[arg(long, value_name = "N")]
+    pub slurm_cpus: Option<usize>,
+    /// With --emit slurm: an environment module each task loads first (repeatable).
+    #[arg(long, value_name = "MODULE")]
+    pub slurm_module: Vec<String>,
+}
+
+fn parse_var(s: &str) -> std::result::Result<(String, String), String> {
+    match s.split_once('=') {
+        Some((k, v)) if !k.is_empty() => Ok((k.to_string(), v.to_string())),
+        _ => Err(format!("{s:?}: expected NAME=VALUE")),
+    }
 }
 
 /// Subcommands of `ssp experiment`.
@@ -98,6 +124,14 @@ pub fn run(args: ExperimentArgs, quiet: bool) -> Result<()> {
         emit: args
             .emit
             .map(|Emit::Slurm| ssp_app::experiment::Emit::Slurm),
+        vars: args.vars,
+        slurm: ssp_app::experiment::SlurmOptions {
+            partition: args.slurm_partition,
+            account: args.slurm_account,
+            time: args.slurm_time,
+            cpus_per_task: args.slurm_cpus,
+            modules: args.slurm_module,
+        },
     };
     let exe = std::env::current_exe().context("cannot locate the ssp binary")?;
     let bar = if quiet || args.json {

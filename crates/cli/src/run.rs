@@ -169,10 +169,13 @@ pub struct RunArgs {
     /// 416x128 KITTI raw sample give fewer than ORB-SLAM2's 100 keypoints with 0.015).
     #[arg(long)]
     pub detection_threshold: Option<f32>,
-    /// Run the learned extractor on the image reduced by this factor, in (0, 1]: 0.5 is the
-    /// real-time variant (about a quarter of the network's time; larger ATE, docs/RESULTS.md).
-    #[arg(long, default_value_t = 1.0)]
-    pub input_scale: f32,
+    /// Run the learned extractor on the image scaled by this factor, in (0, 4], or auto (the
+    /// default: 1 on images of at least 320x240, such as KITTI's; on smaller ones the integer
+    /// factor up to 4 that brings them to about KITTI's pixel count: 3 for 416x128).
+    /// 0.5 is the real-time variant (about a quarter of the network's time; larger ATE,
+    /// docs/RESULTS.md); above 1 the image is enlarged (more keypoints, s² the network's time).
+    #[arg(long, value_name = "auto|S", default_value = "auto", value_parser = ssp_app::InputScale::parse)]
+    pub input_scale: ssp_app::InputScale,
     /// Save a Rerun recording to this .rrd file (needs the `rerun` feature).
     #[arg(long, value_name = "FILE.rrd", conflicts_with_all = ["rerun_connect", "spawn"])]
     pub rerun: Option<PathBuf>,

@@ -15,7 +15,7 @@ use std::path::PathBuf;
 /// Arguments of `ssp synth`.
 #[derive(Debug, Args)]
 pub struct SynthArgs {
-    /// Built-in camera path: loop, kitti00, straight, eight, tiny.
+    /// Built-in camera path: loop, kitti00, kitti06, straight, eight, tiny.
     #[arg(long, conflicts_with = "path", required_unless_present = "path")]
     preset: Option<String>,
     /// A KITTI poses file to drive along (camera poses, y down, z forward).
@@ -54,7 +54,8 @@ pub struct SynthArgs {
     /// Use procedural noise textures instead of photographs.
     #[arg(long, conflicts_with = "photos")]
     procedural_textures: bool,
-    /// Poses file of the kitti00 preset [default: <project>/../shared/data/kitti/poses/00.txt].
+    /// Poses file of the kitti00 or kitti06 preset [default:
+    /// <project>/../shared/data/kitti/poses/00.txt or 06.txt].
     #[arg(long)]
     kitti_poses: Option<PathBuf>,
     /// Sensor noise, standard deviation in grey levels.
@@ -182,6 +183,10 @@ pub fn run(args: SynthArgs, quiet: bool) -> Result<()> {
         .kitti_poses
         .clone()
         .unwrap_or_else(|| shared_data().join("kitti/poses/00.txt"));
+    opt.kitti06_poses = args
+        .kitti_poses
+        .clone()
+        .unwrap_or_else(|| shared_data().join("kitti/poses/06.txt"));
     opt.frames = args.frames;
     opt.start = args.start;
     opt.stride = args.stride;

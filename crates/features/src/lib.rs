@@ -59,7 +59,9 @@ pub use nn::{int8, precision, superpoint, transplant};
 pub use error::{FeatureError, Result};
 pub use matching::{match_descriptors, Match, MatchOptions};
 pub use postprocess::{GridSelection, PostConfig, Sampling};
-pub use types::scaled::ScaledInput;
+pub use types::scaled::{
+    auto_input_scale, ScaledInput, AUTO_MIN_PIXELS, AUTO_TARGET_PIXELS, MAX_INPUT_SCALE,
+};
 pub use types::{
     Descriptor, DescriptorDistance, DescriptorKind, DescriptorRef, DescriptorRows, Descriptors,
     Extractor, Features, GrayImage, Keypoint, LabelMap,

@@ -83,6 +83,8 @@ pub struct SlamConfig {
     /// observations only, arbitrary scale (see the crate's `initializer`). Only the left camera
     /// of `rig` is used.
     pub monocular: bool,
+    /// The monocular initialiser's matching (default: ORB-SLAM2's ratio test).
+    pub init_matching: crate::initializer::InitMatching,
 }
 
 impl SlamConfig {
@@ -101,6 +103,7 @@ impl SlamConfig {
             thresholds: None,
             deterministic: false,
             monocular: false,
+            init_matching: crate::initializer::InitMatching::RatioTest,
         }
     }
 

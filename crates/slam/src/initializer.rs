@@ -126,6 +126,90 @@ pub fn search_for_initialization(
     Ok((matches12, n))
 }
 
+/// How the initialiser matches the reference frame's keypoints to the current frame's.
+///
+/// The default is ORB-SLAM2's ratio test for every descriptor kind. Mutual nearest neighbours
+/// (the matching of SuperPoint's demo) were measured as the default for float descriptors and
+/// not kept (docs/RESULTS.md, "Monocular SLAM"): a few more initial matches on the real KITTI
+/// raw sample (95 against 88 for sp-v1), but worse maps after them (the demo sequence,
+/// deterministic: sp-v1 0.45 → 57.3 m with 170 frames lost, `ssp` 4.16 → 8.64 m; the KITTI
+/// raw sample at input scale 2: `sp` 0.87 → 1.11 m). Without the ratio test more ambiguous
+/// pairs reach the two-view reconstruction, which accepts them.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum InitMatching {
+    /// ORB-SLAM2's recipe ([`search_for_initialization`]): best within the window, distance
+    /// `≤ low` and `< 0.9 ·` the second best; a current keypoint claimed twice keeps neither.
+    #[default]
+    RatioTest,
+    /// Mutual nearest neighbours ([`search_for_initialization_mutual`]): the reference
+    /// keypoint's best in its window is the current keypoint whose best, among the reference
+    /// keypoints whose window holds it, is that reference keypoint, at distance `≤ low`; no
+    /// ratio test (the matching of SuperPoint's demo and of the learned-feature SLAMs).
+    MutualNearest,
+}
+
+/// Matches between the reference frame and the current one by mutual nearest neighbour within
+/// the window (see [`InitMatching::MutualNearest`]); same arguments and results as
+/// [`search_for_initialization`].
+pub fn search_for_initialization_mutual(
+    reference: &Frame,
+    current: &Frame,
+    prev_matched: &mut [Vec2],
+    window: f64,
+    thresholds: &MatchThresholds,
+) -> Result<(Vec<Option<usize>>, usize)> {
+    if prev_matched.len() != reference.len() {
+        return Err(SlamError::BadInput(format!(
+            "initial matching: {} window centres for {} reference keypoints",
+            prev_matched.len(),
+            reference.len()
+        )));
+    }
+    // Per reference keypoint its best current one; per current keypoint its best reference.
+    let mut forward: Vec<Option<(usize, f32)>> = vec![None; reference.len()];
+    let mut backward: Vec<Option<(usize, f32)>> = vec![None; current.len()];
+    let table = &current.features.descriptors;
+    for (i1, kp1) in reference.features.keypoints.iter().enumerate() {
+        let level = u32::from(kp1.octave);
+        let Some(d1) = reference.features.descriptors.row(i1) else {
+            continue;
+        };
+        let centre = prev_matched[i1];
+        let candidates = current.grid.features_in_area(
+            &current.features.keypoints,
+            centre.x,
+            centre.y,
+            window,
+            level.saturating_sub(INIT_OCTAVE_SLACK),
+            level + INIT_OCTAVE_SLACK,
+        );
+        for i2 in candidates {
+            let Some(d2) = table.row(i2) else { continue };
+            let d = d1.distance(&d2).unwrap_or(f32::INFINITY);
+            if forward[i1].is_none_or(|(_, b)| d < b) {
+                forward[i1] = Some((i2, d));
+            }
+            if backward[i2].is_none_or(|(_, b)| d < b) {
+                backward[i2] = Some((i1, d));
+            }
+        }
+    }
+    let mut matches12: Vec<Option<usize>> = vec![None; reference.len()];
+    let mut n = 0;
+    for (i1, f) in forward.iter().enumerate() {
+        let Some((i2, d)) = *f else { continue };
+        if d > thresholds.low || backward[i2].map(|(b, _)| b) != Some(i1) {
+            continue;
+        }
+        matches12[i1] = Some(i2);
+        let k = &current.features.keypoints[i2];
+        prev_matched[i1] = Vec2::new(f64::from(k.x), f64::from(k.y));
+        n += 1;
+    }
+    Ok((matches12, n))
+}
+
 /// What one initialisation attempt gave.
 #[derive(Debug, Clone, PartialEq)]
 pub enum InitAttempt {
@@ -199,6 +283,8 @@ pub struct Initializer {
     pub seed: u64,
     /// Attempts so far (varies the RANSAC seed between frames, deterministically).
     attempts: u64,
+    /// The matching recipe.
+    pub matching: InitMatching,
 }
 
 impl Initializer {
@@ -213,6 +299,7 @@ impl Initializer {
             },
             seed,
             attempts: 0,
+            matching: InitMatching::default(),
         }
     }
 
@@ -244,7 +331,11 @@ impl Initializer {
             self.reference = None;
             return Ok(InitAttempt::TooFewKeypoints(current.len()));
         }
-        let (matches, n) = search_for_initialization(
+        let search = match self.matching {
+            InitMatching::RatioTest => search_for_initialization,
+            InitMatching::MutualNearest => search_for_initialization_mutual,
+        };
+        let (matches, n) = search(
             reference,
             current,
             &mut self.prev_matched,
@@ -288,7 +379,7 @@ impl Initializer {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::descriptor::Descriptors;
+    use crate::descriptor::{DescriptorRef, Descriptors};
     use crate::map::FrameFeatures;
     use nalgebra::Vector6;
     use rand::Rng;
@@ -430,6 +521,74 @@ mod tests {
             "{close} of {}",
             r.n_triangulated
         );
+    }
+
+    #[test]
+    fn mutual_matching_pairs_the_same_points_and_refuses_a_shared_best() {
+        let (pts, desc) = world(false, 7);
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let gt = Se3::exp(&Vector6::new(-0.6, 0.05, -0.3, 0.01, -0.04, 0.005));
+        let f1 = frame(0, &pts, &desc, &Se3::identity(), &mut rng);
+        let f2 = frame(1, &pts, &desc, &gt, &mut rng);
+        let th = MatchThresholds::for_kind(crate::DescriptorKind::Float);
+        let centres = |f: &Frame| -> Vec<Vec2> {
+            f.features
+                .keypoints
+                .iter()
+                .map(|k| Vec2::new(f64::from(k.x), f64::from(k.y)))
+                .collect()
+        };
+        let mut prev = centres(&f1);
+        let (m, n) =
+            search_for_initialization_mutual(&f1, &f2, &mut prev, INIT_WINDOW, &th).unwrap();
+        let same =
+            |a: usize, b: usize| f1.features.keypoints[a].score == f2.features.keypoints[b].score;
+        let pairs: Vec<(usize, usize)> = m
+            .iter()
+            .enumerate()
+            .filter_map(|(a, b)| b.map(|b| (a, b)))
+            .collect();
+        assert_eq!(pairs.len(), n);
+        assert!(n > 400, "{n} matches");
+        assert!(pairs.iter().all(|&(a, b)| same(a, b)));
+        // The window centres moved to the matched pixels.
+        for &(a, b) in &pairs {
+            let k = &f2.features.keypoints[b];
+            assert_eq!(prev[a], Vec2::new(f64::from(k.x), f64::from(k.y)));
+        }
+        // Two reference keypoints with the same descriptor as one current keypoint: only the
+        // closer in descriptor space is its mutual match, the other gets none.
+        let mut f1b = f1.clone();
+        let (a0, b0) = pairs[0];
+        if let (Descriptors::Float { dim, data }, Some(d2)) = (
+            &mut f1b.features.descriptors,
+            f2.features.descriptors.row(b0),
+        ) {
+            let DescriptorRef::Float(d2) = d2 else {
+                panic!("float descriptors")
+            };
+            let a1 = pairs[1].0;
+            let d2 = d2.to_vec();
+            data[a0 * *dim..(a0 + 1) * *dim].copy_from_slice(&d2);
+            let far: Vec<f32> = d2.iter().map(|v| v + 0.01).collect();
+            data[a1 * *dim..(a1 + 1) * *dim].copy_from_slice(&far);
+            // a1's window must hold b0 for the two to compete: put it on a0's keypoint.
+            f1b.features.keypoints[a1] = f1b.features.keypoints[a0];
+        }
+        let mut prev = centres(&f1b);
+        let (m, _) =
+            search_for_initialization_mutual(&f1b, &f2, &mut prev, INIT_WINDOW, &th).unwrap();
+        assert_eq!(m[a0], Some(b0));
+        assert_ne!(m[pairs[1].0], Some(b0));
+        // The initialiser uses it when asked, and the ratio test by default.
+        let mut init = Initializer::new(5);
+        assert_eq!(init.matching, InitMatching::RatioTest);
+        init.matching = InitMatching::MutualNearest;
+        init.step(&camera(), &f1, &th).unwrap();
+        assert!(matches!(
+            init.step(&camera(), &f2, &th).unwrap(),
+            InitAttempt::Accepted { .. }
+        ));
     }
 
     #[test]

@@ -103,7 +103,7 @@ pub(crate) mod triangulation;
 pub use config::{SlamConfig, StereoMatching, MIN_THRESHOLD_SCALE, ORB_SLAM2_FEATURES};
 pub use descriptor::{Descriptor, DescriptorDistance, DescriptorKind, Descriptors, Keypoint};
 pub use error::{Result, SlamError};
-pub use initializer::InitRecord;
+pub use initializer::{InitMatching, InitRecord};
 pub use loop_closing::{BackEnd, GlobalBaReport, LoopClosing, LoopEvent};
 pub use map::{KeyFrameId, Map, MapPointId, ScalePyramid};
 pub use map_restore::LoadedMapMode;

@@ -199,6 +199,8 @@ pub struct SynthOptions {
     pub source: PathSource,
     /// The KITTI 00 poses file used by the `kitti00` preset.
     pub kitti00_poses: PathBuf,
+    /// The KITTI 06 poses file used by the `kitti06` preset.
+    pub kitti06_poses: PathBuf,
     /// Dataset root (`ROOT` in the layout above).
     pub out_root: PathBuf,
     /// Sequence number (0..=99).
@@ -237,6 +239,7 @@ impl SynthOptions {
         Self {
             source,
             kitti00_poses: PathBuf::from("../shared/data/kitti/poses/00.txt"),
+            kitti06_poses: PathBuf::from("../shared/data/kitti/poses/06.txt"),
             out_root,
             seq,
             frames: None,
@@ -495,12 +498,19 @@ fn plan(opt: &SynthOptions) -> Result<Plan> {
     }
     // Camera path.
     let (source_poses, source_name, scale, default_frames) = match &opt.source {
-        PathSource::Preset(Preset::Kitti00) => (
-            path::read_kitti_poses(&opt.kitti00_poses)?,
-            opt.kitti00_poses.clone(),
-            1.0,
-            Some(Preset::Kitti00.default_frames()),
-        ),
+        PathSource::Preset(p @ (Preset::Kitti00 | Preset::Kitti06)) => {
+            let file = if *p == Preset::Kitti00 {
+                &opt.kitti00_poses
+            } else {
+                &opt.kitti06_poses
+            };
+            (
+                path::read_kitti_poses(file)?,
+                file.clone(),
+                1.0,
+                Some(p.default_frames()),
+            )
+        }
         PathSource::Preset(p) => {
             let n = opt.start + opt.frames.unwrap_or(p.default_frames()) * opt.stride.max(1);
             (

@@ -32,6 +32,8 @@ pub enum Preset {
     Loop,
     /// The first 1000 frames of the real KITTI 00 ground truth.
     Kitti00,
+    /// The real KITTI 06 ground truth, all 1101 frames (a loop driven twice, 1.2 km).
+    Kitti06,
     /// 300 frames on a straight road.
     Straight,
     /// A figure eight of two 40 m circles (≈ 560 frames), crossing itself.
@@ -46,6 +48,7 @@ impl Preset {
         match name {
             "loop" => Some(Self::Loop),
             "kitti00" => Some(Self::Kitti00),
+            "kitti06" => Some(Self::Kitti06),
             "straight" => Some(Self::Straight),
             "eight" => Some(Self::Eight),
             "tiny" => Some(Self::Tiny),
@@ -58,6 +61,7 @@ impl Preset {
         match self {
             Self::Loop => "loop",
             Self::Kitti00 => "kitti00",
+            Self::Kitti06 => "kitti06",
             Self::Straight => "straight",
             Self::Eight => "eight",
             Self::Tiny => "tiny",
@@ -65,13 +69,25 @@ impl Preset {
     }
 
     /// All preset names (for help texts and errors).
-    pub const NAMES: [&'static str; 5] = ["loop", "kitti00", "straight", "eight", "tiny"];
+    pub const NAMES: [&'static str; 6] =
+        ["loop", "kitti00", "kitti06", "straight", "eight", "tiny"];
+
+    /// The real KITTI sequence whose ground-truth poses the preset follows (`00`, `06`), or
+    /// `None` for the procedural paths.
+    pub fn kitti_sequence(self) -> Option<&'static str> {
+        match self {
+            Self::Kitti00 => Some("00"),
+            Self::Kitti06 => Some("06"),
+            _ => None,
+        }
+    }
 
     /// Default number of frames.
     pub fn default_frames(self) -> usize {
         match self {
             Self::Loop => 600,
             Self::Kitti00 => 1000,
+            Self::Kitti06 => 1101,
             Self::Straight => 300,
             Self::Eight => 560,
             Self::Tiny => 40,
@@ -270,7 +286,9 @@ fn procedural_curve(preset: Preset, frames: usize) -> Vec<[f64; 2]> {
     let mut pts = vec![[0.0, 0.0]];
     let need = frames as f64 * preset.speed_m_per_frame() + 10.0;
     match preset {
-        Preset::Loop | Preset::Kitti00 => {
+        // The KITTI presets follow their poses files; their procedural curve (never used by
+        // the renderer) is the loop's.
+        Preset::Loop | Preset::Kitti00 | Preset::Kitti06 => {
             // Block: 160 m × 100 m (centreline), corner radius 12 m, right turns.
             const LONG_M: f64 = 160.0;
             const SHORT_M: f64 = 100.0;

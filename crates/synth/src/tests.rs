@@ -430,34 +430,52 @@ fn faults_black_frozen_and_dropped_frames() {
 }
 
 #[test]
-fn kitti00_preset_follows_the_real_path() {
-    let Some(poses_file) = ssp_testdata::shared("kitti/poses/00.txt") else {
-        return;
-    };
-    let dir = tempfile::tempdir().unwrap();
-    let mut opt = SynthOptions::new(
-        PathSource::Preset(Preset::Kitti00),
-        dir.path().to_path_buf(),
-        0,
-        TextureSource::Procedural,
-    );
-    opt.kitti00_poses = poses_file.clone();
-    opt.frames = Some(3);
-    opt.start = 100;
-    opt.stride = 50;
-    opt.width = Some(160);
-    opt.height = Some(48);
-    generate(&opt, &always).unwrap();
-    let real = path::read_kitti_poses(&poses_file).unwrap();
-    let wr = read_written(dir.path(), 0);
-    assert_eq!(wr.poses.len(), 3);
-    for (k, src) in [100usize, 150, 200].iter().enumerate() {
-        let expected = real[100].inverse().compose(&real[*src]);
-        let err = (expected.translation - wr.poses[k].translation).norm();
-        assert!(err < 1e-3, "frame {k}: {err}");
+fn kitti_presets_follow_the_real_paths() {
+    for (preset, file) in [
+        (Preset::Kitti00, "kitti/poses/00.txt"),
+        (Preset::Kitti06, "kitti/poses/06.txt"),
+    ] {
+        let Some(poses_file) = ssp_testdata::shared(file) else {
+            return;
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let mut opt = SynthOptions::new(
+            PathSource::Preset(preset),
+            dir.path().to_path_buf(),
+            0,
+            TextureSource::Procedural,
+        );
+        // Each preset reads its own file: the other one points nowhere.
+        opt.kitti00_poses = dir.path().join("missing-00.txt");
+        opt.kitti06_poses = dir.path().join("missing-06.txt");
+        match preset {
+            Preset::Kitti00 => opt.kitti00_poses = poses_file.clone(),
+            _ => opt.kitti06_poses = poses_file.clone(),
+        }
+        opt.frames = Some(3);
+        opt.start = 100;
+        opt.stride = 50;
+        opt.width = Some(160);
+        opt.height = Some(48);
+        generate(&opt, &always).unwrap();
+        let real = path::read_kitti_poses(&poses_file).unwrap();
+        let wr = read_written(dir.path(), 0);
+        assert_eq!(wr.poses.len(), 3);
+        for (k, src) in [100usize, 150, 200].iter().enumerate() {
+            let expected = real[100].inverse().compose(&real[*src]);
+            let err = (expected.translation - wr.poses[k].translation).norm();
+            assert!(err < 1e-3, "{preset:?} frame {k}: {err}");
+        }
+        // Intrinsics scale with the image size.
+        assert!((wr.P0[0] - KITTI_FX * 160.0 / 1241.0).abs() < 1e-9);
+        // kitti06 renders the whole sequence by default, kitti00 its first 1000 frames.
+        match preset {
+            Preset::Kitti06 => assert_eq!(preset.default_frames(), real.len()),
+            _ => assert!(preset.default_frames() < real.len()),
+        }
     }
-    // Intrinsics scale with the image size.
-    assert!((wr.P0[0] - KITTI_FX * 160.0 / 1241.0).abs() < 1e-9);
+    assert_eq!(Preset::Kitti06.kitti_sequence(), Some("06"));
+    assert_eq!(Preset::from_name("kitti06"), Some(Preset::Kitti06));
 }
 
 /// The joint stereo renderer (which reuses the left view's sky in the right view) gives exactly

@@ -232,6 +232,8 @@ impl<E> System<E> {
             monocular: config.monocular,
         };
         let shared = Arc::new(Shared::new(Map::new(config.pyramid.clone())));
+        let mut initializer = crate::initializer::Initializer::new(INIT_SEED);
+        initializer.matching = config.init_matching;
         let mapper = if config.deterministic {
             None
         } else {
@@ -263,7 +265,7 @@ impl<E> System<E> {
             timings: Vec::new(),
             back_end: None,
             localization_only: false,
-            initializer: crate::initializer::Initializer::new(INIT_SEED),
+            initializer,
         })
     }
 }
@@ -455,6 +457,12 @@ impl<E> System<E> {
     /// ([`SlamConfig::wait_for_mapper`]) and for how many milliseconds in all.
     pub fn mapper_waits(&self) -> (usize, f64) {
         self.mapper_waits
+    }
+
+    /// The monocular initialiser's matching recipe (set from the descriptor kind or the
+    /// config when the system is built).
+    pub fn init_matching(&self) -> crate::initializer::InitMatching {
+        self.initializer.matching
     }
 
     /// Monocular: each initialisation step (frame, keypoints, what it found) until the map

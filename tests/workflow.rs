@@ -410,6 +410,100 @@ fn experiment_table_equals_eval_compare() {
     );
 }
 
+/// An experiment killed with SIGKILL in the middle and started again keeps its finished runs
+/// (their `stats.json` untouched), redoes the interrupted one and ends with the table of an
+/// uninterrupted experiment (issue #24; deterministic runs, so the tables are equal).
+#[test]
+fn an_experiment_killed_mid_way_resumes_to_the_same_table() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("synth");
+    render(&root, "00", 0, 8, 14);
+    let orb_1000 = config_with(
+        tmp.path(),
+        "orb1000.toml",
+        "n_features = 2000",
+        "n_features = 1000",
+    );
+    let recipe = tmp.path().join("recipe.toml");
+    std::fs::write(
+        &recipe,
+        format!(
+            "name = \"kill\"\nruns = 3\ndeterministic = true\nconfig = \"{}\"\n\
+             [[sequence]]\nname = \"00\"\npath = \"synth/sequences/00\"\n\
+             [[extractor]]\nname = \"orb\"\narch = \"orb\"\n\
+             [[extractor]]\nname = \"orb-1000\"\narch = \"orb\"\nconfig = \"{}\"\n",
+            s(&config()),
+            s(&orb_1000)
+        ),
+    )
+    .unwrap();
+    let whole = tmp.path().join("whole");
+    ok(&["-q", "experiment", s(&recipe), "--out", s(&whole)]);
+
+    let killed = tmp.path().join("killed");
+    let finished = |dir: &Path| -> Vec<PathBuf> {
+        let mut v = Vec::new();
+        for ex in ["orb", "orb-1000"] {
+            for r in 0..3 {
+                let p = dir.join(format!("runs/00/{ex}/{r}/stats.json"));
+                if p.is_file() {
+                    v.push(p);
+                }
+            }
+        }
+        v
+    };
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_ssp"))
+        .args(["-q", "experiment", s(&recipe), "--out", s(&killed)])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    // Kill it once two of the six runs are finished (each takes about a second).
+    let started = std::time::Instant::now();
+    while finished(&killed).len() < 2 {
+        assert!(
+            started.elapsed().as_secs() < 300,
+            "no runs finished in 300 s"
+        );
+        if child.try_wait().unwrap().is_some() {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let kept = finished(&killed);
+    assert!(
+        !kept.is_empty() && kept.len() < 6,
+        "{} finished",
+        kept.len()
+    );
+    let stamps: Vec<_> = kept
+        .iter()
+        .map(|p| std::fs::metadata(p).unwrap().modified().unwrap())
+        .collect();
+    // Before it is resumed, collect says which runs are missing.
+    fails_with(
+        &["experiment", "collect", s(&killed)],
+        &["of 3 finished", "missing run"],
+    );
+    ok(&["-q", "experiment", s(&recipe), "--out", s(&killed)]);
+    assert_eq!(finished(&killed).len(), 6);
+    for (p, t) in kept.iter().zip(&stamps) {
+        assert_eq!(
+            std::fs::metadata(p).unwrap().modified().unwrap(),
+            *t,
+            "{} was rewritten",
+            p.display()
+        );
+    }
+    let table = |dir: &Path| -> Value {
+        serde_json::from_str(&std::fs::read_to_string(dir.join("table2.json")).unwrap()).unwrap()
+    };
+    assert_eq!(table(&killed), table(&whole));
+}
+
 #[cfg(not(feature = "rerun"))]
 #[test]
 fn recording_without_the_feature_is_a_clear_error() {

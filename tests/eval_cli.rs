@@ -221,6 +221,77 @@ fn compare_reproduces_paper_runs() {
     }
 }
 
+/// The paper's Table II rows from its published runs through `ssp experiment collect`, the
+/// code path of our own experiments (issue #24): the runs laid out as an experiment folder
+/// (`runs/SEQ/EXTRACTOR/R/keyframes.txt`, a recipe with `trajectory = "keyframes"`) give the
+/// same means, stds and p-values as `ssp eval compare` (and evo + scipy, see above).
+#[test]
+fn experiment_collect_reproduces_the_papers_table_ii() {
+    let Some(d) = data() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let exp = dir.path().join("paper");
+    let mut recipe =
+        String::from("name = \"paper\"\nruns = 10\nmode = \"mono\"\ntrajectory = \"keyframes\"\n");
+    for seq in ["00", "06"] {
+        // The sequence folder only needs its times.txt for the keyframe association.
+        let seq_dir = dir.path().join(format!("kitti/sequences/{seq}"));
+        std::fs::create_dir_all(&seq_dir).unwrap();
+        std::fs::copy(
+            d.join(format!("kitti/poses/{seq}_times.txt")),
+            seq_dir.join("times.txt"),
+        )
+        .unwrap();
+        recipe.push_str(&format!(
+            "[[sequence]]\nname = \"{seq}\"\npath = \"{}\"\ngt = \"{}\"\n",
+            seq_dir.display(),
+            d.join(format!("kitti/poses/{seq}.txt")).display()
+        ));
+        for ex in ["orb", "sp", "ssp"] {
+            for r in 0..10 {
+                let run = exp.join(format!("runs/{seq}/{ex}/{r}"));
+                std::fs::create_dir_all(&run).unwrap();
+                std::fs::copy(
+                    d.join(format!("ssp_paper_runs/{seq}/{ex}/{r}.txt")),
+                    run.join("keyframes.txt"),
+                )
+                .unwrap();
+                std::fs::write(run.join("stats.json"), "{}").unwrap();
+            }
+        }
+    }
+    for ex in ["orb", "sp", "ssp"] {
+        recipe.push_str(&format!(
+            "[[extractor]]\nname = \"{ex}\"\narch = \"{ex}\"\n"
+        ));
+    }
+    std::fs::write(exp.join("recipe.toml"), recipe).unwrap();
+    let v = json_ok(&[
+        "-q",
+        "experiment",
+        "collect",
+        exp.to_str().unwrap(),
+        "--json",
+    ]);
+    // ssp eval compare's figures (compare_reproduces_paper_runs; ORB and the three-group p
+    // from `ssp eval compare` with the three groups, docs/RESULTS.md).
+    let ape00 = &v["sequences"]["00"]["ape"];
+    close(&ape00["sp"], "mean", 6.767073705738154);
+    close(&ape00["sp"], "std", 1.1126716710481095);
+    close(&ape00["ssp"], "mean", 6.651131376609934);
+    close(&ape00["ssp"], "std", 0.6149598711653284);
+    let orb = ape00["orb"]["mean"].as_f64().unwrap();
+    assert!((orb - 5.539).abs() < 5e-4, "{orb}");
+    let p = ape00["sp"]["p_value"].as_f64().unwrap();
+    assert!((p - 2.76e-3).abs() < 5e-5, "{p}");
+    let ape06 = &v["sequences"]["06"]["ape"];
+    close(&ape06["sp"], "mean", 11.95283363282575);
+    close(&ape06["ssp"], "mean", 11.832666487725799);
+    let orb = ape06["orb"]["mean"].as_f64().unwrap();
+    assert!((orb - 13.327).abs() < 5e-4, "{orb}");
+    assert_eq!(ape06["orb"]["runs"].as_array().unwrap().len(), 10);
+    assert!(exp.join("table2.md").is_file() && exp.join("plots/00_ape.png").is_file());
+}
+
 #[test]
 fn compare_three_groups_and_box_plot() {
     let Some(d) = data() else { return };

@@ -238,6 +238,94 @@ fn run_survives_black_and_frozen_frames() {
     }
 }
 
+/// Unreadable frames (issue #22): a corrupt left PNG and a truncated right PNG in a 20-frame
+/// sequence. By default (`--on-bad-frame skip`) the run goes on: each is reported in
+/// `stats.json` `bad_input` with its file, counted as untracked with the last known pose, and
+/// tracking recovers on the next good frames; `--on-bad-frame stop` ends the run naming the
+/// file.
+#[test]
+fn an_unreadable_frame_is_skipped_and_reported() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (root, seq) = synth_tiny(tmp.path(), "corrupt", 20, &[]);
+    std::fs::write(seq.join("image_0/000006.png"), b"not a PNG at all").unwrap();
+    let right = seq.join("image_1/000013.png");
+    let bytes = std::fs::read(&right).unwrap();
+    std::fs::write(&right, &bytes[..bytes.len() / 3]).unwrap();
+    let out = tmp.path().join("out");
+    let run = ok(&[
+        "-q",
+        "run",
+        s(&seq),
+        "--config",
+        s(&synthetic_config()),
+        "--arch",
+        "orb",
+        "--deterministic",
+        "--out",
+        s(&out),
+    ]);
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(
+        err.contains("frame 6: skipped") && err.contains("000006.png"),
+        "{err}"
+    );
+    let stats = read_stats(&out);
+    assert_eq!(stats["on_bad_frame"], "skip");
+    let bad: Vec<(u64, String)> = stats["bad_input"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|b| (b[0].as_u64().unwrap(), b[1].as_str().unwrap().to_string()))
+        .collect();
+    assert_eq!(bad.len(), 2, "{stats}");
+    assert_eq!(bad[0].0, 6);
+    assert!(bad[0].1.starts_with("unreadable, skipped: ") && bad[0].1.contains("000006.png"));
+    assert_eq!(bad[1].0, 13);
+    assert!(bad[1].1.contains("000013.png"), "{}", bad[1].1);
+    let poses = kitti_lines(&out.join("trajectory.txt"));
+    assert_eq!(poses.len(), 20);
+    assert_eq!(
+        poses[6], poses[5],
+        "the skipped frame repeats the last pose"
+    );
+    let flagged = untracked(&stats);
+    assert!(flagged.contains(&6) && flagged.contains(&13), "{stats}");
+    // Tracking recovers: the frames after each bad one are tracked, close to the truth.
+    let gt = kitti_lines(&root.join("poses/00.txt"));
+    for f in [8usize, 10, 15, 19] {
+        assert!(
+            !flagged.contains(&(f as u64)),
+            "frame {f} not tracked: {stats}"
+        );
+        let (e, g) = (&poses[f], &gt[f]);
+        let err = ((e[3] - g[3]).powi(2) + (e[7] - g[7]).powi(2) + (e[11] - g[11]).powi(2)).sqrt();
+        assert!(err < MAX_ATE_M, "frame {f}: {err} m from the ground truth");
+    }
+    let csv = std::fs::read_to_string(out.join("frames.csv")).unwrap();
+    assert_eq!(
+        csv.lines().filter(|l| l.contains(",Unreadable,")).count(),
+        2,
+        "{csv}"
+    );
+    // Stop: the run ends with the file's name.
+    fails_with(
+        &[
+            "run",
+            s(&seq),
+            "--config",
+            s(&synthetic_config()),
+            "--arch",
+            "orb",
+            "--deterministic",
+            "--on-bad-frame",
+            "stop",
+            "--out",
+            s(&tmp.path().join("stop")),
+        ],
+        &["000006.png"],
+    );
+}
+
 /// Bad input: a right image of another size is a clear error naming the size (the reader or
 /// the tracker refuses it), never a panic or a silently short trajectory.
 #[test]

@@ -131,6 +131,8 @@ pub struct RunSpec {
     /// time, at a larger ATE; above 1 the image is enlarged, for small images (more
     /// keypoints, `s²` the cost).
     pub input_scale: InputScale,
+    /// An unreadable frame: skipped and reported (the default) or the end of the run.
+    pub on_bad_frame: BadFramePolicy,
     /// Save the final map to this file.
     pub save_map: Option<PathBuf>,
     /// How the saved map stores float descriptors: `q8` (the default: int8 with a scale per
@@ -171,6 +173,7 @@ impl RunSpec {
             top_k: None,
             detection_threshold: None,
             input_scale: InputScale::Auto,
+            on_bad_frame: BadFramePolicy::Skip,
             save_map: None,
             map_descriptors: map_io::DescriptorEncoding::default(),
             load_map: None,
@@ -219,6 +222,9 @@ impl RunSpec {
         );
         if self.input_scale != InputScale::Auto {
             opt("--input-scale", Some(self.input_scale.name()));
+        }
+        if self.on_bad_frame != BadFramePolicy::Skip {
+            opt("--on-bad-frame", Some(self.on_bad_frame.name().into()));
         }
         opt("--save-map", path(&self.save_map));
         if self.map_descriptors != map_io::DescriptorEncoding::default() {
@@ -430,8 +436,11 @@ pub struct RunStats {
     pub frames_not_initialized: usize,
     /// Frames whose pose is the last known one (lost, not initialised or unusable input).
     pub untracked_frames: Vec<usize>,
-    /// Frames rejected as bad input (with the reason).
+    /// Frames rejected as bad input (with the reason): unusable images, failed extractions,
+    /// and with `on_bad_frame = skip` the frames that could not be read.
     pub bad_input: Vec<(usize, String)>,
+    /// What the run did with an unreadable frame (`--on-bad-frame`).
+    pub on_bad_frame: BadFramePolicy,
     /// Resident memory of the process (MB) after frame i, every [`RSS_SAMPLE_FRAMES`] frames
     /// and after the last: `[i, MB]` (Linux; empty elsewhere).
     pub rss_mb: Vec<(usize, f64)>,
@@ -568,6 +577,29 @@ impl InputScale {
                 };
                 (s, why)
             }
+        }
+    }
+}
+
+/// What a run does with a frame whose image cannot be read (`--on-bad-frame`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BadFramePolicy {
+    /// Report it (the warning, `stats.json` `bad_input`), give it the last known pose, count
+    /// it as lost (`untracked_frames`) and go on; the next good frame relocalises (the
+    /// default).
+    #[default]
+    Skip,
+    /// End the run with the error.
+    Stop,
+}
+
+impl BadFramePolicy {
+    /// The command line's name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Skip => "skip",
+            Self::Stop => "stop",
         }
     }
 }
@@ -989,13 +1021,14 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
         right_features: !mono && !row_stereo,
         record_keypoints: wants_frames,
         realtime: spec.realtime,
+        on_bad_frame: spec.on_bad_frame,
         torch_threads: tch::get_num_threads(),
     };
     let mut lag = LagStats::default();
     let mut rss_samples = Vec::new();
     std::thread::scope(|scope| -> Result<()> {
         // One frame ahead: frame i+1 is loaded and extracted while frame i is tracked.
-        let (tx, rx) = std::sync::mpsc::sync_channel::<Result<Extracted>>(PIPELINE_DEPTH);
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Result<FeedItem>>(PIPELINE_DEPTH);
         let producer = scope.spawn(move || feed.run(extractor, t0, &tx));
         let mut outcome = Ok(());
         for i in 0..n {
@@ -1003,18 +1036,33 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
                 Ok(item) => item,
                 Err(_) => break,
             };
-            let step = item.and_then(|x| {
-                lag.add(x.lag_ms, x.period_ms);
-                track_one(
-                    &mut system,
-                    i,
-                    x,
-                    &seq,
-                    observer,
-                    &mut rows,
-                    &mut bad_input,
-                    gt_world.as_deref(),
-                )
+            let step = item.and_then(|item| match item {
+                FeedItem::Frame(x) => {
+                    lag.add(x.lag_ms, x.period_ms);
+                    track_one(
+                        &mut system,
+                        i,
+                        *x,
+                        &seq,
+                        observer,
+                        &mut rows,
+                        &mut bad_input,
+                        gt_world.as_deref(),
+                    )
+                }
+                FeedItem::Unreadable(why) => {
+                    let ts = seq.times[i];
+                    system.record_unreadable_frame(ts)?;
+                    tracing::warn!("frame {i}: skipped: {why}");
+                    bad_input.push((i, format!("unreadable, skipped: {why}")));
+                    rows.push(FrameRow {
+                        timestamp: ts,
+                        state: "Unreadable",
+                        inliers: 0,
+                        keyframe: false,
+                    });
+                    Ok(())
+                }
             });
             if let Err(e) = step {
                 outcome = Err(e);
@@ -1168,6 +1216,7 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
         frames_not_initialized: not_init,
         untracked_frames: untracked,
         bad_input,
+        on_bad_frame: spec.on_bad_frame,
         wall_s,
         fps: n as f64 / wall_s.max(f64::MIN_POSITIVE),
         ms,
@@ -1258,6 +1307,14 @@ pub fn memory_mb() -> Option<(f64, f64)> {
 const PIPELINE_DEPTH: usize = 1;
 
 /// One frame as the extraction thread hands it to tracking.
+/// What the extraction thread hands to tracking for one frame.
+enum FeedItem {
+    /// The frame, read and extracted.
+    Frame(Box<Extracted>),
+    /// `--on-bad-frame skip`: the frame's images could not be read (why).
+    Unreadable(String),
+}
+
 struct Extracted {
     /// The left image as read (for the observer).
     image: image::GrayImage,
@@ -1286,6 +1343,7 @@ struct Feed<'a> {
     right_features: bool,
     record_keypoints: bool,
     realtime: bool,
+    on_bad_frame: BadFramePolicy,
     /// libtorch's intra-op threads as set in the calling thread: its thread-local OpenMP
     /// setting does not carry over to a new thread, where the network ran on one core (492 ms
     /// per stereo pair in bf16 against 274 ms).
@@ -1297,7 +1355,7 @@ impl Feed<'_> {
         &self,
         mut extractor: Box<dyn Extractor>,
         t0: Instant,
-        tx: &std::sync::mpsc::SyncSender<Result<Extracted>>,
+        tx: &std::sync::mpsc::SyncSender<Result<FeedItem>>,
     ) {
         tch::set_num_threads(self.torch_threads.max(1));
         let ts0 = self.seq.times.first().copied().unwrap_or(0.0);
@@ -1317,7 +1375,19 @@ impl Feed<'_> {
                     lag_ms = (now - due).as_secs_f64() * 1e3;
                 }
             }
-            let item = self.read(i).map(|(image, left, right)| {
+            let read = match (self.read(i), self.on_bad_frame) {
+                (Err(e), BadFramePolicy::Skip) => {
+                    if tx
+                        .send(Ok(FeedItem::Unreadable(crate::error_chain(&e))))
+                        .is_err()
+                    {
+                        return;
+                    }
+                    continue;
+                }
+                (read, _) => read,
+            };
+            let item = read.map(|(image, left, right)| {
                 let t = Instant::now();
                 let features = extractor
                     .extract(&left)
@@ -1334,7 +1404,7 @@ impl Feed<'_> {
                     (Ok((l, _)), true) => l.keypoints.clone(),
                     _ => Vec::new(),
                 };
-                Extracted {
+                FeedItem::Frame(Box::new(Extracted {
                     image,
                     left,
                     right,
@@ -1343,7 +1413,7 @@ impl Feed<'_> {
                     keypoints,
                     lag_ms,
                     period_ms,
-                }
+                }))
             });
             if tx.send(item).is_err() {
                 return;

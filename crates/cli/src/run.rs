@@ -88,6 +88,15 @@ pub enum StereoArg {
     Descriptors,
 }
 
+/// `--on-bad-frame`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum BadFrameArg {
+    /// Report the frame, give it the last known pose, count it as lost and go on.
+    Skip,
+    /// End the run with the error.
+    Stop,
+}
+
 /// Tracking mode.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum Mode {
@@ -138,6 +147,11 @@ pub struct RunArgs {
     /// pass per frame), descriptors (ORB-SLAM2's: the right image's keypoints and descriptors).
     #[arg(long, value_enum, default_value = "auto")]
     pub stereo: StereoArg,
+    /// A frame whose image cannot be read (a corrupt or missing PNG): skip (the default:
+    /// reported in the warning and stats.json `bad_input`, its trajectory line the last known
+    /// pose, counted in `untracked_frames`; the next good frame relocalises) or stop the run.
+    #[arg(long, value_enum, default_value = "skip")]
+    pub on_bad_frame: BadFrameArg,
     /// Seed of libtorch's random generators.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -244,6 +258,10 @@ impl RunArgs {
             top_k: self.top_k,
             detection_threshold: self.detection_threshold,
             input_scale: self.input_scale,
+            on_bad_frame: match self.on_bad_frame {
+                BadFrameArg::Skip => ssp_app::run::BadFramePolicy::Skip,
+                BadFrameArg::Stop => ssp_app::run::BadFramePolicy::Stop,
+            },
             save_map: self.save_map.clone(),
             map_descriptors: self.map_descriptors,
             load_map: self.load_map.clone(),

@@ -554,6 +554,14 @@ fn run_mono_tiny_synthetic() {
     assert!(rmse < 0.02 * path, "Sim3 ATE {rmse} m over a {path} m path");
 }
 
+/// `ssp -q run DIR --mode mono --out OUT` with `extra` options; returns `stats.json`.
+fn run_mono(dir: &Path, out: &Path, extra: &[&str]) -> Value {
+    let mut args = vec!["-q", "run", s(dir), "--mode", "mono", "--out", s(out)];
+    args.extend_from_slice(extra);
+    ok(&args);
+    read_stats(out)
+}
+
 /// Monocular mode on the real KITTI raw sample (108 frames, 416x128, ORB): initialises within
 /// 30 frames and tracks the rest. Long (about a minute with the dev build): `--ignored`.
 #[test]
@@ -564,19 +572,7 @@ fn run_mono_real_kitti_raw() {
     };
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("raw");
-    ok(&[
-        "-q",
-        "run",
-        s(&dir),
-        "--mode",
-        "mono",
-        "--arch",
-        "orb",
-        "--deterministic",
-        "--out",
-        s(&out),
-    ]);
-    let stats = read_stats(&out);
+    let stats = run_mono(&dir, &out, &["--arch", "orb", "--deterministic"]);
     let untracked = untracked(&stats);
     assert!(untracked.len() < 30, "{untracked:?}");
     assert_eq!(stats["frames_lost"], 0, "{stats}");
@@ -601,18 +597,7 @@ fn the_default_model_initialises_early_on_real_kitti_raw_images() {
     };
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("raw");
-    ok(&[
-        "-q",
-        "run",
-        s(&dir),
-        "--mode",
-        "mono",
-        "--max-frames",
-        "30",
-        "--out",
-        s(&out),
-    ]);
-    let stats = read_stats(&out);
+    let stats = run_mono(&dir, &out, &["--max-frames", "30"]);
     assert_eq!(stats["arch"], "ssp", "{stats}");
     assert_eq!(stats["status"], "ok", "{stats}");
     assert!(stats["input_scale"].as_f64().unwrap() > 1.0, "{stats}");
@@ -649,12 +634,12 @@ fn the_default_model_tracks_real_kitti_raw_within_twice_orbs_error() {
     let mut ate = Vec::new();
     for arch in ["orb", "default"] {
         let out = tmp.path().join(arch);
-        let mut args = vec!["-q", "run", s(&dir), "--mode", "mono", "--out", s(&out)];
-        if arch == "orb" {
-            args.extend(["--arch", "orb"]);
-        }
-        ok(&args);
-        let stats = read_stats(&out);
+        let extra: &[&str] = if arch == "orb" {
+            &["--arch", "orb"]
+        } else {
+            &[]
+        };
+        let stats = run_mono(&dir, &out, extra);
         assert_eq!(stats["frames_lost"], 0, "{arch}: {stats}");
         let untracked = untracked(&stats);
         assert!(untracked.iter().all(|&i| i < 10), "{arch}: {untracked:?}");

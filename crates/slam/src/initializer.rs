@@ -60,6 +60,30 @@ pub const MIN_GOOD_RATIO: f64 = 0.8;
 /// Octaves searched around the reference keypoint's (see the module doc).
 const INIT_OCTAVE_SLACK: u32 = 1;
 
+/// One window centre per reference keypoint, or a [`SlamError::BadInput`].
+fn check_centres(reference: &Frame, prev_matched: &[Vec2]) -> Result<()> {
+    if prev_matched.len() != reference.len() {
+        return Err(SlamError::BadInput(format!(
+            "initial matching: {} window centres for {} reference keypoints",
+            prev_matched.len(),
+            reference.len()
+        )));
+    }
+    Ok(())
+}
+
+/// The current keypoints within `window` px of `centre` and one octave of `level`.
+fn window_candidates(current: &Frame, level: u32, centre: Vec2, window: f64) -> Vec<usize> {
+    current.grid.features_in_area(
+        &current.features.keypoints,
+        centre.x,
+        centre.y,
+        window,
+        level.saturating_sub(INIT_OCTAVE_SLACK),
+        level + INIT_OCTAVE_SLACK,
+    )
+}
+
 /// Matches between the reference frame and the current one (ORB-SLAM2
 /// `SearchForInitialization`): per reference keypoint, the index of its current keypoint.
 /// `prev_matched` holds the window centre per reference keypoint and is updated with the
@@ -71,13 +95,7 @@ pub fn search_for_initialization(
     window: f64,
     thresholds: &MatchThresholds,
 ) -> Result<(Vec<Option<usize>>, usize)> {
-    if prev_matched.len() != reference.len() {
-        return Err(SlamError::BadInput(format!(
-            "initial matching: {} window centres for {} reference keypoints",
-            prev_matched.len(),
-            reference.len()
-        )));
-    }
+    check_centres(reference, prev_matched)?;
     let mut matches12: Vec<Option<usize>> = vec![None; reference.len()];
     // Per current keypoint: (reference keypoint, distance) of the match claiming it.
     let mut matches21: Vec<Option<(usize, f32)>> = vec![None; current.len()];
@@ -87,15 +105,7 @@ pub fn search_for_initialization(
         let Some(d1) = reference.features.descriptors.row(i1) else {
             continue;
         };
-        let centre = prev_matched[i1];
-        let candidates = current.grid.features_in_area(
-            &current.features.keypoints,
-            centre.x,
-            centre.y,
-            window,
-            level.saturating_sub(INIT_OCTAVE_SLACK),
-            level + INIT_OCTAVE_SLACK,
-        );
+        let candidates = window_candidates(current, level, prev_matched[i1], window);
         let table = &current.features.descriptors;
         let (best, second) = nearest_two(&d1, table, candidates.iter().copied());
         let Some((i2, d)) = best else { continue };
@@ -159,13 +169,7 @@ pub fn search_for_initialization_mutual(
     window: f64,
     thresholds: &MatchThresholds,
 ) -> Result<(Vec<Option<usize>>, usize)> {
-    if prev_matched.len() != reference.len() {
-        return Err(SlamError::BadInput(format!(
-            "initial matching: {} window centres for {} reference keypoints",
-            prev_matched.len(),
-            reference.len()
-        )));
-    }
+    check_centres(reference, prev_matched)?;
     // Per reference keypoint its best current one; per current keypoint its best reference.
     let mut forward: Vec<Option<(usize, f32)>> = vec![None; reference.len()];
     let mut backward: Vec<Option<(usize, f32)>> = vec![None; current.len()];
@@ -175,15 +179,7 @@ pub fn search_for_initialization_mutual(
         let Some(d1) = reference.features.descriptors.row(i1) else {
             continue;
         };
-        let centre = prev_matched[i1];
-        let candidates = current.grid.features_in_area(
-            &current.features.keypoints,
-            centre.x,
-            centre.y,
-            window,
-            level.saturating_sub(INIT_OCTAVE_SLACK),
-            level + INIT_OCTAVE_SLACK,
-        );
+        let candidates = window_candidates(current, level, prev_matched[i1], window);
         for i2 in candidates {
             let Some(d2) = table.row(i2) else { continue };
             let d = d1.distance(&d2).unwrap_or(f32::INFINITY);

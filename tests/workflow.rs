@@ -504,6 +504,76 @@ fn an_experiment_killed_mid_way_resumes_to_the_same_table() {
     assert_eq!(table(&killed), table(&whole));
 }
 
+/// Crash-safe map files (issue #22): `ssp run --save-map FILE` killed with SIGKILL at points
+/// spread over the run (fixed seed; the save itself is at the end) leaves the previous map
+/// file whole and loadable every time, and a bit flipped in a map file is refused by its
+/// checksum.
+#[test]
+fn a_run_killed_while_saving_its_map_leaves_the_previous_map_loadable() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (seq, _) = render(&tmp.path().join("synth"), "00", 0, 0, 20);
+    let map = tmp.path().join("map.sspmap");
+    let args = |out: &Path| -> Vec<String> {
+        [
+            "-q",
+            "run",
+            s(&seq),
+            "--config",
+            s(&config()),
+            "--arch",
+            "orb",
+            "--deterministic",
+            "--no-loop-closing",
+            "--save-map",
+            s(&map),
+            "--out",
+            s(out),
+        ]
+        .iter()
+        .map(|a| a.to_string())
+        .collect()
+    };
+    let started = std::time::Instant::now();
+    let first: Vec<String> = args(&tmp.path().join("first"));
+    ok(&first.iter().map(String::as_str).collect::<Vec<_>>());
+    let full_ms = started.elapsed().as_millis() as u64;
+    let (_, reference) = ssp_slam::map_io::load(&map).unwrap();
+    let keyframes = reference.num_keyframes();
+    assert!(keyframes > 2, "{keyframes} keyframes");
+    // Kill points spread over 40–110 % of a whole run (an LCG with a fixed seed).
+    let mut state: u64 = 22;
+    for k in 0..6 {
+        state = state
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        let at = full_ms * (40 + (state >> 33) % 71) / 100;
+        let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_ssp"))
+            .args(args(&tmp.path().join(format!("killed-{k}"))))
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(std::time::Duration::from_millis(at));
+        let _ = child.kill();
+        child.wait().unwrap();
+        let (_, m) = ssp_slam::map_io::load(&map)
+            .unwrap_or_else(|e| panic!("kill {k} at {at} ms: the map does not load: {e}"));
+        // Deterministic runs make the same map: old or new, it is a whole one.
+        assert_eq!(m.num_keyframes(), keyframes, "kill {k} at {at} ms");
+    }
+    // One bit flipped in the middle: refused, naming the file and the checksum.
+    let mut bytes = std::fs::read(&map).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0x10;
+    let flipped = tmp.path().join("flipped.sspmap");
+    std::fs::write(&flipped, &bytes).unwrap();
+    let e = ssp_slam::map_io::load(&flipped).unwrap_err().to_string();
+    assert!(
+        e.contains("flipped.sspmap") && e.contains("checksum"),
+        "{e}"
+    );
+}
+
 #[cfg(not(feature = "rerun"))]
 #[test]
 fn recording_without_the_feature_is_a_clear_error() {

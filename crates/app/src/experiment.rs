@@ -663,8 +663,7 @@ fn run_job(job: &RunJob) -> Result<()> {
 fn write_recipe(recipe: &Recipe, out: &Path) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let text = toml::to_string(recipe).context("cannot serialise the recipe")?;
-    std::fs::write(out.join("recipe.toml"), text)
-        .with_context(|| format!("cannot write {}", out.join("recipe.toml").display()))
+    crate::run::write_atomic(&out.join("recipe.toml"), &text)
 }
 
 fn emit_slurm(
@@ -1086,9 +1085,9 @@ impl Table {
 /// Writes the table files (`table2.md`, `table2.csv`, `table2.json`) and the box plots
 /// (`plots/SEQ_METRIC.png`) into the experiment folder.
 pub fn write_report(dir: &Path, table: &Table) -> Result<()> {
+    // Atomic: a run killed while writing leaves the previous table, never part of one.
     let w = |name: &str, text: String| -> Result<()> {
-        let p = dir.join(name);
-        std::fs::write(&p, text).with_context(|| format!("cannot write {}", p.display()))
+        crate::run::write_atomic(&dir.join(name), &text)
     };
     w("table2.md", table.to_markdown())?;
     w("table2.csv", table.to_csv())?;

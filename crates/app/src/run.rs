@@ -856,11 +856,10 @@ pub fn state_str(s: TrackState) -> &'static str {
     }
 }
 
-/// Writes a file atomically: a temporary beside it, renamed into place.
+/// Writes a file atomically ([`ssp_slam::atomic_file`]: a temporary beside it, fsync, rename).
 pub fn write_atomic(path: &Path, text: &str) -> Result<()> {
-    let tmp = path.with_extension("partial");
-    std::fs::write(&tmp, text).with_context(|| format!("cannot write {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))
+    ssp_slam::atomic_file::write_atomic(path, text.as_bytes())
+        .with_context(|| format!("cannot write {}", path.display()))
 }
 
 /// Runs SLAM as `spec` says, telling `observer` as it goes; writes the outputs of the module

@@ -76,6 +76,7 @@
 #![warn(missing_docs)]
 #![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used))]
 
+pub mod atomic_file;
 pub mod bow;
 pub(crate) mod config;
 pub mod descriptor;

@@ -547,8 +547,8 @@ pub fn to_bytes_with(
     Ok(w.0)
 }
 
-/// Writes a map file atomically (a temporary file renamed into place), float descriptors in
-/// the default encoding.
+/// Writes a map file atomically ([`crate::atomic_file`]: a temporary file, fsync, rename),
+/// float descriptors in the default encoding.
 pub fn save(path: &Path, map: &Map, header: &MapHeader) -> Result<()> {
     save_with(path, map, header, DescriptorEncoding::default())
 }
@@ -561,10 +561,8 @@ pub fn save_with(
     encoding: DescriptorEncoding,
 ) -> Result<()> {
     let bytes = to_bytes_with(map, header, encoding)?;
-    let p = path.display().to_string();
-    let tmp = path.with_extension("partial");
-    std::fs::write(&tmp, &bytes).map_err(|e| err(&p, format!("cannot write: {e}")))?;
-    std::fs::rename(&tmp, path).map_err(|e| err(&p, format!("cannot rename into place: {e}")))
+    crate::atomic_file::write_atomic(path, &bytes)
+        .map_err(|e| err(&path.display().to_string(), format!("cannot write: {e}")))
 }
 
 /// Reads a map file.

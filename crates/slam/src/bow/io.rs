@@ -118,9 +118,9 @@ impl Vocabulary {
         out
     }
 
-    /// Writes the vocabulary to `path`.
+    /// Writes the vocabulary to `path` atomically ([`crate::atomic_file`]).
     pub fn save(&self, path: &Path) -> Result<()> {
-        std::fs::write(path, self.to_bytes())
+        crate::atomic_file::write_atomic(path, &self.to_bytes())
             .map_err(|e| err(&path.display().to_string(), format!("cannot write: {e}")))
     }
 

@@ -410,6 +410,79 @@ fn experiment_table_equals_eval_compare() {
     );
 }
 
+/// A run that crashes is a result (issue #24): the experiment goes on, the table counts and
+/// lists the crashed runs with their error (`table2.md`, `table2.json` `run_status`) instead of
+/// dropping them, and a second `ssp experiment` does not run them again.
+#[test]
+fn crashed_runs_are_counted_in_the_table_not_dropped() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("synth");
+    render(&root, "00", 0, 8, 14);
+    // A config that `ssp run` refuses when the run starts: every run of that cell crashes.
+    let bad = tmp.path().join("bad.toml");
+    std::fs::write(&bad, "[slam]\nfsp = 10.0\n").unwrap();
+    let recipe = tmp.path().join("recipe.toml");
+    std::fs::write(
+        &recipe,
+        format!(
+            "runs = 2\ndeterministic = true\nconfig = \"{}\"\n\
+             [[sequence]]\nname = \"00\"\npath = \"synth/sequences/00\"\n\
+             [[extractor]]\nname = \"orb\"\narch = \"orb\"\n\
+             [[extractor]]\nname = \"orb-bad\"\narch = \"orb\"\nconfig = \"{}\"\n",
+            s(&config()),
+            s(&bad)
+        ),
+    )
+    .unwrap();
+    let out = tmp.path().join("exp");
+    let table = json(&ok(&[
+        "-q",
+        "experiment",
+        s(&recipe),
+        "--out",
+        s(&out),
+        "--json",
+    ]));
+    let status = &table["run_status"]["00"];
+    assert_eq!(status["orb"]["finished"], 2, "{table}");
+    assert_eq!(status["orb-bad"]["finished"], 0, "{table}");
+    let crashed = status["orb-bad"]["crashed"].as_array().unwrap();
+    assert_eq!(crashed.len(), 2);
+    assert!(
+        crashed[0]["error"].as_str().unwrap().contains("fsp"),
+        "{table}"
+    );
+    // The finished cell is averaged over its runs; the crashed one has no mean.
+    assert_eq!(
+        table["sequences"]["00"]["ape"]["orb"]["runs"]
+            .as_array()
+            .unwrap()
+            .len(),
+        2
+    );
+    assert!(
+        table["sequences"]["00"]["ape"].get("orb-bad").is_none(),
+        "{table}"
+    );
+    let md = std::fs::read_to_string(out.join("table2.md")).unwrap();
+    assert!(
+        md.contains("– (every run crashed)")
+            && md.contains("00 / orb-bad: 0 of 2 runs finished")
+            && md.contains("run 1 crashed: "),
+        "{md}"
+    );
+    // Started again, the crashed runs are results, not work left: nothing runs again.
+    let stamp = |r: usize| {
+        std::fs::metadata(out.join(format!("runs/00/orb-bad/{r}/failed.json")))
+            .unwrap()
+            .modified()
+            .unwrap()
+    };
+    let before = stamp(0);
+    ok(&["-q", "experiment", s(&recipe), "--out", s(&out)]);
+    assert_eq!(stamp(0), before);
+}
+
 /// An experiment killed with SIGKILL in the middle and started again keeps its finished runs
 /// (their `stats.json` untouched), redoes the interrupted one and ends with the table of an
 /// uninterrupted experiment (issue #24; deterministic runs, so the tables are equal).

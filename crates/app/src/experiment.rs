@@ -48,7 +48,8 @@
 //! Layout of `OUT/`: `recipe.toml` (the recipe with absolute paths, which `collect` reads),
 //! `runs/SEQ/EXTRACTOR/R/` (one `ssp run` output folder each, plus `run.log`; a run is
 //! finished when its `stats.json` exists, which `ssp run` writes last and atomically, so an
-//! interrupted experiment resumes where it stopped), and the table: `table2.md`, `table2.csv`,
+//! interrupted experiment resumes where it stopped; a run that ended in an error leaves
+//! `failed.json` and is counted, not retried), and the table: `table2.md`, `table2.csv`,
 //! `table2.json`, `plots/SEQ_ape.png`, `plots/SEQ_rpe.png`.
 //!
 //! The statistics are `ssp eval compare`'s ([`ssp_eval::compare`]): per run the mean APE
@@ -57,8 +58,10 @@
 //! the runs, and per sequence the Kruskal–Wallis p-value between the extractors (null with one
 //! extractor, or when every value is tied). `table2.json`:
 //! `{"align", "runs", "sequences": {SEQ: {"ape": {EXTRACTOR: {"runs": [...], "mean", "std",
-//! "p_value"}}, "rpe": {...}}}}` — each inner object exactly what `ssp eval compare --json`
-//! prints for the same runs.
+//! "p_value"}}, "rpe": {...}}}, "run_status": {SEQ: {EXTRACTOR: {"finished", "frames_lost":
+//! [...], "crashed": [{"run", "error"}]}}}}` — each inner object of `sequences` exactly what
+//! `ssp eval compare --json` prints for the same runs (the finished ones: a crashed run is
+//! counted in `run_status` and listed under the Markdown table, never dropped silently).
 //!
 //! `--emit slurm` writes `OUT/slurm/jobs.txt` (one `ssp run` command line per run),
 //! `array.sbatch` (a job array over those lines), `collect.sbatch` (`ssp experiment collect
@@ -619,9 +622,22 @@ fn job_argv(job: &RunJob) -> Vec<String> {
         .collect()
 }
 
+/// A run is over when it has its `stats.json` (`ssp run` writes it last, atomically) or its
+/// `failed.json` (the local runner's record of a run that ended in an error: a result the
+/// table counts, not one it retries; delete the file to run it again).
 fn finished(dir: &Path) -> bool {
-    dir.join("stats.json").is_file()
+    dir.join("stats.json").is_file() || crashed(dir).is_some()
 }
+
+/// The error of a run that ended in one (its `failed.json`), if it did.
+fn crashed(dir: &Path) -> Option<String> {
+    let text = std::fs::read_to_string(dir.join(FAILED_FILE)).ok()?;
+    let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+    Some(v["error"].as_str().unwrap_or("unknown error").to_string())
+}
+
+/// The file a crashed run leaves in its folder: `{"error": "..."}`.
+const FAILED_FILE: &str = "failed.json";
 
 fn shell_quote(s: &str) -> String {
     if s.chars()
@@ -653,6 +669,10 @@ fn run_job(job: &RunJob) -> Result<()> {
     };
     std::fs::write(&log_path, line)
         .with_context(|| format!("cannot write {}", log_path.display()))?;
+    if let Err(e) = &result {
+        let record = json!({ "error": crate::error_chain(e) });
+        crate::run::write_atomic(&job.dir.join(FAILED_FILE), &format!("{record}\n"))?;
+    }
     match result {
         Ok(_) if finished(&job.dir) => Ok(()),
         Ok(_) => bail!("{}: no stats.json after the run", job.dir.display()),
@@ -834,8 +854,10 @@ pub fn run_experiment(
     });
     let failures = failures.into_inner().unwrap_or_default();
     if !failures.is_empty() {
-        bail!(
-            "{} of {} runs failed (finished runs are kept; rerun to resume):\n  {}",
+        // A crashed run is a result: counted and listed in the table, never dropped.
+        tracing::warn!(
+            "{} of {} runs ended in an error (counted in the table; delete a run's {FAILED_FILE} \
+             to run it again):\n  {}",
             failures.len(),
             all.len(),
             failures.join("\n  ")
@@ -866,6 +888,18 @@ pub struct Table {
     runs: usize,
     extractors: Vec<String>,
     rows: Vec<Row>,
+    cells: Vec<CellStatus>,
+}
+
+/// How the runs of one (sequence, extractor) cell ended.
+#[derive(Debug, Clone)]
+struct CellStatus {
+    sequence: String,
+    extractor: String,
+    /// Per run that finished: its frames and the frames it lost (`stats.json`).
+    tracked: Vec<(usize, u64, u64)>,
+    /// Per run that ended in an error: the run and the error.
+    crashed: Vec<(usize, String)>,
 }
 
 /// Why a run folder has no `stats.json`: the last line of its `run.log` (the local runner's
@@ -973,9 +1007,15 @@ pub fn collect(dir: &Path) -> Result<Table> {
             };
             let mut groups = Vec::new();
             for e in &recipe.extractors {
+                // Crashed runs have no trajectory: they are counted in `cells`, not averaged.
                 let files: Vec<PathBuf> = (0..recipe.runs)
-                    .map(|r| run_dir(dir, &s.name, &e.name, r).join(file))
+                    .map(|r| run_dir(dir, &s.name, &e.name, r))
+                    .filter(|d| crashed(d).is_none())
+                    .map(|d| d.join(file))
                     .collect();
+                if files.is_empty() {
+                    continue;
+                }
                 let c = compare(&gt, &[(e.name.clone(), files)], &load, &opts)
                     .with_context(|| format!("sequence '{}', extractor '{}'", s.name, e.name))?;
                 groups.extend(c.groups);
@@ -1002,11 +1042,37 @@ pub fn collect(dir: &Path) -> Result<Table> {
             });
         }
     }
+    let mut cells = Vec::new();
+    for s in &recipe.sequences {
+        for e in &recipe.extractors {
+            let mut cell = CellStatus {
+                sequence: s.name.clone(),
+                extractor: e.name.clone(),
+                tracked: Vec::new(),
+                crashed: Vec::new(),
+            };
+            for r in 0..recipe.runs {
+                let d = run_dir(dir, &s.name, &e.name, r);
+                if let Some(why) = crashed(&d) {
+                    cell.crashed.push((r, why));
+                    continue;
+                }
+                let stats: serde_json::Value = std::fs::read_to_string(d.join("stats.json"))
+                    .ok()
+                    .and_then(|t| serde_json::from_str(&t).ok())
+                    .unwrap_or_default();
+                let n = |k: &str| stats[k].as_u64().unwrap_or(0);
+                cell.tracked.push((r, n("frames"), n("frames_lost")));
+            }
+            cells.push(cell);
+        }
+    }
     Ok(Table {
         align: recipe.align.clone(),
         runs: recipe.runs,
         extractors: recipe.extractors.iter().map(|e| e.name.clone()).collect(),
         rows,
+        cells,
     })
 }
 
@@ -1028,8 +1094,49 @@ impl Table {
                 .collect();
             entry[r.metric] = serde_json::Value::Object(groups);
         }
+        // How each cell's runs ended: finished (with the frames each lost) or crashed.
+        let mut status = serde_json::Map::new();
+        for c in &self.cells {
+            let entry = status
+                .entry(c.sequence.clone())
+                .or_insert_with(|| json!({}));
+            entry[c.extractor.as_str()] = json!({
+                "finished": c.tracked.len(),
+                "frames_lost": c.tracked.iter().map(|t| t.2).collect::<Vec<_>>(),
+                "crashed": c.crashed.iter().map(|(r, e)| json!({"run": r, "error": e}))
+                    .collect::<Vec<_>>(),
+            });
+        }
         json!({"align": self.align, "runs": self.runs, "extractors": self.extractors,
-               "sequences": seqs})
+               "sequences": seqs, "run_status": status})
+    }
+
+    /// Cells whose runs crashed or lost frames, one line each (`table2.md`).
+    fn status_lines(&self) -> Vec<String> {
+        self.cells
+            .iter()
+            .filter(|c| !c.crashed.is_empty() || c.tracked.iter().any(|t| t.2 > 0))
+            .map(|c| {
+                let lost: Vec<String> = c.tracked.iter().map(|t| t.2.to_string()).collect();
+                let frames = c.tracked.first().map_or(0, |t| t.1);
+                let mut line = format!(
+                    "- {} / {}: {} of {} runs finished; frames lost per run (of {frames}): {}",
+                    c.sequence,
+                    c.extractor,
+                    c.tracked.len(),
+                    self.runs,
+                    if lost.is_empty() {
+                        "–".into()
+                    } else {
+                        lost.join(", ")
+                    }
+                );
+                for (r, e) in &c.crashed {
+                    line.push_str(&format!("; run {r} crashed: {e}"));
+                }
+                line
+            })
+            .collect()
     }
 
     /// `table2.md`.
@@ -1048,13 +1155,25 @@ impl Table {
         s.push('\n');
         for r in &self.rows {
             s.push_str(&format!("| {} | {} |", r.sequence, r.metric.to_uppercase()));
-            for g in &r.groups {
-                s.push_str(&format!(" {:.4} ± {:.4} |", g.mean, g.std));
+            for e in &self.extractors {
+                match r.groups.iter().find(|g| &g.name == e) {
+                    Some(g) => s.push_str(&format!(" {:.4} ± {:.4} |", g.mean, g.std)),
+                    None => s.push_str(" – (every run crashed) |"),
+                }
             }
             match r.p_value {
                 Some(p) => s.push_str(&format!(" {p:.3e} |\n")),
                 None => s.push_str(" – |\n"),
             }
+        }
+        let status = self.status_lines();
+        if status.is_empty() {
+            s.push_str("\nEvery run finished and lost no frame.\n");
+        } else {
+            s.push_str(
+                "\nRuns that crashed or lost frames (means are over the finished runs):\n\n",
+            );
+            s.push_str(&(status.join("\n") + "\n"));
         }
         s
     }

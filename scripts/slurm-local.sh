@@ -116,7 +116,11 @@ stop() {
     fi
     for d in slurmd slurmctld; do
         if running "$DIR/$d.pid"; then
-            kill "$(cat "$DIR/$d.pid")" && echo "stopped $d" >&2
+            pid="$(cat "$DIR/$d.pid")"
+            kill "$pid"
+            # Wait for it to exit (a few seconds at most) before stopping munged below.
+            for _ in $(seq 1 50); do kill -0 "$pid" 2>/dev/null || break; sleep 0.2; done
+            echo "stopped $d" >&2
         fi
     done
     # munged only when this script's node was the reason it runs (no other slurm.conf in use).

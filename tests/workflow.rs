@@ -41,6 +41,17 @@ fn render(root: &Path, seq: &str, seed: u64, start: usize, frames: usize) -> (Pa
     )
 }
 
+/// `configs/synthetic.toml` with 1000 ORB features instead of 2000 (a second, fast extractor
+/// for the experiment tests), written to `dir/orb1000.toml`.
+fn orb_1000_config(dir: &Path) -> PathBuf {
+    config_with(
+        dir,
+        "orb1000.toml",
+        "n_features = 2000",
+        "n_features = 1000",
+    )
+}
+
 fn kitti_lines(path: &Path) -> usize {
     kitti_poses(path).len()
 }
@@ -257,12 +268,7 @@ fn experiment_table_equals_eval_compare() {
     let seqs = [render(&root, "00", 0, 8, 14), render(&root, "01", 1, 8, 14)];
     // The two extractors: ORB-SLAM2's 2000 ORB features and ORB with 1000 (fast on the CPU;
     // the learned models are exercised by the test above).
-    let orb_1000 = config_with(
-        tmp.path(),
-        "orb1000.toml",
-        "n_features = 2000",
-        "n_features = 1000",
-    );
+    let orb_1000 = orb_1000_config(tmp.path());
     let recipe = tmp.path().join("recipe.toml");
     std::fs::write(
         &recipe,
@@ -491,12 +497,7 @@ fn an_experiment_killed_mid_way_resumes_to_the_same_table() {
     let tmp = tempfile::tempdir().unwrap();
     let root = tmp.path().join("synth");
     render(&root, "00", 0, 8, 14);
-    let orb_1000 = config_with(
-        tmp.path(),
-        "orb1000.toml",
-        "n_features = 2000",
-        "n_features = 1000",
-    );
+    let orb_1000 = orb_1000_config(tmp.path());
     let recipe = tmp.path().join("recipe.toml");
     std::fs::write(
         &recipe,

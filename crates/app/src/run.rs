@@ -911,12 +911,8 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
     }
     let (input_scale, input_scale_reason) = match (model.arch, spec.input_scale) {
         (ExtractorArch::Orb, InputScale::Auto) => (1.0, "ORB: its own scale pyramid".into()),
-        (_, scale) => {
-            let first = seq
-                .left_image(0)
-                .with_context(|| format!("cannot read the first frame of {}", seq.dir.display()))?;
-            scale.resolve(first.width() as usize, first.height() as usize)
-        }
+        // The sequence's image size (read from its first frame when it was opened).
+        (_, scale) => scale.resolve(seq.camera.width as usize, seq.camera.height as usize),
     };
     let (extractor, pyramid, precision) = build_extractor(
         spec,

@@ -148,7 +148,7 @@ pub fn run_demo(spec: &DemoSpec, io: DemoIo<'_>) -> Result<serde_json::Value> {
             0,
             TextureSource::Photos(photos),
         );
-        opt.kitti00_poses = spec.shared.join("kitti/poses/00.txt");
+        opt.use_kitti_poses_in(&spec.shared);
         opt.frames = Some(spec.frames);
         opt.stride = spec.stride;
         opt.width = Some(spec.width);

@@ -322,8 +322,7 @@ impl SynthEntry {
         };
         let mut opt =
             SynthOptions::new(PathSource::Preset(preset), root.to_path_buf(), 0, textures);
-        opt.kitti00_poses = crate::registry::data_path("kitti/poses/00.txt");
-        opt.kitti06_poses = crate::registry::data_path("kitti/poses/06.txt");
+        opt.use_kitti_poses_in(&crate::registry::data_dir());
         opt.seed = self.seed;
         opt.frames = self.frames;
         opt.start = self.start;

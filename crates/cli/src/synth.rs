@@ -179,14 +179,12 @@ pub fn run(args: SynthArgs, quiet: bool) -> Result<()> {
         TextureSource::Photos(dir)
     };
     let mut opt = SynthOptions::new(source, args.out.clone(), seq, textures);
-    opt.kitti00_poses = args
-        .kitti_poses
-        .clone()
-        .unwrap_or_else(|| shared_data().join("kitti/poses/00.txt"));
-    opt.kitti06_poses = args
-        .kitti_poses
-        .clone()
-        .unwrap_or_else(|| shared_data().join("kitti/poses/06.txt"));
+    opt.use_kitti_poses_in(&shared_data());
+    if let Some(f) = &args.kitti_poses {
+        // The one file of whichever KITTI preset is chosen.
+        opt.kitti00_poses = f.clone();
+        opt.kitti06_poses = f.clone();
+    }
     opt.frames = args.frames;
     opt.start = args.start;
     opt.stride = args.stride;

@@ -234,6 +234,13 @@ pub struct SynthOptions {
 }
 
 impl SynthOptions {
+    /// Points the `kitti00` and `kitti06` presets at the real poses files of a shared data
+    /// folder: `DATA/kitti/poses/00.txt` and `06.txt`.
+    pub fn use_kitti_poses_in(&mut self, data_dir: &Path) {
+        self.kitti00_poses = data_dir.join("kitti/poses/00.txt");
+        self.kitti06_poses = data_dir.join("kitti/poses/06.txt");
+    }
+
     /// Options with the defaults of the CLI for a source and output.
     pub fn new(source: PathSource, out_root: PathBuf, seq: u32, textures: TextureSource) -> Self {
         Self {

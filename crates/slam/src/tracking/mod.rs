@@ -560,11 +560,9 @@ impl<E> System<E> {
     /// with the last known pose, and tracking is lost if it was running.
     /// A frame that could not be read at all (an unreadable image file): it takes a
     /// trajectory entry (the last known pose), counts as lost once tracking, and the next good
-    /// frame relocalises. Returns the frame's index.
-    pub fn record_unreadable_frame(&mut self, timestamp: f64) -> Result<usize> {
-        let n = self.n_frames;
-        self.record_unusable_frame(timestamp)?;
-        Ok(n)
+    /// frame relocalises.
+    pub fn record_unreadable_frame(&mut self, timestamp: f64) -> Result<()> {
+        self.record_unusable_frame(timestamp)
     }
 
     fn record_unusable_frame(&mut self, timestamp: f64) -> Result<()> {

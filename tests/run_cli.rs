@@ -482,6 +482,79 @@ fn run_rejects_missing_sequence_and_bad_config() {
     }
 }
 
+/// int8 in SLAM with the shipped `ssp` model: scales with no SLAM validation, or with one
+/// that fails the bar, are refused naming the file and why; a passing record runs int8 and
+/// says so in `stats.json`; `--allow-unvalidated-int8` runs the validation runs themselves.
+#[test]
+fn int8_runs_only_with_scales_validated_in_slam() {
+    let shipped = ssp_testdata::repo_root().join("models/ssp-uncertainty-240x320/int8.scales.json");
+    let dir = tempfile::tempdir().unwrap();
+    let (seq, _) = render_tiny(&dir.path().join("tiny"), "00", &["--frames", "4"]);
+    let mut scales: Value =
+        serde_json::from_str(&std::fs::read_to_string(&shipped).unwrap()).unwrap();
+    let record = |bf16: f64, int8: f64| {
+        serde_json::json!({
+            "command": "test", "table": "test",
+            "sequences": [{"name": "seqA", "bf16_ate_m": [bf16], "int8_ate_m": [int8],
+                           "int8_frames_lost": 0, "bf16_frames_lost": 0}]
+        })
+    };
+    let write = |name: &str, v: &Value| {
+        let p = dir.path().join(name);
+        std::fs::write(&p, serde_json::to_string(v).unwrap()).unwrap();
+        p
+    };
+    scales["slam_validation"] = Value::Null;
+    let none = write("none.json", &scales);
+    scales["slam_validation"] = record(0.10, 0.13);
+    let failing = write("failing.json", &scales);
+    scales["slam_validation"] = record(0.10, 0.11);
+    let passing = write("passing.json", &scales);
+    let run = |scales: &Path, out: &str, extra: &[&str]| -> (Vec<String>, std::path::PathBuf) {
+        let out = dir.path().join(out);
+        let mut a: Vec<String> = [
+            "run",
+            s(&seq),
+            "--arch",
+            "ssp",
+            "--precision",
+            "int8",
+            "--int8-scales",
+            s(scales),
+            "--deterministic",
+            "--out",
+            s(&out),
+        ]
+        .iter()
+        .map(|x| x.to_string())
+        .collect();
+        a.extend(extra.iter().map(|x| x.to_string()));
+        (a, out)
+    };
+    fn refs(a: &[String]) -> Vec<&str> {
+        a.iter().map(String::as_str).collect()
+    }
+    let (a, _) = run(&none, "none", &[]);
+    fails_with(
+        &refs(&a),
+        &["int8 is refused", "none.json", "no SLAM validation", "bf16"],
+    );
+    let (a, _) = run(&failing, "failing", &[]);
+    fails_with(&refs(&a), &["failing.json", "seqA", "1.30x", "1.2x"]);
+    let (a, out) = run(&passing, "passing", &[]);
+    ok(&refs(&a));
+    let stats = read_stats(&out);
+    assert_eq!(stats["precision"], "int8", "{stats}");
+    assert_eq!(stats["frames_lost"], 0, "{stats}");
+    let (a, out) = run(&failing, "allowed", &["--allow-unvalidated-int8"]);
+    ok(&refs(&a));
+    let reason = read_stats(&out)["precision_reason"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    assert!(reason.contains("NOT validated"), "{reason}");
+}
+
 /// Sim3-aligned ATE (translation RMSE) of `traj` against `gt` with `ssp eval ape`.
 fn ate_sim3(gt: &Path, traj: &Path) -> f64 {
     let ape: Value = serde_json::from_slice(

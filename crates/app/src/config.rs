@@ -77,6 +77,21 @@ pub struct SlamTable {
     /// neighbour with the 0.9 ratio test) or `"mutual"` (mutual nearest neighbours, no ratio
     /// test; measured worse, see [`ssp_slam::InitMatching`]).
     pub init_matching: Option<InitMatchingName>,
+    /// How local mapping's bundle adjustment iterates: `"orb-slam2"` (the default: 5
+    /// iterations with the Huber kernel, outliers out, 10 more) or `"orb-slam3"` (one pass of
+    /// 10 with the kernel), [`ssp_slam::LocalBaSchedule`].
+    pub local_ba: Option<LocalBaName>,
+}
+
+/// The names of [`SlamTable::local_ba`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
+pub enum LocalBaName {
+    /// [`ssp_slam::LocalBaSchedule::OrbSlam2`].
+    #[serde(rename = "orb-slam2")]
+    OrbSlam2,
+    /// [`ssp_slam::LocalBaSchedule::OrbSlam3`].
+    #[serde(rename = "orb-slam3")]
+    OrbSlam3,
 }
 
 /// The names of [`SlamTable::init_matching`].
@@ -173,6 +188,7 @@ impl RunConfig {
                     match_high: None,
                     match_low: None,
                     init_matching: None,
+                    local_ba: None,
                 }),
                 orb: Some(OrbTable {
                     n_features: s.n_features,
@@ -241,6 +257,12 @@ impl RunConfig {
                     InitMatchingName::Mutual => ssp_slam::InitMatching::MutualNearest,
                 };
             }
+            if let Some(v) = s.local_ba {
+                config.local_ba = match v {
+                    LocalBaName::OrbSlam2 => ssp_slam::LocalBaSchedule::OrbSlam2,
+                    LocalBaName::OrbSlam3 => ssp_slam::LocalBaSchedule::OrbSlam3,
+                };
+            }
             config.thresholds = s.thresholds(kind)?;
         }
         Ok(())
@@ -295,6 +317,13 @@ mod tests {
             .apply(&mut config, DescriptorKind::Float)
             .unwrap();
         assert_eq!(config.init_matching, ssp_slam::InitMatching::RatioTest);
+        // The local BA schedule: ORB-SLAM2's by default, ORB-SLAM3's on request.
+        assert_eq!(config.local_ba, ssp_slam::LocalBaSchedule::OrbSlam2);
+        read("local_ba = \"orb-slam3\"")
+            .apply(&mut config, DescriptorKind::Float)
+            .unwrap();
+        assert_eq!(config.local_ba, ssp_slam::LocalBaSchedule::OrbSlam3);
+        assert!(toml::from_str::<SlamTable>("local_ba = \"g2o\"").is_err());
         let e = toml::from_str::<SlamTable>("init_matching = \"nearest\"").unwrap_err();
         assert!(e.to_string().contains("nearest"), "{e}");
     }

@@ -19,6 +19,8 @@
 //! align = "sim3"             # alignment of each run before APE / RPE (the paper: sim3)
 //! trajectory = "keyframes"   # evaluate keyframes.txt (TUM, with the sequence's times.txt,
 //!                            # the paper's protocol) instead of trajectory.txt ("frames")
+//! threshold_jitter = [1.0, 0.9, 1.1]  # optional: repetition r of a learned extractor runs
+//!                            # at its detection threshold x jitter[r % 3]
 //! [[sequence]]
 //! name = "00"
 //! path = "datasets/synth/sequences/00"
@@ -40,6 +42,10 @@
 //! weights = "..."   # optional
 //! top_k = 1000      # optional
 //! config = "..."    # optional, overrides the sequence's and the recipe's
+//! precision = "int8"             # optional: ssp run --precision (default auto)
+//! int8_scales = "..."            # optional: ssp run --int8-scales
+//! detection_threshold = 0.001    # optional: ssp run --detection-threshold
+//! allow_unvalidated_int8 = true  # optional: ssp run --allow-unvalidated-int8
 //! ```
 //! Relative paths are relative to the recipe's folder. `${NAME}` anywhere in the recipe is
 //! replaced by the value of `ssp experiment --set NAME=VALUE`, else of the environment
@@ -351,6 +357,15 @@ pub struct ExtractorEntry {
     /// Run config for this extractor (overrides the sequence's and the recipe's), e.g. ORB
     /// with another `n_features`.
     pub config: Option<PathBuf>,
+    /// `ssp run --precision` (default `auto`), e.g. `bf16` beside `int8`.
+    pub precision: Option<String>,
+    /// `ssp run --int8-scales`.
+    pub int8_scales: Option<PathBuf>,
+    /// `ssp run --detection-threshold`.
+    pub detection_threshold: Option<f32>,
+    /// `ssp run --allow-unvalidated-int8` (the int8 validation's own runs).
+    #[serde(default)]
+    pub allow_unvalidated_int8: bool,
 }
 
 /// A recipe.
@@ -387,6 +402,13 @@ pub struct Recipe {
     /// truth through the sequence's KITTI `times.txt`: the paper's Table II protocol).
     #[serde(default)]
     pub trajectory: EvaluatedTrajectory,
+    /// Factors on the learned extractors' detection threshold, one per repetition in turn
+    /// (repetition r uses `threshold_jitter[r % len]`; empty, the default: every run at the
+    /// threshold). Deterministic runs are identical; a jittered operating point gives them the
+    /// spread of a model's sensitivity to its threshold (how `int8-validation.toml` compares
+    /// precisions). ORB runs ignore it.
+    #[serde(default)]
+    pub threshold_jitter: Vec<f32>,
     /// Sequences.
     #[serde(rename = "sequence")]
     pub sequences: Vec<SequenceEntry>,
@@ -567,6 +589,17 @@ impl Recipe {
         for e in &mut r.extractors {
             e.weights = e.weights.as_ref().map(|w| absolute(&base, w));
             e.config = e.config.as_ref().map(|c| absolute(&base, c));
+            e.int8_scales = e.int8_scales.as_ref().map(|c| absolute(&base, c));
+        }
+        if let Some(f) = r
+            .threshold_jitter
+            .iter()
+            .find(|f| !(f.is_finite() && **f > 0.0))
+        {
+            bail!(
+                "{}: threshold_jitter {f}: factors must be positive numbers",
+                path.display()
+            );
         }
         Ok(r)
     }
@@ -598,6 +631,16 @@ fn jobs(recipe: &Recipe, out: &Path) -> Result<Vec<RunJob>> {
                 spec.seed = recipe.seed + r as u64;
                 spec.weights = e.weights.clone();
                 spec.top_k = e.top_k;
+                if let Some(p) = &e.precision {
+                    spec.precision = p.clone();
+                }
+                spec.int8_scales = e.int8_scales.clone();
+                spec.allow_unvalidated_int8 = e.allow_unvalidated_int8;
+                spec.detection_threshold = e.detection_threshold;
+                if arch.network().is_some() && !recipe.threshold_jitter.is_empty() {
+                    spec.threshold_factor =
+                        recipe.threshold_jitter[r % recipe.threshold_jitter.len()];
+                }
                 spec.config = e
                     .config
                     .as_ref()
@@ -791,6 +834,17 @@ fn check_inputs(recipe: &Recipe) -> Result<()> {
                 e.name,
                 w.display()
             );
+        }
+        if let Some(w) = e.int8_scales.as_ref().filter(|w| !w.is_file()) {
+            bail!(
+                "extractor '{}': int8 scales file {} does not exist",
+                e.name,
+                w.display()
+            );
+        }
+        if let Some(p) = &e.precision {
+            ssp_features::precision::PrecisionChoice::parse(p)
+                .with_context(|| format!("extractor '{}'", e.name))?;
         }
     }
     Ok(())
@@ -1245,6 +1299,62 @@ pub fn write_report(dir: &Path, table: &Table) -> Result<()> {
     Ok(())
 }
 
+/// The SLAM validation of int8 scales from an experiment's `table2.json`: for every sequence
+/// where both extractors ran, the per-run mean APE of `bf16` (the float runs) and of `int8`
+/// (the same runs with `--precision int8`) and the frames each lost
+/// ([`ssp_features::int8::SlamValidation`]). `command` says how the table was made.
+pub fn int8_validation_from_table(
+    table_path: &Path,
+    bf16: &str,
+    int8: &str,
+    command: &str,
+) -> Result<ssp_features::int8::SlamValidation> {
+    use ssp_features::int8::{SlamValidation, ValidationSequence};
+    let text = std::fs::read_to_string(table_path)
+        .with_context(|| format!("cannot read {}", table_path.display()))?;
+    let t: serde_json::Value = serde_json::from_str(&text)
+        .with_context(|| format!("{}: not an experiment table", table_path.display()))?;
+    let Some(seqs) = t["sequences"].as_object() else {
+        bail!("{}: no `sequences` object", table_path.display());
+    };
+    let runs = |seq: &serde_json::Value, ex: &str| -> Option<Vec<f64>> {
+        seq["ape"][ex]["runs"]
+            .as_array()
+            .map(|a| a.iter().filter_map(|v| v.as_f64()).collect())
+    };
+    let lost = |name: &str, ex: &str| -> usize {
+        t["run_status"][name][ex]["frames_lost"]
+            .as_array()
+            .map_or(0, |a| {
+                a.iter().filter_map(|v| v.as_u64()).sum::<u64>() as usize
+            })
+    };
+    let mut sequences = Vec::new();
+    for (name, seq) in seqs {
+        let (Some(b), Some(i)) = (runs(seq, bf16), runs(seq, int8)) else {
+            continue;
+        };
+        sequences.push(ValidationSequence {
+            name: name.clone(),
+            bf16_ate_m: b,
+            int8_ate_m: i,
+            int8_frames_lost: lost(name, int8),
+            bf16_frames_lost: lost(name, bf16),
+        });
+    }
+    if sequences.is_empty() {
+        bail!(
+            "{}: no sequence has runs of both '{bf16}' and '{int8}'",
+            table_path.display()
+        );
+    }
+    Ok(SlamValidation {
+        command: command.into(),
+        table: table_path.display().to_string(),
+        sequences,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1463,6 +1573,68 @@ mod tests {
             .collect();
         assert_eq!(modes, [Mode::Mono, Mode::Mono, Mode::Stereo, Mode::Stereo]);
         assert_eq!(synthetic.extractors.len(), 4);
+    }
+
+    #[test]
+    fn the_int8_validation_recipe_jitters_thresholds_and_its_table_makes_the_record() {
+        let dir = ssp_testdata::repo_root().join("configs/experiments");
+        let r = Recipe::read(&dir.join("int8-validation.toml")).unwrap();
+        assert!(r.deterministic && r.runs == 3 && r.threshold_jitter == [1.0, 0.9, 1.1]);
+        let names: Vec<&str> = r.sequences.iter().map(|s| s.name.as_str()).collect();
+        assert_eq!(names, ["kitti00-stereo", "demo-stereo", "kitti-raw-mono"]);
+        let out = tempfile::tempdir().unwrap();
+        let js = jobs(&r, out.path()).unwrap();
+        // 3 sequences x 2 extractors x 3 runs; repetition r at jitter[r], int8 allowed to run.
+        assert_eq!(js.len(), 18);
+        let factors: Vec<f32> = js[..3].iter().map(|j| j.spec.threshold_factor).collect();
+        assert_eq!(factors, [1.0, 0.9, 1.1]);
+        assert_eq!(js[0].spec.precision, "bf16");
+        assert!(!js[0].spec.allow_unvalidated_int8);
+        let int8 = &js[3];
+        assert_eq!(int8.spec.precision, "int8");
+        assert!(int8.spec.allow_unvalidated_int8);
+        let argv = job_argv(&js[4]);
+        let f = argv
+            .iter()
+            .position(|a| a == "--detection-threshold-factor")
+            .unwrap();
+        assert_eq!(argv[f + 1], "0.9");
+        assert!(argv.contains(&"--allow-unvalidated-int8".to_string()));
+        // ORB ignores the jitter; a factor that is not positive names the recipe.
+        let p = out.path().join("r.toml");
+        std::fs::write(&p, "runs = 2\nthreshold_jitter = [1.0, 1.2]\n[[sequence]]\nname = \"00\"\npath = \"s\"\n[[extractor]]\nname = \"orb\"\narch = \"orb\"\n").unwrap();
+        let js = jobs(&Recipe::read(&p).unwrap(), out.path()).unwrap();
+        assert!(js.iter().all(|j| j.spec.threshold_factor == 1.0));
+        std::fs::write(&p, "threshold_jitter = [0.0]\n[[sequence]]\nname = \"00\"\npath = \"s\"\n[[extractor]]\nname = \"orb\"\narch = \"orb\"\n").unwrap();
+        let e = crate::error_chain(&Recipe::read(&p).unwrap_err());
+        assert!(
+            e.contains("r.toml") && e.contains("threshold_jitter"),
+            "{e}"
+        );
+        // The record from a table: per sequence both precisions' runs and frames lost.
+        let table = out.path().join("table2.json");
+        std::fs::write(
+            &table,
+            serde_json::json!({
+                "sequences": {
+                    "a": {"ape": {"bf16": {"runs": [0.2, 0.1]}, "int8": {"runs": [0.2, 0.2]}}},
+                    "b": {"ape": {"bf16": {"runs": [1.0]}}}
+                },
+                "run_status": {"a": {"int8": {"frames_lost": [0, 2]}, "bf16": {"frames_lost": [0, 0]}}}
+            })
+            .to_string(),
+        )
+        .unwrap();
+        let v = int8_validation_from_table(&table, "bf16", "int8", "cmd").unwrap();
+        assert_eq!(v.sequences.len(), 1);
+        let a = &v.sequences[0];
+        assert_eq!((a.int8_frames_lost, a.bf16_frames_lost), (2, 0));
+        assert!((a.ratio() - 4.0 / 3.0).abs() < 1e-12);
+        assert!(v.verdict().unwrap_err().contains("lost 2"));
+        let e = crate::error_chain(
+            &int8_validation_from_table(&table, "bf16", "fp8", "c").unwrap_err(),
+        );
+        assert!(e.contains("fp8") && e.contains("table2.json"), "{e}");
     }
 
     #[test]

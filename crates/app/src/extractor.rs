@@ -16,7 +16,9 @@ use ssp_features::int8::Int8Scales;
 use ssp_features::postprocess::{
     GridSelection, PostConfig, Sampling, DEFAULT_BORDER, DEFAULT_NMS_RADIUS, DEFAULT_THRESHOLD,
 };
-use ssp_features::precision::{select_precision, CpuFeatures, PrecisionChoice, SelectedPrecision};
+use ssp_features::precision::{
+    select_precision, CpuFeatures, Int8Readiness, PrecisionChoice, SelectedPrecision,
+};
 use ssp_features::superpoint::{
     Backend, DeviceChoice, Precision, SuperPointExtractor, SuperPointOptions, MIN_IMAGE_SIDE,
 };
@@ -31,6 +33,9 @@ pub const SP_V1_WEIGHTS: &str = "weights/superpoint_v1/superpoint.gguf";
 /// The int8 activation scales of Magic Leap's sp-v1 weights, relative to the models folder
 /// (made by `ssp weights calibrate`, `models/int8/README.md`).
 pub const SP_V1_INT8_SCALES: &str = "int8/sp-v1.scales.json";
+/// The int8 activation scales of a trained model, beside its weights in the model folder
+/// (`ssp weights calibrate`; validated for SLAM by `ssp weights int8-accept`).
+pub const MODEL_INT8_SCALES: &str = "int8.scales.json";
 /// Radius of the circles [`draw_keypoints`] draws, in pixels.
 const DRAW_RADIUS: i32 = 3;
 /// Colour of the drawn keypoints (green).
@@ -190,13 +195,46 @@ impl ExtractorSpec {
         }
     }
 
-    /// The precision the network runs at: `auto` resolved for the device and this CPU.
+    /// The precision the network runs at: `auto` resolved for the device, this CPU and the
+    /// model's int8 scales ([`Self::int8_readiness`]).
     pub fn selected_precision(&self) -> Result<SelectedPrecision> {
+        let choice = PrecisionChoice::parse(&self.precision)?;
+        let readiness = match choice {
+            PrecisionChoice::Auto => self.int8_readiness(),
+            PrecisionChoice::Fixed(_) => Int8Readiness::NotValidated,
+        };
         Ok(select_precision(
-            PrecisionChoice::parse(&self.precision)?,
+            choice,
             DeviceChoice::parse(&self.device)?,
             CpuFeatures::detect(),
+            &readiness,
         ))
+    }
+
+    /// The int8 scales file this extractor would use: `--int8-scales`, else sp-v1's default
+    /// ([`default_sp_v1_int8_scales`]), else the model folder's
+    /// [`MODEL_INT8_SCALES`] beside the weights when it exists.
+    pub fn int8_scales_path(&self) -> Result<Option<PathBuf>> {
+        Ok(match (&self.int8_scales, self.sp_arch(), &self.weights) {
+            (Some(p), _, _) => Some(p.clone()),
+            (None, Some(Arch::SpV1), _) => Some(default_sp_v1_int8_scales()?),
+            (None, Some(_), Some(w)) => {
+                Some(w.with_file_name(MODEL_INT8_SCALES)).filter(|p| p.is_file())
+            }
+            _ => None,
+        })
+    }
+
+    /// Whether this extractor's int8 scales ([`Self::int8_scales_path`]) load and carry a
+    /// passing SLAM validation.
+    pub fn int8_readiness(&self) -> Int8Readiness {
+        let (Ok(Some(path)), Some(arch)) = (self.int8_scales_path(), self.sp_arch()) else {
+            return Int8Readiness::NotValidated;
+        };
+        match Int8Scales::load(&path, arch).map(|s| s.slam_ready()) {
+            Ok(Ok(())) => Int8Readiness::Validated(path.display().to_string()),
+            _ => Int8Readiness::NotValidated,
+        }
     }
 
     /// SuperPoint options.
@@ -228,13 +266,12 @@ impl ExtractorSpec {
         };
         let options = self.sp_options()?;
         let scales = if options.precision == Precision::Int8 {
-            let sp = match (&self.int8_scales, arch) {
-                (Some(p), _) => p.clone(),
-                (None, Arch::SpV1) => default_sp_v1_int8_scales()?,
-                (None, a) => bail!(
-                    "--precision int8 with --arch {} needs --int8-scales FILE (make one with `ssp weights calibrate`)",
-                    a.name()
-                ),
+            let Some(sp) = self.int8_scales_path()? else {
+                bail!(
+                    "--precision int8 with --arch {} needs --int8-scales FILE or a model folder \
+                     with {MODEL_INT8_SCALES} (make one with `ssp weights calibrate`)",
+                    arch.name()
+                );
             };
             let s = Int8Scales::load(&sp, arch)
                 .with_context(|| format!("cannot use int8 scales {}", sp.display()))?;

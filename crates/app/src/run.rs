@@ -116,15 +116,21 @@ pub struct RunSpec {
     /// Device of the SuperPoint network: cpu, cuda, cuda:N.
     pub device: String,
     /// Precision of the SuperPoint network: auto (the default, see
-    /// [`ssp_features::precision::select_precision`]), f32, bf16, f16; int8 is refused
-    /// ([`INT8_REFUSAL`]).
+    /// [`ssp_features::precision::select_precision`]), f32, bf16, f16, int8 (only with scales
+    /// validated in SLAM, [`int8_refusal`]).
     pub precision: String,
     /// Activation scales for int8.
     pub int8_scales: Option<PathBuf>,
+    /// Run int8 with scales that are not validated in SLAM (for the validation runs
+    /// themselves); the precision reason in `stats.json` says so.
+    pub allow_unvalidated_int8: bool,
     /// Keep at most K SuperPoint keypoints (default: the config's `n_features`).
     pub top_k: Option<usize>,
     /// SuperPoint confidence threshold (default: the model's `extractor.toml`, else 0.015).
     pub detection_threshold: Option<f32>,
+    /// Factor on that threshold (default 1): a jittered operating point, which is how an
+    /// experiment gives deterministic runs a spread (`threshold_jitter` of a recipe).
+    pub threshold_factor: f32,
     /// Run the learned extractor on the image scaled by this factor in `(0, 4]`
     /// ([`ssp_features::ScaledInput`]; default [`InputScale::Auto`]: 1 on KITTI-size images).
     /// 0.5 is the real-time variant of docs/RESULTS.md: about a quarter of the network's
@@ -170,8 +176,10 @@ impl RunSpec {
             device: "cpu".into(),
             precision: "auto".into(),
             int8_scales: None,
+            allow_unvalidated_int8: false,
             top_k: None,
             detection_threshold: None,
+            threshold_factor: 1.0,
             input_scale: InputScale::Auto,
             on_bad_frame: BadFramePolicy::Skip,
             save_map: None,
@@ -220,6 +228,12 @@ impl RunSpec {
             "--detection-threshold",
             self.detection_threshold.map(|t| t.to_string()),
         );
+        if self.threshold_factor != 1.0 {
+            opt(
+                "--detection-threshold-factor",
+                Some(self.threshold_factor.to_string()),
+            );
+        }
         if self.input_scale != InputScale::Auto {
             opt("--input-scale", Some(self.input_scale.name()));
         }
@@ -250,6 +264,9 @@ impl RunSpec {
         }
         if self.localization_only {
             v.push("--localization-only".into());
+        }
+        if self.allow_unvalidated_int8 {
+            v.push("--allow-unvalidated-int8".into());
         }
         v
     }
@@ -407,6 +424,9 @@ pub struct RunStats {
     /// The point-count thresholds scale to each frame's keypoints for this many features
     /// (`null`: ORB-SLAM2's absolute counts).
     pub threshold_features: Option<usize>,
+    /// The learned extractor's detection threshold (`--detection-threshold` or the model's,
+    /// times `--detection-threshold-factor`); `null` for ORB.
+    pub detection_threshold: Option<f32>,
     /// The thread pools the run used (see [`crate::threads`]).
     pub threads: crate::threads::ThreadPlan,
     /// The factor the learned extractor's input was scaled by (1: the image as it is).
@@ -658,11 +678,22 @@ fn mono_init_summary(log: &[ssp_slam::InitRecord]) -> String {
     )
 }
 
-/// Why `ssp run` refuses `--precision int8` (docs/RESULTS.md, "int8 in SLAM").
-pub const INT8_REFUSAL: &str = "--precision int8 is refused by ssp run: the int8 network keeps \
-     96 % of its keypoints within 1 px of f32 but loses track in SLAM (demo sequence: ATE 58.9 m \
-     against 0.34 m in f32), so it is not yet accurate enough for tracking; use auto or bf16 \
-     (`ssp extract`, `ssp hpatches` and `ssp bench extract` still take int8)";
+/// Why `ssp run` refuses `--precision int8` with a scales file (or none): `why` is the file's
+/// failed SLAM validation ([`ssp_features::int8::Int8Scales::slam_ready`]) or its absence.
+pub fn int8_refusal(scales: Option<&Path>, why: &str) -> String {
+    format!(
+        "--precision int8 is refused by ssp run for {}: {why}. int8 tracks only with scales \
+         validated in SLAM (mean ATE within {}x of bf16 on every validation sequence; Magic \
+         Leap's sp-v1 with its photo-calibrated scales loses the demo sequence: 58.9 m against \
+         0.34 m). Use auto or bf16, or validate the scales (`ssp weights int8-accept`, \
+         docs/RESULTS.md \"int8 in SLAM\")",
+        scales.map_or_else(
+            || "this model (no int8 scales)".to_string(),
+            |p| p.display().to_string()
+        ),
+        ssp_features::int8::INT8_MAX_ATE_RATIO
+    )
+}
 
 /// The extractor, its scale pyramid and, for SuperPoint, the precision it runs at.
 type BuiltExtractor = (Box<dyn Extractor>, ScalePyramid, Option<SelectedPrecision>);
@@ -703,14 +734,14 @@ fn build_extractor(
             bail!("--arch sift is not supported by ssp run (orb, sp-v1, sp, ssp)")
         }
         arch => {
-            // int8 is refused below, so its scales are only passed on (for the message order).
             let int8_scales = spec.int8_scales.clone();
             let mut ex = ExtractorSpec {
                 weights: model.weights.clone(),
                 threshold: spec
                     .detection_threshold
                     .or(model_threshold)
-                    .unwrap_or(ssp_features::postprocess::DEFAULT_THRESHOLD),
+                    .unwrap_or(ssp_features::postprocess::DEFAULT_THRESHOLD)
+                    * spec.threshold_factor,
                 top_k: Some(spec.top_k.unwrap_or(n_features as usize)),
                 device: spec.device.clone(),
                 precision: spec.precision.clone(),
@@ -718,9 +749,19 @@ fn build_extractor(
                 semantic: semantic && arch == ExtractorArch::Ssp,
                 ..ExtractorSpec::new(arch)
             };
-            let selected = ex.selected_precision()?;
+            let mut selected = ex.selected_precision()?;
             if selected.precision == Precision::Int8 {
-                bail!("{INT8_REFUSAL}");
+                match check_int8_validated(&ex) {
+                    Ok(()) => {}
+                    Err(e) if spec.allow_unvalidated_int8 => {
+                        tracing::warn!("--allow-unvalidated-int8: running anyway; {e}");
+                        selected.reason = format!(
+                            "{}; NOT validated in SLAM (--allow-unvalidated-int8)",
+                            selected.reason
+                        );
+                    }
+                    Err(e) => return Err(e),
+                }
             }
             // The extractor runs exactly the precision printed and recorded.
             ex.precision = selected.precision.name().into();
@@ -736,6 +777,26 @@ fn build_extractor(
                 Some(selected),
             ))
         }
+    }
+}
+
+/// `Ok` when the int8 scales `ex` would use carry a passing SLAM validation, else the refusal
+/// ([`int8_refusal`]).
+fn check_int8_validated(ex: &ExtractorSpec) -> Result<()> {
+    let path = ex.int8_scales_path()?;
+    let Some(arch) = ex.sp_arch() else {
+        return Ok(());
+    };
+    let why = match &path {
+        None => Some("no int8 scales file".to_string()),
+        Some(p) => match ssp_features::int8::Int8Scales::load(p, arch) {
+            Err(e) => Some(e.to_string()),
+            Ok(s) => s.slam_ready().err(),
+        },
+    };
+    match why {
+        None => Ok(()),
+        Some(why) => bail!("{}", int8_refusal(path.as_deref(), &why)),
     }
 }
 
@@ -866,6 +927,12 @@ pub fn write_atomic(path: &Path, text: &str) -> Result<()> {
 /// doc and returns `stats.json`'s content.
 pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<RunOutputs> {
     let mono = spec.mode == Mode::Mono;
+    if !(spec.threshold_factor.is_finite() && spec.threshold_factor > 0.0) {
+        bail!(
+            "--detection-threshold-factor {}: must be a positive number",
+            spec.threshold_factor
+        );
+    }
     let seq = KittiSequence::open(&spec.sequence, spec.gt.as_deref())
         .with_context(|| format!("cannot open sequence {}", spec.sequence.display()))?;
     if !mono && seq.right.is_none() {
@@ -1195,6 +1262,12 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
         mapper_waits: system.mapper_waits().0,
         mapper_wait_ms: system.mapper_waits().1,
         threshold_features: scaled_thresholds,
+        detection_threshold: precision.as_ref().map(|_| {
+            spec.detection_threshold
+                .or(model_threshold)
+                .unwrap_or(ssp_features::postprocess::DEFAULT_THRESHOLD)
+                * spec.threshold_factor
+        }),
         threads,
         input_scale,
         input_scale_reason,

@@ -27,7 +27,7 @@ use ssp_eval::hpatches::subpixel::soft_argmax_refine;
 use ssp_eval::hpatches::{DescriptorRows, EvalConfig, Protocol, Report, Resize, Summary};
 use ssp_features::baselines::{OrbExtractor, SiftExtractor};
 use ssp_features::postprocess::{self, PostConfig, Sampling, CELL};
-use ssp_features::precision::{select_precision, CpuFeatures, PrecisionChoice};
+use ssp_features::precision::{select_precision, CpuFeatures, Int8Readiness, PrecisionChoice};
 use ssp_features::superpoint::{DeviceChoice, SuperPointExtractor, SuperPointOptions};
 use ssp_features::{Arch, Descriptors, Extractor, Features, GrayImage};
 
@@ -260,6 +260,9 @@ fn build_extractor(
             PrecisionChoice::parse(&common.precision)?,
             DeviceChoice::parse(&common.device)?,
             CpuFeatures::detect(),
+            // HPatches evaluates the float network: this command has no int8 executor, so
+            // `auto` never resolves to int8 here (docs/RESULTS.md, "HPatches").
+            &Int8Readiness::NotValidated,
         )
         .precision,
         threads: common.threads,

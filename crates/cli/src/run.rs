@@ -165,16 +165,21 @@ pub struct RunArgs {
     /// Device of the SuperPoint network: cpu, cuda, cuda:N.
     #[arg(long, default_value = "cpu")]
     pub device: String,
-    /// Precision of the SuperPoint network: auto (the default: bf16 on a CPU with AMX/AVX-512
-    /// BF16, else f32; f16 on CUDA; printed and written to stats.json), f32, bf16, f16 (CUDA).
-    /// int8 is refused until it tracks as well as bf16 (see docs/RESULTS.md). ORB ignores auto
-    /// and takes no other value.
+    /// Precision of the SuperPoint network: auto (the default: int8 on a CPU with AMX-INT8 or
+    /// AVX-512 VNNI when the model's int8 scales are validated in SLAM, else bf16 on a CPU with
+    /// AMX/AVX-512 BF16, else f32; f16 on CUDA; printed and written to stats.json), f32, bf16,
+    /// f16 (CUDA), int8 (refused with scales that are not validated in SLAM, see
+    /// docs/RESULTS.md "int8 in SLAM"). ORB ignores auto and takes no other value.
     #[arg(long, default_value = "auto")]
     pub precision: String,
-    /// Activation scales for --precision int8 (from `ssp weights calibrate`). Default for
-    /// sp-v1: models/int8/sp-v1.scales.json.
+    /// Activation scales for --precision int8 (from `ssp weights calibrate`). Default: the
+    /// model folder's int8.scales.json; for sp-v1 models/int8/sp-v1.scales.json.
     #[arg(long)]
     pub int8_scales: Option<PathBuf>,
+    /// Run --precision int8 even with scales that are not validated in SLAM (the validation
+    /// runs themselves); stats.json's precision_reason says so.
+    #[arg(long)]
+    pub allow_unvalidated_int8: bool,
     /// Keep at most K SuperPoint keypoints (default: the config's `n_features`).
     #[arg(long)]
     pub top_k: Option<usize>,
@@ -183,6 +188,10 @@ pub struct RunArgs {
     /// 416x128 KITTI raw sample give fewer than ORB-SLAM2's 100 keypoints with 0.015).
     #[arg(long)]
     pub detection_threshold: Option<f32>,
+    /// Factor on the detection threshold (default 1): a jittered operating point, e.g. 0.9 or
+    /// 1.1, for repeated deterministic runs with a spread (recipes' `threshold_jitter`).
+    #[arg(long, default_value_t = 1.0)]
+    pub detection_threshold_factor: f32,
     /// Run the learned extractor on the image scaled by this factor, in (0, 4], or auto (the
     /// default: 1 on images of at least 320x240, such as KITTI's; on smaller ones the integer
     /// factor up to 4 that brings them to about KITTI's pixel count: 3 for 416x128).
@@ -255,8 +264,10 @@ impl RunArgs {
             device: self.device.clone(),
             precision: self.precision.clone(),
             int8_scales: self.int8_scales.clone(),
+            allow_unvalidated_int8: self.allow_unvalidated_int8,
             top_k: self.top_k,
             detection_threshold: self.detection_threshold,
+            threshold_factor: self.detection_threshold_factor,
             input_scale: self.input_scale,
             on_bad_frame: match self.on_bad_frame {
                 BadFrameArg::Skip => ssp_app::run::BadFramePolicy::Skip,

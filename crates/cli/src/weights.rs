@@ -27,6 +27,10 @@ pub enum WeightsCommand {
     Info(InfoArgs),
     /// Calibrate the int8 activation scales of a SuperPoint network on a folder of images.
     Calibrate(CalibrateArgs),
+    /// Record in a scales file how int8 compared with bf16 in SLAM (an experiment's
+    /// table2.json, e.g. configs/experiments/int8-validation.toml); `ssp run` takes int8, and
+    /// `--precision auto` picks it, only with scales whose record passes.
+    Int8Accept(Int8AcceptArgs),
     /// Carry sp-v1's weights into `sp` or `ssp` (BatchNorms calibrated to the identity on a
     /// folder of images): the starting point of a fine-tuning run (`[joint] init`). The output
     /// is a derivative of Magic Leap's weights: non-commercial research use under their
@@ -99,6 +103,26 @@ pub struct CalibrateArgs {
     pub threads: Option<usize>,
 }
 
+/// Arguments of `ssp weights int8-accept`.
+#[derive(Debug, Args)]
+pub struct Int8AcceptArgs {
+    /// The scales file to record the validation in (rewritten in place).
+    #[arg(long)]
+    pub scales: PathBuf,
+    /// The experiment's table2.json (its folder is also accepted).
+    #[arg(long)]
+    pub table: PathBuf,
+    /// The experiment's extractor name of the bf16 runs.
+    #[arg(long, default_value = "bf16")]
+    pub bf16: String,
+    /// The experiment's extractor name of the int8 runs.
+    #[arg(long, default_value = "int8")]
+    pub int8: String,
+    /// How the table was made (recorded; default: the table's recipe).
+    #[arg(long)]
+    pub command: Option<String>,
+}
+
 /// Arguments of `ssp weights import`.
 #[derive(Debug, Args)]
 pub struct ImportArgs {
@@ -140,6 +164,7 @@ pub fn run(cmd: WeightsCommand) -> Result<()> {
         WeightsCommand::Import(a) => import(a),
         WeightsCommand::Info(a) => info(a),
         WeightsCommand::Calibrate(a) => calibrate(a),
+        WeightsCommand::Int8Accept(a) => int8_accept(a),
         WeightsCommand::FromV1(a) => from_v1(a),
     }
 }
@@ -311,6 +336,65 @@ fn image_files(dir: &Path) -> Result<Vec<PathBuf>> {
     Ok(out)
 }
 
+/// Records the SLAM validation of an experiment's table in a scales file; fails (after
+/// writing the record) when int8 does not pass, naming the sequences.
+pub fn int8_accept(a: Int8AcceptArgs) -> Result<()> {
+    let table = if a.table.is_dir() {
+        a.table.join("table2.json")
+    } else {
+        a.table.clone()
+    };
+    let text = std::fs::read_to_string(&a.scales)
+        .with_context(|| format!("cannot read {}", a.scales.display()))?;
+    let mut scales: ssp_features::int8::Int8Scales = serde_json::from_str(&text)
+        .with_context(|| format!("{}: not an int8 scales file", a.scales.display()))?;
+    scales.check(&a.scales, Arch::parse(&scales.arch)?)?;
+    let command = a.command.clone().unwrap_or_else(|| {
+        format!(
+            "ssp experiment {}",
+            table.with_file_name("recipe.toml").display()
+        )
+    });
+    let v = ssp_app::experiment::int8_validation_from_table(&table, &a.bf16, &a.int8, &command)?;
+    println!("| sequence | bf16 ATE m (runs) | int8 ATE m (runs) | int8 / bf16 | frames lost bf16 / int8 |");
+    println!("|---|---|---|---|---|");
+    let fmt = |v: &[f64]| {
+        v.iter()
+            .map(|x| format!("{x:.3}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    for s in &v.sequences {
+        println!(
+            "| {} | {} | {} | {:.2} | {} / {} |",
+            s.name,
+            fmt(&s.bf16_ate_m),
+            fmt(&s.int8_ate_m),
+            s.ratio(),
+            s.bf16_frames_lost,
+            s.int8_frames_lost
+        );
+    }
+    let verdict = v.verdict();
+    scales.slam_validation = Some(v);
+    let text = serde_json::to_string_pretty(&scales)? + "\n";
+    ssp_app::run::write_atomic(&a.scales, &text)?;
+    match verdict {
+        Ok(()) => {
+            println!(
+                "{}: int8 validated for SLAM (within {}x of bf16 on every sequence)",
+                a.scales.display(),
+                ssp_features::int8::INT8_MAX_ATE_RATIO
+            );
+            Ok(())
+        }
+        Err(why) => bail!(
+            "{}: the record is written, but int8 stays refused in SLAM: {why}",
+            a.scales.display()
+        ),
+    }
+}
+
 /// Calibrates int8 scales and writes them to `a.out`.
 pub fn calibrate(a: CalibrateArgs) -> Result<()> {
     let arch = Arch::parse(&a.arch)?;
@@ -332,7 +416,7 @@ pub fn calibrate(a: CalibrateArgs) -> Result<()> {
     let images = load_resized(&a.images, usize::MAX, a.width, a.height)?;
     let s = ssp_features::int8::calibrate(&w, &images, a.percentile)?;
     let text = serde_json::to_string_pretty(&s)? + "\n";
-    std::fs::write(&a.out, text).with_context(|| format!("cannot write {}", a.out.display()))?;
+    ssp_app::run::write_atomic(&a.out, &text)?;
     println!(
         "{}: int8 scales of {} from {} images ({}x{}), percentile {}",
         a.out.display(),
@@ -406,6 +490,40 @@ mod tests {
 
     /// `ssp weights calibrate` on two small images (one in a sub-folder, one not an image
     /// file next to them): the same file twice, loadable as sp-v1 scales.
+    #[test]
+    fn int8_accept_writes_the_record_and_fails_when_int8_does_not_pass() {
+        let shipped =
+            ssp_testdata::repo_root().join("models/ssp-uncertainty-240x320/int8.scales.json");
+        let dir = tempfile::tempdir().unwrap();
+        let scales = dir.path().join("s.json");
+        std::fs::copy(&shipped, &scales).unwrap();
+        let table = dir.path().join("table2.json");
+        let write_table = |int8: [f64; 2]| {
+            let t = serde_json::json!({"sequences": {"seq": {"ape": {
+                "bf16": {"runs": [0.1, 0.2]}, "int8": {"runs": int8}}}}});
+            std::fs::write(&table, t.to_string()).unwrap();
+        };
+        let args = || Int8AcceptArgs {
+            scales: scales.clone(),
+            table: dir.path().to_path_buf(),
+            bf16: "bf16".into(),
+            int8: "int8".into(),
+            command: Some("test".into()),
+        };
+        // Mean 0.2 against 0.15: 1.33x, refused, and the record says so.
+        write_table([0.2, 0.2]);
+        let e = format!("{:#}", run(WeightsCommand::Int8Accept(args())).unwrap_err());
+        assert!(e.contains("stays refused") && e.contains("1.33x"), "{e}");
+        let s = ssp_features::int8::Int8Scales::load(&scales, Arch::Ssp).unwrap();
+        assert!(s.slam_ready().unwrap_err().contains("seq"));
+        // Mean 0.16: 1.07x, accepted.
+        write_table([0.16, 0.16]);
+        run(WeightsCommand::Int8Accept(args())).unwrap();
+        let s = ssp_features::int8::Int8Scales::load(&scales, Arch::Ssp).unwrap();
+        assert!(s.slam_ready().is_ok());
+        assert_eq!(s.slam_validation.unwrap().command, "test");
+    }
+
     #[test]
     fn calibrate_writes_the_same_scales_twice() {
         let Some(gguf) = ssp_testdata::shared("weights/superpoint_v1/superpoint.gguf") else {

@@ -85,6 +85,8 @@ pub struct SlamConfig {
     pub monocular: bool,
     /// The monocular initialiser's matching (default: ORB-SLAM2's ratio test).
     pub init_matching: crate::initializer::InitMatching,
+    /// How local mapping's bundle adjustment iterates (default: ORB-SLAM2's 5 + 10).
+    pub local_ba: crate::local_mapping::LocalBaSchedule,
 }
 
 impl SlamConfig {
@@ -104,6 +106,7 @@ impl SlamConfig {
             deterministic: false,
             monocular: false,
             init_matching: crate::initializer::InitMatching::RatioTest,
+            local_ba: crate::local_mapping::LocalBaSchedule::OrbSlam2,
         }
     }
 

@@ -105,6 +105,7 @@ pub use config::{SlamConfig, StereoMatching, MIN_THRESHOLD_SCALE, ORB_SLAM2_FEAT
 pub use descriptor::{Descriptor, DescriptorDistance, DescriptorKind, Descriptors, Keypoint};
 pub use error::{Result, SlamError};
 pub use initializer::{InitMatching, InitRecord};
+pub use local_mapping::LocalBaSchedule;
 pub use loop_closing::{BackEnd, GlobalBaReport, LoopClosing, LoopEvent};
 pub use map::{KeyFrameId, Map, MapPointId, ScalePyramid};
 pub use map_restore::LoadedMapMode;

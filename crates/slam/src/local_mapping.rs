@@ -69,6 +69,22 @@ const LBA_ROBUST_ITERATIONS: usize = 5;
 /// See [`LBA_ROBUST_ITERATIONS`].
 const LBA_REFINE_ITERATIONS: usize = 10;
 
+/// How a local BA iterates (the `[slam] local_ba` key).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum LocalBaSchedule {
+    /// ORB-SLAM2 (`Optimizer::LocalBundleAdjustment`): 5 Levenberg–Marquardt iterations with
+    /// the Huber kernel, the outliers (χ² above 5.991 mono / 7.815 stereo, or behind the
+    /// camera) deactivated, then 10 iterations without the kernel.
+    #[default]
+    OrbSlam2,
+    /// ORB-SLAM3 (its visual `LocalBundleAdjustment`): one pass of 10 iterations with the
+    /// Huber kernel, then the outliers removed; two thirds of ORB-SLAM2's iterations.
+    OrbSlam3,
+}
+
+/// ORB-SLAM3's single local-BA pass (`optimizer.optimize(10)`).
+const LBA_ORB_SLAM3_ITERATIONS: usize = 10;
+
 /// The parameters local mapping needs.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MappingParams {
@@ -81,6 +97,8 @@ pub struct MappingParams {
     /// Monocular mode: no stereo depth (20 triangulation neighbours, keyframe culling counts
     /// every point, ORB-SLAM2's `mbMonocular`).
     pub monocular: bool,
+    /// How the local BA iterates.
+    pub local_ba: LocalBaSchedule,
 }
 
 /// Processes one keyframe (steps 1–4 of the module doc), taking the lock step by step.
@@ -130,7 +148,7 @@ pub fn process_keyframe(
     };
     if let Some(mut job) = job {
         shared.flags.abort_ba.store(false, Ordering::SeqCst);
-        let (robust, refine) = job.solve(&shared.flags.abort_ba)?;
+        let (robust, refine) = job.solve(&shared.flags.abort_ba, params.local_ba)?;
         let p = &job.problem;
         tracing::debug!(
             keyframe = new.seq,
@@ -371,18 +389,26 @@ impl LocalBaJob {
             .is_none_or(|c| c > o.measurement.chi2_threshold())
     }
 
-    /// Optimises (without touching the map): robust stage, outliers deactivated, refinement.
-    /// A raised `abort` skips the refinement (ORB-SLAM2 `bDoMore = false`).
-    pub fn solve(&mut self, abort: &AtomicBool) -> Result<(BaReport, Option<BaReport>)> {
+    /// Optimises (without touching the map) by `schedule`: ORB-SLAM2's robust stage, outliers
+    /// deactivated, refinement (a raised `abort` skips the refinement, ORB-SLAM2 `bDoMore =
+    /// false`), or ORB-SLAM3's single robust pass. [`Self::apply`] removes the outliers.
+    pub fn solve(
+        &mut self,
+        abort: &AtomicBool,
+        schedule: LocalBaSchedule,
+    ) -> Result<(BaReport, Option<BaReport>)> {
         let robust = bundle_adjust_abortable(
             &mut self.problem,
             &BaOptions {
-                max_iterations: LBA_ROBUST_ITERATIONS,
+                max_iterations: match schedule {
+                    LocalBaSchedule::OrbSlam2 => LBA_ROBUST_ITERATIONS,
+                    LocalBaSchedule::OrbSlam3 => LBA_ORB_SLAM3_ITERATIONS,
+                },
                 ..BaOptions::default()
             },
             abort,
         )?;
-        if abort.load(Ordering::SeqCst) {
+        if abort.load(Ordering::SeqCst) || schedule == LocalBaSchedule::OrbSlam3 {
             return Ok((robust, None));
         }
         for k in 0..self.problem.observations.len() {
@@ -428,5 +454,38 @@ impl LocalBaJob {
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::optim::synthetic::synthetic_problem;
+
+    #[test]
+    fn both_local_ba_schedules_converge_and_orb_slam3_runs_one_robust_pass() {
+        let (_, problem) = synthetic_problem(5, 6, 400, 1.0, 4);
+        let job = |problem| LocalBaJob {
+            pose_ids: Vec::new(),
+            point_ids: Vec::new(),
+            obs_keys: Vec::new(),
+            problem,
+        };
+        let stop = AtomicBool::new(false);
+        let mut two = job(problem.clone());
+        let (robust, refine) = two.solve(&stop, LocalBaSchedule::OrbSlam2).unwrap();
+        assert!(robust.iterations <= LBA_ROBUST_ITERATIONS);
+        let refine = refine.expect("ORB-SLAM2 refines without the kernel");
+        assert!(refine.final_cost < robust.initial_cost);
+        let mut three = job(problem);
+        let (robust3, refine3) = three.solve(&stop, LocalBaSchedule::OrbSlam3).unwrap();
+        assert!(refine3.is_none());
+        assert!(robust3.iterations <= LBA_ORB_SLAM3_ITERATIONS);
+        // The perturbed problem converges: the cost falls by more than 10x in both.
+        assert!(
+            robust3.final_cost < 0.1 * robust3.initial_cost,
+            "{robust3:?}"
+        );
+        assert!(robust.final_cost < 0.1 * robust.initial_cost, "{robust:?}");
     }
 }

@@ -262,6 +262,97 @@ pub struct Int8Scales {
     pub input_scale: f64,
     /// The ReLU convolutions in network order (encoder, `convPa`, `convDa`, `convSa`).
     pub layers: Vec<LayerScale>,
+    /// The SLAM validation of these scales ([`SlamValidation`], written by `ssp weights
+    /// int8-accept`); without it `ssp run` refuses int8 with these scales.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub slam_validation: Option<SlamValidation>,
+}
+
+/// Largest ratio of int8's mean ATE to bf16's, on every validation sequence, at which int8 is
+/// accurate enough for SLAM (issue #23: "within 1.2x of bf16 on the validation sequences").
+pub const INT8_MAX_ATE_RATIO: f64 = 1.2;
+
+/// How int8 with a scales file compared with bf16 in SLAM: per validation sequence the ATE of
+/// the same runs (deterministic, one per detection-threshold jitter) at both precisions.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SlamValidation {
+    /// The command (or recipe) that made the runs.
+    pub command: String,
+    /// The experiment's table the figures come from.
+    pub table: String,
+    /// One entry per validation sequence.
+    pub sequences: Vec<ValidationSequence>,
+}
+
+/// One validation sequence of a [`SlamValidation`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ValidationSequence {
+    /// Sequence name in the experiment.
+    pub name: String,
+    /// Mean APE per run in bf16, metres.
+    pub bf16_ate_m: Vec<f64>,
+    /// Mean APE per run in int8, metres (same runs otherwise).
+    pub int8_ate_m: Vec<f64>,
+    /// Frames lost over the int8 runs.
+    pub int8_frames_lost: usize,
+    /// Frames lost over the bf16 runs.
+    pub bf16_frames_lost: usize,
+}
+
+impl ValidationSequence {
+    /// Mean int8 ATE over mean bf16 ATE (infinite when bf16's is zero and int8's is not).
+    pub fn ratio(&self) -> f64 {
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+        let (b, i) = (mean(&self.bf16_ate_m), mean(&self.int8_ate_m));
+        if b > 0.0 {
+            i / b
+        } else if i > 0.0 {
+            f64::INFINITY
+        } else {
+            1.0
+        }
+    }
+
+    /// Why this sequence fails the bar, if it does: a ratio above [`INT8_MAX_ATE_RATIO`],
+    /// runs missing on one side, or more frames lost in int8 than in bf16.
+    pub fn failure(&self) -> Option<String> {
+        if self.bf16_ate_m.is_empty() || self.bf16_ate_m.len() != self.int8_ate_m.len() {
+            return Some(format!(
+                "{}: {} bf16 runs against {} int8 runs",
+                self.name,
+                self.bf16_ate_m.len(),
+                self.int8_ate_m.len()
+            ));
+        }
+        if self.int8_frames_lost > self.bf16_frames_lost {
+            return Some(format!(
+                "{}: int8 lost {} frames, bf16 {}",
+                self.name, self.int8_frames_lost, self.bf16_frames_lost
+            ));
+        }
+        let r = self.ratio();
+        (r.is_nan() || r > INT8_MAX_ATE_RATIO).then(|| {
+            format!(
+                "{}: int8's mean ATE is {r:.2}x bf16's (the bar is {INT8_MAX_ATE_RATIO}x)",
+                self.name
+            )
+        })
+    }
+}
+
+impl SlamValidation {
+    /// `Ok` when every sequence passes ([`ValidationSequence::failure`]), else the reasons.
+    pub fn verdict(&self) -> std::result::Result<(), String> {
+        if self.sequences.is_empty() {
+            return Err("the validation has no sequences".into());
+        }
+        let fails: Vec<String> = self.sequences.iter().filter_map(|s| s.failure()).collect();
+        if fails.is_empty() {
+            Ok(())
+        } else {
+            Err(fails.join("; "))
+        }
+    }
 }
 
 /// The ReLU convolutions of `arch`, in the order of a scales file.
@@ -343,6 +434,17 @@ impl Int8Scales {
             }
         }
         Ok(())
+    }
+
+    /// Whether these scales are validated for SLAM: `Ok` when their [`SlamValidation`] passes,
+    /// else why not (no validation, or the sequences that fail it).
+    pub fn slam_ready(&self) -> std::result::Result<(), String> {
+        match &self.slam_validation {
+            None => {
+                Err("the scales file has no SLAM validation (`ssp weights int8-accept`)".into())
+            }
+            Some(v) => v.verdict(),
+        }
     }
 
     /// Output scale of ReLU layer `i`.
@@ -643,6 +745,7 @@ pub fn calibrate(
         images: images.iter().map(|(n, _)| n.clone()).collect(),
         input_scale: INPUT_SCALE,
         layers,
+        slam_validation: None,
     })
 }
 
@@ -733,6 +836,73 @@ mod tests {
         assert_eq!(q, want);
         assert_eq!(q[15], q[12]);
         assert_eq!(&q[15 * 16..16 * 16], &q[9 * 16..10 * 16]);
+    }
+
+    #[test]
+    fn a_slam_validation_passes_only_within_the_bar_on_every_sequence() {
+        let seq =
+            |name: &str, bf16: &[f64], int8: &[f64], lost: (usize, usize)| ValidationSequence {
+                name: name.into(),
+                bf16_ate_m: bf16.to_vec(),
+                int8_ate_m: int8.to_vec(),
+                bf16_frames_lost: lost.0,
+                int8_frames_lost: lost.1,
+            };
+        // Means 0.2 and 0.23: ratio 1.15, within 1.2.
+        let a = seq("a", &[0.1, 0.3], &[0.2, 0.26], (0, 0));
+        assert!((a.ratio() - 1.15).abs() < 1e-12 && a.failure().is_none());
+        let v = |s: Vec<ValidationSequence>| SlamValidation {
+            command: "c".into(),
+            table: "t".into(),
+            sequences: s,
+        };
+        assert!(v(vec![a.clone()]).verdict().is_ok());
+        // One sequence above the bar fails the whole validation, naming it and the ratio.
+        let b = seq("b", &[0.1], &[0.125], (0, 0));
+        let e = v(vec![a.clone(), b]).verdict().unwrap_err();
+        assert!(
+            e.contains("b:") && e.contains("1.25x") && !e.contains("a:"),
+            "{e}"
+        );
+        // More frames lost in int8, unequal run counts, no sequences, NaN: failures.
+        assert!(seq("c", &[0.1], &[0.1], (0, 3))
+            .failure()
+            .unwrap()
+            .contains("lost 3"));
+        assert!(seq("d", &[0.1, 0.1], &[0.1], (0, 0)).failure().is_some());
+        assert!(seq("e", &[0.1], &[f64::NAN], (0, 0)).failure().is_some());
+        assert!(v(vec![]).verdict().is_err());
+        // A scales file without the field still loads (files written before it), and the
+        // field round-trips.
+        let mut s = Int8Scales {
+            format: SCALES_FORMAT.into(),
+            version: SCALES_VERSION,
+            arch: "sp-v1".into(),
+            statistic: "x".into(),
+            size: [640, 480],
+            images: vec![],
+            input_scale: INPUT_SCALE,
+            layers: relu_layers(Arch::SpV1)
+                .into_iter()
+                .map(|name| LayerScale {
+                    name,
+                    out_scale: 0.01,
+                    max: 1.0,
+                })
+                .collect(),
+            slam_validation: None,
+        };
+        let text = serde_json::to_string(&s).unwrap();
+        assert!(!text.contains("slam_validation"));
+        let back: Int8Scales = serde_json::from_str(&text).unwrap();
+        assert!(back
+            .slam_ready()
+            .unwrap_err()
+            .contains("no SLAM validation"));
+        s.slam_validation = Some(v(vec![a]));
+        let back: Int8Scales = serde_json::from_str(&serde_json::to_string(&s).unwrap()).unwrap();
+        assert_eq!(back, s);
+        assert!(back.slam_ready().is_ok());
     }
 
     #[test]

@@ -9,9 +9,13 @@
 //!   gain (not measured: the machines of this project all have them).
 //! * CUDA: **f16** (tensor cores on every CUDA GPU since Volta). Not measured: no GPU was
 //!   available during development.
-//! * int8 is never chosen automatically: it is 2x faster than bf16 on this CPU but loses
-//!   track on the demo sequence (ATE 58.9 m against 0.34 m), see the int8 notes in
-//!   docs/RESULTS.md.
+//! * int8, before both, where the CPU has 8-bit dot-product units (AMX-INT8 or AVX-512 VNNI)
+//!   **and** the model's int8 scales carry a passing SLAM validation
+//!   ([`crate::int8::SlamValidation`]: mean ATE within [`crate::int8::INT8_MAX_ATE_RATIO`] of
+//!   bf16's on every validation sequence, no more frames lost). On this CPU the SuperPoint
+//!   network takes 42 ms per 1241x376 image in int8 against 97 ms in bf16 (`ssp bench
+//!   extract`, sp-v1). A model without
+//!   validated scales (Magic Leap's sp-v1: lost on the demo sequence in int8) stays at bf16.
 //!
 //! The CPU probe is injectable ([`CpuFeatures`]) so that the rule is tested for CPUs other than
 //! the one running the tests.
@@ -19,13 +23,17 @@
 use crate::error::{FeatureError, Result};
 use crate::nn::superpoint::{DeviceChoice, Precision};
 
-/// The CPU's bfloat16 capabilities that decide the automatic precision.
+/// The CPU's bfloat16 and 8-bit capabilities that decide the automatic precision.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct CpuFeatures {
     /// AVX-512 BF16 (`avx512_bf16` in `/proc/cpuinfo`).
     pub avx512_bf16: bool,
     /// AMX with bfloat16 tiles (`amx_bf16`).
     pub amx_bf16: bool,
+    /// AMX with 8-bit integer tiles (`amx_int8`).
+    pub amx_int8: bool,
+    /// AVX-512 VNNI, 8-bit dot products (`avx512_vnni`).
+    pub avx512_vnni: bool,
 }
 
 impl CpuFeatures {
@@ -38,6 +46,8 @@ impl CpuFeatures {
         Self {
             avx512_bf16: cpuid_avx512_bf16() || from_kernel.avx512_bf16,
             amx_bf16: from_kernel.amx_bf16,
+            amx_int8: from_kernel.amx_int8,
+            avx512_vnni: cpuid_avx512_vnni() || from_kernel.avx512_vnni,
         }
     }
 
@@ -55,6 +65,8 @@ impl CpuFeatures {
                 match flag {
                     "avx512_bf16" => out.avx512_bf16 = true,
                     "amx_bf16" => out.amx_bf16 = true,
+                    "amx_int8" => out.amx_int8 = true,
+                    "avx512_vnni" => out.avx512_vnni = true,
                     _ => {}
                 }
             }
@@ -66,6 +78,11 @@ impl CpuFeatures {
     pub fn has_bf16(self) -> bool {
         self.avx512_bf16 || self.amx_bf16
     }
+
+    /// Whether the CPU has 8-bit integer dot-product units (oneDNN's fast int8 kernels).
+    pub fn has_int8(self) -> bool {
+        self.amx_int8 || self.avx512_vnni
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -75,6 +92,16 @@ fn cpuid_avx512_bf16() -> bool {
 
 #[cfg(not(target_arch = "x86_64"))]
 fn cpuid_avx512_bf16() -> bool {
+    false
+}
+
+#[cfg(target_arch = "x86_64")]
+fn cpuid_avx512_vnni() -> bool {
+    std::arch::is_x86_feature_detected!("avx512vnni")
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+fn cpuid_avx512_vnni() -> bool {
     false
 }
 
@@ -115,17 +142,54 @@ pub struct SelectedPrecision {
     pub reason: String,
 }
 
-/// Resolves a [`PrecisionChoice`] for a device and CPU (see the module doc for the rule).
+/// Whether the model at hand has int8 scales validated for SLAM, for [`select_precision`].
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub enum Int8Readiness {
+    /// Validated scales (the file's name, for the reason line).
+    Validated(String),
+    /// No scales, or scales without a passing validation (why, for the reason line).
+    #[default]
+    NotValidated,
+}
+
+/// Resolves a [`PrecisionChoice`] for a device, a CPU and the model's int8 readiness (see the
+/// module doc for the rule).
 pub fn select_precision(
     choice: PrecisionChoice,
     device: DeviceChoice,
     cpu: CpuFeatures,
+    int8: &Int8Readiness,
 ) -> SelectedPrecision {
     match (choice, device) {
         (PrecisionChoice::Fixed(p), _) => SelectedPrecision {
             precision: p,
             auto: false,
             reason: format!("{} (asked for)", p.name()),
+        },
+        (PrecisionChoice::Auto, DeviceChoice::Cpu) if cpu.has_int8() => match int8 {
+            Int8Readiness::Validated(file) => SelectedPrecision {
+                precision: Precision::Int8,
+                auto: true,
+                reason: format!(
+                    "int8 (auto: the CPU has {} and the model's int8 scales {file} are \
+                     validated in SLAM)",
+                    if cpu.amx_int8 {
+                        "AMX-INT8"
+                    } else {
+                        "AVX-512 VNNI"
+                    }
+                ),
+            },
+            Int8Readiness::NotValidated => select_precision(
+                choice,
+                device,
+                CpuFeatures {
+                    amx_int8: false,
+                    avx512_vnni: false,
+                    ..cpu
+                },
+                int8,
+            ),
         },
         (PrecisionChoice::Auto, DeviceChoice::Cuda(_)) => SelectedPrecision {
             precision: Precision::F16,
@@ -164,32 +228,35 @@ mod tests {
     fn the_cpuinfo_flags_are_read() {
         let spr = CpuFeatures::from_cpuinfo(SAPPHIRE_RAPIDS);
         assert!(spr.avx512_bf16 && spr.amx_bf16);
+        assert!(spr.amx_int8 && !spr.avx512_vnni && spr.has_int8());
         let skx = CpuFeatures::from_cpuinfo(SKYLAKE);
         assert_eq!(skx, CpuFeatures::default());
+        assert!(!skx.has_int8());
         assert!(!skx.has_bf16());
     }
 
     #[test]
     fn auto_picks_bf16_only_where_the_cpu_has_bf16_units() {
         let cpu = DeviceChoice::Cpu;
+        let none = Int8Readiness::NotValidated;
         let spr = CpuFeatures::from_cpuinfo(SAPPHIRE_RAPIDS);
-        let s = select_precision(PrecisionChoice::Auto, cpu, spr);
+        let s = select_precision(PrecisionChoice::Auto, cpu, spr, &none);
         assert_eq!(s.precision, Precision::Bf16);
         assert!(s.auto && s.reason.contains("AMX-BF16"), "{}", s.reason);
         let only_avx = CpuFeatures {
             avx512_bf16: true,
-            amx_bf16: false,
+            ..CpuFeatures::default()
         };
         assert_eq!(
-            select_precision(PrecisionChoice::Auto, cpu, only_avx).precision,
+            select_precision(PrecisionChoice::Auto, cpu, only_avx, &none).precision,
             Precision::Bf16
         );
         let old = CpuFeatures::from_cpuinfo(SKYLAKE);
-        let s = select_precision(PrecisionChoice::Auto, cpu, old);
+        let s = select_precision(PrecisionChoice::Auto, cpu, old, &none);
         assert_eq!(s.precision, Precision::F32);
         assert!(s.reason.contains("no bfloat16"), "{}", s.reason);
         assert_eq!(
-            select_precision(PrecisionChoice::Auto, DeviceChoice::Cuda(0), old).precision,
+            select_precision(PrecisionChoice::Auto, DeviceChoice::Cuda(0), old, &none).precision,
             Precision::F16
         );
     }
@@ -198,7 +265,7 @@ mod tests {
     fn a_fixed_precision_is_kept_and_bad_names_are_refused() {
         let spr = CpuFeatures::from_cpuinfo(SAPPHIRE_RAPIDS);
         let f32 = PrecisionChoice::parse("f32").unwrap();
-        let s = select_precision(f32, DeviceChoice::Cpu, spr);
+        let s = select_precision(f32, DeviceChoice::Cpu, spr, &Int8Readiness::default());
         assert_eq!((s.precision, s.auto), (Precision::F32, false));
         assert_eq!(
             PrecisionChoice::parse("auto").unwrap(),
@@ -206,5 +273,51 @@ mod tests {
         );
         let e = PrecisionChoice::parse("fp8").unwrap_err().to_string();
         assert!(e.contains("fp8") && e.contains("auto"), "{e}");
+    }
+
+    #[test]
+    fn auto_picks_int8_only_with_int8_units_and_validated_scales() {
+        let cpu = DeviceChoice::Cpu;
+        let spr = CpuFeatures::from_cpuinfo(SAPPHIRE_RAPIDS);
+        let ok = Int8Readiness::Validated("int8.scales.json".into());
+        let s = select_precision(PrecisionChoice::Auto, cpu, spr, &ok);
+        assert_eq!(s.precision, Precision::Int8);
+        assert!(s.auto && s.reason.contains("AMX-INT8") && s.reason.contains("int8.scales.json"));
+        // Validated scales without int8 units, or int8 units without validated scales: bf16.
+        let bf16_only = CpuFeatures {
+            amx_bf16: true,
+            ..CpuFeatures::default()
+        };
+        let s = select_precision(PrecisionChoice::Auto, cpu, bf16_only, &ok);
+        assert_eq!(s.precision, Precision::Bf16);
+        let s = select_precision(
+            PrecisionChoice::Auto,
+            cpu,
+            spr,
+            &Int8Readiness::NotValidated,
+        );
+        assert_eq!(s.precision, Precision::Bf16);
+        assert!(s.reason.contains("AMX-BF16"), "{}", s.reason);
+        // VNNI alone counts; a CPU with VNNI and no bf16 units gets int8 or f32.
+        let vnni = CpuFeatures {
+            avx512_vnni: true,
+            ..CpuFeatures::default()
+        };
+        let s = select_precision(PrecisionChoice::Auto, cpu, vnni, &ok);
+        assert!(
+            s.precision == Precision::Int8 && s.reason.contains("VNNI"),
+            "{}",
+            s.reason
+        );
+        let s = select_precision(
+            PrecisionChoice::Auto,
+            cpu,
+            vnni,
+            &Int8Readiness::NotValidated,
+        );
+        assert_eq!(s.precision, Precision::F32);
+        // CUDA ignores the CPU's int8.
+        let s = select_precision(PrecisionChoice::Auto, DeviceChoice::Cuda(0), spr, &ok);
+        assert_eq!(s.precision, Precision::F16);
     }
 }

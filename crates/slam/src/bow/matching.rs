@@ -35,25 +35,14 @@ fn row_distance(rows: &DescriptorRows, i: usize, other: &DescriptorRows, j: usiz
         {
             let a = data.get(i * dim..(i + 1) * dim)?;
             let b = o.get(j * dim..(j + 1) * dim)?;
-            Some(
-                a.iter()
-                    .zip(b)
-                    .map(|(x, y)| (x - y) * (x - y))
-                    .sum::<f32>()
-                    .sqrt(),
-            )
+            Some(ssp_features::types::distance::l2_squared(a, b).sqrt())
         }
         (DescriptorRows::Binary { bytes, data }, DescriptorRows::Binary { bytes: b2, data: o })
             if bytes == b2 =>
         {
             let a = data.get(i * bytes..(i + 1) * bytes)?;
             let b = o.get(j * bytes..(j + 1) * bytes)?;
-            Some(
-                a.iter()
-                    .zip(b)
-                    .map(|(x, y)| (x ^ y).count_ones())
-                    .sum::<u32>() as f32,
-            )
+            Some(ssp_features::types::distance::hamming(a, b) as f32)
         }
         _ => None,
     }

@@ -108,13 +108,10 @@ pub(crate) trait Element: Copy + Send + Sync + Default + 'static {
 
 impl Element for f32 {
     fn dist2(a: &[f32], b: &[f32]) -> f64 {
-        a.iter()
-            .zip(b)
-            .map(|(x, y)| {
-                let d = x - y;
-                d * d
-            })
-            .sum::<f32>() as f64
+        // Lane-parallel sum (vectorised): the descent of a 256-float descriptor through the
+        // tree was the largest cost of loop detection as a sequential sum (19 ms per keyframe
+        // of ~1900 keypoints, docs/RESULTS.md "Loop detection").
+        f64::from(ssp_features::types::distance::l2_squared(a, b))
     }
     fn centre(members: &[&[f32]], dim: usize) -> Vec<f32> {
         let mut acc = vec![0.0f64; dim];
@@ -130,8 +127,8 @@ impl Element for f32 {
 
 impl Element for u8 {
     fn dist2(a: &[u8], b: &[u8]) -> f64 {
-        let h: u32 = a.iter().zip(b).map(|(x, y)| (x ^ y).count_ones()).sum();
-        (h as f64) * (h as f64)
+        let h = f64::from(ssp_features::types::distance::hamming(a, b));
+        h * h
     }
     fn centre(members: &[&[u8]], dim: usize) -> Vec<u8> {
         let mut counts = vec![0usize; dim * 8];

@@ -230,6 +230,7 @@ impl<E> System<E> {
             thresholds,
             th_depth: config.th_depth(),
             monocular: config.monocular,
+            local_ba: config.local_ba,
         };
         let shared = Arc::new(Shared::new(Map::new(config.pyramid.clone())));
         let mut initializer = crate::initializer::Initializer::new(INIT_SEED);

@@ -16,6 +16,8 @@
 
 use std::path::{Path, PathBuf};
 
+pub mod fuzz;
+
 /// Environment variable naming the data folder.
 pub const DATA_DIR_VAR: &str = "SSP_DATA_DIR";
 /// Environment variable that turns a missing data file into a test failure (`1`).

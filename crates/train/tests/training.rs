@@ -12,6 +12,20 @@ use ssp_train::optim::Adam;
 use ssp_train::runner::Model;
 use tch::Device;
 
+/// libtorch's generator is process-wide and the tests of this binary run in parallel threads:
+/// each test that draws from it in this process holds this lock for its whole run (seeded 0), so that its initialisation and
+/// its random draws are the same in every run of the binary (without it the bf16 test's
+/// initialisation varied with the other tests' timing and its 0.8x bound failed one CI run of
+/// two, at 0.804x).
+static SEEDED: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// Takes [`SEEDED`] (a test that panicked while holding it does not poison the others).
+fn seeded() -> std::sync::MutexGuard<'static, ()> {
+    let guard = SEEDED.lock().unwrap_or_else(|e| e.into_inner());
+    tch::manual_seed(0);
+    guard
+}
+
 /// A fixed batch of four 48x64 Synthetic Shapes with their labels (seed 3).
 fn fixed_shapes_batch() -> ssp_train::data::DetectorBatch {
     let p = ShapesParams {
@@ -24,7 +38,7 @@ fn fixed_shapes_batch() -> ssp_train::data::DetectorBatch {
 
 #[test]
 fn twenty_steps_lower_the_detector_loss_on_a_fixed_batch() {
-    tch::manual_seed(0);
+    let _seeded = seeded();
     tch::set_num_threads(1);
     let batch = fixed_shapes_batch();
     let model = Model::new(Arch::Sp, 0, Device::Cpu);
@@ -53,9 +67,9 @@ fn bf16_mixed_precision_follows_the_f32_losses() {
     use ssp_train::runner::TrainPrecision;
     tch::set_num_threads(1);
     let batch = fixed_shapes_batch();
-    // One initialisation for both runs, copied (libtorch's seed is process-wide and other
-    // tests of this binary run in parallel threads, so re-seeding would not repeat it).
-    tch::manual_seed(0);
+    // One initialisation for both runs, copied (re-seeding between the two runs would repeat
+    // it too, under the lock; the copy makes that explicit).
+    let _seeded = seeded();
     let initial = Model::new(Arch::Sp, 0, Device::Cpu);
     let run = |precision: TrainPrecision| -> (Vec<f64>, Model) {
         let mut model = Model::new(Arch::Sp, 0, Device::Cpu);
@@ -150,6 +164,7 @@ fn write_pair_dataset(dir: &Path) -> (std::path::PathBuf, std::path::PathBuf, st
 
 #[test]
 fn joint_ssp_runs_with_each_balancing_and_resumes() {
+    let _seeded = seeded();
     let dir = tempfile::tempdir().unwrap();
     let (img, kp, sem) = write_pair_dataset(dir.path());
     for (k, bal) in ["uniform", "uncertainty", "central-tensioner"]
@@ -198,7 +213,7 @@ fn joint_ssp_runs_with_each_balancing_and_resumes() {
 
 #[test]
 fn held_out_evaluation_is_perfect_on_identical_pairs_and_logged_by_joint_training() {
-    tch::manual_seed(0);
+    let _seeded = seeded();
     tch::set_num_threads(1);
     let dir = tempfile::tempdir().unwrap();
     let (img, kp, sem) = write_pair_dataset(dir.path());
@@ -339,6 +354,7 @@ fn sigkill_during_checkpoint_loses_at_most_k_steps_and_never_corrupts() {
 
 #[test]
 fn export_labels_is_resumable_and_skips_corrupt_images() {
+    let _seeded = seeded();
     let dir = tempfile::tempdir().unwrap();
     // A (1-step) MagicPoint to run the adaptation with.
     let mp = "stage = \"magicpoint\"\n[run]\nsteps = 1\nbatch_size = 1\neval_every = 0\neval_batches = 1\nthreads = 1\n[shapes]\nheight = 32\nwidth = 32\n";

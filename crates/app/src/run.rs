@@ -1455,7 +1455,7 @@ impl Feed<'_> {
                 }
                 (read, _) => read,
             };
-            let item = read.map(|(image, left, right)| {
+            let item = read.and_then(|(image, left, right)| {
                 let t = Instant::now();
                 let features = extractor
                     .extract(&left)
@@ -1468,11 +1468,23 @@ impl Feed<'_> {
                     })
                     .map_err(|e| e.to_string());
                 let extraction_ms = t.elapsed().as_secs_f64() * 1e3;
+                if let Err(why) = &features {
+                    if is_out_of_memory(why) {
+                        // Not a bad frame: every later frame would fail the same way.
+                        bail!(
+                            "frame {i}: out of memory in feature extraction ({why}); the run \
+                             needs more memory than this process may use (`ulimit -v`, cgroup \
+                             or machine): ssp run with the default model at 1241x376 peaks \
+                             near 1.1 GB over 500 frames (docs/RESULTS.md), or use \
+                             --input-scale 0.5"
+                        );
+                    }
+                }
                 let keypoints = match (&features, self.record_keypoints) {
                     (Ok((l, _)), true) => l.keypoints.clone(),
                     _ => Vec::new(),
                 };
-                FeedItem::Frame(Box::new(Extracted {
+                Ok(FeedItem::Frame(Box::new(Extracted {
                     image,
                     left,
                     right,
@@ -1481,7 +1493,7 @@ impl Feed<'_> {
                     keypoints,
                     lag_ms,
                     period_ms,
-                }))
+                })))
             });
             if tx.send(item).is_err() {
                 return;
@@ -1526,6 +1538,20 @@ impl LagStats {
         self.n += 1;
         self.mean_lag_ms += (lag_ms - self.mean_lag_ms) / self.n as f64;
     }
+}
+
+/// Whether an extractor's error says that memory ran out (libtorch's CPU allocator, CUDA's,
+/// C++'s `bad_alloc`): such an error ends the run instead of skipping the frame.
+pub fn is_out_of_memory(why: &str) -> bool {
+    let w = why.to_ascii_lowercase();
+    [
+        "can't allocate memory",
+        "cannot allocate memory",
+        "out of memory",
+        "bad_alloc",
+    ]
+    .iter()
+    .any(|k| w.contains(k))
 }
 
 /// Tracks one extracted frame and tells the observer.
@@ -1598,6 +1624,20 @@ pub fn relative_to_first(poses: &[Se3]) -> Vec<Se3> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn out_of_memory_errors_are_recognised() {
+        // libtorch's CPU allocator under `ulimit -v 700000` (measured), CUDA's, C++'s.
+        let cpu = "oneDNN operator (shim): mkldnn::_convolution_pointwise: [enforce fail at \
+                   alloc_cpu.cpp:127] err == 0. DefaultCPUAllocator: can't allocate memory: you \
+                   tried to allocate 15335424 bytes. Error code 12 (Cannot allocate memory)";
+        assert!(is_out_of_memory(cpu));
+        assert!(is_out_of_memory(
+            "CUDA out of memory. Tried to allocate 20.00 MiB"
+        ));
+        assert!(is_out_of_memory("std::bad_alloc"));
+        assert!(!is_out_of_memory("image is 4x4, need at least 16x16"));
+    }
 
     #[test]
     fn a_spec_writes_the_command_line_that_runs_it() {

@@ -18,15 +18,21 @@ pub fn partial_path(path: &Path) -> PathBuf {
     path.with_file_name(name)
 }
 
-/// Writes `bytes` to `path` atomically (see the module doc).
+/// Writes `bytes` to `path` atomically (see the module doc). A write that fails (a full
+/// disk, a quota) removes its temporary: the previous file stays, and nothing half-written is
+/// left beside it.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     let tmp = partial_path(path);
-    {
+    let written = (|| {
         let mut f = std::fs::File::create(&tmp)?;
         f.write_all(bytes)?;
         f.sync_all()?;
+        std::fs::rename(&tmp, path)
+    })();
+    if let Err(e) = written {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(e);
     }
-    std::fs::rename(&tmp, path)?;
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         // Syncing a folder is not possible everywhere (it is on Linux); the data is safe
         // already, only the rename's durability depends on it.
@@ -57,5 +63,18 @@ mod tests {
         assert_eq!(std::fs::read(&p).unwrap(), b"third");
         // A folder that does not exist is an error, not a panic.
         assert!(write_atomic(&dir.path().join("no/such/dir/f"), b"x").is_err());
+        // A full disk (`/dev/full` refuses every write): an error, and no temporary left.
+        if Path::new("/dev/full").exists() {
+            let full = Path::new("/dev/full");
+            // The temporary of /dev/full would be /dev/full.partial: not writable here, so
+            // check through a target whose temporary is /dev/full itself, via a link.
+            let link_dir = tempfile::tempdir().unwrap();
+            let target = link_dir.path().join("t");
+            std::os::unix::fs::symlink(full, partial_path(&target)).unwrap();
+            let e = write_atomic(&target, &[0u8; 4096]).unwrap_err();
+            assert_eq!(e.raw_os_error(), Some(28), "{e}"); // ENOSPC
+            assert!(!target.exists());
+            assert!(std::fs::symlink_metadata(partial_path(&target)).is_err());
+        }
     }
 }

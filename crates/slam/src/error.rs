@@ -48,6 +48,15 @@ pub enum SlamError {
     /// (threaded mode).
     #[error("loop closing: {0}")]
     LoopClosing(String),
+    /// A file could not be written (full disk, quota, permissions): the previous file, if
+    /// any, is intact ([`crate::atomic_file`]).
+    #[error("cannot write {path}: {reason}")]
+    Write {
+        /// The file.
+        path: String,
+        /// The operating system's reason.
+        reason: String,
+    },
     /// A configuration value is out of its valid range.
     #[error("configuration: {field} = {value}: {reason}")]
     Config {

@@ -561,8 +561,10 @@ pub fn save_with(
     encoding: DescriptorEncoding,
 ) -> Result<()> {
     let bytes = to_bytes_with(map, header, encoding)?;
-    crate::atomic_file::write_atomic(path, &bytes)
-        .map_err(|e| err(&path.display().to_string(), format!("cannot write: {e}")))
+    crate::atomic_file::write_atomic(path, &bytes).map_err(|e| SlamError::Write {
+        path: format!("map file {}", path.display()),
+        reason: e.to_string(),
+    })
 }
 
 /// Reads a map file.

@@ -225,15 +225,26 @@ impl ExtractorSpec {
         })
     }
 
-    /// Whether this extractor's int8 scales ([`Self::int8_scales_path`]) load and carry a
-    /// passing SLAM validation.
-    pub fn int8_readiness(&self) -> Int8Readiness {
-        let (Ok(Some(path)), Some(arch)) = (self.int8_scales_path(), self.sp_arch()) else {
-            return Int8Readiness::NotValidated;
+    /// This extractor's int8 scales file ([`Self::int8_scales_path`]) when it loads and
+    /// carries a passing SLAM validation; else why not (no file, unreadable, or the failing
+    /// sequences), with the file when there is one.
+    pub fn int8_validation(&self) -> std::result::Result<PathBuf, (Option<PathBuf>, String)> {
+        let path = self.int8_scales_path().map_err(|e| (None, e.to_string()))?;
+        let (Some(path), Some(arch)) = (path, self.sp_arch()) else {
+            return Err((None, "no int8 scales file".into()));
         };
         match Int8Scales::load(&path, arch).map(|s| s.slam_ready()) {
-            Ok(Ok(())) => Int8Readiness::Validated(path.display().to_string()),
-            _ => Int8Readiness::NotValidated,
+            Ok(Ok(())) => Ok(path),
+            Ok(Err(why)) => Err((Some(path), why)),
+            Err(e) => Err((Some(path), e.to_string())),
+        }
+    }
+
+    /// [`Self::int8_validation`] as the precision rule reads it.
+    pub fn int8_readiness(&self) -> Int8Readiness {
+        match self.int8_validation() {
+            Ok(path) => Int8Readiness::Validated(path.display().to_string()),
+            Err(_) => Int8Readiness::NotValidated,
         }
     }
 

@@ -737,11 +737,7 @@ fn build_extractor(
             let int8_scales = spec.int8_scales.clone();
             let mut ex = ExtractorSpec {
                 weights: model.weights.clone(),
-                threshold: spec
-                    .detection_threshold
-                    .or(model_threshold)
-                    .unwrap_or(ssp_features::postprocess::DEFAULT_THRESHOLD)
-                    * spec.threshold_factor,
+                threshold: detection_threshold(spec, model_threshold),
                 top_k: Some(spec.top_k.unwrap_or(n_features as usize)),
                 device: spec.device.clone(),
                 precision: spec.precision.clone(),
@@ -751,8 +747,11 @@ fn build_extractor(
             };
             let mut selected = ex.selected_precision()?;
             if selected.precision == Precision::Int8 {
-                match check_int8_validated(&ex) {
-                    Ok(()) => {}
+                match ex
+                    .int8_validation()
+                    .map_err(|(path, why)| int8_refusal(path.as_deref(), &why))
+                {
+                    Ok(_) => {}
                     Err(e) if spec.allow_unvalidated_int8 => {
                         tracing::warn!("--allow-unvalidated-int8: running anyway; {e}");
                         selected.reason = format!(
@@ -760,7 +759,7 @@ fn build_extractor(
                             selected.reason
                         );
                     }
-                    Err(e) => return Err(e),
+                    Err(e) => bail!("{e}"),
                 }
             }
             // The extractor runs exactly the precision printed and recorded.
@@ -780,24 +779,13 @@ fn build_extractor(
     }
 }
 
-/// `Ok` when the int8 scales `ex` would use carry a passing SLAM validation, else the refusal
-/// ([`int8_refusal`]).
-fn check_int8_validated(ex: &ExtractorSpec) -> Result<()> {
-    let path = ex.int8_scales_path()?;
-    let Some(arch) = ex.sp_arch() else {
-        return Ok(());
-    };
-    let why = match &path {
-        None => Some("no int8 scales file".to_string()),
-        Some(p) => match ssp_features::int8::Int8Scales::load(p, arch) {
-            Err(e) => Some(e.to_string()),
-            Ok(s) => s.slam_ready().err(),
-        },
-    };
-    match why {
-        None => Ok(()),
-        Some(why) => bail!("{}", int8_refusal(path.as_deref(), &why)),
-    }
+/// The learned extractor's detection threshold: `--detection-threshold`, else the model's,
+/// else SuperPoint's default, times `--detection-threshold-factor`.
+fn detection_threshold(spec: &RunSpec, model_threshold: Option<f32>) -> f32 {
+    spec.detection_threshold
+        .or(model_threshold)
+        .unwrap_or(ssp_features::postprocess::DEFAULT_THRESHOLD)
+        * spec.threshold_factor
 }
 
 /// Descriptor length of each kind as our extractors make them: ORB's 256-bit strings (32
@@ -1262,12 +1250,9 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
         mapper_waits: system.mapper_waits().0,
         mapper_wait_ms: system.mapper_waits().1,
         threshold_features: scaled_thresholds,
-        detection_threshold: precision.as_ref().map(|_| {
-            spec.detection_threshold
-                .or(model_threshold)
-                .unwrap_or(ssp_features::postprocess::DEFAULT_THRESHOLD)
-                * spec.threshold_factor
-        }),
+        detection_threshold: precision
+            .as_ref()
+            .map(|_| detection_threshold(spec, model_threshold)),
         threads,
         input_scale,
         input_scale_reason,

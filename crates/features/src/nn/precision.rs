@@ -160,14 +160,16 @@ pub fn select_precision(
     cpu: CpuFeatures,
     int8: &Int8Readiness,
 ) -> SelectedPrecision {
-    match (choice, device) {
-        (PrecisionChoice::Fixed(p), _) => SelectedPrecision {
+    match (choice, device, int8) {
+        (PrecisionChoice::Fixed(p), _, _) => SelectedPrecision {
             precision: p,
             auto: false,
             reason: format!("{} (asked for)", p.name()),
         },
-        (PrecisionChoice::Auto, DeviceChoice::Cpu) if cpu.has_int8() => match int8 {
-            Int8Readiness::Validated(file) => SelectedPrecision {
+        (PrecisionChoice::Auto, DeviceChoice::Cpu, Int8Readiness::Validated(file))
+            if cpu.has_int8() =>
+        {
+            SelectedPrecision {
                 precision: Precision::Int8,
                 auto: true,
                 reason: format!(
@@ -179,24 +181,14 @@ pub fn select_precision(
                         "AVX-512 VNNI"
                     }
                 ),
-            },
-            Int8Readiness::NotValidated => select_precision(
-                choice,
-                device,
-                CpuFeatures {
-                    amx_int8: false,
-                    avx512_vnni: false,
-                    ..cpu
-                },
-                int8,
-            ),
-        },
-        (PrecisionChoice::Auto, DeviceChoice::Cuda(_)) => SelectedPrecision {
+            }
+        }
+        (PrecisionChoice::Auto, DeviceChoice::Cuda(_), _) => SelectedPrecision {
             precision: Precision::F16,
             auto: true,
             reason: "f16 (auto: CUDA tensor cores)".into(),
         },
-        (PrecisionChoice::Auto, DeviceChoice::Cpu) if cpu.has_bf16() => SelectedPrecision {
+        (PrecisionChoice::Auto, DeviceChoice::Cpu, _) if cpu.has_bf16() => SelectedPrecision {
             precision: Precision::Bf16,
             auto: true,
             reason: format!(
@@ -208,7 +200,7 @@ pub fn select_precision(
                 }
             ),
         },
-        (PrecisionChoice::Auto, DeviceChoice::Cpu) => SelectedPrecision {
+        (PrecisionChoice::Auto, DeviceChoice::Cpu, _) => SelectedPrecision {
             precision: Precision::F32,
             auto: true,
             reason: "f32 (auto: the CPU has no bfloat16 units)".into(),

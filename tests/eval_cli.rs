@@ -456,3 +456,33 @@ fn bad_inputs_are_clear_errors() {
         "unknown alignment",
     );
 }
+
+/// Output piped into a reader that has gone (`ssp eval ape ... | head -1`) ends the process by
+/// SIGPIPE, as for the Unix tools, not by a panic ("failed printing to stdout", exit 101).
+#[test]
+fn a_closed_output_pipe_ends_the_process_quietly() {
+    use std::os::unix::process::ExitStatusExt;
+    use std::process::Stdio;
+    let Some(d) = data() else { return };
+    let (gt, est) = (
+        d.join("evo/KITTI_00_gt.txt"),
+        d.join("evo/KITTI_00_ORB.txt"),
+    );
+    let mut child = Command::new(env!("CARGO_BIN_EXE_ssp"))
+        .args(["eval", "ape", s(&gt), s(&est), "--align", "sim3"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // The reader leaves before the first line is written (the trajectories are read first).
+    drop(child.stdout.take());
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert_eq!(
+        out.status.signal(),
+        Some(libc::SIGPIPE),
+        "{:?}: {stderr}",
+        out.status
+    );
+}

@@ -184,8 +184,9 @@ fn untracked(stats: &Value) -> Vec<u64> {
 
 /// Bad input (issue 7): an all-black frame and two frozen frames (the images of the previous
 /// frame: no motion) in a 20-frame sequence. They are flagged (last known pose), tracking
-/// recovers through the motion model predicted over the gap (measured: every tracked frame
-/// within 0.05 m of the ground truth), and the trajectory keeps one line per frame.
+/// recovers after each (bag-of-words relocalisation first, then the motion model predicted
+/// over the gap; every tracked frame within 0.05 m of the ground truth), and the trajectory
+/// keeps one line per frame.
 #[test]
 fn run_survives_black_and_frozen_frames() {
     let tmp = tempfile::tempdir().unwrap();
@@ -236,6 +237,131 @@ fn run_survives_black_and_frozen_frames() {
         let err = ((e[3] - g[3]).powi(2) + (e[7] - g[7]).powi(2) + (e[11] - g[11]).powi(2)).sqrt();
         assert!(err < MAX_ATE_M, "frame {f}: {err} m from the ground truth");
     }
+}
+
+/// Faults recovered (issue #22): three black frames, two with left and right exchanged, an
+/// exposure jump (x3) and two frozen frames in a 40-frame sequence. The black frames are
+/// reported as blank and the exchanged ones as such (`bad_input`), both are outages in
+/// `stats.json` `outages`, and each outage ends at the first frame after its fault, placed by
+/// bag-of-words relocalisation (not by the motion model); the exposure jump loses nothing.
+#[test]
+fn faults_are_reported_and_recovered_by_relocalisation() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (root, seq) = synth_tiny(
+        tmp.path(),
+        "faults",
+        40,
+        &[
+            "--faults",
+            "black:10-12,swap:20-21,exposure:26-28x3,frozen:33-34",
+        ],
+    );
+    let out = tmp.path().join("out");
+    ok(&[
+        "-q",
+        "run",
+        s(&seq),
+        "--config",
+        s(&synthetic_config()),
+        "--arch",
+        "orb",
+        "--deterministic",
+        "--out",
+        s(&out),
+    ]);
+    let stats = read_stats(&out);
+    let reasons = stats["bad_input"].to_string();
+    assert!(
+        reasons.contains("frame 10") && reasons.contains("is blank"),
+        "{reasons}"
+    );
+    assert!(
+        reasons.contains("frame 20") && reasons.contains("exchanged"),
+        "{reasons}"
+    );
+    let outages: Vec<(u64, u64, u64, String)> = stats["outages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|o| {
+            (
+                o["first"].as_u64().unwrap(),
+                o["last"].as_u64().unwrap(),
+                o["recovered_at"].as_u64().unwrap(),
+                o["by"].as_str().unwrap().to_string(),
+            )
+        })
+        .collect();
+    let reloc = |first: u64, last: u64| (first, last, last + 1, "relocalisation".to_string());
+    assert_eq!(
+        outages,
+        vec![reloc(10, 12), reloc(20, 21), reloc(33, 34)],
+        "{stats}"
+    );
+    // The recovered frames are placed in the map's frame, near the truth.
+    let (poses, gt) = (
+        kitti_lines(&out.join("trajectory.txt")),
+        kitti_lines(&root.join("poses/00.txt")),
+    );
+    for f in [13usize, 22, 27, 35, 39] {
+        let (e, g) = (&poses[f], &gt[f]);
+        let err = ((e[3] - g[3]).powi(2) + (e[7] - g[7]).powi(2) + (e[11] - g[11]).powi(2)).sqrt();
+        assert!(err < MAX_ATE_M, "frame {f}: {err} m from the ground truth");
+    }
+}
+
+/// Concurrency (issue #22), the short version of `scripts/concurrency.sh`: threaded runs with
+/// random delays injected at every lock and hand-over point of the three threads end as runs
+/// without them do (exit 0, one pose per frame, never lost), and report their lock waits.
+#[test]
+fn threaded_runs_with_injected_delays_end_cleanly() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (root, seq) = synth_tiny(tmp.path(), "delays", 30, &[]);
+    let gt = kitti_lines(&root.join("poses/00.txt"));
+    for seed in [1, 2] {
+        let out = tmp.path().join(format!("out{seed}"));
+        let run = ok(&[
+            "-q",
+            "run",
+            s(&seq),
+            "--config",
+            s(&synthetic_config()),
+            "--arch",
+            "orb",
+            "--inject-delays",
+            "8",
+            "--seed",
+            &seed.to_string(),
+            "--out",
+            s(&out),
+        ]);
+        assert!(!String::from_utf8_lossy(&run.stderr).contains("panicked"));
+        let stats = read_stats(&out);
+        assert_eq!(stats["inject_delays_ms"], 8.0, "{stats}");
+        assert_eq!(stats["frames_lost"], 0, "{stats}");
+        assert!(stats["lock_waits"].is_array(), "{stats}");
+        let poses = kitti_lines(&out.join("trajectory.txt"));
+        assert_eq!(poses.len(), 30);
+        let (e, g) = (&poses[29], &gt[29]);
+        let err = ((e[3] - g[3]).powi(2) + (e[7] - g[7]).powi(2) + (e[11] - g[11]).powi(2)).sqrt();
+        assert!(
+            err < MAX_ATE_M,
+            "seed {seed}: last frame {err} m from the ground truth"
+        );
+    }
+    fails_with(
+        &[
+            "run",
+            s(&seq),
+            "--arch",
+            "orb",
+            "--inject-delays",
+            "nan",
+            "--out",
+            s(&tmp.path().join("x")),
+        ],
+        &["--inject-delays NaN: must be a number of milliseconds"],
+    );
 }
 
 /// Unreadable frames (issue #22): a corrupt left PNG and a truncated right PNG in a 20-frame
@@ -307,7 +433,9 @@ fn an_unreadable_frame_is_skipped_and_reported() {
         2,
         "{csv}"
     );
-    // Stop: the run ends with the file's name.
+    // Stop: the run ends with the file's name, an error exit, and the outputs of the frames
+    // before it (status `failed` for scripts), not nothing.
+    let stop = tmp.path().join("stop");
     fails_with(
         &[
             "run",
@@ -320,10 +448,28 @@ fn an_unreadable_frame_is_skipped_and_reported() {
             "--on-bad-frame",
             "stop",
             "--out",
-            s(&tmp.path().join("stop")),
+            s(&stop),
         ],
-        &["000006.png"],
+        &["000006.png", "failed after 6 frames"],
     );
+    let stats = read_stats(&stop);
+    assert_eq!(stats["status"], "failed", "{stats}");
+    assert_eq!(stats["frames"], 6, "{stats}");
+    assert!(
+        stats["warnings"].to_string().contains("000006.png"),
+        "{stats}"
+    );
+    // The frames before the stop, each near the truth (their keyframes had fewer local BAs
+    // than in the full run, so the poses differ from it by millimetres).
+    let partial = kitti_lines(&stop.join("trajectory.txt"));
+    assert_eq!(partial.len(), 6);
+    for (f, (e, g)) in partial.iter().zip(&gt).enumerate() {
+        let err = ((e[3] - g[3]).powi(2) + (e[7] - g[7]).powi(2) + (e[11] - g[11]).powi(2)).sqrt();
+        assert!(
+            err < MAX_ATE_M,
+            "stopped run, frame {f}: {err} m from the ground truth"
+        );
+    }
 }
 
 /// Bad input: a right image of another size is a clear error naming the size (the reader or

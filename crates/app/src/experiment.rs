@@ -671,11 +671,25 @@ fn finished(dir: &Path) -> bool {
     dir.join("stats.json").is_file() || crashed(dir).is_some()
 }
 
-/// The error of a run that ended in one (its `failed.json`), if it did.
+/// The error of a run that ended in one, if it did: its `failed.json` (the local runner's
+/// record), or a `stats.json` with status `failed` (`ssp run` writes the outputs of the frames
+/// before an error part-way, e.g. a Slurm task's run).
 fn crashed(dir: &Path) -> Option<String> {
-    let text = std::fs::read_to_string(dir.join(FAILED_FILE)).ok()?;
+    if let Ok(text) = std::fs::read_to_string(dir.join(FAILED_FILE)) {
+        let v: serde_json::Value = serde_json::from_str(&text).unwrap_or_default();
+        return Some(v["error"].as_str().unwrap_or("unknown error").to_string());
+    }
+    let text = std::fs::read_to_string(dir.join("stats.json")).ok()?;
     let v: serde_json::Value = serde_json::from_str(&text).ok()?;
-    Some(v["error"].as_str().unwrap_or("unknown error").to_string())
+    (v["status"] == "failed").then(|| {
+        let warnings = v["warnings"].as_array().cloned().unwrap_or_default();
+        warnings
+            .iter()
+            .filter_map(|w| w.as_str())
+            .find(|w| w.contains("failed"))
+            .unwrap_or("failed part-way (stats.json status \"failed\")")
+            .to_string()
+    })
 }
 
 /// The file a crashed run leaves in its folder: `{"error": "..."}`.
@@ -1635,6 +1649,27 @@ mod tests {
             &int8_validation_from_table(&table, "bf16", "fp8", "c").unwrap_err(),
         );
         assert!(e.contains("fp8") && e.contains("table2.json"), "{e}");
+    }
+
+    /// A run whose `stats.json` says `failed` (written by `ssp run` on an error part-way, as
+    /// a Slurm task leaves it) is a crashed run, with its reason, not a finished one.
+    #[test]
+    fn a_run_that_failed_part_way_counts_as_crashed() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        std::fs::write(d.join("stats.json"), r#"{"status": "ok", "warnings": []}"#).unwrap();
+        assert_eq!(crashed(d), None);
+        assert!(finished(d));
+        std::fs::write(
+            d.join("stats.json"),
+            r#"{"status": "failed", "warnings": ["s: the run failed after 12 frames: disk"]}"#,
+        )
+        .unwrap();
+        assert_eq!(
+            crashed(d).as_deref(),
+            Some("s: the run failed after 12 frames: disk")
+        );
+        assert!(finished(d));
     }
 
     #[test]

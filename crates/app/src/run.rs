@@ -154,6 +154,9 @@ pub struct RunSpec {
     pub localization_only: bool,
     /// The recording the observer writes, if any (recorded in `stats.json`).
     pub recording: Option<PathBuf>,
+    /// Debug: the longest delay (ms) injected into the SLAM threads at their lock and hand-over
+    /// points (`--inject-delays`, [`ssp_slam::contention`]; 0 = none), seeded with `seed`.
+    pub inject_delays_ms: f64,
 }
 
 impl RunSpec {
@@ -189,6 +192,7 @@ impl RunSpec {
             no_loop_closing: false,
             localization_only: false,
             recording: None,
+            inject_delays_ms: 0.0,
         }
     }
 
@@ -267,6 +271,10 @@ impl RunSpec {
         }
         if self.allow_unvalidated_int8 {
             v.push("--allow-unvalidated-int8".into());
+        }
+        if self.inject_delays_ms > 0.0 {
+            v.push("--inject-delays".into());
+            v.push(self.inject_delays_ms.to_string());
         }
         v
     }
@@ -386,6 +394,9 @@ pub enum RunStatus {
     NeverInitialised,
     /// Tracking was lost at the last frame.
     LostAtEnd,
+    /// The run failed part-way (the error is in `warnings`; the outputs hold the frames
+    /// before it, and the command exits with an error).
+    Failed,
 }
 
 /// `stats.json`.
@@ -403,7 +414,7 @@ pub struct RunStats {
     pub precision_reason: Option<String>,
     /// How the run ended, for scripts: `ok`, `never_initialised` (no frame had what the
     /// initialisation needs; every pose is the identity) or `lost_at_end` (tracking was lost
-    /// at the last frame).
+    /// at the last frame) or `failed` (an error part-way: `frames` says how many were run).
     pub status: RunStatus,
     /// What the user must know about the run (why it never initialised, …).
     pub warnings: Vec<String>,
@@ -421,6 +432,12 @@ pub struct RunStats {
     pub mapper_waits: usize,
     /// See `mapper_waits`.
     pub mapper_wait_ms: f64,
+    /// Contended acquisitions of the map lock, per waiter and the holder it waited for
+    /// ([`ssp_slam::contention`]): count, total and longest wait in ms.
+    pub lock_waits: Vec<ssp_slam::LockWait>,
+    /// `--inject-delays`: the longest delay injected into the SLAM threads (ms); `null` when
+    /// none (a debug option of the concurrency tests).
+    pub inject_delays_ms: Option<f64>,
     /// The point-count thresholds scale to each frame's keypoints for this many features
     /// (`null`: ORB-SLAM2's absolute counts).
     pub threshold_features: Option<usize>,
@@ -505,6 +522,9 @@ pub struct RunStats {
     pub relocalisations: Vec<usize>,
     /// Frames recovered from the motion-model prediction after an outage.
     pub recoveries: Vec<usize>,
+    /// Each outage of tracking after initialisation (a run of lost, unusable or unreadable
+    /// frames) and how it ended ([`outages`]).
+    pub outages: Vec<Outage>,
     /// Milliseconds spent in loop closing (detection, correction, global BA).
     pub loop_closing_ms: f64,
     /// Per loop: inliers, matches, how far the current keyframe moved and the essential-graph
@@ -513,6 +533,56 @@ pub struct RunStats {
     /// Background global BAs after the loops (threaded mode; the deterministic mode runs them
     /// inside the correction): snapshot size, iterations, cost, aborted, what the merge changed.
     pub global_ba: Vec<ssp_slam::loop_closing::GlobalBaReport>,
+}
+
+/// One outage of tracking in `stats.json`: frames `first..=last` untracked after the map
+/// was made, and the frame that tracked again.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct Outage {
+    /// First untracked frame.
+    pub first: usize,
+    /// Last untracked frame.
+    pub last: usize,
+    /// The next frame, tracked again; `null` if the run ended lost.
+    pub recovered_at: Option<usize>,
+    /// How it was recovered: `relocalisation` (bag of words), `prediction` (the motion model
+    /// over the outage, verified against the map) or `tracking` (the tracker's own motion model
+    /// or reference keyframe, without the back end); `null` if not recovered.
+    pub by: Option<&'static str>,
+}
+
+/// The outages of a trajectory (maximal runs of [`TrackState::Lost`] frames; frames before
+/// initialisation are not outages) with the frames the back end relocalised or recovered.
+pub fn outages(states: &[TrackState], relocalised: &[usize], predicted: &[usize]) -> Vec<Outage> {
+    let mut out = Vec::new();
+    let mut i = 0;
+    while i < states.len() {
+        if states[i] != TrackState::Lost {
+            i += 1;
+            continue;
+        }
+        let first = i;
+        while i < states.len() && states[i] == TrackState::Lost {
+            i += 1;
+        }
+        let recovered_at = (i < states.len() && states[i] == TrackState::Ok).then_some(i);
+        let by = recovered_at.map(|r| {
+            if relocalised.contains(&r) {
+                "relocalisation"
+            } else if predicted.contains(&r) {
+                "prediction"
+            } else {
+                "tracking"
+            }
+        });
+        out.push(Outage {
+            first,
+            last: i - 1,
+            recovered_at,
+            by,
+        });
+    }
+    out
 }
 
 /// One closed loop in `stats.json`.
@@ -921,6 +991,12 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
             spec.threshold_factor
         );
     }
+    if !(spec.inject_delays_ms.is_finite() && spec.inject_delays_ms >= 0.0) {
+        bail!(
+            "--inject-delays {}: must be a number of milliseconds, 0 or more",
+            spec.inject_delays_ms
+        );
+    }
     let seq = KittiSequence::open(&spec.sequence, spec.gt.as_deref())
         .with_context(|| format!("cannot open sequence {}", spec.sequence.display()))?;
     if !mono && seq.right.is_none() {
@@ -1009,6 +1085,12 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
         config.threshold_feature_count = Some(ORB_SLAM2_FEATURES);
     }
     config.wait_for_mapper = !spec.realtime;
+    if spec.inject_delays_ms > 0.0 {
+        config.inject_delays = Some(ssp_slam::DelayInjection {
+            max_ms: spec.inject_delays_ms,
+            seed: spec.seed,
+        });
+    }
     let row_stereo = match spec.stereo {
         StereoMethod::Rows => true,
         StereoMethod::Descriptors => false,
@@ -1076,7 +1158,7 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
     };
     let mut lag = LagStats::default();
     let mut rss_samples = Vec::new();
-    std::thread::scope(|scope| -> Result<()> {
+    let looped = std::thread::scope(|scope| -> Result<()> {
         // One frame ahead: frame i+1 is loaded and extracted while frame i is tracked.
         let (tx, rx) = std::sync::mpsc::sync_channel::<Result<FeedItem>>(PIPELINE_DEPTH);
         let producer = scope.spawn(move || feed.run(extractor, t0, &tx));
@@ -1130,14 +1212,28 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
             .join()
             .map_err(|_| crate::AppError::msg("the extraction thread panicked"))?;
         outcome
-    })?;
-    system.shutdown()?;
+    });
+    // A run that fails part-way (a SLAM thread's error, out of memory) still writes what it
+    // has: the trajectory of the frames before the failure and stats.json with status
+    // `failed` and the error; then the error ends the command.
+    let shutdown = system.shutdown();
+    let failure: Option<crate::AppError> = match (looped, shutdown) {
+        (Err(e), _) => Some(e),
+        (Ok(()), Err(e)) => Some(e.into()),
+        (Ok(()), Ok(())) => None,
+    };
     let wall_s = t0.elapsed().as_secs_f64();
 
-    let traj = system.trajectory()?;
-    if traj.len() != n {
+    let traj = match (system.trajectory(), failure) {
+        (Ok(t), failure) => (t, failure),
+        (Err(_), Some(e)) => return Err(e),
+        (Err(e), None) => return Err(e.into()),
+    };
+    let (traj, failure) = traj;
+    if failure.is_none() && traj.len() != n {
         bail!("internal: {} trajectory entries for {n} frames", traj.len());
     }
+    let n = traj.len();
     // Untracked frames repeat the last tracked pose (identity before the first one).
     let mut last = Se3::identity();
     let mut poses = Vec::with_capacity(n);
@@ -1158,7 +1254,7 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
         poses.push(last);
     }
     let mut warnings = Vec::new();
-    let status = if not_init == n {
+    let status = if not_init == n && failure.is_none() {
         let why = if mono {
             mono_init_summary(system.init_log())
         } else {
@@ -1179,6 +1275,13 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
             seq.dir.display()
         ));
         RunStatus::NeverInitialised
+    } else if let Some(e) = &failure {
+        warnings.push(format!(
+            "{}: the run failed after {n} frames: {}; the outputs hold those frames",
+            seq.dir.display(),
+            crate::error_chain(e)
+        ));
+        RunStatus::Failed
     } else if traj.last().is_some_and(|p| p.state == TrackState::Lost) {
         warnings.push(format!(
             "{}: tracking was lost at the last frame ({lost} frames lost in all)",
@@ -1198,8 +1301,12 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
     write_tum(spec.out.join("keyframes.txt"), &kf_t, &kf_p)?;
     write_frames_csv(&spec.out.join("frames.csv"), &rows, system.timings())?;
 
-    observer.finish(&system, &poses)?;
-    if let Some(path) = &spec.save_map {
+    let finished = observer.finish(&system, &poses);
+    if failure.is_none() {
+        finished?;
+    }
+    // The map of a failed run may be half-corrected: the previous map file is kept.
+    if let Some(path) = spec.save_map.as_ref().filter(|_| failure.is_none()) {
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir)
                 .with_context(|| format!("cannot create {}", dir.display()))?;
@@ -1235,6 +1342,12 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
     .into_iter()
     .collect();
     let (keyframes, map_points) = system.with_map(|m| (m.num_keyframes(), m.num_map_points()));
+    let relocalised: Vec<usize> = system.back_end().map_or_else(Vec::new, |b| {
+        b.relocalisations().iter().map(|r| r.0).collect()
+    });
+    let recovered: Vec<usize> = system
+        .back_end()
+        .map_or_else(Vec::new, |b| b.recoveries().to_vec());
     let stats = RunStats {
         sequence: seq.dir.display().to_string(),
         mode: spec.mode.name(),
@@ -1249,6 +1362,8 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
         wait_for_mapper,
         mapper_waits: system.mapper_waits().0,
         mapper_wait_ms: system.mapper_waits().1,
+        lock_waits: system.lock_waits(),
+        inject_delays_ms: (spec.inject_delays_ms > 0.0).then_some(spec.inject_delays_ms),
         threshold_features: scaled_thresholds,
         detection_threshold: precision
             .as_ref()
@@ -1303,12 +1418,13 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
                 .map(|e| [e.frames.0, e.frames.1])
                 .collect()
         }),
-        relocalisations: system.back_end().map_or_else(Vec::new, |b| {
-            b.relocalisations().iter().map(|r| r.0).collect()
-        }),
-        recoveries: system
-            .back_end()
-            .map_or_else(Vec::new, |b| b.recoveries().to_vec()),
+        relocalisations: relocalised.clone(),
+        recoveries: recovered.clone(),
+        outages: outages(
+            &traj.iter().map(|p| p.state).collect::<Vec<_>>(),
+            &relocalised,
+            &recovered,
+        ),
         loop_closing_ms: system.back_end().map_or(0.0, |b| b.loop_closing_ms()),
         loop_details: system.back_end().map_or_else(Vec::new, |b| {
             b.closer
@@ -1333,6 +1449,16 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
     };
     let text = serde_json::to_string_pretty(&stats)?;
     write_atomic(&spec.out.join("stats.json"), &(text + "\n"))?;
+    if let Some(e) = failure {
+        return Err(crate::AppError::Context {
+            context: format!(
+                "the run failed after {n} frames (their trajectory and stats.json, status \
+                 \"failed\", are in {})",
+                spec.out.display()
+            ),
+            source: Box::new(e),
+        });
+    }
     Ok(RunOutputs {
         stats,
         out: spec.out.clone(),
@@ -1622,6 +1748,31 @@ mod tests {
         ));
         assert!(is_out_of_memory("std::bad_alloc"));
         assert!(!is_out_of_memory("image is 4x4, need at least 16x16"));
+    }
+
+    #[test]
+    fn outages_are_runs_of_lost_frames_with_how_they_ended() {
+        use TrackState::{Lost as L, NotInitialized as N, Ok as K};
+        let states = [N, N, K, L, L, K, K, L, K, L, L];
+        let o = outages(&states, &[5], &[8]);
+        let want = |first, last, at: Option<usize>, by: Option<&'static str>| Outage {
+            first,
+            last,
+            recovered_at: at,
+            by,
+        };
+        assert_eq!(
+            o,
+            vec![
+                want(3, 4, Some(5), Some("relocalisation")),
+                want(7, 7, Some(8), Some("prediction")),
+                want(9, 10, None, None),
+            ]
+        );
+        assert_eq!(
+            outages(&[K, L, K], &[], &[]),
+            vec![want(1, 1, Some(2), Some("tracking"))]
+        );
     }
 
     #[test]

@@ -78,7 +78,19 @@ enum Command {
     View(view::ViewArgs),
 }
 
+/// Output piped into a reader that stops early (`ssp eval ape ... | head`) ends the process
+/// quietly, as it does for the Unix tools: the Rust runtime ignores SIGPIPE, so every
+/// `println!` after the reader left would panic ("failed printing to stdout").
+fn default_sigpipe() {
+    // SAFETY: restoring a signal's default disposition at the start of `main`, before any
+    // other thread exists, has no preconditions.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
 fn main() -> std::process::ExitCode {
+    default_sigpipe();
     heap::keep_large_blocks();
     let cli = Cli::parse();
     init_logging(cli.verbose, cli.quiet);

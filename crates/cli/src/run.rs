@@ -192,6 +192,11 @@ pub struct RunArgs {
     /// 1.1, for repeated deterministic runs with a spread (recipes' `threshold_jitter`).
     #[arg(long, default_value_t = 1.0)]
     pub detection_threshold_factor: f32,
+    /// Debug (the concurrency tests, scripts/concurrency.sh): sleep up to MS milliseconds,
+    /// with probability 1/2, at each lock and hand-over point of the tracking, mapping and
+    /// loop-closing threads, seeded with --seed; stats.json reports the lock waits.
+    #[arg(long, value_name = "MS", default_value_t = 0.0)]
+    pub inject_delays: f64,
     /// Run the learned extractor on the image scaled by this factor, in (0, 4], or auto (the
     /// default: 1 on images of at least 320x240, such as KITTI's; on smaller ones the integer
     /// factor up to 4 that brings them to about KITTI's pixel count: 3 for 416x128).
@@ -280,6 +285,7 @@ impl RunArgs {
             no_loop_closing: self.no_loop_closing,
             localization_only: self.localization_only,
             recording: self.rerun.clone(),
+            inject_delays_ms: self.inject_delays,
         }
     }
 

@@ -45,7 +45,8 @@ pub struct SynthArgs {
     /// Image height (default 376, 188 for tiny).
     #[arg(long)]
     height: Option<u32>,
-    /// Faults, e.g. "black:10,frozen:20-22,drop:30-40" (path frame numbers).
+    /// Faults, e.g. "black:10,frozen:20-22,drop:30-40,swap:50-52,exposure:60-64x0.3" (path
+    /// frame numbers; exposure's gain defaults to 2.5).
     #[arg(long)]
     faults: Option<String>,
     /// Folder of photographs for the textures [default: <project>/../shared/data/photos].

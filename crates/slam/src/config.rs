@@ -87,6 +87,8 @@ pub struct SlamConfig {
     pub init_matching: crate::initializer::InitMatching,
     /// How local mapping's bundle adjustment iterates (default: ORB-SLAM2's 5 + 10).
     pub local_ba: crate::local_mapping::LocalBaSchedule,
+    /// Debug: delays injected into the threads ([`crate::contention`]; default none).
+    pub inject_delays: Option<crate::contention::DelayInjection>,
 }
 
 impl SlamConfig {
@@ -107,6 +109,7 @@ impl SlamConfig {
             monocular: false,
             init_matching: crate::initializer::InitMatching::RatioTest,
             local_ba: crate::local_mapping::LocalBaSchedule::OrbSlam2,
+            inject_delays: None,
         }
     }
 

@@ -19,7 +19,10 @@
 //!   local map, keyframe decision; `tracking::mono` for the monocular mode (two-view
 //!   initialisation through `initializer`, median-depth normalisation).
 //! - `shared` *(internal)*: the map state the threads share (`Shared`: map, culled keyframes,
-//!   flags, the gate that stops local mapping) and the messages between the threads.
+//!   flags, the gate that stops local mapping) and the messages between the threads; every
+//!   taker of the map lock names its role ([`LockRole`]).
+//! - [`contention`]: who waited for the map lock behind whom (`stats.json` `lock_waits`), and
+//!   the delays the concurrency tests inject ([`DelayInjection`]).
 //! - `local_mapping` *(internal)*: ORB-SLAM2 local mapping, in its own thread by default or
 //!   inline with [`SlamConfig::deterministic`]; local BA copied out of the map lock.
 //! - [`loop_closing`]: loop detection with temporal consistency (`loop_closing::detect`, Horn +
@@ -55,9 +58,10 @@
 //! - `initializer` *(internal)*: monocular two-view initialisation (matching in a window, H/F
 //!   model selection through `ssp_geometry::two_view`).
 //! - [`optim`]: Levenberg–Marquardt bundle adjustment (Huber, Schur complement on the points,
-//!   faer dense LLT on the reduced camera system), pose-only optimisation (ORB-SLAM2's 4 rounds
-//!   with outlier re-classification) and [`optim::pose_graph`], the Sim(3)/SE(3) pose graph and
-//!   ORB-SLAM2's essential graph with map correction.
+//!   faer's dense LLT on the reduced camera system, its sparse one above 300 cameras), pose-only
+//!   optimisation (ORB-SLAM2's 4 rounds with outlier re-classification) and
+//!   [`optim::pose_graph`], the Sim(3)/SE(3) pose graph and ORB-SLAM2's essential graph with
+//!   map correction.
 //! - [`bow`]: bag of words (vocabulary tree, TF-IDF, L1 score, direct/inverted index, binary
 //!   file format, `SearchByBoW`).
 //! - [`map_io`]: versioned, checksummed binary map files (save/load, compatibility check of
@@ -79,6 +83,7 @@
 pub mod atomic_file;
 pub mod bow;
 pub(crate) mod config;
+pub mod contention;
 pub mod descriptor;
 pub(crate) mod error;
 pub mod frame;
@@ -102,6 +107,7 @@ pub(crate) mod tracking;
 pub(crate) mod triangulation;
 
 pub use config::{SlamConfig, StereoMatching, MIN_THRESHOLD_SCALE, ORB_SLAM2_FEATURES};
+pub use contention::{DelayInjection, LockRole, LockWait};
 pub use descriptor::{Descriptor, DescriptorDistance, DescriptorKind, Descriptors, Keypoint};
 pub use error::{Result, SlamError};
 pub use initializer::{InitMatching, InitRecord};

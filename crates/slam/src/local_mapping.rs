@@ -38,6 +38,7 @@
 //! ([`crate::SlamError::LocalMapping`]); a panic inside it poisons the lock, which the tracker
 //! also reports as an error instead of panicking.
 
+use crate::contention::LockRole;
 use crate::map::{KeyFrameId, Map, MapPointId};
 use crate::matcher::MatchThresholds;
 use crate::optim::{bundle_adjust_abortable, BaOptions, BaProblem, BaReport};
@@ -110,7 +111,7 @@ pub fn process_keyframe(
     let mut timing = MappingTiming::default();
     let t0 = Instant::now();
     {
-        let mut st = shared.lock()?;
+        let mut st = shared.lock_as(LockRole::LocalMapping)?;
         if st.map.keyframe(new.kf).is_err() {
             // Culled before it was processed.
             return Ok(timing);
@@ -133,13 +134,13 @@ pub fn process_keyframe(
         return Ok(timing);
     }
     {
-        let mut st = shared.lock()?;
+        let mut st = shared.lock_as(LockRole::LocalMapping)?;
         crate::fusion::search_in_neighbours(&mut st.map, new.kf, &params.rig, &params.thresholds)?;
     }
     timing.local_map_ms = ms_since(t0);
     let t1 = Instant::now();
     let job = {
-        let st = shared.lock()?;
+        let st = shared.lock_as(LockRole::LocalMapping)?;
         if st.map.num_keyframes() > 2 {
             Some(LocalBaJob::prepare(&st.map, new.kf, params.rig)?)
         } else {
@@ -162,13 +163,13 @@ pub fn process_keyframe(
             ms = ms_since(t1),
             "local BA"
         );
-        let mut st = shared.lock()?;
+        let mut st = shared.lock_as(LockRole::LocalMapping)?;
         job.apply(&mut st.map)?;
     }
     timing.local_ba_ms = ms_since(t1);
     let t2 = Instant::now();
     {
-        let mut st = shared.lock()?;
+        let mut st = shared.lock_as(LockRole::LocalMapping)?;
         cull_keyframes(&mut st, new.kf, params.th_depth, params.monocular)?;
     }
     timing.local_map_ms += ms_since(t2);
@@ -184,6 +185,7 @@ pub fn run_mapper(
     timings: Sender<(usize, MappingTiming)>,
 ) -> Result<()> {
     while let Ok(MapperMessage::KeyFrame(new)) = inbox.recv() {
+        shared.pause();
         shared.flags.accept_keyframes.store(false, Ordering::SeqCst);
         // `queued` counts the keyframes still waiting, not the one being processed.
         shared.flags.queued.fetch_sub(1, Ordering::SeqCst);

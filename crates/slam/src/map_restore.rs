@@ -32,6 +32,7 @@
 //! and relocalised again. A system without a vocabulary cannot relocalise, so its first frame
 //! never tracks; the CLI refuses `--load-map` without one.
 
+use crate::contention::LockRole;
 use crate::map::Map;
 use crate::shared::MapState;
 use crate::system::{System, TrackState};
@@ -89,7 +90,7 @@ impl<E> System<E> {
             .max()
             .map_or(0, |m| m.saturating_add(1));
         {
-            let mut st = self.shared.lock()?;
+            let mut st = self.shared.lock_as(LockRole::Report)?;
             *st = MapState::new(map);
             st.n_keyframes_created = n_keyframes;
         }
@@ -111,7 +112,7 @@ impl<E> System<E> {
         let Some(back_end) = self.back_end.as_mut() else {
             return Ok(());
         };
-        let st = self.shared.lock()?;
+        let st = self.shared.lock_as(LockRole::Report)?;
         let ids: Vec<_> = st.map.keyframes().map(|k| k.id).collect();
         for kf in ids {
             if back_end.closer.places.get(kf).is_none() {

@@ -38,6 +38,14 @@ pub struct PlaceRecognition {
     bows: BTreeMap<KeyFrameId, (BowVector, FeatureVector)>,
 }
 
+/// Bag of words and direct index (depth [`DIRECT_INDEX_DEPTH`]) of a descriptor set.
+pub fn bag_of_words(
+    vocabulary: &Vocabulary,
+    descriptors: &Descriptors,
+) -> Result<(BowVector, FeatureVector)> {
+    vocabulary.transform(&descriptors.rows(), DIRECT_INDEX_DEPTH)
+}
+
 impl PlaceRecognition {
     /// Empty, around a vocabulary.
     pub fn new(vocabulary: Arc<Vocabulary>) -> Self {
@@ -55,8 +63,23 @@ impl PlaceRecognition {
 
     /// Bag of words and direct index of a descriptor set.
     pub fn transform(&self, descriptors: &Descriptors) -> Result<(BowVector, FeatureVector)> {
-        let rows = descriptors.rows();
-        self.vocabulary.transform(&rows, DIRECT_INDEX_DEPTH)
+        bag_of_words(&self.vocabulary, descriptors)
+    }
+
+    /// The vocabulary, shared (to transform descriptors outside the locks that guard `self`).
+    pub fn shared_vocabulary(&self) -> Arc<Vocabulary> {
+        Arc::clone(&self.vocabulary)
+    }
+
+    /// Whether the bag of words of `kf` is computed.
+    pub fn has(&self, kf: KeyFrameId) -> bool {
+        self.bows.contains_key(&kf)
+    }
+
+    /// Records the bag of words of `kf` computed elsewhere (by [`PlaceRecognition::transform`]
+    /// of its descriptors with this vocabulary).
+    pub fn set(&mut self, kf: KeyFrameId, bow: (BowVector, FeatureVector)) {
+        self.bows.insert(kf, bow);
     }
 
     /// Computes (once) the bag of words of keyframe `kf`.

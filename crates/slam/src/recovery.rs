@@ -1,19 +1,24 @@
-//! Recovery of lost tracking: the motion-model prediction over an outage, then bag-of-words
-//! relocalisation ([`crate::relocalisation`]), tried in that order on each lost frame
+//! Recovery of lost tracking: bag-of-words relocalisation ([`crate::relocalisation`]), then
+//! the motion-model prediction over the outage, tried in that order on each lost frame
 //! ([`Recovery::recover`]).
 //!
-//! **Recovery from a prediction** ([`track_from_prediction`]): after an outage of a few frames
-//! (black or unusable images) the constant-velocity model extrapolated over the missing frames,
-//! `T_c_w ≈ Vⁿ⁺¹ T_c_w,last`, predicts the pose; the map points of the reference keyframe and its
-//! covisible keyframes are projected with it and matched in a wide window
-//! ([`PREDICTION_WINDOW`]), then the pose is optimised (≥ [`MIN_PREDICTION_INLIERS`] inliers).
-//! This is ORB-SLAM3's "recently lost" idea with the motion model in place of the IMU: it helps
-//! when the camera kept moving steadily while blind, where the keyframes seen before the
-//! outage no longer look like the new view (bag-of-words relocalisation then fails).
+//! **Relocalisation first** (ORB-SLAM2: a lost tracker only relocalises): the frame is placed
+//! by the keyframes it looks like, with a pose verified by PnP RANSAC and ≥ 50 inliers, so a
+//! pose after an outage never rests on the motion before it when the map can place the frame.
+//!
+//! **Recovery from a prediction** ([`track_from_prediction`]), when relocalisation finds no
+//! keyframe: after an outage of a few frames (black or unusable images) the constant-velocity
+//! model extrapolated over the missing frames, `T_c_w ≈ Vⁿ⁺¹ T_c_w,last`, predicts the pose;
+//! the map points of the reference keyframe and its covisible keyframes are projected with it
+//! and matched in a wide window ([`PREDICTION_WINDOW`]), then the pose is optimised
+//! (≥ [`MIN_PREDICTION_INLIERS`] inliers). This is ORB-SLAM3's "recently lost" idea with the
+//! motion model in place of the IMU: it helps when the camera kept moving steadily while
+//! blind, where the keyframes seen before the outage no longer look like the new view.
 //!
 //! The prediction is tried for outages of at most [`MAX_PREDICTION_GAP`] frames since the last
 //! tracked frame and needs a live reference keyframe; relocalisation draws from its own
-//! generator (seed `seed ⊕ 0x5eed`), so that runs repeat.
+//! generator (seed `seed ⊕ 0x5eed`), so that runs repeat. Which of the two recovered each
+//! frame is kept ([`Recovery::relocalisations`], [`Recovery::recoveries`]).
 
 use crate::frame::Frame;
 use crate::map::{KeyFrameId, Map, MapPointId};
@@ -81,9 +86,9 @@ impl Recovery {
         }
     }
 
-    /// Tries to recover a lost frame: first from the motion-model prediction over the outage,
-    /// then by bag-of-words relocalisation against `places`. On success the frame has its pose
-    /// and matches.
+    /// Tries to recover a lost frame: first by bag-of-words relocalisation against `places`,
+    /// then from the motion-model prediction over the outage. On success the frame has its
+    /// pose and matches.
     pub fn recover(
         &mut self,
         frame: &mut Frame,
@@ -93,20 +98,6 @@ impl Recovery {
         rig: &StereoRig,
         thresholds: &MatchThresholds,
     ) -> Result<bool> {
-        if let (Some(lost), Some(r)) = (self.lost, reference) {
-            let gap = frame.index.saturating_sub(lost.last_index);
-            if gap > 0 && gap <= MAX_PREDICTION_GAP && map.keyframe(r).is_ok() {
-                let mut T = lost.T_c_w_last;
-                for _ in 0..gap {
-                    T = lost.velocity.compose(&T);
-                }
-                if track_from_prediction(frame, map, r, &T, rig, thresholds)?.is_some() {
-                    self.recoveries.push(frame.index);
-                    self.lost = None;
-                    return Ok(true);
-                }
-            }
-        }
         let r = relocalise(
             frame,
             map,
@@ -120,6 +111,20 @@ impl Recovery {
             self.relocalisations.push((frame.index, r.keyframe));
             self.lost = None;
             return Ok(true);
+        }
+        if let (Some(lost), Some(r)) = (self.lost, reference) {
+            let gap = frame.index.saturating_sub(lost.last_index);
+            if gap > 0 && gap <= MAX_PREDICTION_GAP && map.keyframe(r).is_ok() {
+                let mut T = lost.T_c_w_last;
+                for _ in 0..gap {
+                    T = lost.velocity.compose(&T);
+                }
+                if track_from_prediction(frame, map, r, &T, rig, thresholds)?.is_some() {
+                    self.recoveries.push(frame.index);
+                    self.lost = None;
+                    return Ok(true);
+                }
+            }
         }
         Ok(false)
     }
@@ -171,7 +176,15 @@ pub fn track_from_prediction(
     frame.map_points.iter_mut().for_each(|m| *m = None);
     frame.T_c_w = Some(*T_c_w_pred);
     search_local_points(frame, map, &points, PREDICTION_WINDOW, thresholds);
+    let matched = frame.map_points.iter().flatten().count();
     let n = optimize_frame_pose(frame, map, rig);
+    tracing::debug!(
+        frame = frame.index,
+        projected = points.len(),
+        matched,
+        inliers = n,
+        "recovery from the motion-model prediction"
+    );
     if n >= MIN_PREDICTION_INLIERS {
         return Ok(Some(n));
     }

@@ -229,6 +229,13 @@ pub fn relocalise<R: Rng>(
     let candidates = places.candidates(map, &bow, &BTreeSet::new(), 0.0);
     let descriptors = frame.features.descriptors.clone();
     let rows = descriptors.rows();
+    let n_candidates = candidates.len();
+    let candidate_frames: Vec<usize> = candidates
+        .iter()
+        .filter_map(|&c| map.keyframe(c).ok().map(|k| k.frame_index))
+        .collect();
+    // The best of each stage over the candidates, for the debug log of a failure.
+    let (mut best_bow, mut best_pnp, mut best_final) = (0, 0, 0);
     for c in candidates {
         let Some((_, fv_c)) = places.get(c) else {
             continue;
@@ -243,6 +250,7 @@ pub fn relocalise<R: Rng>(
                 map.contains_point(p).then_some((m.a, p))
             })
             .collect();
+        best_bow = best_bow.max(matches.len());
         if matches.len() < options.min_bow_matches {
             continue;
         }
@@ -254,6 +262,7 @@ pub fn relocalise<R: Rng>(
         let Some(mut n) = pose_from_matches(frame, map, rig, &pnp, rng)? else {
             continue;
         };
+        best_pnp = best_pnp.max(n);
         if n < options.min_pnp_inliers {
             continue;
         }
@@ -268,6 +277,7 @@ pub fn relocalise<R: Rng>(
             )?;
             n = optimize_frame_pose(frame, map, rig);
         }
+        best_final = best_final.max(n);
         if n >= options.min_inliers {
             return Ok(Some(Relocalised {
                 keyframe: c,
@@ -275,6 +285,16 @@ pub fn relocalise<R: Rng>(
             }));
         }
     }
+    tracing::debug!(
+        frame = frame.index,
+        keypoints = frame.features.keypoints.len(),
+        candidates = n_candidates,
+        candidate_frames = ?candidate_frames,
+        best_bow_matches = best_bow,
+        best_pnp_inliers = best_pnp,
+        best_inliers = best_final,
+        "relocalisation failed"
+    );
     frame.map_points.iter_mut().for_each(|m| *m = None);
     frame.T_c_w = None;
     Ok(None)

@@ -20,13 +20,15 @@
 //! This module imports none of the thread modules ([`crate::local_mapping`],
 //! [`crate::loop_closing`], [`crate::system`]); they all import it.
 
+use crate::contention::{DelayInjection, LockRole, LockWaits};
 use crate::map::{KeyFrameId, Map, MapPointId};
 use crate::{Result, SlamError};
 use ssp_geometry::Se3;
 use std::collections::BTreeMap;
+use std::ops::{Deref, DerefMut};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::mpsc::Sender;
-use std::sync::{Mutex, MutexGuard};
+use std::sync::{Mutex, MutexGuard, TryLockError};
 use std::time::Instant;
 
 /// Everything local mapping and tracking share: the map and its bookkeeping.
@@ -124,6 +126,36 @@ pub struct Shared {
     /// Where the mapping thread hands each finished keyframe: the loop-closing thread's inbox
     /// ([`crate::loop_closing::LoopClosingThread`]), when there is one.
     pub loop_inbox: Mutex<Option<Sender<LoopMessage>>>,
+    /// Who holds the map lock and who waited for it ([`crate::contention`]).
+    pub lock_waits: LockWaits,
+    /// Injected delays (the concurrency tests' debug option), if any.
+    pub inject: Option<DelayInjection>,
+}
+
+/// The map lock, held by one role (see [`Shared::lock_as`]); dereferences to the [`MapState`].
+pub struct MapGuard<'a> {
+    guard: MutexGuard<'a, MapState>,
+    waits: &'a LockWaits,
+}
+
+impl Deref for MapGuard<'_> {
+    type Target = MapState;
+    fn deref(&self) -> &MapState {
+        &self.guard
+    }
+}
+
+impl DerefMut for MapGuard<'_> {
+    fn deref_mut(&mut self) -> &mut MapState {
+        &mut self.guard
+    }
+}
+
+impl Drop for MapGuard<'_> {
+    fn drop(&mut self) {
+        // Before the mutex itself is released (the guard field drops after this body).
+        self.waits.released();
+    }
 }
 
 impl Shared {
@@ -134,7 +166,23 @@ impl Shared {
             flags: MappingFlags::default(),
             mapping_gate: Mutex::new(()),
             loop_inbox: Mutex::new(None),
+            lock_waits: LockWaits::default(),
+            inject: None,
         }
+    }
+
+    /// Shared state around `map` with delays injected at the lock and the thread hand-overs
+    /// ([`crate::contention`]).
+    pub fn with_delays(map: Map, inject: Option<DelayInjection>) -> Self {
+        Self {
+            inject,
+            ..Self::new(map)
+        }
+    }
+
+    /// An injection point of the delays, if any are injected.
+    pub fn pause(&self) {
+        crate::contention::pause(self.inject.as_ref());
     }
 
     /// Stops local mapping (ORB-SLAM2 `RequestStop` + wait for `isStopped`): raises the abort
@@ -142,6 +190,7 @@ impl Shared {
     /// the mapping thread takes no other keyframe while the guard lives. Lock order: this
     /// gate before the map lock. Without a mapping thread it returns at once.
     pub fn stop_local_mapping(&self) -> MutexGuard<'_, ()> {
+        self.pause();
         self.flags.abort_ba.store(true, Ordering::SeqCst);
         // The gate guards no data: a poisoned gate is still a valid gate.
         self.mapping_gate
@@ -151,6 +200,7 @@ impl Shared {
 
     /// Hands a finished keyframe to the loop-closing thread, if one is attached.
     pub(crate) fn hand_to_loop_closing(&self, kf: KeyFrameId) {
+        self.pause();
         let inbox = self
             .loop_inbox
             .lock()
@@ -161,19 +211,53 @@ impl Shared {
         }
     }
 
-    /// Locks the map; a lock poisoned by a panic of the other thread is an error.
-    pub fn lock(&self) -> Result<MutexGuard<'_, MapState>> {
-        self.state.lock().map_err(|_| {
+    /// Locks the map for `role`; a lock poisoned by a panic of the other thread is an error.
+    /// A contended acquisition is timed and charged to `role` and the holder it waited for
+    /// ([`Shared::lock_waits`]).
+    pub fn lock_as(&self, role: LockRole) -> Result<MapGuard<'_>> {
+        self.acquire(role).map_err(|_| {
             SlamError::LocalMapping("the map lock is poisoned: a SLAM thread panicked".into())
         })
     }
 
     /// Locks the map for reading even if poisoned (the data of a panicked writer is still
     /// structurally valid: every map edit leaves the arenas consistent before it can fail).
-    pub fn lock_for_reading(&self) -> MutexGuard<'_, MapState> {
-        self.state
-            .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner)
+    pub fn lock_for_reading(&self) -> MapGuard<'_> {
+        match self.acquire(LockRole::Report) {
+            Ok(g) => g,
+            Err(poisoned) => {
+                self.lock_waits.held_by(LockRole::Report);
+                MapGuard {
+                    guard: poisoned.into_inner(),
+                    waits: &self.lock_waits,
+                }
+            }
+        }
+    }
+
+    /// The acquisition behind [`Shared::lock_as`] (with the injection points around it).
+    fn acquire(
+        &self,
+        role: LockRole,
+    ) -> std::result::Result<MapGuard<'_>, std::sync::PoisonError<MutexGuard<'_, MapState>>> {
+        self.pause();
+        let guard = match self.state.try_lock() {
+            Ok(g) => g,
+            Err(TryLockError::Poisoned(p)) => return Err(p),
+            Err(TryLockError::WouldBlock) => {
+                let holder = self.lock_waits.holder();
+                let t = Instant::now();
+                let g = self.state.lock()?;
+                self.lock_waits.record(role, holder, t.elapsed());
+                g
+            }
+        };
+        self.lock_waits.held_by(role);
+        self.pause();
+        Ok(MapGuard {
+            guard,
+            waits: &self.lock_waits,
+        })
     }
 }
 

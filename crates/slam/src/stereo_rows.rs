@@ -588,6 +588,84 @@ impl Search<'_> {
     }
 }
 
+/// Row matches of a sample of keypoints searched both ways ([`swap_evidence`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SwapEvidence {
+    /// Keypoints searched.
+    pub sampled: usize,
+    /// Matched at a positive disparity (`x_r = x_l − d`, a rig in the right order).
+    pub forward: usize,
+    /// Matched at a negative disparity (`x_r = x_l + d`: left and right exchanged).
+    pub mirrored: usize,
+}
+
+impl SwapEvidence {
+    /// Whether the pair looks exchanged: at least [`SWAP_MIN_MATCHES`] mirrored matches and
+    /// more than [`SWAP_RATIO`] times the forward ones.
+    pub fn swapped(&self) -> bool {
+        self.mirrored >= SWAP_MIN_MATCHES && self.mirrored as f64 > SWAP_RATIO * self.forward as f64
+    }
+}
+
+/// Mirrored matches needed to call a pair exchanged.
+pub const SWAP_MIN_MATCHES: usize = 20;
+/// How many times the forward matches the mirrored ones must exceed.
+pub const SWAP_RATIO: f64 = 3.0;
+
+/// Whether a stereo pair looks exchanged (left and right images swapped): the `sample`
+/// highest-scoring left keypoints are searched along their rows at positive disparities, as
+/// [`stereo_by_rows`] does, and at negative ones, by the same search on both images mirrored
+/// left to right (`x ↦ W − 1 − x` turns `x_r = x_l + d` into `x_r' = x_l' − d`). In a pair in
+/// the right order nearly every match is forward; in an exchanged one the true matches are all
+/// at negative disparities, outside the forward search.
+pub fn swap_evidence(
+    left: &[Keypoint],
+    left_img: &GrayImage,
+    right_img: &GrayImage,
+    rig: &StereoRig,
+    options: &RowStereoOptions,
+    sample: usize,
+) -> Result<SwapEvidence> {
+    let mut order: Vec<usize> = (0..left.len()).collect();
+    order.sort_by(|&a, &b| left[b].score.total_cmp(&left[a].score).then(a.cmp(&b)));
+    order.truncate(sample);
+    let picked: Vec<Keypoint> = order.iter().map(|&i| left[i]).collect();
+    let forward = stereo_by_rows(&picked, left_img, right_img, rig, options)?
+        .iter()
+        .flatten()
+        .count();
+    let (w, h) = (left_img.width(), left_img.height());
+    let mirror = |img: &GrayImage| -> Result<GrayImage> {
+        let d = img.data();
+        let flipped: Vec<f32> = (0..h)
+            .flat_map(|y| d[y * w..(y + 1) * w].iter().rev().copied())
+            .collect();
+        GrayImage::new(w, h, flipped).map_err(|e| SlamError::BadInput(e.to_string()))
+    };
+    let mirrored_kps: Vec<Keypoint> = picked
+        .iter()
+        .map(|k| Keypoint {
+            x: (w as f32 - 1.0) - k.x,
+            ..*k
+        })
+        .collect();
+    let mirrored = stereo_by_rows(
+        &mirrored_kps,
+        &mirror(left_img)?,
+        &mirror(right_img)?,
+        rig,
+        options,
+    )?
+    .iter()
+    .flatten()
+    .count();
+    Ok(SwapEvidence {
+        sampled: picked.len(),
+        forward,
+        mirrored,
+    })
+}
+
 /// Matches each left keypoint in the right image along its rectified row (see the module doc):
 /// one entry per keypoint, `None` where no match passes the tests.
 ///

@@ -229,7 +229,7 @@ fn the_loop_thread_closes_the_ring_like_the_inline_order() {
     assert_eq!(r.merge.optimised_keyframes, N_KF);
     assert_eq!(r.merge.propagated_keyframes, 0);
     assert!(r.final_cost < r.initial_cost, "{r:?}");
-    let st = shared.lock().unwrap();
+    let st = shared.lock_as(ssp_slam::LockRole::Report).unwrap();
     let mut max_diff: f64 = 0.0;
     for &kf in &kfs {
         let a = st.map.keyframe(kf).unwrap().camera_center();
@@ -269,7 +269,7 @@ fn a_failing_loop_thread_is_a_typed_error() {
     // A thread that panics while holding the map lock poisons it.
     let s = Arc::clone(&shared);
     let poisoned = std::thread::spawn(move || {
-        let _guard = s.lock().unwrap();
+        let _guard = s.lock_as(ssp_slam::LockRole::Report).unwrap();
         panic!("poisoning the map lock on purpose");
     })
     .join();

@@ -296,13 +296,11 @@ fn bad_input_is_reported_and_keeps_one_pose_per_frame() {
     let img = GrayImage::new(iw, ih, vec![0.0; iw * ih]).unwrap();
     let small = GrayImage::new(iw / 2, ih, vec![0.0; iw / 2 * ih]).unwrap();
     let mut sys = System::new(config(), Replay(queue)).unwrap();
-    // Without SAD refinement on these black images the replayed features initialise the map.
-    let r = sys.track_stereo(&img, &img, 0.0).unwrap();
-    assert_eq!(
-        r.state,
-        TrackState::NotInitialized,
-        "black images reject every stereo match"
-    );
+    // An all-black left image is blank: a clear error before any extraction (the network
+    // would find noise there), and the frame still counts.
+    let e = sys.track_stereo(&img, &img, 0.0).unwrap_err().to_string();
+    assert!(e.contains("left image is blank"), "{e}");
+    assert_eq!(sys.trajectory().unwrap().len(), 1);
     // A right image of another size: a clear error, and the frame still counts.
     let e = sys.track_stereo(&img, &small, 0.1).unwrap_err().to_string();
     assert!(e.contains("right image is 620x376"), "{e}");

@@ -37,7 +37,10 @@
 //!
 //! **Faults** (`--faults`, comma-separated, frame numbers of the path before dropping):
 //! `black:I[-J]` (all-zero images), `frozen:I[-J]` (the images repeat those of frame I−1),
-//! `drop:I-J` (frames not written at all: image numbering stays contiguous, `times.txt` jumps).
+//! `drop:I-J` (frames not written at all: image numbering stays contiguous, `times.txt` jumps),
+//! `swap:I[-J]` (left and right images exchanged: a miswired rig), `exposure:I[-J][xG]` (the
+//! exposure gain times G, default [`DEFAULT_EXPOSURE_JUMP`]: a sudden jump of the auto
+//! exposure, saturating at 255; `world.json` `options.exposure_gain_of_image` includes it).
 //! Ground truth (poses, semantic, depth) always describes the true pose of the frame.
 //!
 //! Limitations (left for later): no cast shadows, no moving objects, a single ground plane
@@ -128,7 +131,7 @@ pub enum TextureSource {
 }
 
 /// A robustness fault injected into the images.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 #[serde(tag = "kind", rename_all = "lowercase")]
 pub enum Fault {
     /// Frames `from..=to` are all black.
@@ -152,9 +155,42 @@ pub enum Fault {
         /// Last frame.
         to: usize,
     },
+    /// Frames `from..=to` have their left and right images exchanged (a miswired rig).
+    Swap {
+        /// First frame.
+        from: usize,
+        /// Last frame.
+        to: usize,
+    },
+    /// Frames `from..=to` are taken at `gain` times the exposure (a sudden jump of the auto
+    /// exposure; grey levels saturate at 255).
+    Exposure {
+        /// First frame.
+        from: usize,
+        /// Last frame.
+        to: usize,
+        /// Exposure factor (> 0).
+        gain: f64,
+    },
 }
 
-/// Parses a fault specification such as `black:10,frozen:20-22,drop:30-40`.
+/// Exposure factor of an `exposure:I[-J]` fault without `xG` (+1.3 stops).
+pub const DEFAULT_EXPOSURE_JUMP: f64 = 2.5;
+
+impl Fault {
+    /// The frames the fault covers, `from..=to`.
+    pub fn frames(&self) -> std::ops::RangeInclusive<usize> {
+        match *self {
+            Fault::Black { from, to }
+            | Fault::Frozen { from, to }
+            | Fault::Drop { from, to }
+            | Fault::Swap { from, to }
+            | Fault::Exposure { from, to, .. } => from..=to,
+        }
+    }
+}
+
+/// Parses a fault specification such as `black:10,frozen:20-22,drop:30-40,swap:50,exposure:60-65x0.4`.
 pub fn parse_faults(spec: &str) -> Result<Vec<Fault>> {
     let here = Path::new("--faults");
     let mut out = Vec::new();
@@ -163,11 +199,23 @@ pub fn parse_faults(spec: &str) -> Result<Vec<Fault>> {
             DatasetError::invalid(
                 here,
                 format!(
-                    "bad fault '{item}': {msg} (expected black:I[-J], frozen:I[-J] or drop:I-J)"
+                    "bad fault '{item}': {msg} (expected black:I[-J], frozen:I[-J], drop:I-J, \
+                     swap:I[-J] or exposure:I[-J][xGAIN])"
                 ),
             )
         };
         let (kind, range) = item.split_once(':').ok_or_else(|| bad("missing ':'"))?;
+        let kind = kind.trim();
+        let (range, gain) = match range.split_once(['x', 'X']) {
+            Some((r, g)) if kind == "exposure" => {
+                let g: f64 = g.trim().parse().map_err(|_| bad("gain is not a number"))?;
+                if !(g.is_finite() && g > 0.0) {
+                    return Err(bad("gain must be a positive number"));
+                }
+                (r, g)
+            }
+            _ => (range, DEFAULT_EXPOSURE_JUMP),
+        };
         let (a, b) = match range.split_once('-') {
             Some((a, b)) => (a, b),
             None => (range, range),
@@ -177,7 +225,7 @@ pub fn parse_faults(spec: &str) -> Result<Vec<Fault>> {
         if to < from {
             return Err(bad("range ends before it starts"));
         }
-        out.push(match kind.trim() {
+        out.push(match kind {
             "black" => Fault::Black { from, to },
             "frozen" => {
                 if from == 0 {
@@ -186,6 +234,8 @@ pub fn parse_faults(spec: &str) -> Result<Vec<Fault>> {
                 Fault::Frozen { from, to }
             }
             "drop" => Fault::Drop { from, to },
+            "swap" => Fault::Swap { from, to },
+            "exposure" => Fault::Exposure { from, to, gain },
             _ => return Err(bad("unknown kind")),
         });
     }
@@ -456,6 +506,8 @@ struct Plan {
     spec: Vec<ImageSpec>,
     /// Exposure gain of every path frame.
     gains: Vec<f32>,
+    /// Path frames whose left and right images are exchanged (`swap` faults).
+    swapped: Vec<bool>,
     /// The stereo rig.
     rig: StereoRig,
 }
@@ -539,7 +591,7 @@ fn plan(opt: &SynthOptions) -> Result<Plan> {
     let poses_w_c = path::rebase_and_round(&selected)?;
     let n = poses_w_c.len();
     for f in &opt.faults {
-        let (Fault::Black { to, .. } | Fault::Frozen { to, .. } | Fault::Drop { to, .. }) = *f;
+        let to = *f.frames().end();
         if to >= n {
             return Err(DatasetError::invalid(
                 Path::new("--faults"),
@@ -595,6 +647,20 @@ fn plan(opt: &SynthOptions) -> Result<Plan> {
                 .clamp(-MAX_LOG_GAIN, MAX_LOG_GAIN);
             log_gain.exp() as f32
         })
+        .enumerate()
+        .map(|(k, g)| {
+            opt.faults.iter().fold(g, |g, f| match *f {
+                Fault::Exposure { from, to, gain } if (from..=to).contains(&k) => g * gain as f32,
+                _ => g,
+            })
+        })
+        .collect();
+    let swapped: Vec<bool> = (0..n)
+        .map(|k| {
+            opt.faults
+                .iter()
+                .any(|f| matches!(*f, Fault::Swap { from, to } if (from..=to).contains(&k)))
+        })
         .collect();
     Ok(Plan {
         poses_w_c,
@@ -603,6 +669,7 @@ fn plan(opt: &SynthOptions) -> Result<Plan> {
         written,
         spec,
         gains,
+        swapped,
         rig,
     })
 }
@@ -684,11 +751,12 @@ fn render_frame(opt: &SynthOptions, plan: &Plan, scene: &Scene, k: usize) -> Fra
                 || (k_img != k).then(|| view(k, false, true)),
             );
             let gt = gt.unwrap_or_else(|| l.clone());
-            FrameImages {
-                left: l.grey,
-                right: r.grey,
-                gt,
-            }
+            let (left, right) = if plan.swapped[k] {
+                (r.grey, l.grey)
+            } else {
+                (l.grey, r.grey)
+            };
+            FrameImages { left, right, gt }
         }
         ImageSpec::Black => {
             let black = vec![0u8; cam.width as usize * cam.height as usize];

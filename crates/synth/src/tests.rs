@@ -429,6 +429,87 @@ fn faults_black_frozen_and_dropped_frames() {
     assert!((gap - 3.0 * 0.8).abs() < 0.01, "{gap}");
 }
 
+/// `swap` exchanges the two images of a frame (ground truth unchanged) and `exposure` scales
+/// the gain of its frames; every other frame is byte-identical to the sequence without faults.
+#[test]
+fn faults_swapped_views_and_exposure_jumps() {
+    assert_eq!(
+        parse_faults("swap:1-2,exposure:3x0.5,exposure:4").unwrap(),
+        vec![
+            Fault::Swap { from: 1, to: 2 },
+            Fault::Exposure {
+                from: 3,
+                to: 3,
+                gain: 0.5
+            },
+            Fault::Exposure {
+                from: 4,
+                to: 4,
+                gain: DEFAULT_EXPOSURE_JUMP
+            },
+        ]
+    );
+    for bad in [
+        "exposure:3x-1",
+        "exposure:3x0",
+        "exposure:3xq",
+        "swap:3x2",
+        "swap:4-2",
+    ] {
+        assert!(parse_faults(bad).is_err(), "{bad}");
+    }
+    let clean_dir = tempfile::tempdir().unwrap();
+    let mut opt = tiny(clean_dir.path(), 6);
+    opt.textures = TextureSource::Procedural;
+    generate(&opt, &always).unwrap();
+    let fault_dir = tempfile::tempdir().unwrap();
+    let mut faulty = opt.clone();
+    faulty.out_root = fault_dir.path().to_path_buf();
+    faulty.faults = parse_faults("swap:2,exposure:4x0.5").unwrap();
+    generate(&faulty, &always).unwrap();
+    let (a, b) = (
+        read_written(clean_dir.path(), 3),
+        read_written(fault_dir.path(), 3),
+    );
+    let file = |seq: &Path, cam: &str, k: usize| {
+        std::fs::read(seq.join(cam).join(format!("{k:06}.png"))).unwrap()
+    };
+    for k in [0, 1, 3, 5] {
+        assert_eq!(
+            file(&a.seq, "image_0", k),
+            file(&b.seq, "image_0", k),
+            "frame {k}"
+        );
+        assert_eq!(
+            file(&a.seq, "image_1", k),
+            file(&b.seq, "image_1", k),
+            "frame {k}"
+        );
+    }
+    assert_eq!(file(&b.seq, "image_0", 2), file(&a.seq, "image_1", 2));
+    assert_eq!(file(&b.seq, "image_1", 2), file(&a.seq, "image_0", 2));
+    assert_eq!(file(&b.seq, "depth_0", 2), file(&a.seq, "depth_0", 2));
+    let mean = |p: &Path| {
+        let v = grey_png(p);
+        v.iter().sum::<f64>() / v.len() as f64
+    };
+    let (m0, m1) = (
+        mean(&a.seq.join("image_0/000004.png")),
+        mean(&b.seq.join("image_0/000004.png")),
+    );
+    // Half the gain: half the grey levels, up to the sensor noise's rounding.
+    assert!((m1 / m0 - 0.5).abs() < 0.03, "{m0} -> {m1}");
+    let world: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(b.seq.join("world.json")).unwrap()).unwrap();
+    let g = world["options"]["exposure_gain_of_image"]
+        .as_array()
+        .unwrap();
+    assert!(
+        (g[4].as_f64().unwrap() - 0.5 * g[3].as_f64().unwrap()).abs() < 1e-6,
+        "{g:?}"
+    );
+}
+
 #[test]
 fn kitti_presets_follow_the_real_paths() {
     for (preset, file) in [

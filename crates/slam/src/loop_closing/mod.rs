@@ -247,7 +247,7 @@ pub struct BackEnd {
     /// Loop detection and correction (its database serves relocalisation too).
     pub closer: LoopClosing,
     pending: Vec<KeyFrameId>,
-    /// Recovery of lost tracking: motion-model prediction, then relocalisation.
+    /// Recovery of lost tracking: relocalisation, then the motion-model prediction.
     recovery: Recovery,
     loop_ms: f64,
     global_ba: Vec<GlobalBaReport>,

@@ -23,7 +23,9 @@
 
 use super::global_ba::{merge_global_ba, GlobalBaJob, GlobalBaMerge, GlobalBaReport};
 use super::BackEnd;
+use crate::contention::LockRole;
 use crate::map::KeyFrameId;
+use crate::place_recognition::bag_of_words;
 use crate::shared::{LoopMessage, Shared};
 use crate::{Result, SlamError};
 use ssp_geometry::StereoRig;
@@ -178,8 +180,28 @@ fn run_loop_closing(
     let mut gba: Option<JoinHandle<Result<()>>> = None;
     while let Ok(LoopMessage::KeyFrame(kf)) = inbox.recv() {
         let t = Instant::now();
+        // The bag of words (the vocabulary descent, the costliest part of detection) from a
+        // copy of the keyframe's descriptors, outside the map lock: tracking does not wait
+        // for it.
+        let todo = {
+            let b = lock_back_end(back_end)?;
+            (!b.closer.places.has(kf)).then(|| b.closer.places.shared_vocabulary())
+        };
+        if let Some(vocabulary) = todo {
+            let descriptors = {
+                let st = shared.lock_as(LockRole::LoopDetection)?;
+                st.map
+                    .keyframe(kf)
+                    .ok()
+                    .map(|k| k.features.descriptors.clone())
+            };
+            if let Some(d) = descriptors {
+                let bow = bag_of_words(&vocabulary, &d)?;
+                lock_back_end(back_end)?.closer.places.set(kf, bow);
+            }
+        }
         let found = {
-            let st = shared.lock()?;
+            let st = shared.lock_as(LockRole::LoopDetection)?;
             let mut b = lock_back_end(back_end)?;
             b.closer.detect_and_verify(&st.map, rig, kf)?
         };
@@ -191,7 +213,7 @@ fn run_loop_closing(
             }
             stop_gba.store(false, Ordering::SeqCst);
             let _stopped = shared.stop_local_mapping();
-            let mut st = shared.lock()?;
+            let mut st = shared.lock_as(LockRole::LoopCorrection)?;
             let mut b = lock_back_end(back_end)?;
             // Local mapping may have culled either keyframe since the verification.
             if st.map.keyframe(kf).is_ok() && st.map.keyframe(found.loop_kf).is_ok() {
@@ -259,8 +281,9 @@ fn run_global_ba(
     };
     if !stop.load(Ordering::SeqCst) {
         let result = job.result()?;
+        shared.pause();
         let _stopped = shared.stop_local_mapping();
-        let mut st = shared.lock()?;
+        let mut st = shared.lock_as(LockRole::GlobalBaMerge)?;
         if !stop.load(Ordering::SeqCst) {
             report.merge = merge_global_ba(&mut st.map, &result)?;
             report.aborted = false;

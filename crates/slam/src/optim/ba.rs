@@ -11,13 +11,16 @@
 //! ```
 //!
 //! The point blocks are eliminated (Schur complement): `S = U + λI − W (V + λI)⁻¹ Wᵀ`,
-//! `S δc = −b_c + W (V + λI)⁻¹ b_p`, solved with faer's dense Cholesky (LLT); then
+//! `S δc = −b_c + W (V + λI)⁻¹ b_p`, solved with faer's dense Cholesky (LLT) up to
+//! [`MAX_DENSE_CAMERAS`] free cameras, above with only its non-zero blocks (camera pairs that
+//! share a point) by faer's sparse Cholesky ([`super::sparse`]); then
 //! `δp_j = (V_j + λI)⁻¹ (−b_p,j − Σᵢ W_ijᵀ δcᵢ)`. Fixed poses contribute to `V`, `b_p` only.
 //!
 //! Damping follows Nielsen's rule: with gain ratio `ϱ = (F − F_new) / (λ|δ|² − bᵀδ)` an
 //! accepted step scales `λ ← λ · max(1/3, 1 − (2ϱ − 1)³)`, a rejected one `λ ← λ ν`, `ν ← 2ν`.
 //! The initial `λ = τ · max diag(H)` with `τ` = [`BaOptions::initial_lambda_factor`].
 
+use super::sparse::LowerTriplets;
 use super::{linearize, residual, Measurement};
 use crate::map::{KeyFrameId, Map};
 use crate::{Result, SlamError};
@@ -26,6 +29,7 @@ use faer::{Mat, Side};
 use nalgebra::{Matrix3, Matrix6, Matrix6x3, Vector3, Vector6};
 use rayon::prelude::*;
 use ssp_geometry::{Se3, StereoRig, Vec3};
+use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 /// Cost charged to an observation whose point falls behind its camera during a trial step
@@ -33,6 +37,10 @@ use std::sync::atomic::{AtomicBool, Ordering};
 const BEHIND_CAMERA_CHI2: f64 = 1e6;
 /// Smallest damping, below which λ is clamped (keeps single-observation point blocks invertible).
 const MIN_LAMBDA: f64 = 1e-12;
+/// Free cameras up to which the reduced camera system is solved dense (1800² doubles,
+/// 26 MB); above, only its non-zero blocks, by sparse Cholesky (a 2000-keyframe global BA
+/// would need 1.2 GB dense).
+pub const MAX_DENSE_CAMERAS: usize = 300;
 /// Largest damping; beyond it the problem is considered converged/stuck.
 const MAX_LAMBDA: f64 = 1e16;
 /// Smallest number of observations per rayon task when evaluating the cost.
@@ -126,6 +134,8 @@ pub struct BaOptions {
     pub relative_tolerance: f64,
     /// Maximum rejected trial steps per iteration.
     pub max_rejections: usize,
+    /// Free cameras up to which the reduced camera system is solved dense (above: sparse).
+    pub max_dense_cameras: usize,
 }
 
 impl Default for BaOptions {
@@ -136,6 +146,7 @@ impl Default for BaOptions {
             initial_lambda_factor: 1e-5,
             relative_tolerance: 1e-9,
             max_rejections: 10,
+            max_dense_cameras: MAX_DENSE_CAMERAS,
         }
     }
 }
@@ -383,7 +394,7 @@ pub fn bundle_adjust_abortable(
         }
         let mut accepted = false;
         for _ in 0..options.max_rejections {
-            let step = solve_damped(&normal, &index, n_cams, lambda);
+            let step = solve_damped(&normal, &index, n_cams, lambda, options.max_dense_cameras);
             let Some((dc, dp)) = step else {
                 lambda *= nu;
                 nu *= 2.0;
@@ -535,8 +546,8 @@ fn solve_damped(
     index: &PointIndex,
     n_cams: usize,
     lambda: f64,
+    max_dense_cameras: usize,
 ) -> Option<(Vec<Vector6<f64>>, Vec<Vector3<f64>>)> {
-    let n_points = normal.v.len();
     let dim = 6 * n_cams;
     // (V_j + λI)⁻¹ for every point.
     let v_inv: Vec<Matrix3<f64>> = normal
@@ -547,6 +558,10 @@ fn solve_damped(
             damped.cholesky().map(|c| c.inverse())
         })
         .collect::<Option<Vec<_>>>()?;
+    if n_cams > max_dense_cameras {
+        let dc = solve_reduced_sparse(normal, index, &v_inv, n_cams, lambda)?;
+        return Some(back_substitute(normal, index, &v_inv, dc));
+    }
     // Reduced system, one block row per task: row `ca` holds `S[ca][cb]` for `cb ≤ ca` (the
     // lower triangle), summed over the points camera `ca` sees in increasing point order, so the
     // result does not depend on rayon's scheduling (bitwise-reproducible runs) and no task needs
@@ -612,8 +627,17 @@ fn solve_damped(
     if dc.iter().any(|d| !d.iter().all(|v| v.is_finite())) {
         return None;
     }
-    // Back-substitution for the points.
-    let dp: Vec<Vector3<f64>> = (0..n_points)
+    Some(back_substitute(normal, index, &v_inv, dc))
+}
+
+/// The point steps from the camera steps: `δp_j = (V_j + λI)⁻¹ (−b_j − Σ_a W_ajᵀ δc_a)`.
+fn back_substitute(
+    normal: &Normal,
+    index: &PointIndex,
+    v_inv: &[Matrix3<f64>],
+    dc: Vec<Vector6<f64>>,
+) -> (Vec<Vector6<f64>>, Vec<Vector3<f64>>) {
+    let dp: Vec<Vector3<f64>> = (0..normal.v.len())
         .into_par_iter()
         .map(|j| {
             let mut g = -normal.bp[j];
@@ -623,7 +647,71 @@ fn solve_damped(
             v_inv[j] * g
         })
         .collect();
-    Some((dc, dp))
+    (dc, dp)
+}
+
+/// The reduced camera system of a large problem (more than [`MAX_DENSE_CAMERAS`] free
+/// cameras: a global BA over a long sequence) with only its non-zero blocks, the pairs of
+/// cameras that share a point, solved by the sparse Cholesky of [`super::sparse`]. Each block
+/// row is summed in the same order as the dense path's. `None` if the Cholesky fails.
+fn solve_reduced_sparse(
+    normal: &Normal,
+    index: &PointIndex,
+    v_inv: &[Matrix3<f64>],
+    n_cams: usize,
+    lambda: f64,
+) -> Option<Vec<Vector6<f64>>> {
+    #[allow(clippy::type_complexity)]
+    let rows: Vec<(Vec<(usize, [f64; 36])>, [f64; 6])> = (0..n_cams)
+        .into_par_iter()
+        .map(|ca| {
+            let mut blocks: BTreeMap<usize, [f64; 36]> = BTreeMap::new();
+            // Every camera has its diagonal block (U + λI), with or without points.
+            blocks.insert(ca, [0.0; 36]);
+            let mut rhs = [0.0; 6];
+            for &(j, a) in index.of_cam(ca) {
+                let y = mul_6x3_3x3(normal.w[a].as_slice(), v_inv[j].as_slice());
+                let bp = normal.bp[j];
+                for (r, out) in rhs.iter_mut().enumerate() {
+                    *out += y[r] * bp[0] + y[6 + r] * bp[1] + y[12 + r] * bp[2];
+                }
+                for &(b, cb) in index.free_of(j) {
+                    if cb > ca {
+                        continue;
+                    }
+                    let blk = blocks.entry(cb).or_insert([0.0; 36]);
+                    sub_6x3_times_3x6t(blk, &y, normal.w[b].as_slice());
+                }
+            }
+            (blocks.into_iter().collect(), rhs)
+        })
+        .collect();
+    let dim = 6 * n_cams;
+    let mut t = LowerTriplets::new(dim);
+    t.reserve(rows.iter().map(|(b, _)| 36 * b.len()).sum());
+    let mut rhs = vec![0.0; dim];
+    for (ca, (blocks, r)) in rows.iter().enumerate() {
+        for &(cb, mut blk) in blocks {
+            if cb == ca {
+                for col in 0..6 {
+                    for row in col..6 {
+                        blk[col * 6 + row] +=
+                            normal.u[ca][(row, col)] + if row == col { lambda } else { 0.0 };
+                    }
+                }
+            }
+            t.add_block(6 * ca, 6 * cb, 6, &blk);
+        }
+        for i in 0..6 {
+            rhs[6 * ca + i] = r[i] - normal.bc[ca][i];
+        }
+    }
+    let x = t.solve(&rhs)?;
+    Some(
+        (0..n_cams)
+            .map(|c| Vector6::from_fn(|i, _| x[6 * c + i]))
+            .collect(),
+    )
 }
 
 /// `W · V` for a column-major 6x3 `W` and 3x3 `V`; column-major 6x3 result. Written out on
@@ -680,6 +768,28 @@ mod tests {
         }
         // The fixed pose did not move.
         assert_eq!(problem.poses[0], truth.poses[0]);
+    }
+
+    /// The sparse reduced system (global BAs over long sequences) takes the dense system's
+    /// steps: same iterations, poses and points equal to rounding.
+    #[test]
+    fn the_sparse_reduced_system_takes_the_dense_steps() {
+        let (_, dense) = synthetic_problem(11, 12, 600, 0.5, 6);
+        let (mut dense, mut sparse) = (dense.clone(), dense);
+        let rd = bundle_adjust(&mut dense, &BaOptions::default()).unwrap();
+        let options = BaOptions {
+            max_dense_cameras: 0,
+            ..BaOptions::default()
+        };
+        let rs = bundle_adjust(&mut sparse, &options).unwrap();
+        assert_eq!(rd.iterations, rs.iterations, "{rd:?} {rs:?}");
+        assert!((rd.final_cost - rs.final_cost).abs() <= 1e-9 * rd.initial_cost.max(1.0));
+        for (a, b) in dense.poses.iter().zip(&sparse.poses) {
+            assert!(a.compose(&b.inverse()).log().norm() < 1e-8);
+        }
+        for (a, b) in dense.points.iter().zip(&sparse.points) {
+            assert!((a - b).norm() < 1e-7, "{}", (a - b).norm());
+        }
     }
 
     #[test]
@@ -771,7 +881,7 @@ mod tests {
             let t0 = std::time::Instant::now();
             let normal = build_normal(&p, &cam_block, n, &index);
             let t1 = std::time::Instant::now();
-            let _ = solve_damped(&normal, &index, n, 1e-3);
+            let _ = solve_damped(&normal, &index, n, 1e-3, MAX_DENSE_CAMERAS);
             let t2 = std::time::Instant::now();
             let _ = p.cost();
             let t3 = std::time::Instant::now();

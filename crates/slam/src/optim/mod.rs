@@ -14,6 +14,8 @@
 //!   the points and a faer dense Cholesky (LLT) on the reduced camera system.
 //! - [`pose`]: pose-only optimisation for tracking (ORB-SLAM2's `PoseOptimization`).
 //! - [`pose_graph`]: the Sim(3)/SE(3) pose graph and ORB-SLAM2's essential graph.
+//! - [`sparse`]: faer's sparse Cholesky for the large systems (global BA and essential graph
+//!   of long sequences), where the dense ones would take gigabytes.
 //! - `synthetic` (cargo feature `testing`, and the unit tests): synthetic bundle-adjustment
 //!   problems and the KITTI rig, fixtures for tests and benchmarks.
 
@@ -21,6 +23,7 @@ pub mod ba;
 pub mod pose;
 pub mod pose_graph;
 pub mod robust;
+pub mod sparse;
 #[cfg(any(test, feature = "testing"))]
 pub mod synthetic;
 

@@ -37,10 +37,13 @@
 //! keyframe (or the keyframe that corrected it during loop fusion):
 //! `p_w ← S_rw,new⁻¹ (S_rw,old p_w)`.
 //!
-//! **Limit**: the dense reduced system caps the graph at [`MAX_DENSE_VERTICES`] free vertices
-//! (enough for the synthetic and KITTI-raw sequences here; KITTI 00 would need faer's sparse
-//! Cholesky) — beyond it the optimiser returns an error instead of allocating gigabytes.
+//! **Solver**: the dense Cholesky up to [`MAX_DENSE_VERTICES`] free vertices (the maps of every
+//! sequence measured before the long runs), faer's sparse Cholesky of [`super::sparse`] above
+//! it. A loop closed at keyframe 1225 of the full KITTI 00 path needed 1225 free vertices,
+//! whose dense system the first version refused (it capped the graph at 1000), ending the run;
+//! at 779 vertices the dense solve took 9.9 s, the sparse one 1.1 s (to the same cost).
 
+use super::sparse::LowerTriplets;
 use crate::map::{scene_median_depth, KeyFrameId, Map, MapPointId};
 use crate::{Result, SlamError};
 use faer::linalg::solvers::Solve;
@@ -55,8 +58,9 @@ type Mat7 = SMatrix<f64, 7, 7>;
 
 /// Covisibility weight for an edge of the essential graph (ORB-SLAM2: 100).
 pub const ESSENTIAL_MIN_WEIGHT: usize = 100;
-/// Free vertices above which the dense solver refuses (7000² doubles ≈ 390 MB).
-pub const MAX_DENSE_VERTICES: usize = 1000;
+/// Free vertices above which the sparse solver takes over (the dense one at 779 vertices: 9.9 s
+/// against 1.1 s, `cargo run -p ssp-slam --release --example pose_graph`).
+pub const MAX_DENSE_VERTICES: usize = 300;
 /// Finite-difference step of the numerical Jacobians.
 const FD_STEP: f64 = 1e-6;
 /// Damping bounds (as [`super::ba`]).
@@ -140,6 +144,8 @@ pub struct PoseGraphOptions {
     pub initial_lambda_factor: f64,
     /// Stop when an accepted step decreases the cost by less than this fraction.
     pub relative_tolerance: f64,
+    /// Free vertices up to which the normal equations are solved dense (above: sparse).
+    pub max_dense_vertices: usize,
 }
 
 impl Default for PoseGraphOptions {
@@ -148,6 +154,7 @@ impl Default for PoseGraphOptions {
             max_iterations: 20,
             initial_lambda_factor: 1e-8,
             relative_tolerance: 1e-12,
+            max_dense_vertices: MAX_DENSE_VERTICES,
         }
     }
 }
@@ -291,12 +298,9 @@ pub fn optimize_pose_graph(
     if n_free == 0 || graph.edges.is_empty() {
         return Ok(report);
     }
-    if n_free > MAX_DENSE_VERTICES {
-        return Err(SlamError::InvalidProblem(format!(
-            "pose graph has {n_free} free vertices, the dense solver takes at most \
-             {MAX_DENSE_VERTICES}"
-        )));
-    }
+    // Dense normal equations up to MAX_DENSE_VERTICES free vertices (the arithmetic of every
+    // map measured so far), the sparse Cholesky of `super::sparse` above (KITTI-length maps).
+    let sparse = n_free > options.max_dense_vertices;
     let dim = dof * n_free;
     let mut cost = initial_cost;
     let mut lambda = -1.0;
@@ -304,7 +308,12 @@ pub fn optimize_pose_graph(
     for _ in 0..options.max_iterations {
         report.iterations += 1;
         // Linearise.
-        let mut h = vec![0.0; dim * dim];
+        let mut h = if sparse {
+            Vec::new()
+        } else {
+            vec![0.0; dim * dim]
+        };
+        let mut lower: BTreeMap<(usize, usize), Mat7> = BTreeMap::new();
         let mut b = vec![0.0; dim];
         for e in &graph.edges {
             let (Si, Sj) = (&graph.poses[e.i], &graph.poses[e.j]);
@@ -325,6 +334,12 @@ pub fn optimize_pose_graph(
                         continue;
                     }
                     let hab = ja.transpose() * jb * e.weight;
+                    if sparse {
+                        if ba >= bb {
+                            *lower.entry((ba, bb)).or_insert_with(Mat7::zeros) += hab;
+                        }
+                        continue;
+                    }
                     for q in 0..dof {
                         for p in 0..dof {
                             h[(dof * bb + q) * dim + dof * ba + p] += hab[(p, q)];
@@ -333,23 +348,60 @@ pub fn optimize_pose_graph(
                 }
             }
         }
+        let h_diag: Vec<f64> = if sparse {
+            let mut d = vec![0.0; dim];
+            for (&(ba, bb), blk) in &lower {
+                if ba == bb {
+                    for p in 0..dof {
+                        d[dof * ba + p] = blk[(p, p)];
+                    }
+                }
+            }
+            d
+        } else {
+            (0..dim).map(|k| h[k * dim + k]).collect()
+        };
         if lambda < 0.0 {
-            let max_diag = (0..dim).map(|k| h[k * dim + k]).fold(0.0, f64::max);
+            let max_diag = h_diag.iter().copied().fold(0.0, f64::max);
             lambda = (options.initial_lambda_factor * max_diag).max(MIN_LAMBDA);
         }
         let mut accepted = false;
         while !accepted && lambda < MAX_LAMBDA {
-            let mut a = Mat::<f64>::from_fn(dim, dim, |r, c| h[c * dim + r]);
-            for k in 0..dim {
-                a[(k, k)] += lambda * h[k * dim + k].max(1e-9);
-            }
-            let mut rhs = Mat::<f64>::from_fn(dim, 1, |r, _| -b[r]);
-            let Ok(llt) = a.llt(Side::Lower) else {
+            let step: Option<Vec<f64>> = if sparse {
+                let mut t = LowerTriplets::new(dim);
+                t.reserve(lower.len() * dof * dof);
+                let mut v = vec![0.0; dof * dof];
+                for (&(ba, bb), blk) in &lower {
+                    for q in 0..dof {
+                        for p in 0..dof {
+                            v[q * dof + p] = blk[(p, q)];
+                        }
+                    }
+                    if ba == bb {
+                        for p in 0..dof {
+                            v[p * dof + p] += lambda * h_diag[dof * ba + p].max(1e-9);
+                        }
+                    }
+                    t.add_block(dof * ba, dof * bb, dof, &v);
+                }
+                let rhs: Vec<f64> = b.iter().map(|v| -v).collect();
+                t.solve(&rhs)
+            } else {
+                let mut a = Mat::<f64>::from_fn(dim, dim, |r, c| h[c * dim + r]);
+                for k in 0..dim {
+                    a[(k, k)] += lambda * h_diag[k].max(1e-9);
+                }
+                let mut rhs = Mat::<f64>::from_fn(dim, 1, |r, _| -b[r]);
+                a.llt(Side::Lower).ok().map(|llt| {
+                    llt.solve_in_place(rhs.as_mut());
+                    (0..dim).map(|r| rhs[(r, 0)]).collect()
+                })
+            };
+            let Some(step) = step else {
                 lambda *= nu;
                 nu *= 2.0;
                 continue;
             };
-            llt.solve_in_place(rhs.as_mut());
             let trial: Vec<Sim3> = graph
                 .poses
                 .iter()
@@ -360,7 +412,7 @@ pub fn optimize_pose_graph(
                     }
                     let mut d = Vec7::zeros();
                     for p in 0..dof {
-                        d[p] = rhs[(dof * block[k] + p, 0)];
+                        d[p] = step[dof * block[k] + p];
                     }
                     let mut n = Sim3::exp(&d).compose(S);
                     n.rotation = so3::orthonormalize(&n.rotation);
@@ -371,8 +423,8 @@ pub fn optimize_pose_graph(
             // Predicted decrease: δᵀ(λ D δ − b).
             let mut predicted = 0.0;
             for k in 0..dim {
-                let d = rhs[(k, 0)];
-                predicted += d * (lambda * h[k * dim + k].max(1e-9) * d - b[k]);
+                let d = step[k];
+                predicted += d * (lambda * h_diag[k].max(1e-9) * d - b[k]);
             }
             if new_cost.is_finite() && new_cost < cost {
                 let rho = if predicted > 0.0 {
@@ -736,6 +788,25 @@ mod tests {
 
     /// The ring of [`ring_problem`]: the optimised ring is within a quarter of the drifted
     /// chain's maximum error.
+    /// The sparse solver (KITTI-length maps) takes the same steps as the dense one: same
+    /// iterations, poses equal to rounding, in SE(3) and Sim(3).
+    #[test]
+    fn the_sparse_solver_takes_the_dense_solvers_steps() {
+        for fix_scale in [true, false] {
+            let (mut dense, _) = ring_problem(fix_scale, 1.0);
+            let mut sparse = dense.clone();
+            let rd = optimize_pose_graph(&mut dense, &PoseGraphOptions::default()).unwrap();
+            let options = PoseGraphOptions {
+                max_dense_vertices: 0,
+                ..PoseGraphOptions::default()
+            };
+            let rs = optimize_pose_graph(&mut sparse, &options).unwrap();
+            assert_eq!(rd.iterations, rs.iterations, "{rd:?} {rs:?}");
+            assert!((rd.final_cost - rs.final_cost).abs() <= 1e-9 * rd.initial_cost);
+            assert!(max_centre_error(&dense.poses, &sparse.poses) < 1e-8);
+        }
+    }
+
     fn ring(fix_scale: bool) {
         let (mut graph, gt) = ring_problem(fix_scale, 1.0);
         let before = max_centre_error(&graph.poses, &gt);

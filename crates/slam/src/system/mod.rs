@@ -24,8 +24,8 @@
 //! [`SlamError::LocalMapping`] by the next call, never as a panic.
 //!
 //! **Back end** ([`System::enable_back_end`], off by default): with a vocabulary, a lost frame is
-//! first recovered from the motion-model prediction over the outage, then by bag-of-words
-//! relocalisation ([`crate::relocalisation`]), then by the reference keyframe as before; new
+//! first recovered by bag-of-words relocalisation ([`crate::relocalisation`]), then from the
+//! motion-model prediction over the outage, then by the reference keyframe as before; new
 //! keyframes go to loop closing ([`crate::loop_closing`]) once local mapping has finished them. By
 //! default loop closing runs in **its own thread**
 //! ([`crate::loop_closing::thread::LoopClosingThread`]), fed by the mapping thread; it stops local
@@ -48,6 +48,7 @@
 //! verification hold the map lock, so tracking waits for them (ORB-SLAM2 tracks meanwhile).
 
 use crate::config::SlamConfig;
+use crate::contention::LockRole;
 use crate::descriptor::DescriptorKind;
 use crate::frame::Frame;
 use crate::initializer::INIT_SEED;
@@ -232,7 +233,10 @@ impl<E> System<E> {
             monocular: config.monocular,
             local_ba: config.local_ba,
         };
-        let shared = Arc::new(Shared::new(Map::new(config.pyramid.clone())));
+        let shared = Arc::new(Shared::with_delays(
+            Map::new(config.pyramid.clone()),
+            config.inject_delays,
+        ));
         let mut initializer = crate::initializer::Initializer::new(INIT_SEED);
         initializer.matching = config.init_matching;
         let mapper = if config.deterministic {
@@ -454,6 +458,12 @@ impl<E> System<E> {
         self.init_points_needed
     }
 
+    /// The contended acquisitions of the map lock so far, per (waiter, holder)
+    /// ([`crate::contention`]).
+    pub fn lock_waits(&self) -> Vec<crate::contention::LockWait> {
+        self.shared.lock_waits.report()
+    }
+
     /// How many stereo frames waited for a busy local mapper before tracking
     /// ([`SlamConfig::wait_for_mapper`]) and for how many milliseconds in all.
     pub fn mapper_waits(&self) -> (usize, f64) {
@@ -592,7 +602,7 @@ impl<E> System<E> {
         if !idle {
             return Ok(());
         }
-        let mut st = self.shared.lock()?;
+        let mut st = self.shared.lock_as(LockRole::LoopDetection)?;
         let before = match (frame.T_c_w, self.reference_kf) {
             (Some(T), Some(r)) => st
                 .keyframe_T_w_c(r)

@@ -45,12 +45,14 @@
 //! tracked one (at most 3), and the velocity after a gap is `exp(log(Δ)/k)`.
 //!
 //! A lost frame goes first to the back end's recovery when there is one ([`crate::recovery`]:
-//! the motion-model prediction over the outage, then bag-of-words relocalisation); each new
+//! bag-of-words relocalisation, then the motion-model prediction over the outage); each new
 //! keyframe is handed to local mapping and the back end ([`crate::system`]).
 
 pub(crate) mod mono;
 
 use crate::config::StereoMatching;
+use crate::contention::LockRole;
+use crate::descriptor::Keypoint;
 use crate::frame::{stereo_match, Frame, StereoOptions};
 use crate::loop_closing::thread::LoopClosingThread;
 use crate::loop_closing::BackEnd;
@@ -60,7 +62,7 @@ use crate::matcher::{
     search_local_points, Projection,
 };
 use crate::shared::{ms_since, MapState, NewKeyFrame};
-use crate::stereo_rows::{stereo_by_rows, RowStereoOptions};
+use crate::stereo_rows::{stereo_by_rows, swap_evidence, RowStereoOptions};
 use crate::system::{pose_of, FrameTiming, System, TrackResult, TrackState, TrajectoryEntry};
 use crate::{Result, SlamError};
 use rand::SeedableRng;
@@ -72,6 +74,40 @@ use std::ops::{Deref, DerefMut};
 use std::sync::atomic::Ordering;
 use std::sync::{Arc, MutexGuard};
 use std::time::Instant;
+
+/// Stereo frames matching fewer than this fraction of their keypoints are checked for exchanged
+/// images (a frame in the right order matches 60–70 % on the rendered KITTI path).
+pub const SWAP_CHECK_BELOW: f64 = 0.3;
+/// Fewer keypoints than this: no swap check (too little evidence either way).
+const SWAP_CHECK_MIN_KEYPOINTS: usize = 50;
+/// Keypoints the swap check searches both ways.
+const SWAP_CHECK_SAMPLE: usize = 200;
+
+/// Grey-level standard deviation (of 255) below which an image is blank: a lens cap, a black
+/// or saturated frame (its sensor noise alone). Textured street images have 20–60; a dark
+/// but real night frame a few.
+pub const BLANK_STD_GREY_LEVELS: f64 = 2.0;
+
+/// The grey-level standard deviation of `image` (of 255) if it is below
+/// [`BLANK_STD_GREY_LEVELS`]: the image is blank. One pass, summed in f64 per row.
+pub fn blank_std_dev(image: &GrayImage) -> Option<f64> {
+    let data = image.data();
+    if data.is_empty() {
+        return None;
+    }
+    let (mut sum, mut sum2) = (0.0f64, 0.0f64);
+    for row in data.chunks(image.width().max(1)) {
+        let (s, s2) = row
+            .iter()
+            .fold((0.0f32, 0.0f32), |(s, s2), &v| (s + v, s2 + v * v));
+        sum += f64::from(s);
+        sum2 += f64::from(s2);
+    }
+    let n = data.len() as f64;
+    let mean = sum / n;
+    let sd = ((sum2 / n - mean * mean).max(0.0)).sqrt() * 255.0;
+    (sd < BLANK_STD_GREY_LEVELS).then_some(sd)
+}
 
 /// Minimum matches of the motion-model search before optimising (ORB-SLAM2: 20).
 const MIN_MOTION_MATCHES: usize = 20;
@@ -194,6 +230,27 @@ impl<E> System<E> {
                 )));
             }
         }
+        // A blank right image only leaves the frame without stereo depths; a blank left one
+        // has no features at all (ORB finds none; a network finds noise).
+        self.check_not_blank(left, "left image", timestamp)
+    }
+
+    /// An image without texture ([`blank_std_dev`]) is unusable: a trajectory entry and a
+    /// [`SlamError::BadInput`] naming it.
+    pub(crate) fn check_not_blank(
+        &mut self,
+        image: &GrayImage,
+        name: &str,
+        timestamp: f64,
+    ) -> Result<()> {
+        if let Some(sd) = blank_std_dev(image) {
+            let n = self.n_frames;
+            self.record_unusable_frame(timestamp)?;
+            return Err(SlamError::BadInput(format!(
+                "frame {n} ({timestamp} s): the {name} is blank (grey-level standard \
+                 deviation {sd:.2} < {BLANK_STD_GREY_LEVELS}): no features to track"
+            )));
+        }
         Ok(())
     }
 
@@ -270,6 +327,9 @@ impl<E> System<E> {
                 max_descriptor_distance: self.thresholds.stereo(),
             },
         );
+        if let (Ok(matches), Some(images)) = (&stereo, images) {
+            self.check_not_swapped(&left.keypoints, matches, images, timestamp)?;
+        }
         self.track_with_stereo(left, stereo, t0, timing, timestamp)
     }
 
@@ -292,7 +352,55 @@ impl<E> System<E> {
             &self.config.rig,
             options,
         );
+        if let Ok(matches) = &stereo {
+            self.check_not_swapped(&left.keypoints, matches, images, timestamp)?;
+        }
         self.track_with_stereo(left, stereo, t0, timing, timestamp)
+    }
+
+    /// A stereo frame with few matches ([`SWAP_CHECK_BELOW`] of its keypoints) is checked for
+    /// exchanged images ([`crate::stereo_rows::swap_evidence`], 200 keypoints both ways): an
+    /// exchanged pair is unusable (its "depths" would put every new point behind the rig and
+    /// its pose a baseline off), a trajectory entry and a [`SlamError::BadInput`] saying so.
+    fn check_not_swapped(
+        &mut self,
+        keypoints: &[Keypoint],
+        matches: &[Option<StereoMatch>],
+        images: (&GrayImage, &GrayImage),
+        timestamp: f64,
+    ) -> Result<()> {
+        let matched = matches.iter().flatten().count();
+        if keypoints.len() < SWAP_CHECK_MIN_KEYPOINTS
+            || matched as f64 >= SWAP_CHECK_BELOW * keypoints.len() as f64
+        {
+            return Ok(());
+        }
+        let e = swap_evidence(
+            keypoints,
+            images.0,
+            images.1,
+            &self.config.rig,
+            &RowStereoOptions::default(),
+            SWAP_CHECK_SAMPLE,
+        )?;
+        tracing::debug!(
+            frame = self.n_frames,
+            matched,
+            keypoints = keypoints.len(),
+            ?e,
+            "swap check"
+        );
+        if e.swapped() {
+            let n = self.n_frames;
+            self.record_unusable_frame(timestamp)?;
+            return Err(SlamError::BadInput(format!(
+                "frame {n} ({timestamp} s): the stereo pair looks exchanged (left and right \
+                 images swapped): of its {} strongest keypoints {} match the right image at a \
+                 negative disparity and {} at a positive one; check the camera order",
+                e.sampled, e.mirrored, e.forward
+            )));
+        }
+        Ok(())
     }
 
     /// The frame of left features with their stereo matches, tracked.
@@ -356,7 +464,7 @@ impl<E> System<E> {
         let mut keyframes: Vec<NewKeyFrame> = Vec::new();
         let mut tracked_ref: Option<(KeyFrameId, Se3)> = None;
         {
-            let mut st = shared.lock()?;
+            let mut st = shared.lock_as(LockRole::Tracking)?;
             // The mapper may have culled the reference keyframe: use its live ancestor.
             self.reference_kf = self.reference_kf.and_then(|r| st.live_keyframe(r));
             // The loop-closing thread moved the map since the last frame: re-read the last
@@ -511,7 +619,7 @@ impl<E> System<E> {
             (TrackState::Ok, Some(T)) => Some(T),
             _ => None,
         };
-        let st = shared.lock()?;
+        let st = shared.lock_as(LockRole::Tracking)?;
         let entry = match (T_c_w, self.reference_kf) {
             (Some(T), Some(r)) => {
                 let T_c_ref = match tracked_ref {
@@ -566,8 +674,20 @@ impl<E> System<E> {
     }
 
     fn record_unusable_frame(&mut self, timestamp: f64) -> Result<()> {
+        let index = self.n_frames;
         self.n_frames += 1;
         if self.state == TrackState::Ok {
+            // The outage starts here: the recovery predicts from the last tracked frame (as
+            // for a frame whose tracking failed), or the first usable frame after a blank
+            // one would have no prediction to try.
+            if let Some(mut b) = back_end_mut(&mut self.back_end, &self.loop_thread)? {
+                let last = self.last_frame.as_ref();
+                b.on_lost(
+                    last.and_then(|l| l.T_c_w),
+                    self.velocity,
+                    last.map_or(index, |l| l.index),
+                );
+            }
             self.state = TrackState::Lost;
         }
         let e = self.repeated_entry(timestamp);

@@ -140,7 +140,7 @@ impl<E> System<E> {
                 image.height()
             )));
         }
-        Ok(())
+        self.check_not_blank(image, "image", timestamp)
     }
 
     fn finish_mono(

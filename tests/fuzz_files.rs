@@ -131,6 +131,11 @@ fn weights_files() {
     fuzz_n("w.safetensors", &safetensors, fraction(50), &|p| {
         let _ = ssp_features::weights::read_weights(p, None);
     });
+    // PyTorch state dicts: no `.pth` in the shared data, so the hand-written `torch.save`
+    // archive of the reader's own tests (a zip of a pickle and a storage).
+    fuzz("w.pth", &ssp_testdata::fixtures::torch_state_dict(), &|p| {
+        let _ = ssp_features::weights::pth::read_state_dict(p);
+    });
     if let Some(gguf) = ssp_testdata::shared("weights/superpoint_v1/superpoint.gguf") {
         let bytes = std::fs::read(gguf).unwrap();
         fuzz_n("w.gguf", &bytes, fraction(50), &|p| {

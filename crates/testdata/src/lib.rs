@@ -16,6 +16,7 @@
 
 use std::path::{Path, PathBuf};
 
+pub mod fixtures;
 pub mod fuzz;
 
 /// Environment variable naming the data folder.

@@ -342,11 +342,13 @@ fn unpickle(path: &Path, b: &[u8]) -> Result<Val> {
 
 /// Reads every tensor of a `torch.save` state dict (names as stored, not mapped).
 pub fn read_state_dict(path: &Path) -> Result<Vec<NamedTensor>> {
-    let file = std::fs::File::open(path).map_err(|e| FeatureError::Io {
+    // Read at once: the archive's directory search seeks backwards from the end, which on an
+    // unbuffered file is a system call per step (a mutated 40 kB file took tens of ms).
+    let bytes = std::fs::read(path).map_err(|e| FeatureError::Io {
         path: path.to_path_buf(),
         err: e,
     })?;
-    let mut zip = zip::ZipArchive::new(file)
+    let mut zip = zip::ZipArchive::new(std::io::Cursor::new(bytes))
         .map_err(|e| err(path, 0, format!("not a torch.save zip archive: {e}")))?;
     let names: Vec<String> = zip.file_names().map(str::to_string).collect();
     let pkl = names
@@ -483,35 +485,11 @@ pub fn import_state_dict(path: &Path, arch: Arch, num_classes: usize) -> Result<
 #[cfg(test)]
 mod tests {
     use super::*;
-    use std::io::Write;
 
-    /// Writes a zip archive like `torch.save({"conv1a.weight": arange(6).view(2, 3).t(),
-    /// "bn.num_batches_tracked": tensor(3)})` (protocol-2 pickle, written out opcode by opcode).
+    /// Writes `ssp_testdata::fixtures::torch_state_dict` (a `torch.save` of
+    /// `{"conv1a.weight": arange(6).view(2, 3).t()}`).
     fn fake_state_dict(path: &Path) {
-        let mut p: Vec<u8> = vec![0x80, 2];
-        p.extend(b"ccollections\nOrderedDict\nq\x00)R");
-        // key
-        let key = b"conv1a.weight";
-        p.push(b'X');
-        p.extend((key.len() as u32).to_le_bytes());
-        p.extend(key);
-        // _rebuild_tensor_v2((pid), 0, (3, 2), (1, 3), False, OrderedDict())
-        p.extend(b"ctorch._utils\n_rebuild_tensor_v2\n(");
-        p.extend(b"(X\x07\x00\x00\x00storagectorch\nFloatStorage\nX\x01\x00\x00\x000X\x03\x00\x00\x00cpuK\x06tQ");
-        p.extend(b"K\x00K\x03K\x02\x86K\x01K\x03\x86\x89ccollections\nOrderedDict\n)RtR");
-        p.push(b's');
-        p.push(b'.');
-        let f = std::fs::File::create(path).unwrap();
-        let mut z = zip::ZipWriter::new(f);
-        let opts =
-            zip::write::FileOptions::default().compression_method(zip::CompressionMethod::Stored);
-        z.start_file("archive/data.pkl", opts).unwrap();
-        z.write_all(&p).unwrap();
-        z.start_file("archive/data/0", opts).unwrap();
-        for v in 0..6 {
-            z.write_all(&(v as f32).to_le_bytes()).unwrap();
-        }
-        z.finish().unwrap();
+        std::fs::write(path, ssp_testdata::fixtures::torch_state_dict()).unwrap();
     }
 
     #[test]

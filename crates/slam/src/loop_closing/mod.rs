@@ -189,8 +189,29 @@ impl LoopClosing {
         rig: &StereoRig,
         kf: KeyFrameId,
     ) -> Result<Option<LoopMatch>> {
+        let t = std::time::Instant::now();
+        let candidates = self.detect_candidates(map, kf)?;
+        let found = if candidates.is_empty() {
+            None
+        } else {
+            self.verify(map, rig, kf, &candidates)?
+        };
+        tracing::debug!(
+            keyframe = ?kf,
+            candidates = candidates.len(),
+            ms = t.elapsed().as_secs_f64() * 1e3,
+            "loop detection and verification"
+        );
+        Ok(found)
+    }
+
+    /// The detection half of [`LoopClosing::detect_and_verify`]: the keyframe's bag of words
+    /// (if not yet computed), its consistent candidates, and its entry in the database. The
+    /// candidates are verified in order by [`LoopClosing::verify_candidate`]; verifying them one
+    /// call each, in that order, finds what one call over all of them finds.
+    fn detect_candidates(&mut self, map: &Map, kf: KeyFrameId) -> Result<Vec<KeyFrameId>> {
         if map.keyframe(kf).is_err() {
-            return Ok(None); // culled by local mapping
+            return Ok(Vec::new()); // culled by local mapping
         }
         let t0 = std::time::Instant::now();
         self.places.compute(map, kf)?;
@@ -201,21 +222,29 @@ impl LoopClosing {
             Vec::new()
         };
         self.places.insert(map, kf)?;
-        let t2 = std::time::Instant::now();
-        let found = if candidates.is_empty() {
-            None
-        } else {
-            self.verify(map, rig, kf, &candidates)?
-        };
         tracing::debug!(
             keyframe = ?kf,
             candidates = candidates.len(),
             bow_ms = (t1 - t0).as_secs_f64() * 1e3,
-            detect_ms = (t2 - t1).as_secs_f64() * 1e3,
-            verify_ms = t2.elapsed().as_secs_f64() * 1e3,
+            detect_ms = t1.elapsed().as_secs_f64() * 1e3,
             "loop detection"
         );
-        Ok(found)
+        Ok(candidates)
+    }
+
+    /// Geometric verification of one candidate of [`LoopClosing::detect_candidates`]; `None`
+    /// when it fails or either keyframe has been culled since.
+    fn verify_candidate(
+        &mut self,
+        map: &Map,
+        rig: &StereoRig,
+        kf: KeyFrameId,
+        candidate: KeyFrameId,
+    ) -> Result<Option<LoopMatch>> {
+        if map.keyframe(kf).is_err() || map.keyframe(candidate).is_err() {
+            return Ok(None);
+        }
+        self.verify(map, rig, kf, &[candidate])
     }
 
     /// Corrects a verified loop and records it; `inline_gba`: run the global BA at once (the

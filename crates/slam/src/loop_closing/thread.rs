@@ -2,9 +2,11 @@
 //!
 //! **Threads** ([`LoopClosingThread`], the default mode of [`crate::System`], after ORB-SLAM2's
 //! `LoopClosing::Run`): loop closing runs in its own thread, fed by the local mapping thread
-//! with each keyframe it has finished ([`crate::shared::Shared::loop_inbox`]). Detection
-//! and verification run under the map lock (tracking and local mapping wait between their own
-//! steps: our map has a single lock, where ORB-SLAM2 lets tracking run). A verified loop first
+//! with each keyframe it has finished ([`crate::shared::Shared::loop_inbox`]). The keyframe's
+//! bag of words is computed outside the map lock, detection runs under it, then each
+//! candidate's geometric verification under a lock of its own (tracking and local mapping wait
+//! at most for one of these steps: our map has a single lock, where ORB-SLAM2 lets tracking
+//! run beside loop detection). A verified loop first
 //! aborts and joins a running global BA (ORB-SLAM2 `mbStopGBA`), then stops local mapping
 //! between two keyframes (`RequestStop` / `isStopped`:
 //! [`crate::shared::Shared::stop_local_mapping`], which also aborts its running local
@@ -36,8 +38,9 @@ use std::thread::JoinHandle;
 use std::time::Instant;
 
 /// Loop closing in its own thread (ORB-SLAM2's `LoopClosing::Run`), fed by local mapping
-/// through [`Shared::loop_inbox`]. Per keyframe it detects and verifies under the map lock
-/// (tracking and local mapping wait between their own steps); on a loop it aborts a running
+/// through [`Shared::loop_inbox`]. Per keyframe it computes the bag of words outside the map
+/// lock, detects under it and verifies each candidate under a lock of its own (tracking and
+/// local mapping wait at most for one step); on a loop it aborts a running
 /// global BA and joins it, stops local mapping ([`Shared::stop_local_mapping`]), corrects the
 /// loop under the map lock (tracking waits), and starts a global BA on a snapshot in a thread
 /// of its own, which merges its result through the spanning tree ([`merge_global_ba`]) with
@@ -200,11 +203,22 @@ fn run_loop_closing(
                 lock_back_end(back_end)?.closer.places.set(kf, bow);
             }
         }
-        let found = {
+        // Detection under the map lock, then each candidate's verification under its own:
+        // tracking waits at most for one step, not for the whole verification.
+        let candidates = {
             let st = shared.lock_as(LockRole::LoopDetection)?;
             let mut b = lock_back_end(back_end)?;
-            b.closer.detect_and_verify(&st.map, rig, kf)?
+            b.closer.detect_candidates(&st.map, kf)?
         };
+        let mut found = None;
+        for c in candidates {
+            let st = shared.lock_as(LockRole::LoopDetection)?;
+            let mut b = lock_back_end(back_end)?;
+            found = b.closer.verify_candidate(&st.map, rig, kf, c)?;
+            if found.is_some() {
+                break;
+            }
+        }
         if let Some(found) = found {
             // ORB-SLAM2 `CorrectLoop`: stop a running global BA, then local mapping.
             if let Some(h) = gba.take() {

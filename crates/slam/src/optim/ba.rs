@@ -29,7 +29,6 @@ use faer::{Mat, Side};
 use nalgebra::{Matrix3, Matrix6, Matrix6x3, Vector3, Vector6};
 use rayon::prelude::*;
 use ssp_geometry::{Se3, StereoRig, Vec3};
-use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 /// Cost charged to an observation whose point falls behind its camera during a trial step
@@ -568,28 +567,7 @@ fn solve_damped(
     // a dense copy of the whole system.
     let rows: Vec<(Vec<f64>, [f64; 6])> = (0..n_cams)
         .into_par_iter()
-        .map(|ca| {
-            let mut row = vec![0.0; 36 * (ca + 1)];
-            let mut rhs = [0.0; 6];
-            for &(j, a) in index.of_cam(ca) {
-                let y = mul_6x3_3x3(normal.w[a].as_slice(), v_inv[j].as_slice());
-                let bp = normal.bp[j];
-                for (r, out) in rhs.iter_mut().enumerate() {
-                    *out += y[r] * bp[0] + y[6 + r] * bp[1] + y[12 + r] * bp[2];
-                }
-                for &(b, cb) in index.free_of(j) {
-                    if cb > ca {
-                        continue;
-                    }
-                    sub_6x3_times_3x6t(
-                        &mut row[36 * cb..36 * (cb + 1)],
-                        &y,
-                        normal.w[b].as_slice(),
-                    );
-                }
-            }
-            (row, rhs)
-        })
+        .map(|ca| reduced_row(normal, index, &v_inv, ca))
         .collect();
     let mut s = Mat::<f64>::zeros(dim, dim);
     let mut rhs = Mat::<f64>::zeros(dim, 1);
@@ -650,6 +628,34 @@ fn back_substitute(
     (dc, dp)
 }
 
+/// Block row `ca` of the reduced camera system, `−Σ_j W_aj (V_j + λI)⁻¹ W_bjᵀ` for the cameras
+/// `cb ≤ ca` (36 column-major doubles per block), and its right-hand side
+/// `Σ_j W_aj (V_j + λI)⁻¹ b_j`, summed over the points camera `ca` sees in increasing point
+/// order (the same bits whatever rayon's scheduling).
+fn reduced_row(
+    normal: &Normal,
+    index: &PointIndex,
+    v_inv: &[Matrix3<f64>],
+    ca: usize,
+) -> (Vec<f64>, [f64; 6]) {
+    let mut row = vec![0.0; 36 * (ca + 1)];
+    let mut rhs = [0.0; 6];
+    for &(j, a) in index.of_cam(ca) {
+        let y = mul_6x3_3x3(normal.w[a].as_slice(), v_inv[j].as_slice());
+        let bp = normal.bp[j];
+        for (r, out) in rhs.iter_mut().enumerate() {
+            *out += y[r] * bp[0] + y[6 + r] * bp[1] + y[12 + r] * bp[2];
+        }
+        for &(b, cb) in index.free_of(j) {
+            if cb > ca {
+                continue;
+            }
+            sub_6x3_times_3x6t(&mut row[36 * cb..36 * (cb + 1)], &y, normal.w[b].as_slice());
+        }
+    }
+    (row, rhs)
+}
+
 /// The reduced camera system of a large problem (more than [`MAX_DENSE_CAMERAS`] free
 /// cameras: a global BA over a long sequence) with only its non-zero blocks, the pairs of
 /// cameras that share a point, solved by the sparse Cholesky of [`super::sparse`]. Each block
@@ -661,29 +667,24 @@ fn solve_reduced_sparse(
     n_cams: usize,
     lambda: f64,
 ) -> Option<Vec<Vector6<f64>>> {
+    // Each block row dense while it is summed, then only its non-zero blocks kept (and the
+    // diagonal one, which every camera has: U + λI, with or without points).
     #[allow(clippy::type_complexity)]
     let rows: Vec<(Vec<(usize, [f64; 36])>, [f64; 6])> = (0..n_cams)
         .into_par_iter()
         .map(|ca| {
-            let mut blocks: BTreeMap<usize, [f64; 36]> = BTreeMap::new();
-            // Every camera has its diagonal block (U + λI), with or without points.
-            blocks.insert(ca, [0.0; 36]);
-            let mut rhs = [0.0; 6];
-            for &(j, a) in index.of_cam(ca) {
-                let y = mul_6x3_3x3(normal.w[a].as_slice(), v_inv[j].as_slice());
-                let bp = normal.bp[j];
-                for (r, out) in rhs.iter_mut().enumerate() {
-                    *out += y[r] * bp[0] + y[6 + r] * bp[1] + y[12 + r] * bp[2];
-                }
-                for &(b, cb) in index.free_of(j) {
-                    if cb > ca {
-                        continue;
-                    }
-                    let blk = blocks.entry(cb).or_insert([0.0; 36]);
-                    sub_6x3_times_3x6t(blk, &y, normal.w[b].as_slice());
-                }
-            }
-            (blocks.into_iter().collect(), rhs)
+            let (row, rhs) = reduced_row(normal, index, v_inv, ca);
+            let blocks = row
+                .chunks_exact(36)
+                .enumerate()
+                .filter(|(cb, blk)| *cb == ca || blk.iter().any(|v| *v != 0.0))
+                .map(|(cb, blk)| {
+                    let mut b = [0.0; 36];
+                    b.copy_from_slice(blk);
+                    (cb, b)
+                })
+                .collect();
+            (blocks, rhs)
         })
         .collect();
     let dim = 6 * n_cams;

@@ -584,14 +584,7 @@ impl<E> System<E> {
                         }
                     }
                     None => {
-                        if let Some(mut b) = back_end_mut(&mut self.back_end, &self.loop_thread)? {
-                            let last = self.last_frame.as_ref();
-                            b.on_lost(
-                                last.and_then(|l| l.T_c_w),
-                                self.velocity,
-                                last.map_or(index, |l| l.index),
-                            );
-                        }
+                        self.start_outage(index)?;
                         // The velocity is kept: the next frame predicts over the gap.
                         self.state = TrackState::Lost;
                     }
@@ -673,21 +666,27 @@ impl<E> System<E> {
         self.record_unusable_frame(timestamp)
     }
 
+    /// Tells the back end's recovery that an outage starts at frame `index`: the last tracked
+    /// frame's pose and the velocity then, from which it predicts over the gap.
+    fn start_outage(&mut self, index: usize) -> Result<()> {
+        if let Some(mut b) = back_end_mut(&mut self.back_end, &self.loop_thread)? {
+            let last = self.last_frame.as_ref();
+            b.on_lost(
+                last.and_then(|l| l.T_c_w),
+                self.velocity,
+                last.map_or(index, |l| l.index),
+            );
+        }
+        Ok(())
+    }
+
     fn record_unusable_frame(&mut self, timestamp: f64) -> Result<()> {
         let index = self.n_frames;
         self.n_frames += 1;
         if self.state == TrackState::Ok {
-            // The outage starts here: the recovery predicts from the last tracked frame (as
-            // for a frame whose tracking failed), or the first usable frame after a blank
-            // one would have no prediction to try.
-            if let Some(mut b) = back_end_mut(&mut self.back_end, &self.loop_thread)? {
-                let last = self.last_frame.as_ref();
-                b.on_lost(
-                    last.and_then(|l| l.T_c_w),
-                    self.velocity,
-                    last.map_or(index, |l| l.index),
-                );
-            }
+            // The outage starts here, as for a frame whose tracking failed (or the first
+            // usable frame after a blank one would have no prediction to try).
+            self.start_outage(index)?;
             self.state = TrackState::Lost;
         }
         let e = self.repeated_entry(timestamp);

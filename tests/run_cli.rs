@@ -173,6 +173,28 @@ fn synth_tiny(
     (root, seq)
 }
 
+/// `ssp -q run SEQ --config synthetic.toml --arch orb --deterministic --out OUT`, which must
+/// succeed.
+fn run_orb_deterministic(seq: &Path, out: &Path) -> std::process::Output {
+    ok(&[
+        "-q",
+        "run",
+        s(seq),
+        "--config",
+        s(&synthetic_config()),
+        "--arch",
+        "orb",
+        "--deterministic",
+        "--out",
+        s(out),
+    ])
+}
+
+/// Distance between the camera centres of two KITTI pose lines (translations at 3, 7, 11).
+fn position_error(e: &[f64], g: &[f64]) -> f64 {
+    ((e[3] - g[3]).powi(2) + (e[7] - g[7]).powi(2) + (e[11] - g[11]).powi(2)).sqrt()
+}
+
 fn untracked(stats: &Value) -> Vec<u64> {
     stats["untracked_frames"]
         .as_array()
@@ -197,18 +219,7 @@ fn run_survives_black_and_frozen_frames() {
         &["--faults", "black:8,frozen:12-13"],
     );
     let out = tmp.path().join("out");
-    ok(&[
-        "-q",
-        "run",
-        s(&seq),
-        "--config",
-        s(&synthetic_config()),
-        "--arch",
-        "orb",
-        "--deterministic",
-        "--out",
-        s(&out),
-    ]);
+    run_orb_deterministic(&seq, &out);
     let poses = kitti_lines(&out.join("trajectory.txt"));
     assert_eq!(poses.len(), 20);
     let stats = read_stats(&out);
@@ -234,7 +245,7 @@ fn run_survives_black_and_frozen_frames() {
         if flagged.contains(&(f as u64)) {
             continue;
         }
-        let err = ((e[3] - g[3]).powi(2) + (e[7] - g[7]).powi(2) + (e[11] - g[11]).powi(2)).sqrt();
+        let err = position_error(e, g);
         assert!(err < MAX_ATE_M, "frame {f}: {err} m from the ground truth");
     }
 }
@@ -257,18 +268,7 @@ fn faults_are_reported_and_recovered_by_relocalisation() {
         ],
     );
     let out = tmp.path().join("out");
-    ok(&[
-        "-q",
-        "run",
-        s(&seq),
-        "--config",
-        s(&synthetic_config()),
-        "--arch",
-        "orb",
-        "--deterministic",
-        "--out",
-        s(&out),
-    ]);
+    run_orb_deterministic(&seq, &out);
     let stats = read_stats(&out);
     let reasons = stats["bad_input"].to_string();
     assert!(
@@ -305,7 +305,7 @@ fn faults_are_reported_and_recovered_by_relocalisation() {
     );
     for f in [13usize, 22, 27, 35, 39] {
         let (e, g) = (&poses[f], &gt[f]);
-        let err = ((e[3] - g[3]).powi(2) + (e[7] - g[7]).powi(2) + (e[11] - g[11]).powi(2)).sqrt();
+        let err = position_error(e, g);
         assert!(err < MAX_ATE_M, "frame {f}: {err} m from the ground truth");
     }
 }
@@ -343,7 +343,7 @@ fn threaded_runs_with_injected_delays_end_cleanly() {
         let poses = kitti_lines(&out.join("trajectory.txt"));
         assert_eq!(poses.len(), 30);
         let (e, g) = (&poses[29], &gt[29]);
-        let err = ((e[3] - g[3]).powi(2) + (e[7] - g[7]).powi(2) + (e[11] - g[11]).powi(2)).sqrt();
+        let err = position_error(e, g);
         assert!(
             err < MAX_ATE_M,
             "seed {seed}: last frame {err} m from the ground truth"
@@ -378,18 +378,7 @@ fn an_unreadable_frame_is_skipped_and_reported() {
     let bytes = std::fs::read(&right).unwrap();
     std::fs::write(&right, &bytes[..bytes.len() / 3]).unwrap();
     let out = tmp.path().join("out");
-    let run = ok(&[
-        "-q",
-        "run",
-        s(&seq),
-        "--config",
-        s(&synthetic_config()),
-        "--arch",
-        "orb",
-        "--deterministic",
-        "--out",
-        s(&out),
-    ]);
+    let run = run_orb_deterministic(&seq, &out);
     let err = String::from_utf8_lossy(&run.stderr);
     assert!(
         err.contains("frame 6: skipped") && err.contains("000006.png"),
@@ -424,7 +413,7 @@ fn an_unreadable_frame_is_skipped_and_reported() {
             "frame {f} not tracked: {stats}"
         );
         let (e, g) = (&poses[f], &gt[f]);
-        let err = ((e[3] - g[3]).powi(2) + (e[7] - g[7]).powi(2) + (e[11] - g[11]).powi(2)).sqrt();
+        let err = position_error(e, g);
         assert!(err < MAX_ATE_M, "frame {f}: {err} m from the ground truth");
     }
     let csv = std::fs::read_to_string(out.join("frames.csv")).unwrap();
@@ -464,7 +453,7 @@ fn an_unreadable_frame_is_skipped_and_reported() {
     let partial = kitti_lines(&stop.join("trajectory.txt"));
     assert_eq!(partial.len(), 6);
     for (f, (e, g)) in partial.iter().zip(&gt).enumerate() {
-        let err = ((e[3] - g[3]).powi(2) + (e[7] - g[7]).powi(2) + (e[11] - g[11]).powi(2)).sqrt();
+        let err = position_error(e, g);
         assert!(
             err < MAX_ATE_M,
             "stopped run, frame {f}: {err} m from the ground truth"

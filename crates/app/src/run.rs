@@ -1224,12 +1224,11 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
     };
     let wall_s = t0.elapsed().as_secs_f64();
 
-    let traj = match (system.trajectory(), failure) {
-        (Ok(t), failure) => (t, failure),
-        (Err(_), Some(e)) => return Err(e),
-        (Err(e), None) => return Err(e.into()),
+    // Without a trajectory there is nothing to write: the first error is the one to report.
+    let traj = match system.trajectory() {
+        Ok(t) => t,
+        Err(e) => return Err(failure.unwrap_or_else(|| e.into())),
     };
-    let (traj, failure) = traj;
     if failure.is_none() && traj.len() != n {
         bail!("internal: {} trajectory entries for {n} frames", traj.len());
     }

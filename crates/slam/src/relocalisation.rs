@@ -229,14 +229,9 @@ pub fn relocalise<R: Rng>(
     let candidates = places.candidates(map, &bow, &BTreeSet::new(), 0.0);
     let descriptors = frame.features.descriptors.clone();
     let rows = descriptors.rows();
-    let n_candidates = candidates.len();
-    let candidate_frames: Vec<usize> = candidates
-        .iter()
-        .filter_map(|&c| map.keyframe(c).ok().map(|k| k.frame_index))
-        .collect();
     // The best of each stage over the candidates, for the debug log of a failure.
     let (mut best_bow, mut best_pnp, mut best_final) = (0, 0, 0);
-    for c in candidates {
+    for &c in &candidates {
         let Some((_, fv_c)) = places.get(c) else {
             continue;
         };
@@ -288,8 +283,12 @@ pub fn relocalise<R: Rng>(
     tracing::debug!(
         frame = frame.index,
         keypoints = frame.features.keypoints.len(),
-        candidates = n_candidates,
-        candidate_frames = ?candidate_frames,
+        candidates = candidates.len(),
+        // Evaluated only when the debug log is on.
+        candidate_frames = ?candidates
+            .iter()
+            .filter_map(|&c| map.keyframe(c).ok().map(|k| k.frame_index))
+            .collect::<Vec<_>>(),
         best_bow_matches = best_bow,
         best_pnp_inliers = best_pnp,
         best_inliers = best_final,

@@ -81,6 +81,34 @@ pub struct SlamTable {
     /// iterations with the Huber kernel, outliers out, 10 more) or `"orb-slam3"` (one pass of
     /// 10 with the kernel), [`ssp_slam::LocalBaSchedule`].
     pub local_ba: Option<LocalBaName>,
+    /// Dynamic-point rejection ([`ssp_slam::semantic`]): `"dynamic"` removes the keypoints of
+    /// `movable_classes` from every frame (they neither track nor make map points), `"off"`
+    /// keeps them. Default: `dynamic` for a model with a semantic head (`ssp`), `off` for the
+    /// others; `dynamic` with a model without one says so once and runs unfiltered.
+    pub semantic_filter: Option<SemanticFilterName>,
+    /// The classes `semantic_filter = "dynamic"` removes, by the model's class names
+    /// (case-insensitive; default `["Car", "Pedestrian", "Bicyclist"]`).
+    pub movable_classes: Option<Vec<String>>,
+}
+
+/// The names of [`SlamTable::semantic_filter`] (and of `ssp run --semantic-filter`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SemanticFilterName {
+    /// Keep every keypoint.
+    Off,
+    /// Remove the movable classes' keypoints.
+    Dynamic,
+}
+
+impl SemanticFilterName {
+    /// The name in configs and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Off => "off",
+            Self::Dynamic => "dynamic",
+        }
+    }
 }
 
 /// The names of [`SlamTable::local_ba`].
@@ -189,6 +217,8 @@ impl RunConfig {
                     match_low: None,
                     init_matching: None,
                     local_ba: None,
+                    semantic_filter: None,
+                    movable_classes: None,
                 }),
                 orb: Some(OrbTable {
                     n_features: s.n_features,

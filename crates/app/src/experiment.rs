@@ -46,6 +46,7 @@
 //! int8_scales = "..."            # optional: ssp run --int8-scales
 //! detection_threshold = 0.001    # optional: ssp run --detection-threshold
 //! allow_unvalidated_int8 = true  # optional: ssp run --allow-unvalidated-int8
+//! semantic_filter = "off"        # optional: ssp run --semantic-filter (off | dynamic)
 //! ```
 //! Relative paths are relative to the recipe's folder. `${NAME}` anywhere in the recipe is
 //! replaced by the value of `ssp experiment --set NAME=VALUE`, else of the environment
@@ -260,6 +261,8 @@ pub struct SynthEntry {
     /// `--procedural-textures` instead of the shared photographs.
     #[serde(default)]
     pub procedural_textures: bool,
+    /// `--blocks on|off` (default: the preset's; on for kitti06).
+    pub blocks: Option<bool>,
 }
 
 fn default_stride() -> usize {
@@ -279,7 +282,7 @@ impl SynthEntry {
             ),
         };
         format!(
-            "{}-seed{}-start{}-frames{}-stride{}-{size}{}",
+            "{}-seed{}-start{}-frames{}-stride{}-{size}{}{}",
             self.preset,
             self.seed,
             self.start,
@@ -289,8 +292,16 @@ impl SynthEntry {
                 "-procedural"
             } else {
                 ""
-            }
+            },
+            if self.blocks() { "-blocks" } else { "" }
         )
+    }
+
+    /// Whether the render has building blocks (`blocks`, else the preset's default).
+    fn blocks(&self) -> bool {
+        self.blocks.unwrap_or_else(|| {
+            ssp_synth::Preset::from_name(&self.preset).is_some_and(|p| p.default_blocks())
+        })
     }
 
     /// Renders into `root` (the KITTI odometry layout, sequence 00) unless a complete sequence
@@ -328,6 +339,7 @@ impl SynthEntry {
         };
         let mut opt =
             SynthOptions::new(PathSource::Preset(preset), root.to_path_buf(), 0, textures);
+        opt.blocks = self.blocks;
         opt.use_kitti_poses_in(&crate::registry::data_dir());
         opt.seed = self.seed;
         opt.frames = self.frames;
@@ -366,6 +378,8 @@ pub struct ExtractorEntry {
     /// `ssp run --allow-unvalidated-int8` (the int8 validation's own runs).
     #[serde(default)]
     pub allow_unvalidated_int8: bool,
+    /// `ssp run --semantic-filter`: `"off"` or `"dynamic"` (default: the run's default).
+    pub semantic_filter: Option<crate::config::SemanticFilterName>,
 }
 
 /// A recipe.
@@ -636,6 +650,7 @@ fn jobs(recipe: &Recipe, out: &Path) -> Result<Vec<RunJob>> {
                 }
                 spec.int8_scales = e.int8_scales.clone();
                 spec.allow_unvalidated_int8 = e.allow_unvalidated_int8;
+                spec.semantic_filter = e.semantic_filter;
                 spec.detection_threshold = e.detection_threshold;
                 if arch.network().is_some() && !recipe.threshold_jitter.is_empty() {
                     spec.threshold_factor =

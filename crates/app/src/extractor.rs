@@ -152,6 +152,9 @@ pub struct ExtractorSpec {
     pub threads: Option<usize>,
     /// Run the semantic head (ssp).
     pub semantic: bool,
+    /// With `semantic`: the dense label map too (`false`: only the keypoints' classes, the
+    /// cheaper path SLAM takes; [`SuperPointOptions::label_map`]).
+    pub label_map: bool,
     /// Network executor: auto, channels-last, channels-last-unfused, onednn, eager.
     pub backend: String,
 }
@@ -174,6 +177,7 @@ impl ExtractorSpec {
             int8_scales: None,
             threads: None,
             semantic: false,
+            label_map: true,
             backend: "auto".into(),
         }
     }
@@ -256,6 +260,7 @@ impl ExtractorSpec {
             threads: self.threads,
             post: self.post(),
             semantic: self.semantic,
+            label_map: self.label_map,
             backend: Backend::parse(&self.backend)?,
         })
     }

@@ -14,6 +14,8 @@
 //! - [`info`]: what a sequence folder holds.
 //! - [`evaluation`]: the trajectory-evaluation steps the commands share (APE/RPE of a run,
 //!   repeated-run comparison from file globs).
+//! - [`semantic`]: the semantic head measured (`ssp eval semantic`: per-class IoU, mIoU) and
+//!   its label-map files.
 //! - [`demo`]: `ssp demo`, end to end, as function calls.
 //! - [`experiment`]: `ssp experiment` recipes, the local runner, the Slurm emitter and the
 //!   Table II collector.
@@ -32,6 +34,7 @@ pub mod extractor;
 pub mod info;
 pub mod registry;
 pub mod run;
+pub mod semantic;
 pub mod threads;
 
 pub use error::{AppError, Context, Result};

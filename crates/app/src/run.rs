@@ -157,6 +157,9 @@ pub struct RunSpec {
     /// Debug: the longest delay (ms) injected into the SLAM threads at their lock and hand-over
     /// points (`--inject-delays`, [`ssp_slam::contention`]; 0 = none), seeded with `seed`.
     pub inject_delays_ms: f64,
+    /// `--semantic-filter`: dynamic-point rejection, over the config's `[slam]
+    /// semantic_filter`; `None`: the config's, else `dynamic` for a model with a semantic head.
+    pub semantic_filter: Option<crate::config::SemanticFilterName>,
 }
 
 impl RunSpec {
@@ -193,6 +196,7 @@ impl RunSpec {
             localization_only: false,
             recording: None,
             inject_delays_ms: 0.0,
+            semantic_filter: None,
         }
     }
 
@@ -253,6 +257,10 @@ impl RunSpec {
         }
         opt("--load-map", path(&self.load_map));
         opt("--vocab", path(&self.vocab));
+        opt(
+            "--semantic-filter",
+            self.semantic_filter.map(|f| f.name().to_string()),
+        );
         if self.realtime {
             v.push("--realtime".into());
         }
@@ -438,6 +446,9 @@ pub struct RunStats {
     /// `--inject-delays`: the longest delay injected into the SLAM threads (ms); `null` when
     /// none (a debug option of the concurrency tests).
     pub inject_delays_ms: Option<f64>,
+    /// Dynamic-point rejection ([`ssp_slam::semantic`]): what was asked, what ran and why,
+    /// the classes removed and how many keypoints they were.
+    pub semantic_filter: SemanticFilterStats,
     /// The point-count thresholds scale to each frame's keypoints for this many features
     /// (`null`: ORB-SLAM2's absolute counts).
     pub threshold_features: Option<usize>,
@@ -813,6 +824,8 @@ fn build_extractor(
                 precision: spec.precision.clone(),
                 int8_scales,
                 semantic: semantic && arch == ExtractorArch::Ssp,
+                // SLAM and its recordings need the keypoints' classes, not the label map.
+                label_map: false,
                 ..ExtractorSpec::new(arch)
             };
             let mut selected = ex.selected_precision()?;
@@ -1034,6 +1047,17 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
         registry.describe()
     ));
     let wants_frames = observer.wants_frames();
+    let (semantic_filter, semantic, semantic_warning) = choose_semantic_filter(spec, &cfg, &model)?;
+    if let Some(w) = &semantic_warning {
+        observer.warning(w);
+    }
+    if semantic.active {
+        observer.note(&format!(
+            "semantic filter: keypoints of {} removed ({})",
+            semantic.classes.join(", "),
+            semantic.reason
+        ));
+    }
     let model_threshold = ModelExtractorSettings::for_model(&model)?.detection_threshold;
     if let (None, Some(t)) = (spec.detection_threshold, model_threshold) {
         observer.note(&format!(
@@ -1051,7 +1075,7 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
         &model,
         model_threshold,
         &cfg,
-        wants_frames,
+        wants_frames || semantic.active,
     )?;
     if input_scale != 1.0 {
         observer.note(&format!(
@@ -1103,6 +1127,7 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
         config.stereo_matching = StereoMatching::Rows(RowStereoOptions::default());
     }
     cfg.apply(&mut config, kind)?;
+    config.semantic_filter = semantic_filter;
     let min_init_points = config.min_init_points;
     let scaled_thresholds = config.threshold_feature_count;
     let wait_for_mapper = config.wait_for_mapper && !config.deterministic;
@@ -1293,6 +1318,8 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
     for w in &warnings {
         observer.warning(w);
     }
+    // Printed when the run started.
+    warnings.splice(0..0, semantic_warning);
     std::fs::create_dir_all(&spec.out)
         .with_context(|| format!("cannot create {}", spec.out.display()))?;
     write_kitti(spec.out.join("trajectory.txt"), &poses)?;
@@ -1363,6 +1390,11 @@ pub fn run_sequence(spec: &RunSpec, observer: &mut dyn RunObserver) -> Result<Ru
         mapper_wait_ms: system.mapper_waits().1,
         lock_waits: system.lock_waits(),
         inject_delays_ms: (spec.inject_delays_ms > 0.0).then_some(spec.inject_delays_ms),
+        semantic_filter: SemanticFilterStats {
+            keypoints_removed: system.semantic_dropped().0,
+            frames_with_removals: system.semantic_dropped().1,
+            ..semantic
+        },
         threshold_features: scaled_thresholds,
         detection_threshold: precision
             .as_ref()
@@ -1623,6 +1655,110 @@ impl Feed<'_> {
         };
         Ok((image, left, right))
     }
+}
+
+/// `stats.json`'s `semantic_filter`.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct SemanticFilterStats {
+    /// What the run was asked for: `"off"`, `"dynamic"`, or `null` (the default).
+    pub requested: Option<&'static str>,
+    /// Whether keypoints were filtered.
+    pub active: bool,
+    /// Why (the default for a model with or without a semantic head, the option, or the
+    /// model's lack of a head).
+    pub reason: String,
+    /// The movable classes removed (empty when not active).
+    pub classes: Vec<String>,
+    /// Keypoints removed over the run.
+    pub keypoints_removed: usize,
+    /// Frames that lost at least one keypoint to the filter.
+    pub frames_with_removals: usize,
+}
+
+/// The semantic filter of a run (`--semantic-filter`, then `[slam] semantic_filter`, then the
+/// default: `dynamic` for a model with a semantic head), with the movable classes' ids read
+/// from the model's class names; a `dynamic` request for a model without a head gives a
+/// warning and no filter.
+fn choose_semantic_filter(
+    spec: &RunSpec,
+    cfg: &RunConfig,
+    model: &ModelChoice,
+) -> Result<(
+    ssp_slam::SemanticFilter,
+    SemanticFilterStats,
+    Option<String>,
+)> {
+    use crate::config::SemanticFilterName;
+    let table = cfg.slam.as_ref();
+    let requested = spec
+        .semantic_filter
+        .or_else(|| table.and_then(|t| t.semantic_filter));
+    let has_head = model.arch == ExtractorArch::Ssp;
+    let mut stats = SemanticFilterStats {
+        requested: requested.map(SemanticFilterName::name),
+        ..SemanticFilterStats::default()
+    };
+    let (active, reason, warning) = match (requested, has_head) {
+        (Some(SemanticFilterName::Off), _) => (false, "turned off".to_string(), None),
+        (None, false) => (
+            false,
+            format!("off: {} has no semantic head", model.arch),
+            None,
+        ),
+        (None, true) => (
+            true,
+            "the default for a model with a semantic head".to_string(),
+            None,
+        ),
+        (Some(SemanticFilterName::Dynamic), true) => (true, "asked for".to_string(), None),
+        (Some(SemanticFilterName::Dynamic), false) => {
+            let why = format!(
+                "semantic_filter = \"dynamic\" needs a model with a semantic head (ssp); {} has \
+                 none, so this run is not filtered",
+                model.arch
+            );
+            (false, why.clone(), Some(why))
+        }
+    };
+    stats.active = active;
+    stats.reason = reason;
+    if !active {
+        return Ok((ssp_slam::SemanticFilter::Off, stats, warning));
+    }
+    let names = model_class_names(model);
+    let movable: Vec<String> = table
+        .and_then(|t| t.movable_classes.clone())
+        .unwrap_or_else(|| {
+            crate::semantic::DEFAULT_MOVABLE
+                .iter()
+                .map(|s| s.to_string())
+                .collect()
+        });
+    let ids = crate::semantic::class_ids(&movable, &names).context("[slam] movable_classes")?;
+    stats.classes = ids.iter().map(|&i| names[i].clone()).collect();
+    let classes = ids
+        .into_iter()
+        .map(|i| u16::try_from(i).unwrap_or(u16::MAX))
+        .collect();
+    Ok((ssp_slam::SemanticFilter::Dynamic { classes }, stats, None))
+}
+
+/// The class names of a model's semantic head (its weights' `class_names`; CamVid's when the
+/// weights carry none).
+fn model_class_names(model: &ModelChoice) -> Vec<String> {
+    model
+        .weights
+        .as_ref()
+        .and_then(|w| ssp_features::weights::read_safetensors_metadata(w).ok())
+        .and_then(|m| m.get("class_names").cloned())
+        .and_then(|s| serde_json::from_str::<Vec<String>>(&s).ok())
+        .filter(|v| !v.is_empty())
+        .unwrap_or_else(|| {
+            crate::semantic::CAMVID_CLASS_NAMES
+                .iter()
+                .map(|s| s.to_string())
+                .collect()
+        })
 }
 
 /// `--realtime`: how far extraction fell behind the frames' arrival times.

@@ -11,12 +11,17 @@
 //! ssp eval kitti GT EST [--json]
 //! ssp eval compare --gt GT [--gt-times TIMES.txt] --group NAME=GLOB [--group ...] [--metric ape|rpe]
 //!                  [--align sim3] [--stat mean|rmse] [--json] [--plot OUT.png|svg]
+//! ssp eval semantic --images DIR --labels DIR [--arch ssp] [--weights W] [--input-scale S]
+//!                   [--ignore 11] [--movable Car,Pedestrian,Bicyclist] [--predictions DIR] [--json]
 //! ```
 //!
 //! JSON: `ape`/`rpe` print `{"rmse","mean","median","std","min","max","sse","n","scale"}`;
 //! `kitti` prints `{"t_rel","r_rel"}`; `compare` prints one entry per group (in the order given)
 //! `{"NAME": {"runs": [per-run statistic...], "mean", "std", "p_value"}, ...}` where `p_value`
-//! is the Kruskal–Wallis p-value between all groups (null with a single group).
+//! is the Kruskal–Wallis p-value between all groups (null with a single group). `semantic`
+//! prints `{"images", "pixels", "classes": [{"id", "name", "iou", "truth_pixels",
+//! "predicted_pixels"}], "miou", "pixel_accuracy", "union": {"classes", "iou", "rest_iou",
+//! "miou"}, "input_scale", "per_image": [...], "seconds", "model"}` ([`ssp_app::semantic`]).
 
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
@@ -44,6 +49,52 @@ pub enum EvalCommand {
     Kitti(KittiArgs),
     /// Repeated runs: per-run statistic, per-group mean ± std, Kruskal–Wallis p-value.
     Compare(CompareArgs),
+    /// The semantic head against label PNGs: per-class IoU, mIoU, the movable classes' union.
+    Semantic(SemanticArgs),
+}
+
+/// `ssp eval semantic`.
+#[derive(Debug, Args)]
+pub struct SemanticArgs {
+    /// Folder of images (e.g. ../shared/data/camvid/val, or a rendered sequence's image_0).
+    #[arg(long)]
+    pub images: PathBuf,
+    /// Folder of label PNGs, one per image with the same stem: single-channel class ids
+    /// (e.g. ../shared/data/camvid/valannot, or a rendered sequence's semantic_0).
+    #[arg(long)]
+    pub labels: PathBuf,
+    /// Weights (default: the shipped ssp model).
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// Models folder (default: SSP_MODELS, beside the executable, the source tree).
+    #[arg(long)]
+    pub models: Option<PathBuf>,
+    /// Network input scale (1: the images' size; 0.6667 runs CamVid's 480x360 at the 320x240
+    /// the shipped models were trained at). The labels are always scored at their own size.
+    #[arg(long, default_value_t = 1.0)]
+    pub input_scale: f32,
+    /// Label id not counted (CamVid's void).
+    #[arg(long, default_value_t = ssp_app::semantic::CAMVID_VOID)]
+    pub ignore: u16,
+    /// Classes scored together against the rest (comma-separated names).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "Car,Pedestrian,Bicyclist"
+    )]
+    pub movable: Vec<String>,
+    /// Write each prediction here (`STEM.png` class ids, `STEM_colour.png`).
+    #[arg(long)]
+    pub predictions: Option<PathBuf>,
+    /// Only the first N images.
+    #[arg(long)]
+    pub limit: Option<usize>,
+    /// Network precision (auto: bf16 on a CPU with AMX / AVX-512 BF16, else f32).
+    #[arg(long, default_value = "auto")]
+    pub precision: String,
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// Options shared by `ape` and `rpe` for reading and pairing the two files.
@@ -212,6 +263,7 @@ pub fn run(cmd: EvalCommand) -> Result<()> {
         EvalCommand::Rpe(a) => run_rpe(a),
         EvalCommand::Kitti(a) => run_kitti(a),
         EvalCommand::Compare(a) => run_compare(a),
+        EvalCommand::Semantic(a) => run_semantic(a),
     }
 }
 
@@ -365,6 +417,52 @@ fn run_compare(a: CompareArgs) -> Result<()> {
     for path in &a.output.plot {
         plot_comparison(path, &c, &opts)?;
         eprintln!("wrote {}", path.display());
+    }
+    Ok(())
+}
+
+fn run_semantic(a: SemanticArgs) -> Result<()> {
+    use ssp_app::semantic::{evaluate_semantic, semantic_text, SemanticEvalOptions};
+    use ssp_app::{ExtractorArch, ExtractorSpec, ModelRegistry, RegistryRequest};
+    let registry = ModelRegistry::resolve(&match &a.models {
+        Some(d) => RegistryRequest::Explicit(d.clone()),
+        None => RegistryRequest::Search,
+    })?;
+    let model = ssp_app::default_model(Some(ExtractorArch::Ssp), a.weights.clone(), &registry)?;
+    let spec = ExtractorSpec {
+        weights: model.weights.clone(),
+        precision: a.precision.clone(),
+        semantic: true,
+        ..ExtractorSpec::new(ExtractorArch::Ssp)
+    };
+    let precision = spec.selected_precision()?;
+    let opts = SemanticEvalOptions {
+        input_scale: a.input_scale,
+        ignore: a.ignore,
+        movable: a.movable.clone(),
+        predictions: a.predictions.clone(),
+        limit: a.limit,
+    };
+    let e = evaluate_semantic(spec.build()?, &a.images, &a.labels, &opts)?;
+    let weights = model
+        .weights
+        .as_ref()
+        .map(|w| w.display().to_string())
+        .unwrap_or_default();
+    if a.json {
+        let mut v = serde_json::to_value(&e)?;
+        v["model"] =
+            json!({"arch": "ssp", "weights": weights, "precision": precision.precision.name()});
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        println!(
+            "ssp ({weights}, {}), {} on {}\n",
+            precision.precision.name(),
+            a.images.display(),
+            a.labels.display()
+        );
+        print!("{}", semantic_text(&e));
+        println!("{:.1} s of network and post-processing", e.seconds);
     }
     Ok(())
 }

@@ -1,7 +1,10 @@
 //! `ssp extract`: keypoints and descriptors of one image with SuperPoint (`sp-v1`, `sp`, `ssp`)
 //! or an OpenCV baseline (`orb`, `sift`); prints a summary, or JSON with `--json`
 //! (`{"width", "height", "keypoints": [[x, y, score], ...], "descriptors": [[...], ...]}`,
-//! keypoints by decreasing score), and draws the keypoints with `--draw OUT.png`.
+//! keypoints by decreasing score, plus `"classes"` with `--semantic`), and draws the keypoints
+//! with `--draw OUT.png`. With `--semantic` (ssp) it prints the classes' shares of the image
+//! and of the keypoints, and `--semantic-out LABELS.png` writes the label map (8-bit class ids)
+//! and `LABELS_colour.png`.
 //!
 //! The clap layer of the extractor options shared by the commands ([`ExtractorArgs`] →
 //! [`ssp_app::ExtractorSpec`]); building and drawing live in [`ssp_app::extractor`].
@@ -120,6 +123,7 @@ impl ExtractorArgs {
             int8_scales: self.int8_scales.clone(),
             threads: self.threads,
             semantic: self.semantic,
+            label_map: true,
             backend: self.backend.clone(),
         }
     }
@@ -158,6 +162,10 @@ pub struct ExtractArgs {
     /// Write the image with the keypoints drawn to this PNG.
     #[arg(long)]
     pub draw: Option<PathBuf>,
+    /// With --semantic: write the label map to this PNG (8-bit class ids, the image's size)
+    /// and a coloured copy beside it (`NAME_colour.png`, the CamVid palette).
+    #[arg(long, requires = "semantic")]
+    pub semantic_out: Option<PathBuf>,
 }
 
 /// Runs `ssp extract`.
@@ -172,6 +180,13 @@ pub fn run(args: ExtractArgs) -> Result<()> {
     if let Some(out) = &args.draw {
         draw_keypoints(&args.image, &f, out)?;
     }
+    if let Some(out) = &args.semantic_out {
+        let Some(labels) = &f.labels else {
+            anyhow::bail!("--semantic-out: {} gave no label map", ex.name());
+        };
+        ssp_app::semantic::write_label_png(out, labels)?;
+        ssp_app::semantic::write_label_colour_png(&ssp_app::semantic::colour_path(out), labels)?;
+    }
     if args.json {
         println!("{}", features_json(&f)?);
     } else {
@@ -184,6 +199,47 @@ pub fn run(args: ExtractArgs) -> Result<()> {
             ex.name(),
             1e3 * secs
         );
+        if let Some(l) = &f.labels {
+            println!("{}", class_summary(&f, l));
+        }
     }
     Ok(())
+}
+
+/// One line per class present: its share of the pixels and of the keypoints.
+fn class_summary(f: &ssp_features::Features, l: &ssp_features::LabelMap) -> String {
+    let n = l.labels.len().max(1) as f64;
+    let k = f.keypoints.len().max(1) as f64;
+    let classes = l
+        .labels
+        .iter()
+        .copied()
+        .max()
+        .map_or(0, |m| usize::from(m) + 1);
+    let mut pixels = vec![0usize; classes];
+    for &c in &l.labels {
+        pixels[usize::from(c)] += 1;
+    }
+    let mut kps = vec![0usize; classes];
+    for c in f.keypoints.iter().filter_map(|kp| kp.class) {
+        if let Some(v) = kps.get_mut(usize::from(c)) {
+            *v += 1;
+        }
+    }
+    let name = |c: usize| {
+        l.class_names
+            .get(c)
+            .cloned()
+            .unwrap_or_else(|| format!("class {c}"))
+    };
+    let mut s = String::from("class: % of pixels, % of keypoints");
+    for c in (0..classes).filter(|&c| pixels[c] > 0) {
+        s.push_str(&format!(
+            "\n  {:<11} {:5.1} {:5.1}",
+            name(c),
+            100.0 * pixels[c] as f64 / n,
+            100.0 * kps[c] as f64 / k
+        ));
+    }
+    s
 }

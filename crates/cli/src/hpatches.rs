@@ -280,6 +280,7 @@ fn build_extractor(
             grid: None,
         },
         semantic: false,
+        label_map: true,
         ..SuperPointOptions::default()
     };
     let ext = SuperPointExtractor::from_file(&path, Some(sp_arch), options).with_context(|| {

@@ -13,8 +13,10 @@
 //!   relative to the first frame) with `…/ground_truth_camera` (the true position at the frame),
 //!   `world/trajectory/final` (the estimate after the last
 //!   keyframe corrections, at the last frame);
-//! - `world/map/points` (coloured by semantic class if known, else by depth in the reference
-//!   keyframe on a blue→red ramp over [`DEPTH_NEAR_M`, `DEPTH_FAR_M`]), `world/map/keyframes`
+//! - `world/map/points` (coloured by semantic class if known, the majority class of its
+//!   observations, else by depth in the reference keyframe on a blue→red ramp over
+//!   [`DEPTH_NEAR_M`, `DEPTH_FAR_M`]; with class ids, named by the class legend, an annotation
+//!   context logged at `world`), `world/map/keyframes`
 //!   (centres), `world/map/covisibility`, `world/map/loops`;
 //! - `timings/<component>` (ms) and `map/keyframes`, `map/points` as scalar plots.
 //!
@@ -71,17 +73,10 @@ const KEYFRAME: [u8; 3] = [200, 60, 220];
 const COVISIBILITY: [u8; 4] = [120, 200, 120, 110];
 const LOOP: [u8; 3] = [255, 0, 160];
 
-/// The semantic class colour: the SegNet CamVid palette the synthetic renderer uses for its
-/// label previews (`ssp_synth::CLASS_COLOURS`); classes beyond it take the last
-/// entry (Void).
+/// The semantic class colour ([`ssp_app::semantic::class_colour`]: the SegNet CamVid palette
+/// of the renderer's label previews; void and classes beyond it black).
 fn class_colour(c: u16) -> Color {
-    let palette = &ssp_synth::CLASS_COLOURS;
-    let [r, g, b] = palette
-        .get(usize::from(c))
-        .or(palette.last())
-        .copied()
-        .unwrap_or([0, 0, 0]);
-    Color::from_rgb(r, g, b)
+    rgb(ssp_app::semantic::class_colour(c))
 }
 
 fn rgb([r, g, b]: [u8; 3]) -> Color {
@@ -208,6 +203,19 @@ impl Visualizer for RerunRecorder {
         self.rec
             .log_static("world", &ViewCoordinates::RDF())
             .context("rerun: world")?;
+        // The class legend of the keypoints and map points (CamVid's classes, the shipped
+        // models' and the renderer's).
+        let classes = ssp_app::semantic::CAMVID_CLASS_NAMES
+            .iter()
+            .chain(std::iter::once(&"Void"))
+            .enumerate()
+            .map(|(i, &name)| {
+                let [r, g, b] = ssp_app::semantic::class_colour(i as u16);
+                (i as u16, name, rerun::Rgba32::from_rgb(r, g, b))
+            });
+        self.rec
+            .log_static("world", &rerun::AnnotationContext::new(classes))
+            .context("rerun: class legend")?;
         self.rec.log_static(
             "world/camera/image",
             &Pinhole::from_focal_length_and_resolution(
@@ -324,12 +332,19 @@ impl Visualizer for RerunRecorder {
                 None => depth_colour(z),
             })
             .collect();
-        self.rec.log(
-            "world/map/points",
-            &Points3D::new(m.points.clone())
-                .with_colors(colours)
-                .with_radii([MAP_POINT_RADIUS]),
-        )?;
+        let mut points = Points3D::new(m.points.clone())
+            .with_colors(colours)
+            .with_radii([MAP_POINT_RADIUS]);
+        if m.classes.iter().any(Option::is_some) {
+            // Class ids name each point's class in the viewer (the legend logged at `world`);
+            // a point without one is shown as void.
+            points = points.with_class_ids(
+                m.classes
+                    .iter()
+                    .map(|c| c.unwrap_or(ssp_app::semantic::CAMVID_VOID)),
+            );
+        }
+        self.rec.log("world/map/points", &points)?;
         let centres: Vec<[f32; 3]> = m.keyframes.iter().map(p3).collect();
         self.rec.log(
             "world/map/keyframes",

@@ -197,6 +197,12 @@ pub struct RunArgs {
     /// loop-closing threads, seeded with --seed; stats.json reports the lock waits.
     #[arg(long, value_name = "MS", default_value_t = 0.0)]
     pub inject_delays: f64,
+    /// Dynamic-point rejection: dynamic (remove the keypoints of the movable classes, [slam]
+    /// movable_classes, default car, pedestrian, bicyclist) or off. Default: the config's
+    /// [slam] semantic_filter, else dynamic for a model with a semantic head (ssp) and off for
+    /// the others.
+    #[arg(long, value_parser = parse_semantic_filter)]
+    pub semantic_filter: Option<ssp_app::config::SemanticFilterName>,
     /// Run the learned extractor on the image scaled by this factor, in (0, 4], or auto (the
     /// default: 1 on images of at least 320x240, such as KITTI's; on smaller ones the integer
     /// factor up to 4 that brings them to about KITTI's pixel count: 3 for 416x128).
@@ -286,6 +292,7 @@ impl RunArgs {
             localization_only: self.localization_only,
             recording: self.rerun.clone(),
             inject_delays_ms: self.inject_delays,
+            semantic_filter: self.semantic_filter,
         }
     }
 
@@ -486,4 +493,14 @@ pub fn run(args: RunArgs, quiet: bool) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// `off` / `dynamic`.
+fn parse_semantic_filter(s: &str) -> Result<ssp_app::config::SemanticFilterName, String> {
+    use ssp_app::config::SemanticFilterName;
+    match s {
+        "off" => Ok(SemanticFilterName::Off),
+        "dynamic" => Ok(SemanticFilterName::Dynamic),
+        _ => Err(format!("'{s}' is not off or dynamic")),
+    }
 }

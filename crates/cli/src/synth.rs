@@ -74,6 +74,10 @@ pub struct SynthArgs {
     /// Turn off the sub-sampling of geometric edges.
     #[arg(long)]
     no_edge_aa: bool,
+    /// Fill the open ground within 70 m of the path with building blocks: on or off (default:
+    /// on for kitti06, whose U-turn otherwise looks over empty ground; off for the others).
+    #[arg(long, value_parser = parse_on_off)]
+    blocks: Option<bool>,
     /// Also write synth_frame.png and synth_semantic.png (coloured) of frame --preview-frame
     /// into this folder.
     #[arg(long)]
@@ -86,6 +90,15 @@ pub struct SynthArgs {
     /// print stereo frames/s and CPU seconds per stereo frame of each, with the load average.
     #[arg(long)]
     bench: bool,
+}
+
+/// `on` / `off`.
+fn parse_on_off(s: &str) -> std::result::Result<bool, String> {
+    match s {
+        "on" => Ok(true),
+        "off" => Ok(false),
+        _ => Err(format!("'{s}' is not on or off")),
+    }
 }
 
 /// The 1-, 5- and 15-minute load averages (`/proc/loadavg`), or "unknown".
@@ -201,6 +214,7 @@ pub fn run(args: SynthArgs, quiet: bool) -> Result<()> {
     opt.motion_blur = args.motion_blur;
     opt.shutter = args.shutter;
     opt.aa_edges = !args.no_edge_aa;
+    opt.blocks = args.blocks;
 
     if args.bench {
         let load_before = load_average();

@@ -12,8 +12,8 @@
 //!   relative to the first frame of the sequence, as the estimate is (no alignment is fitted:
 //!   what is seen is the raw drift);
 //! - a map point's depth is `z` of `p_c = T_c_w · p_w` in its reference keyframe, its class is
-//!   the semantic class of the keypoint it was observed at in that keyframe (when the extractor
-//!   has a semantic head).
+//!   the most frequent semantic class of the keypoints observing it ([`ssp_slam::Map::point_class`],
+//!   when the extractor has a semantic head).
 
 #![allow(non_snake_case)]
 
@@ -107,18 +107,11 @@ impl MapSnapshot {
         for mp in map.map_points() {
             snap.points
                 .push([mp.p_w.x as f32, mp.p_w.y as f32, mp.p_w.z as f32]);
-            let (depth, class) = match map.keyframe(mp.ref_kf) {
-                Ok(kf) => {
-                    let z = kf.T_c_w.transform_point(&mp.p_w).z as f32;
-                    let class = mp
-                        .observations()
-                        .get(&mp.ref_kf)
-                        .and_then(|&i| kf.features.keypoints.get(i))
-                        .and_then(|k| k.class);
-                    (z, class)
-                }
-                Err(_) => (f32::NAN, None),
+            let depth = match map.keyframe(mp.ref_kf) {
+                Ok(kf) => kf.T_c_w.transform_point(&mp.p_w).z as f32,
+                Err(_) => f32::NAN,
             };
+            let class = map.point_class(mp);
             snap.depths.push(depth);
             snap.classes.push(class);
         }

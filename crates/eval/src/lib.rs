@@ -11,6 +11,9 @@
 //! and association by interpolation (`--sync interpolation`); association is evo's default
 //! nearest-timestamp method.
 //!
+//! Semantic segmentation metrics ([`semantic`]): confusion matrix, per-class IoU, mIoU, and a
+//! union of classes (the movable ones) against the rest.
+//!
 //! HPatches extractor metrics ([`hpatches`]): the metrics are plain Rust; the OpenCV steps
 //! (preprocessing, matching, RANSAC) and the driver need the cargo feature `hpatches`.
 #![allow(non_snake_case)]
@@ -25,6 +28,7 @@ pub mod kitti;
 pub mod kruskal;
 pub mod metrics;
 pub mod plot;
+pub mod semantic;
 pub mod stats;
 
 pub use error::{EvalError, Result};

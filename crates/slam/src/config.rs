@@ -89,6 +89,9 @@ pub struct SlamConfig {
     pub local_ba: crate::local_mapping::LocalBaSchedule,
     /// Debug: delays injected into the threads ([`crate::contention`]; default none).
     pub inject_delays: Option<crate::contention::DelayInjection>,
+    /// Keypoints of movable classes removed from each frame ([`crate::semantic`]; default
+    /// off: the application turns it on for extractors with a semantic head).
+    pub semantic_filter: crate::semantic::SemanticFilter,
 }
 
 impl SlamConfig {
@@ -110,6 +113,7 @@ impl SlamConfig {
             init_matching: crate::initializer::InitMatching::RatioTest,
             local_ba: crate::local_mapping::LocalBaSchedule::OrbSlam2,
             inject_delays: None,
+            semantic_filter: crate::semantic::SemanticFilter::Off,
         }
     }
 

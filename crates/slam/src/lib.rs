@@ -100,6 +100,7 @@ pub mod optim;
 pub(crate) mod place_recognition;
 pub(crate) mod recovery;
 pub(crate) mod relocalisation;
+pub mod semantic;
 pub(crate) mod shared;
 pub mod stereo_rows;
 pub(crate) mod system;
@@ -116,6 +117,7 @@ pub use loop_closing::{BackEnd, GlobalBaReport, LoopClosing, LoopEvent};
 pub use map::{KeyFrameId, Map, MapPointId, ScalePyramid};
 pub use map_restore::LoadedMapMode;
 pub use place_recognition::PlaceRecognition;
+pub use semantic::SemanticFilter;
 pub use system::{
     BackEndView, FrameTiming, NoExtractor, System, TrackResult, TrackState, TrajectoryPose,
 };

@@ -395,6 +395,30 @@ impl Map {
         self.points.iter().flatten()
     }
 
+    /// A map point's semantic class: the most frequent class of the keypoints observing it
+    /// (ties to the smaller id); `None` when no observation has one. Computed from the
+    /// keyframes' keypoints, which the map file keeps, so a reloaded map has the same classes.
+    pub fn point_class(&self, mp: &MapPoint) -> Option<u16> {
+        let mut votes: Vec<(u16, usize)> = Vec::new();
+        for (&kf, &i) in mp.observations() {
+            let class = self
+                .keyframe(kf)
+                .ok()
+                .and_then(|k| k.features.keypoints.get(i))
+                .and_then(|k| k.class);
+            if let Some(c) = class {
+                match votes.iter_mut().find(|(v, _)| *v == c) {
+                    Some(e) => e.1 += 1,
+                    None => votes.push((c, 1)),
+                }
+            }
+        }
+        votes
+            .into_iter()
+            .max_by(|a, b| a.1.cmp(&b.1).then(b.0.cmp(&a.0)))
+            .map(|(c, _)| c)
+    }
+
     /// Number of live keyframes.
     pub fn num_keyframes(&self) -> usize {
         self.keyframes().count()

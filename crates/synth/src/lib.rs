@@ -281,9 +281,21 @@ pub struct SynthOptions {
     pub shutter: f64,
     /// Edge anti-aliasing.
     pub aa_edges: bool,
+    /// Fill the open ground near the path with building blocks (world module doc, "Blocks");
+    /// `None`: the preset's default ([`Preset::default_blocks`]; off for a poses file).
+    pub blocks: Option<bool>,
 }
 
 impl SynthOptions {
+    /// Whether the world gets building blocks: [`SynthOptions::blocks`], else the preset's
+    /// default.
+    pub fn effective_blocks(&self) -> bool {
+        self.blocks.unwrap_or(match &self.source {
+            PathSource::Preset(p) => p.default_blocks(),
+            PathSource::PosesFile(_) => false,
+        })
+    }
+
     /// Points the `kitti00` and `kitti06` presets at the real poses files of a shared data
     /// folder: `DATA/kitti/poses/00.txt` and `06.txt`.
     pub fn use_kitti_poses_in(&mut self, data_dir: &Path) {
@@ -312,6 +324,7 @@ impl SynthOptions {
             motion_blur: 1,
             shutter: 0.3,
             aa_edges: true,
+            blocks: None,
         }
     }
 }
@@ -680,7 +693,7 @@ fn build_scene(opt: &SynthOptions, plan: &Plan) -> Result<Scene> {
         TextureSource::Photos(dir) => TextureSet::from_photos(dir, opt.seed)?,
         TextureSource::Procedural => TextureSet::procedural(opt.seed),
     };
-    let world = build_world(&plan.poses_w_c, opt.seed, &tex)?;
+    let world = build_world(&plan.poses_w_c, opt.seed, &tex, opt.effective_blocks())?;
     Ok(Scene { tex, world })
 }
 
@@ -1096,6 +1109,7 @@ fn world_json(
             "motion_blur_samples": opt.motion_blur,
             "shutter": opt.shutter,
             "edge_antialiasing": opt.aa_edges,
+            "blocks": opt.effective_blocks(),
         },
         "conventions": {
             "frames": "poses/NN.txt holds T_c0_ck (KITTI); G is the ground frame, y up, ground y = 0; p_G = T_g_w p_c0",

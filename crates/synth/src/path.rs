@@ -94,6 +94,14 @@ impl Preset {
         }
     }
 
+    /// Whether the world fills the open ground near the path with building blocks by default
+    /// (world module doc, "Blocks"): only for `kitti06`, whose U-turn otherwise looks over
+    /// empty ground (every extractor lost track there, docs/RESULTS.md "Table II"). The other
+    /// presets keep the worlds their published figures were measured on.
+    pub fn default_blocks(self) -> bool {
+        self == Self::Kitti06
+    }
+
     /// Image scale relative to KITTI's 1241x376 (tiny renders at half resolution).
     pub fn image_scale(self) -> f64 {
         match self {

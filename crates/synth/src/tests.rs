@@ -566,7 +566,7 @@ fn stereo_rendering_equals_two_separate_views() {
     let preset = Preset::Tiny;
     let poses = path::rebase_and_round(&path::procedural_poses(preset, 12)).unwrap();
     let tex = TextureSet::procedural(0);
-    let world = build_world(&poses, 0, &tex).unwrap();
+    let world = build_world(&poses, 0, &tex, false).unwrap();
     let rig = stereo_rig(preset.image_scale(), None, None).unwrap();
     let tracer = Tracer {
         world: &world,
@@ -619,7 +619,7 @@ fn fast_and_baseline_tracer_copies_agree() {
         TextureSource::Photos(d) => TextureSet::from_photos(&d, 0).unwrap(),
         TextureSource::Procedural => TextureSet::procedural(0),
     };
-    let world = build_world(&poses, 0, &tex).unwrap();
+    let world = build_world(&poses, 0, &tex, false).unwrap();
     let rig = stereo_rig(preset.image_scale(), None, None).unwrap();
     let tracer = Tracer {
         world: &world,
@@ -674,7 +674,7 @@ fn preview_for_eyes() {
         TextureSource::Procedural => TextureSet::procedural(0),
     };
     let t0 = std::time::Instant::now();
-    let world = build_world(&poses, 0, &tex).unwrap();
+    let world = build_world(&poses, 0, &tex, false).unwrap();
     eprintln!(
         "world: {} primitives, {} segments, {:?} in {:.2} s",
         world.prims.len(),

@@ -23,6 +23,15 @@
 //! earlier object (separating-axis test on 2-D rectangles). Random draws come from one ChaCha8
 //! stream seeded with the user's seed, consumed in a fixed order, so the world is a pure function
 //! of (path, seed, texture set).
+//!
+//! **Blocks** (optional, [`build_world`]'s `blocks`): the buildings above line the streets, so
+//! where the path turns on itself (KITTI 06's U-turn: two roads 20 m apart joined by a tight
+//! bend) the camera looks past the street's end over open ground with nothing to track, which
+//! no real street shows. With blocks, the open ground within [`BLOCK_REACH_M`] of the path is
+//! filled afterwards: lots on a square grid of pitch [`BLOCK_PITCH_M`] (jittered), each a
+//! building aligned with the nearest street, kept where it fits (the same clearances as the
+//! street buildings). Its draws come from a second stream (`seed ^ BLOCK_SEED`), so a world
+//! without blocks is unchanged.
 
 use super::path::CAMERA_HEIGHT_M;
 use super::texture::Texture;
@@ -719,6 +728,13 @@ struct Placer<'a> {
 
 const OCC_CELL_M: f64 = 8.0;
 
+/// Blocks: lots are placed within this distance of the path (metres).
+pub const BLOCK_REACH_M: f64 = 70.0;
+/// Blocks: grid pitch of the lots (metres).
+pub const BLOCK_PITCH_M: f64 = 16.0;
+/// Blocks: the random stream's seed is the world seed XOR this.
+const BLOCK_SEED: u64 = 0xB10C_5EED;
+
 impl Placer<'_> {
     fn min_dist(segs: &[Segment], grid: &Grid2, q: [f64; 2], far: f64) -> f64 {
         grid.items_at(q)
@@ -768,6 +784,77 @@ impl Placer<'_> {
             }
         }
     }
+}
+
+/// Fills the open ground near the path with buildings (module doc, "Blocks"); returns how many.
+fn fill_blocks(
+    placer: &mut Placer<'_>,
+    track: &[[f64; 2]],
+    rng: &mut ChaCha8Rng,
+    tex: &TextureSet,
+    prims: &mut Vec<Prim>,
+) -> usize {
+    let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+    for p in track {
+        for k in 0..2 {
+            lo[k] = lo[k].min(p[k] - BLOCK_REACH_M);
+            hi[k] = hi[k].max(p[k] + BLOCK_REACH_M);
+        }
+    }
+    // The path thinned to points a metre or more apart: the reach test needs no precision.
+    let mut thin: Vec<[f64; 2]> = Vec::new();
+    for &p in track {
+        if thin
+            .last()
+            .is_none_or(|q: &[f64; 2]| (p[0] - q[0]).hypot(p[1] - q[1]) >= 1.0)
+        {
+            thin.push(p);
+        }
+    }
+    let mut placed = 0;
+    let nx = ((hi[0] - lo[0]) / BLOCK_PITCH_M).ceil().max(0.0) as usize;
+    let nz = ((hi[1] - lo[1]) / BLOCK_PITCH_M).ceil().max(0.0) as usize;
+    for j in 0..nz {
+        for i in 0..nx {
+            let jitter = [rng.random_range(-3.0..3.0), rng.random_range(-3.0..3.0)];
+            let width: f64 = rng.random_range(8.0..15.0);
+            let depth: f64 = rng.random_range(8.0..15.0);
+            let height: f64 = rng.random_range(6.0..22.0);
+            let material = facade_material(rng, tex);
+            let c = [
+                lo[0] + (i as f64 + 0.5) * BLOCK_PITCH_M + jitter[0],
+                lo[1] + (j as f64 + 0.5) * BLOCK_PITCH_M + jitter[1],
+            ];
+            let near = thin
+                .iter()
+                .map(|p| (p[0] - c[0]).hypot(p[1] - c[1]))
+                .fold(f64::INFINITY, f64::min);
+            if near > BLOCK_REACH_M {
+                continue;
+            }
+            // Aligned with the nearest street segment.
+            let Some(seg) = placer
+                .segments
+                .iter()
+                .min_by(|a, b| a.distance(c).0.total_cmp(&b.distance(c).0))
+            else {
+                continue;
+            };
+            let len = seg.length().max(1e-9);
+            let a = [(seg.b[0] - seg.a[0]) / len, (seg.b[1] - seg.a[1]) / len];
+            let f = Footprint {
+                c,
+                a,
+                h: [width / 2.0, depth / 2.0],
+            };
+            if placer.fits(&f, BUILDING_CLEARANCE_M, 7.0) {
+                placer.occupy(f);
+                prims.push(upright(&f, 0.0, height, Class::Building, material));
+                placed += 1;
+            }
+        }
+    }
+    placed
 }
 
 /// A street as a polyline with arc lengths.
@@ -1011,7 +1098,7 @@ fn offset(p: [f64; 2], tan: [f64; 2], side: f64, lateral: f64, along: f64) -> [f
 }
 
 /// Builds the world along a camera path (poses `T_w_c`, re-based on the first camera).
-pub fn build_world(poses_w_c: &[Se3], seed: u64, tex: &TextureSet) -> Result<World> {
+pub fn build_world(poses_w_c: &[Se3], seed: u64, tex: &TextureSet, blocks: bool) -> Result<World> {
     let (T_g_w, ground_residual_m) = ground_frame(poses_w_c)?;
     let track: Vec<[f64; 2]> = poses_w_c
         .iter()
@@ -1382,6 +1469,11 @@ pub fn build_world(poses_w_c: &[Se3], seed: u64, tex: &TextureSet) -> Result<Wor
         }
     }
 
+    if blocks {
+        let mut block_rng = ChaCha8Rng::seed_from_u64(seed ^ BLOCK_SEED);
+        counts[0].1 += fill_blocks(&mut placer, &track, &mut block_rng, tex, &mut prims);
+    }
+
     let sun_az: f64 = rng.random_range(0.0..std::f64::consts::TAU);
     let el = SUN_ELEVATION_DEG.to_radians();
     let sun_g = Vec3::new(el.cos() * sun_az.cos(), el.sin(), el.cos() * sun_az.sin());
@@ -1425,7 +1517,7 @@ mod tests {
     fn loop_revisit_keeps_one_road_and_objects_clear_the_path() {
         let poses = rebase_and_round(&procedural_poses(Preset::Loop, 600)).unwrap();
         let tex = TextureSet::procedural(1);
-        let world = build_world(&poses, 1, &tex).unwrap();
+        let world = build_world(&poses, 1, &tex, false).unwrap();
         // The 600-frame drive is ≈ 540 m, plus 2 × 80 m of street extended beyond its ends;
         // the loop itself is ≈ 499 m. Revisits are dropped: the extension before the start
         // lies on the loop's last straight except for the ≈ 24 m past its corner, and the end
@@ -1451,15 +1543,90 @@ mod tests {
             }
         }
         // Different seeds give different worlds; the same seed the same world.
-        let again = build_world(&poses, 1, &tex).unwrap();
+        let again = build_world(&poses, 1, &tex, false).unwrap();
         assert_eq!(
             serde_json::to_string(&again.prims).unwrap(),
             serde_json::to_string(&world.prims).unwrap()
         );
-        let other = build_world(&poses, 2, &tex).unwrap();
+        let other = build_world(&poses, 2, &tex, false).unwrap();
         assert_ne!(
             serde_json::to_string(&other.prims).unwrap(),
             serde_json::to_string(&world.prims).unwrap()
         );
+    }
+
+    /// A U-turn like KITTI 06's: 80 m along z, a half circle of radius 10 m, 80 m back.
+    fn u_turn() -> Vec<Se3> {
+        let mut v = Vec::new();
+        let pose = |x: f64, z: f64, yaw: f64| {
+            let (sn, cs) = yaw.sin_cos();
+            // Camera y down, z forward = (sin yaw, 0, cos yaw).
+            let r = Mat3::new(cs, 0.0, sn, 0.0, 1.0, 0.0, -sn, 0.0, cs);
+            Se3::new(r, Vec3::new(x, 0.0, z))
+        };
+        for i in 0..80 {
+            v.push(pose(0.0, i as f64, 0.0));
+        }
+        for i in 0..32 {
+            let a = std::f64::consts::PI * i as f64 / 32.0;
+            v.push(pose(-10.0 + 10.0 * a.cos(), 80.0 + 10.0 * a.sin(), -a));
+        }
+        for i in 0..80 {
+            v.push(pose(-20.0, 80.0 - i as f64, std::f64::consts::PI));
+        }
+        v
+    }
+
+    #[test]
+    fn blocks_fill_the_open_ground_and_leave_the_streets_as_they_were() {
+        let poses = rebase_and_round(&u_turn()).unwrap();
+        let tex = TextureSet::procedural(3);
+        let plain = build_world(&poses, 3, &tex, false).unwrap();
+        let filled = build_world(&poses, 3, &tex, true).unwrap();
+        // The street pass is unchanged: the world without blocks is a prefix of the other.
+        let n = plain.prims.len();
+        assert!(filled.prims.len() > n + 10, "{} vs {n}", filled.prims.len());
+        assert_eq!(
+            serde_json::to_string(&filled.prims[..n]).unwrap(),
+            serde_json::to_string(&plain.prims).unwrap()
+        );
+        assert_eq!(
+            serde_json::to_string(&filled.sun_g).unwrap(),
+            serde_json::to_string(&plain.sun_g).unwrap()
+        );
+        // Beyond the bend (in G: ahead of the apex, z_G > 90 + 5 m), where the street
+        // buildings leave open ground, the blocks put buildings within 40 m.
+        let apex = filled.T_g_w.transform_point(&poses[96].translation);
+        let beyond = |w: &World| {
+            w.prims
+                .iter()
+                .filter(|p| p.class == Class::Building)
+                .filter(|p| {
+                    let ([x0, z0, x1, z1], _) = p.bounds();
+                    let c = [(x0 + x1) / 2.0, (z0 + z1) / 2.0];
+                    c[1] > apex.z + 5.0 && (c[0] - apex.x).hypot(c[1] - apex.z) < 40.0
+                })
+                .count()
+        };
+        assert!(
+            beyond(&filled) > beyond(&plain) + 2,
+            "{} vs {}",
+            beyond(&filled),
+            beyond(&plain)
+        );
+        // No block touches the path.
+        for T in &poses {
+            let c = filled.T_g_w.transform_point(&T.translation);
+            for p in &filled.prims[n..] {
+                let ([x0, z0, x1, z1], _) = p.bounds();
+                let dx = (x0 - c.x).max(c.x - x1).max(0.0);
+                let dz = (z0 - c.z).max(c.z - z1).max(0.0);
+                assert!(
+                    dx.hypot(dz) > 0.5,
+                    "block at {:?} touches camera {c}",
+                    p.bounds()
+                );
+            }
+        }
     }
 }

@@ -570,7 +570,7 @@ impl Int8Net {
         } else {
             None
         };
-        OneDnnNet::raw_heads(logits, descriptors, sem, (h8, w8))
+        OneDnnNet::raw_heads(logits, descriptors, sem)
     }
 }
 

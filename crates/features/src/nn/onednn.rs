@@ -235,14 +235,23 @@ pub struct RawHeads {
     pub descriptors: Tensor,
     /// Whether `descriptors` are already unit vectors.
     pub descriptors_normalised: bool,
-    /// Semantic logits `1 x C x H x W` when asked for.
+    /// Semantic logits `1 x C x H/8 x W/8` (at the cells) when asked for.
     pub semantic: Option<Tensor>,
 }
 
 impl RawHeads {
     /// The network output with unit descriptors, `d / max(|d|, eps)` over the channels (one
-    /// fused `norm` reduction and a division).
+    /// fused `norm` reduction and a division), and the semantic logits upsampled bilinearly
+    /// (`align_corners = false`) to the input size, as the eager network gives them.
     pub fn normalised(self) -> Result<NetOutput> {
+        let semantic = match &self.semantic {
+            Some(s) => {
+                let size = s.size();
+                let (hc, wc) = (size[2], size[3]);
+                Some(s.f_upsample_bilinear2d([8 * hc, 8 * wc], false, None, None)?)
+            }
+            None => None,
+        };
         let descriptors = if self.descriptors_normalised {
             self.descriptors
         } else {
@@ -255,7 +264,7 @@ impl RawHeads {
         Ok(NetOutput {
             logits: self.logits,
             descriptors,
-            semantic: self.semantic,
+            semantic,
         })
     }
 }
@@ -397,17 +406,14 @@ impl OneDnnNet {
     }
 
     /// The heads as computed, descriptors not normalised (the extractor normalises them in
-    /// its copy to the host, [`unit_cells`]); the semantic logits upsampled to `(h8, w8)`.
+    /// its copy to the host, [`unit_cells`]); the semantic logits at the cells (`H/8`): the
+    /// extractor upsamples them only for a dense label map, and otherwise samples them at the
+    /// keypoints (`superpoint::cell_classes`).
     pub(crate) fn raw_heads(
         logits: Tensor,
         descriptors: Tensor,
-        sem: Option<Tensor>,
-        (h8, w8): (i64, i64),
+        semantic: Option<Tensor>,
     ) -> Result<RawHeads> {
-        let semantic = match sem {
-            Some(s) => Some(s.f_upsample_bilinear2d([h8, w8], false, None, None)?),
-            None => None,
-        };
         Ok(RawHeads {
             logits,
             descriptors,
@@ -424,8 +430,7 @@ impl OneDnnNet {
             }
             FastLayout::Blocked => self.forward_blocked(x, semantic)?,
         };
-        let size = x.size();
-        Self::raw_heads(logits, d, sem, (size[2], size[3]))
+        Self::raw_heads(logits, d, sem)
     }
 
     fn forward_cl(&self, x: &Tensor, semantic: bool) -> Result<Heads> {

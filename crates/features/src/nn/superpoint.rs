@@ -180,6 +180,10 @@ pub struct SuperPointOptions {
     pub post: PostConfig,
     /// Run the semantic head (`ssp` only): per-keypoint classes and the label map.
     pub semantic: bool,
+    /// With `semantic`: also the dense label map of the image (`true`, the default). `false`
+    /// gives only the keypoints' classes, sampled from the head's logits at the cells
+    /// ([`CellClasses`]), which skips the full-size upsampling and argmax (what SLAM needs).
+    pub label_map: bool,
     /// Executor.
     pub backend: Backend,
 }
@@ -192,6 +196,7 @@ impl Default for SuperPointOptions {
             threads: None,
             post: PostConfig::default(),
             semantic: false,
+            label_map: true,
             backend: Backend::Auto,
         }
     }
@@ -204,8 +209,57 @@ pub struct RawOutput {
     pub maps: RawMaps,
     /// Label map of the original image size (semantic head).
     pub labels: Option<LabelMap>,
+    /// The semantic logits at the cells, when the label map was not asked for.
+    pub class_cells: Option<CellClasses>,
     /// Seconds spent in the network (including tensor transfers).
     pub network_seconds: f64,
+}
+
+/// The semantic head's logits at the cells (`C x H/8 x W/8`, class-major), from which a
+/// pixel's class is taken as the dense label map would give it: the logits interpolated
+/// bilinearly as `upsample_bilinear2d(align_corners = false)` does (source coordinate
+/// `u = (x + ½)/8 − ½`, clamped at 0, neighbours `⌊u⌋` and `min(⌊u⌋ + 1, W/8 − 1)`), then the
+/// first largest.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CellClasses {
+    /// Classes.
+    pub classes: usize,
+    /// Cell rows.
+    pub hc: usize,
+    /// Cell columns.
+    pub wc: usize,
+    /// Logits, `classes x hc x wc`.
+    pub logits: Vec<f32>,
+}
+
+impl CellClasses {
+    /// The class at pixel `(x, y)` of the (padded) image; `None` outside it or without classes.
+    pub fn class_at(&self, x: usize, y: usize) -> Option<u16> {
+        if self.classes == 0 || x >= 8 * self.wc || y >= 8 * self.hc {
+            return None;
+        }
+        let source = |p: usize, n: usize| {
+            let u = ((p as f32 + 0.5) / 8.0 - 0.5).max(0.0);
+            let i0 = (u.floor() as usize).min(n - 1);
+            let i1 = (i0 + 1).min(n - 1);
+            let l1 = u - i0 as f32;
+            (i0, i1, 1.0 - l1, l1)
+        };
+        let (x0, x1, wx0, wx1) = source(x, self.wc);
+        let (y0, y1, wy0, wy1) = source(y, self.hc);
+        let plane = self.hc * self.wc;
+        let mut best: Option<(usize, f32)> = None;
+        for c in 0..self.classes {
+            let m = &self.logits[c * plane..(c + 1) * plane];
+            let at = |yy: usize, xx: usize| m[yy * self.wc + xx];
+            let v = wy0 * (wx0 * at(y0, x0) + wx1 * at(y0, x1))
+                + wy1 * (wx0 * at(y1, x0) + wx1 * at(y1, x1));
+            if best.is_none_or(|(_, b)| v > b) {
+                best = Some((c, v));
+            }
+        }
+        best.map(|(c, _)| c.min(usize::from(u16::MAX)) as u16)
+    }
 }
 
 /// SuperPoint / SSp extractor.
@@ -390,6 +444,9 @@ impl SuperPointExtractor {
         let out = tch::no_grad(|| -> Result<_> {
             // The fast executors leave the descriptors unnormalised: that is done below, in
             // the copy to the host (`unit_cells`).
+            // The fast executors give the semantic logits at the cells, the eager network
+            // upsampled to the input size.
+            let at_cells = self.int8.is_some() || self.fast.is_some();
             let o = match (&self.int8, &self.fast) {
                 (Some(q), _) => q.forward_image(image, semantic)?,
                 (None, Some(f)) => f.forward_heads(&padded_input(image)?, semantic)?,
@@ -421,7 +478,29 @@ impl SuperPointExtractor {
                 .f_to_device(Device::Cpu)?
                 .f_contiguous()?
                 .f_flatten(0, -1)?;
-            let labels = match o.semantic {
+            let (semantic, cells) = match o.semantic {
+                Some(s) if at_cells && !self.options.label_map => {
+                    let size = s.size();
+                    let logits = s
+                        .f_to_kind(Kind::Float)?
+                        .f_to_device(Device::Cpu)?
+                        .f_contiguous()?
+                        .f_flatten(0, -1)?;
+                    let cells = CellClasses {
+                        classes: size[1] as usize,
+                        hc: size[2] as usize,
+                        wc: size[3] as usize,
+                        logits: Vec::<f32>::try_from(&logits)?,
+                    };
+                    (None, Some(cells))
+                }
+                Some(s) if at_cells => (
+                    Some(s.f_upsample_bilinear2d([h8 as i64, w8 as i64], false, None, None)?),
+                    None,
+                ),
+                s => (s, None),
+            };
+            let labels = match semantic {
                 Some(s) => {
                     let lab = s
                         .f_argmax(1, false)?
@@ -438,9 +517,9 @@ impl SuperPointExtractor {
             if !o.descriptors_normalised {
                 unit_cells(&mut desc, weights::DESCRIPTOR_DIM);
             }
-            Ok((Vec::<f32>::try_from(&logits)?, desc, labels))
+            Ok((Vec::<f32>::try_from(&logits)?, desc, labels, cells))
         })?;
-        let (logits, descriptors, labels) = out;
+        let (logits, descriptors, labels, class_cells) = out;
         let maps = RawMaps {
             hc: h8 / CELL,
             wc: w8 / CELL,
@@ -460,6 +539,7 @@ impl SuperPointExtractor {
         Ok(RawOutput {
             maps,
             labels,
+            class_cells,
             network_seconds: t0.elapsed().as_secs_f64(),
         })
     }
@@ -468,11 +548,21 @@ impl SuperPointExtractor {
     pub fn finish(&self, raw: RawOutput, width: usize, height: usize) -> Result<Features> {
         let (mut keypoints, desc) =
             postprocess::postprocess(&raw.maps, width, height, &self.options.post)?;
+        let pixel = |k: &crate::types::Keypoint| {
+            (
+                (k.x.round().max(0.0) as usize).min(width - 1),
+                (k.y.round().max(0.0) as usize).min(height - 1),
+            )
+        };
         if let Some(l) = &raw.labels {
             for k in &mut keypoints {
-                let x = (k.x.round().max(0.0) as usize).min(width - 1);
-                let y = (k.y.round().max(0.0) as usize).min(height - 1);
+                let (x, y) = pixel(k);
                 k.class = l.labels.get(y * width + x).copied();
+            }
+        } else if let Some(c) = &raw.class_cells {
+            for k in &mut keypoints {
+                let (x, y) = pixel(k);
+                k.class = c.class_at(x, y);
             }
         }
         Ok(Features {
@@ -500,5 +590,39 @@ impl Extractor for SuperPointExtractor {
     fn extract(&mut self, image: &GrayImage) -> Result<Features> {
         let raw = self.forward_raw(image)?;
         self.finish(raw, image.width(), image.height())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::Tensor;
+
+    /// The class taken from the cells is the argmax of libtorch's bilinear upsampling
+    /// (`align_corners = false`) at every pixel.
+    #[test]
+    fn cell_classes_match_the_upsampled_argmax() {
+        tch::manual_seed(7);
+        let (c, hc, wc) = (5i64, 4i64, 6i64);
+        let logits = Tensor::randn([1, c, hc, wc], (Kind::Float, Device::Cpu));
+        let labels = logits
+            .upsample_bilinear2d([8 * hc, 8 * wc], false, None, None)
+            .argmax(1, false)
+            .flatten(0, -1);
+        let labels = Vec::<i64>::try_from(&labels).unwrap();
+        let cells = CellClasses {
+            classes: c as usize,
+            hc: hc as usize,
+            wc: wc as usize,
+            logits: Vec::<f32>::try_from(&logits.flatten(0, -1)).unwrap(),
+        };
+        let w = 8 * wc as usize;
+        let differ = labels
+            .iter()
+            .enumerate()
+            .filter(|&(i, &l)| cells.class_at(i % w, i / w) != Some(l as u16))
+            .count();
+        assert_eq!(differ, 0, "of {}", labels.len());
+        assert_eq!(cells.class_at(w, 0), None);
     }
 }

@@ -169,6 +169,8 @@ pub struct System<E> {
     /// Stereo frames that waited for a busy mapper before tracking ([`SlamConfig::wait_for_mapper`]) and
     /// the milliseconds they waited in all.
     pub(crate) mapper_waits: (usize, f64),
+    /// Keypoints removed by [`SlamConfig::semantic_filter`], and in how many frames.
+    pub(crate) semantic_dropped: (usize, usize),
     /// Monocular: every initialisation step until the map was made ([`System::init_log`]).
     pub(crate) init_log: Vec<crate::initializer::InitRecord>,
     /// The most keyframes that waited in the mapper's queue at once (threaded mode).
@@ -261,6 +263,7 @@ impl<E> System<E> {
             most_stereo_points: 0,
             init_points_needed: None,
             mapper_waits: (0, 0.0),
+            semantic_dropped: (0, 0),
             init_log: Vec::new(),
             max_mapper_queue: 0,
             last_kf_frame: 0,
@@ -462,6 +465,25 @@ impl<E> System<E> {
     /// ([`crate::contention`]).
     pub fn lock_waits(&self) -> Vec<crate::contention::LockWait> {
         self.shared.lock_waits.report()
+    }
+
+    /// Keypoints the semantic filter removed ([`crate::semantic`]) and the frames that had
+    /// at least one removed.
+    pub fn semantic_dropped(&self) -> (usize, usize) {
+        self.semantic_dropped
+    }
+
+    /// A frame's features without the movable classes' keypoints ([`crate::semantic`]).
+    pub(crate) fn semantic_filter(
+        &mut self,
+        features: ssp_features::Features,
+    ) -> ssp_features::Features {
+        let (kept, dropped) = self.config.semantic_filter.apply(features);
+        if dropped > 0 {
+            self.semantic_dropped.0 += dropped;
+            self.semantic_dropped.1 += 1;
+        }
+        kept
     }
 
     /// How many stereo frames waited for a busy local mapper before tracking

@@ -313,6 +313,7 @@ impl<E> System<E> {
         timestamp: f64,
     ) -> Result<TrackResult> {
         self.check_mapper()?;
+        let left = self.semantic_filter(left);
         let timing = FrameTiming::default();
         let t0 = Instant::now();
         let stereo = stereo_match(
@@ -343,6 +344,7 @@ impl<E> System<E> {
         timestamp: f64,
     ) -> Result<TrackResult> {
         self.check_mapper()?;
+        let left = self.semantic_filter(left);
         let timing = FrameTiming::default();
         let t0 = Instant::now();
         let stereo = stereo_by_rows(

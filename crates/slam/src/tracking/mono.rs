@@ -167,6 +167,7 @@ impl<E> System<E> {
     ) -> Result<TrackResult> {
         self.require_mono()?;
         self.check_mapper()?;
+        let features = self.semantic_filter(features);
         let index = self.n_frames;
         let n = features.keypoints.len();
         let ff = FrameFeatures {

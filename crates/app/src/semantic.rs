@@ -332,19 +332,7 @@ pub fn evaluate_semantic(
 }
 
 /// CamVid's class names (SegNet split), for weights that carry none.
-pub const CAMVID_CLASS_NAMES: [&str; 11] = [
-    "Sky",
-    "Building",
-    "Pole",
-    "Road",
-    "Pavement",
-    "Tree",
-    "SignSymbol",
-    "Fence",
-    "Car",
-    "Pedestrian",
-    "Bicyclist",
-];
+pub use ssp_features::weights::CAMVID_CLASS_NAMES;
 
 /// The report as a table for the terminal.
 pub fn semantic_text(e: &SemanticEvaluation) -> String {

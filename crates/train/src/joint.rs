@@ -42,19 +42,7 @@ use crate::runner::{
 use crate::warp::{invert, sample_homography, warp_image, warp_keypoints, warp_labels};
 
 /// CamVid class names (SegNet split, ids 0..10; 11 = void).
-pub const CAMVID_CLASSES: [&str; 11] = [
-    "Sky",
-    "Building",
-    "Pole",
-    "Road",
-    "Pavement",
-    "Tree",
-    "SignSymbol",
-    "Fence",
-    "Car",
-    "Pedestrian",
-    "Bicyclist",
-];
+pub use ssp_features::weights::CAMVID_CLASS_NAMES as CAMVID_CLASSES;
 /// Log columns of the training step (then [`EVAL_COLUMNS`], then `seconds`).
 const TRAIN_COLUMNS: [&str; 11] = [
     "step", "lr", "loss", "det", "desc", "desc_pos", "desc_neg", "sem", "w_det", "w_desc", "w_sem",

@@ -31,6 +31,21 @@ pub const FORMAT_TAG: &str = "ssp-features-weights-1";
 /// Default number of semantic classes of `ssp` (CamVid's 11 classes, as in the SSp paper's
 /// training set).
 pub const DEFAULT_NUM_CLASSES: usize = 11;
+/// CamVid's class names (SegNet's 11-class split, ids 0..10; 11 = void): the classes of the
+/// shipped `ssp` models and of the synthetic renderer's labels.
+pub const CAMVID_CLASS_NAMES: [&str; DEFAULT_NUM_CLASSES] = [
+    "Sky",
+    "Building",
+    "Pole",
+    "Road",
+    "Pavement",
+    "Tree",
+    "SignSymbol",
+    "Fence",
+    "Car",
+    "Pedestrian",
+    "Bicyclist",
+];
 /// Descriptor length of every SuperPoint variant.
 pub const DESCRIPTOR_DIM: usize = 256;
 /// Magic Leap's GGUF layer names, in order: `l{i}_weights` / `l{i}_biases`.

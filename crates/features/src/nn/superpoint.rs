@@ -250,7 +250,8 @@ impl CellClasses {
         let plane = self.hc * self.wc;
         let mut best: Option<(usize, f32)> = None;
         for c in 0..self.classes {
-            let m = &self.logits[c * plane..(c + 1) * plane];
+            // A logit vector shorter than its dimensions say has no class (never indexed out).
+            let m = self.logits.get(c * plane..(c + 1) * plane)?;
             let at = |yy: usize, xx: usize| m[yy * self.wc + xx];
             let v = wy0 * (wx0 * at(y0, x0) + wx1 * at(y0, x1))
                 + wy1 * (wx0 * at(y1, x0) + wx1 * at(y1, x1));
@@ -624,5 +625,10 @@ mod tests {
             .count();
         assert_eq!(differ, 0, "of {}", labels.len());
         assert_eq!(cells.class_at(w, 0), None);
+        let short = CellClasses {
+            logits: vec![0.0; 3],
+            ..cells
+        };
+        assert_eq!(short.class_at(0, 0), None);
     }
 }

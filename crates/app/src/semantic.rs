@@ -24,9 +24,6 @@ pub const DEFAULT_MOVABLE: [&str; 3] = ["Car", "Pedestrian", "Bicyclist"];
 /// CamVid's void id (SegNet split): labelled "unknown", not counted.
 pub const CAMVID_VOID: u16 = 11;
 
-/// Image extensions paired with labels.
-const IMAGE_EXTENSIONS: [&str; 6] = ["png", "jpg", "jpeg", "ppm", "pgm", "bmp"];
-
 /// How `ssp eval semantic` runs.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SemanticEvalOptions {
@@ -167,22 +164,8 @@ pub fn colour_path(ids: &Path) -> PathBuf {
 /// The images of `images` (sorted by name) with the label file of the same stem in `labels`
 /// (`.png`); an image without its label is an error naming both.
 pub fn pair_images(images: &Path, labels: &Path) -> Result<Vec<(String, PathBuf, PathBuf)>> {
-    let mut files: Vec<PathBuf> = std::fs::read_dir(images)
-        .with_context(|| format!("cannot list images in {}", images.display()))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| {
-            p.extension()
-                .and_then(|e| e.to_str())
-                .is_some_and(|e| IMAGE_EXTENSIONS.contains(&e.to_ascii_lowercase().as_str()))
-        })
-        .collect();
-    files.sort();
-    if files.is_empty() {
-        bail!(
-            "no images (png, jpg, ppm, pgm, bmp) in {}",
-            images.display()
-        );
-    }
+    let files = ssp_datasets::image_io::list_images(images)
+        .with_context(|| format!("cannot list the images in {}", images.display()))?;
     files
         .into_iter()
         .map(|p| {

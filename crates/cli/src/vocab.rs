@@ -19,7 +19,6 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 /// Image file extensions read from a folder.
-const IMAGE_EXTENSIONS: &[&str] = &["png", "jpg", "jpeg", "ppm", "pgm", "bmp"];
 /// Sub-folders tried, in order, when `--images` names a sequence folder (KITTI odometry left
 /// grey, left colour, KITTI raw left colour).
 const SEQUENCE_SUBDIRS: &[&str] = &["image_0", "image_2", "image_02/data", "image_00/data"];
@@ -108,12 +107,6 @@ pub fn run(cmd: VocabCommand, quiet: bool) -> Result<()> {
     }
 }
 
-fn is_image(p: &Path) -> bool {
-    p.extension()
-        .and_then(|e| e.to_str())
-        .is_some_and(|e| IMAGE_EXTENSIONS.contains(&e.to_ascii_lowercase().as_str()))
-}
-
 /// The images of a folder (sorted), or of the image sub-folder of a sequence folder.
 pub fn list_images(dir: &Path) -> Result<Vec<PathBuf>> {
     if !dir.is_dir() {
@@ -124,20 +117,7 @@ pub fn list_images(dir: &Path) -> Result<Vec<PathBuf>> {
         .map(|s| dir.join(s))
         .find(|d| d.is_dir())
         .unwrap_or_else(|| dir.to_path_buf());
-    let mut out: Vec<PathBuf> = std::fs::read_dir(&folder)
-        .with_context(|| format!("cannot list {}", folder.display()))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.is_file() && is_image(p))
-        .collect();
-    out.sort();
-    if out.is_empty() {
-        bail!(
-            "{}: no images ({}) in the folder",
-            folder.display(),
-            IMAGE_EXTENSIONS.join(", ")
-        );
-    }
-    Ok(out)
+    Ok(ssp_datasets::image_io::list_images(&folder)?)
 }
 
 /// Extracts the strongest `max_features` descriptors of an image.

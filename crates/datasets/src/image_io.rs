@@ -5,7 +5,8 @@
 //! (the `image` crate's own `to_luma8` uses BT.709 weights, which would change detections).
 //!
 //! [`list_photos`] lists the photographs of a folder (the textures of the synthetic renderer and
-//! the sources of the HPatches-style sequences).
+//! the sources of the HPatches-style sequences); [`list_images`] the images of one folder (a
+//! vocabulary's training images, an evaluation's frames).
 
 use crate::{DatasetError, Result};
 use image::{DynamicImage, GrayImage, RgbImage};
@@ -83,6 +84,36 @@ pub fn dimensions(path: &Path) -> Result<(u32, u32)> {
     })
 }
 
+/// Image file extensions of [`list_images`].
+pub const IMAGE_EXTENSIONS: [&str; 6] = ["png", "jpg", "jpeg", "ppm", "pgm", "bmp"];
+
+/// The image files ([`IMAGE_EXTENSIONS`], any case) directly in `dir`, sorted by path; a
+/// missing folder or one without images is an error naming it.
+pub fn list_images(dir: &Path) -> Result<Vec<PathBuf>> {
+    if !dir.is_dir() {
+        return Err(DatasetError::invalid(dir, "not a folder"));
+    }
+    let mut out = Vec::new();
+    for entry in std::fs::read_dir(dir).map_err(|e| DatasetError::io(dir, e))? {
+        let p = entry.map_err(|e| DatasetError::io(dir, e))?.path();
+        if p.is_file()
+            && p.extension()
+                .and_then(|e| e.to_str())
+                .is_some_and(|e| IMAGE_EXTENSIONS.contains(&e.to_ascii_lowercase().as_str()))
+        {
+            out.push(p);
+        }
+    }
+    out.sort();
+    if out.is_empty() {
+        return Err(DatasetError::invalid(
+            dir,
+            format!("no images ({}) in the folder", IMAGE_EXTENSIONS.join(", ")),
+        ));
+    }
+    Ok(out)
+}
+
 /// Lists the photographs of a folder (recursively, sorted by path for determinism).
 pub fn list_photos(dir: &Path) -> Result<Vec<PathBuf>> {
     if !dir.is_dir() {
@@ -123,6 +154,32 @@ pub fn list_photos(dir: &Path) -> Result<Vec<PathBuf>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn list_images_is_flat_sorted_and_names_an_empty_folder() {
+        let dir = tempfile::tempdir().unwrap();
+        let e = list_images(dir.path()).unwrap_err().to_string();
+        assert!(
+            e.contains("no images (png, jpg, jpeg, ppm, pgm, bmp)"),
+            "{e}"
+        );
+        for name in ["b.PNG", "a.jpg", "notes.txt"] {
+            std::fs::write(dir.path().join(name), b"x").unwrap();
+        }
+        std::fs::create_dir(dir.path().join("sub")).unwrap();
+        std::fs::write(dir.path().join("sub/c.png"), b"x").unwrap();
+        let names: Vec<String> = list_images(dir.path())
+            .unwrap()
+            .iter()
+            .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
+            .collect();
+        assert_eq!(names, vec!["a.jpg", "b.PNG"]);
+        let missing = dir.path().join("none");
+        assert!(list_images(&missing)
+            .unwrap_err()
+            .to_string()
+            .contains("not a folder"));
+    }
 
     #[test]
     fn luma_weights() {
